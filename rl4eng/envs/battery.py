@@ -1,0 +1,240 @@
+"""Battery energy arbitrage: charge when electricity is cheap, discharge when it is dear.
+
+The chapter's plant (section "Example 3: Battery Energy Management"), one step per hour for 24
+hours: a 10 kWh battery, 2 kWh per hour charge rate, efficiency 0.9, and a house that draws a base
+load of 1 kWh every hour. Prices follow the chapter's profile::
+
+    price(h) = 0.05 + 0.10 * exp(-(h - 16)^2 / 20) + 0.03 * sin(h * pi / 12)     $/kWh
+
+Actions, with the chapter's energy accounting (kept exactly, including its quirks):
+
+* 0 charge: buy ``charge_rate`` kWh on top of the base load; the battery gains
+  ``efficiency * charge_rate`` (clipped at the capacity: energy bought above it is lost).
+* 1 hold: buy the base load.
+* 2 discharge: take ``min(charge, charge_rate)`` kWh out of the battery; it offsets
+  ``efficiency`` times that of the base load (never below zero grid energy: any surplus is lost).
+
+The reward is ``-price * grid_energy`` ($). The initial charge is uniform in ``[0.2, 0.8]`` times
+the capacity. The tabular state is ``hour * n_charge_bins + int(charge / capacity * (n - 1))``,
+the chapter's binning (11 bins = 0%, 10%, ..., 100%); an extra row of states holds hour 24, the
+terminal hour.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+
+from rl4eng.envs.base import EngineeringEnv, check_positive, check_range
+
+__all__ = ["CHARGE", "DISCHARGE", "HOLD", "BatteryEnv", "battery_dynamics", "chapter_prices"]
+
+CHARGE, HOLD, DISCHARGE = 0, 1, 2
+
+
+def chapter_prices(hours: int = 24) -> list[float]:
+    """The chapter's daily price profile in $/kWh, one price per hour."""
+    return [
+        0.05 + 0.10 * math.exp(-((h - 16) ** 2) / 20) + 0.03 * math.sin(h * math.pi / 12)
+        for h in range(hours)
+    ]
+
+
+def battery_dynamics(
+    charge: torch.Tensor,
+    action: torch.Tensor,
+    *,
+    capacity: float,
+    charge_rate: float,
+    efficiency: float,
+    base_load: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One hour of the battery: ``(charge after, grid energy bought)`` in kWh.
+
+    ``action`` holds 0 (charge), 1 (hold) or 2 (discharge). The only copy of the physics: the env,
+    the rule tuner and the dynamic programme all call it.
+    """
+    charging = action == CHARGE
+    discharging = action == DISCHARGE
+    released = torch.minimum(charge, torch.full_like(charge, charge_rate))
+    charge_after = torch.where(
+        charging,
+        (charge + charge_rate * efficiency).clamp(max=capacity),
+        torch.where(discharging, charge - released, charge),
+    )
+    grid = torch.where(
+        charging,
+        torch.full_like(charge, base_load + charge_rate),
+        torch.where(
+            discharging,
+            (base_load - released * efficiency).clamp(min=0.0),
+            torch.full_like(charge, base_load),
+        ),
+    )
+    return charge_after, grid
+
+
+class BatteryEnv(EngineeringEnv):
+    """Batched battery arbitrage over one day (see the module docstring for the accounting).
+
+    Keys: ``observation`` = [hour / hours, sin, cos of the hour angle, state of charge, price now,
+    price next hour]; ``state`` = hour x charge bin; ``charge`` (kWh); ``hour``; ``price``;
+    ``step_count``.
+
+    Args:
+        capacity: battery capacity in kWh (> 0).
+        charge_rate: energy moved per hour in kWh (> 0).
+        efficiency: charge and discharge efficiency in (0, 1].
+        base_load: house demand per hour in kWh (>= 0).
+        hours: steps per episode (> 0).
+        prices: one price per hour in $/kWh (``hours`` values); ``None`` = the chapter's profile.
+        init_soc_low: lower end of the uniform initial state of charge (fraction of capacity).
+        init_soc_high: upper end of the uniform initial state of charge.
+        n_charge_bins: tabular charge bins (>= 2).
+        **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions`` (see ``EngineeringEnv``).
+    """
+
+    name = "battery"
+    reference_policy = "hold"
+
+    def __init__(
+        self,
+        *,
+        capacity: float = 10.0,
+        charge_rate: float = 2.0,
+        efficiency: float = 0.9,
+        base_load: float = 1.0,
+        hours: int = 24,
+        prices: Sequence[float] | None = None,
+        init_soc_low: float = 0.2,
+        init_soc_high: float = 0.8,
+        n_charge_bins: int = 11,
+        **kwargs,
+    ) -> None:
+        params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
+        check_positive("capacity", capacity)
+        check_positive("charge_rate", charge_rate)
+        check_range("efficiency", efficiency, 0.0, 1.0, low_open=True)
+        check_positive("base_load", base_load, allow_zero=True)
+        check_positive("hours", hours)
+        check_range("init_soc_low", init_soc_low, 0.0, 1.0)
+        check_range("init_soc_high", init_soc_high, init_soc_low, 1.0)
+        if int(n_charge_bins) < 2:
+            raise ValueError(f"n_charge_bins={n_charge_bins!r} is invalid: it must be >= 2")
+        if prices is None:
+            prices = chapter_prices(int(hours))
+        prices = [float(p) for p in prices]
+        if len(prices) != int(hours):
+            raise ValueError(
+                f"prices has {len(prices)} values: give exactly hours={int(hours)} prices, one per hour"
+            )
+        if any(not math.isfinite(p) for p in prices):
+            raise ValueError("prices contains a non-finite value: give finite prices in $/kWh")
+        self.capacity = float(capacity)
+        self.charge_rate = float(charge_rate)
+        self.efficiency = float(efficiency)
+        self.base_load = float(base_load)
+        self.hours = int(hours)
+        self.max_steps = self.hours
+        self.prices_list = prices
+        self.init_soc_low = float(init_soc_low)
+        self.init_soc_high = float(init_soc_high)
+        self.n_charge_bins = int(n_charge_bins)
+        super().__init__(params=params, **kwargs)
+        self.prices = torch.tensor(prices, device=self.device)
+        self.charge = torch.zeros(self.batch_size, device=self.device)
+
+    stochastic = False
+
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        self.observation_spec = Composite(
+            observation=Unbounded((*b, 6), device=self.device),
+            state=Categorical((self.hours + 1) * self.n_charge_bins, shape=b, device=self.device),
+            charge=Bounded(0.0, self.capacity, (*b, 1), device=self.device),
+            hour=Unbounded((*b, 1), dtype=torch.int64, device=self.device),
+            price=Unbounded((*b, 1), device=self.device),
+            step_count=Unbounded((*b, 1), dtype=torch.int64, device=self.device),
+            shape=b,
+            device=self.device,
+        )
+        self.action_spec = Categorical(3, shape=b, device=self.device)
+        self.reward_spec = Unbounded((*b, 1), device=self.device)
+
+    def dynamics(self, charge: torch.Tensor, action: torch.Tensor):
+        """:func:`battery_dynamics` with this env's parameters."""
+        return battery_dynamics(
+            charge,
+            action,
+            capacity=self.capacity,
+            charge_rate=self.charge_rate,
+            efficiency=self.efficiency,
+            base_load=self.base_load,
+        )
+
+    def price_at(self, hour: torch.Tensor) -> torch.Tensor:
+        """Price ($/kWh) at ``hour`` (the terminal hour reads the last price)."""
+        return self.prices[hour.clamp(max=self.hours - 1)]
+
+    def charge_bin(self, charge: torch.Tensor) -> torch.Tensor:
+        """The chapter's bin of a charge: ``int(charge / capacity * (n - 1))``, clipped."""
+        frac = charge / self.capacity
+        return (frac * (self.n_charge_bins - 1)).long().clamp(0, self.n_charge_bins - 1)
+
+    def _init_state(self, mask: torch.Tensor | None) -> None:
+        fresh = self._uniform(self.init_soc_low, self.init_soc_high) * self.capacity
+        self.charge = fresh if mask is None else torch.where(mask, fresh, self.charge)
+
+    def _advance(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        action = self._check_discrete_action(action.reshape(self.batch_size), 3)
+        price = self.price_at(self.step_count)
+        self.charge, grid = self.dynamics(self.charge, action)
+        reward = -price * grid
+        return reward, torch.zeros_like(reward, dtype=torch.bool)
+
+    def _observe(self) -> dict[str, torch.Tensor]:
+        hour = self.step_count
+        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
+        price = self.price_at(hour)
+        observation = torch.stack(
+            [
+                hour.to(self.charge.dtype) / self.hours,
+                torch.sin(angle),
+                torch.cos(angle),
+                self.charge / self.capacity,
+                price,
+                self.price_at(hour + 1),
+            ],
+            dim=-1,
+        )
+        return {
+            "observation": observation,
+            "state": hour * self.n_charge_bins + self.charge_bin(self.charge),
+            "charge": self.charge.unsqueeze(-1).clone(),
+            "hour": hour.unsqueeze(-1).clone(),
+            "price": price.unsqueeze(-1),
+            "step_count": hour.unsqueeze(-1).clone(),
+        }
+
+    def episode_metrics(self, trajectory, alive):
+        """Battery metrics per day: cost ($), energy bought (kWh), throughput, cycles.
+
+        Energy throughput is the total charge moved in and out of the battery (kWh); equivalent
+        full cycles divide it by twice the capacity.
+        """
+        reward = trajectory["next", "reward"][..., 0] * alive
+        cost = -reward.sum(-1)
+        charge = torch.cat(
+            [trajectory["charge"][..., :1, 0], trajectory["next", "charge"][..., 0]], dim=-1
+        )
+        moved = (charge[..., 1:] - charge[..., :-1]).abs() * alive
+        throughput = moved.sum(-1)
+        return {
+            "daily_cost": cost,
+            "energy_throughput": throughput,
+            "full_cycles": throughput / (2 * self.capacity),
+            "final_charge": charge[..., -1],
+        }

@@ -1,0 +1,308 @@
+"""Tank level control: keep the liquid level at a setpoint with the inlet flow.
+
+The chapter's plant (section "Example 2: Tank Level Control")::
+
+    dh/dt = (F_in - k * sqrt(h)) / A          integrated by explicit Euler with step dt
+
+with A = 1 m^2, k = 0.5 m^2.5/s, dt = 0.5 s, setpoint 5 m, 100 steps per episode, initial level
+uniform in [1, 9] m and reward ``-(h - setpoint)^2 - 0.01 * F_in^2`` computed on the level
+*after* the step.
+
+Choices where the chapter is silent or disagrees with itself:
+
+* **Level clipping.** The chapter's tabular class clips the level at 0 only, its Gymnasium class at
+  [0, 10]. We clip at ``[0, level_max]`` (10 m by default): the tank overflows at its rim. From the
+  default starts no sensible controller reaches the rim, so the chapter's numbers are unchanged.
+* **Actions.** ``action_mode="continuous"``: inflow in ``[0, max_inflow]`` m^3/s, clipped to those
+  bounds. ``action_mode="discrete"``: an index into ``flow_rates`` (the chapter's five rates).
+* **Tabular state.** The chapter's binning ``int(h / 10 * (n_bins - 1))`` of the clipped level.
+
+Engineering extras (all off by default): Gaussian measurement noise on the observed level (the
+reward and dynamics use the true level), a Gaussian inflow disturbance added to the commanded
+inflow (the actual inflow is clipped at 0), and setpoint steps ``[[step, value], ...]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+
+from rl4eng.envs.base import EngineeringEnv, check_positive, check_range
+
+__all__ = ["DEFAULT_FLOW_RATES", "TankLevelEnv", "steady_state_inflow", "tank_dynamics"]
+
+DEFAULT_FLOW_RATES = (0.0, 0.5, 1.0, 1.5, 2.0)
+
+
+def tank_dynamics(
+    level: torch.Tensor,
+    inflow: torch.Tensor,
+    *,
+    area: float,
+    outlet_coefficient: float,
+    dt: float,
+    level_max: float,
+) -> torch.Tensor:
+    """One explicit-Euler step of the tank: the level (m) after ``dt`` seconds at ``inflow`` (m^3/s).
+
+    This is the only copy of the physics: the env, the PID tuner and the dynamic programme call it.
+    """
+    outflow = outlet_coefficient * torch.sqrt(level.clamp(min=0.0))
+    return (level + (inflow - outflow) / area * dt).clamp(0.0, level_max)
+
+
+class TankLevelEnv(EngineeringEnv):
+    """Batched tank level control (see the module docstring for the physics and the choices).
+
+    Keys: ``observation`` = [measured level, measured level - setpoint, setpoint];
+    ``state`` = level bin; ``level`` = true level (m); ``setpoint`` (m); ``step_count``.
+
+    Args:
+        setpoint: target level in m, inside ``(0, level_max)``.
+        area: cross-sectional area A in m^2 (> 0).
+        outlet_coefficient: outlet coefficient k (> 0).
+        dt: integration step in s (> 0).
+        max_steps: episode length in steps (> 0).
+        level_max: tank height in m; the level is clipped to ``[0, level_max]``.
+        init_level_low: lower end of the uniform initial level (m).
+        init_level_high: upper end of the uniform initial level (m).
+        action_mode: ``"continuous"`` inflow or ``"discrete"`` index into ``flow_rates``.
+        flow_rates: the discrete inflows in m^3/s (non-empty, each in ``[0, max_inflow]``).
+        max_inflow: upper bound of the continuous inflow in m^3/s.
+        inflow_penalty: weight of ``F_in^2`` in the reward (>= 0).
+        n_level_bins: number of tabular level bins (>= 2).
+        measurement_noise_std: std of the Gaussian noise on the observed level (m, >= 0).
+        inflow_disturbance_std: std of the Gaussian disturbance on the inflow (m^3/s, >= 0).
+        setpoint_steps: ``[[step, value], ...]``: from ``step`` on, the setpoint is ``value``.
+        **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions`` (see ``EngineeringEnv``).
+    """
+
+    name = "tank"
+    reference_policy = "pid"
+
+    def __init__(
+        self,
+        *,
+        setpoint: float = 5.0,
+        area: float = 1.0,
+        outlet_coefficient: float = 0.5,
+        dt: float = 0.5,
+        max_steps: int = 100,
+        level_max: float = 10.0,
+        init_level_low: float = 1.0,
+        init_level_high: float = 9.0,
+        action_mode: Literal["continuous", "discrete"] = "continuous",
+        flow_rates: Sequence[float] = DEFAULT_FLOW_RATES,
+        max_inflow: float = 2.0,
+        inflow_penalty: float = 0.01,
+        n_level_bins: int = 20,
+        measurement_noise_std: float = 0.0,
+        inflow_disturbance_std: float = 0.0,
+        setpoint_steps: Sequence[Sequence[float]] = (),
+        **kwargs,
+    ) -> None:
+        params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
+        check_positive("area", area)
+        check_positive("outlet_coefficient", outlet_coefficient)
+        check_positive("dt", dt)
+        check_positive("max_steps", max_steps)
+        check_positive("level_max", level_max)
+        check_positive("max_inflow", max_inflow)
+        check_positive("inflow_penalty", inflow_penalty, allow_zero=True)
+        check_positive("measurement_noise_std", measurement_noise_std, allow_zero=True)
+        check_positive("inflow_disturbance_std", inflow_disturbance_std, allow_zero=True)
+        check_range("setpoint", setpoint, 0.0, level_max, low_open=True)
+        check_range("init_level_low", init_level_low, 0.0, level_max)
+        check_range("init_level_high", init_level_high, init_level_low, level_max)
+        if action_mode not in ("continuous", "discrete"):
+            raise ValueError(
+                f"action_mode={action_mode!r} is invalid: choose 'continuous' or 'discrete'"
+            )
+        flow_rates = tuple(float(f) for f in flow_rates)
+        if not flow_rates:
+            raise ValueError("flow_rates=[] is invalid: give at least one flow rate")
+        for rate in flow_rates:
+            check_range("flow_rates[i]", rate, 0.0, max_inflow)
+        if int(n_level_bins) < 2:
+            raise ValueError(f"n_level_bins={n_level_bins!r} is invalid: it must be >= 2")
+        schedule = [float(setpoint)] * (int(max_steps) + 1)
+        for entry in setpoint_steps:
+            if len(entry) != 2:
+                raise ValueError(
+                    f"setpoint_steps entry {list(entry)!r} is invalid: give [step, value] pairs"
+                )
+            step, value = int(entry[0]), float(entry[1])
+            check_range("setpoint_steps step", step, 0, max_steps)
+            check_range("setpoint_steps value", value, 0.0, level_max, low_open=True)
+            schedule[step:] = [value] * (len(schedule) - step)
+
+        self.setpoint = float(setpoint)
+        self.area = float(area)
+        self.outlet_coefficient = float(outlet_coefficient)
+        self.dt = float(dt)
+        self.max_steps = int(max_steps)
+        self.level_max = float(level_max)
+        self.init_level_low = float(init_level_low)
+        self.init_level_high = float(init_level_high)
+        self.action_mode = action_mode
+        self.flow_rates_list = flow_rates
+        self.max_inflow = float(max_inflow)
+        self.inflow_penalty = float(inflow_penalty)
+        self.n_level_bins = int(n_level_bins)
+        self.measurement_noise_std = float(measurement_noise_std)
+        self.inflow_disturbance_std = float(inflow_disturbance_std)
+        super().__init__(params=params, **kwargs)
+        #: setpoint in force at each step, shape ``(max_steps + 1,)``.
+        self.setpoint_schedule = torch.tensor(schedule, device=self.device)
+        self.flow_rates = torch.tensor(flow_rates, device=self.device)
+        self.level = torch.zeros(self.batch_size, device=self.device)
+        self.measured_level = torch.zeros(self.batch_size, device=self.device)
+
+    @property
+    def stochastic(self) -> bool:
+        """True when noise or disturbance make the plant stochastic."""
+        return self.measurement_noise_std > 0 or self.inflow_disturbance_std > 0
+
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        self.observation_spec = Composite(
+            observation=Unbounded((*b, 3), device=self.device),
+            state=Categorical(self.n_level_bins, shape=b, device=self.device),
+            level=Bounded(0.0, self.level_max, (*b, 1), device=self.device),
+            setpoint=Unbounded((*b, 1), device=self.device),
+            step_count=Unbounded((*b, 1), dtype=torch.int64, device=self.device),
+            shape=b,
+            device=self.device,
+        )
+        if self.action_mode == "continuous":
+            self.action_spec = Bounded(0.0, self.max_inflow, (*b, 1), device=self.device)
+        else:
+            self.action_spec = Categorical(len(self.flow_rates_list), shape=b, device=self.device)
+        self.reward_spec = Unbounded((*b, 1), device=self.device)
+
+    def inflow_of(self, action: torch.Tensor) -> torch.Tensor:
+        """Commanded inflow (m^3/s, shape ``batch``) of an ``action`` tensor of this env."""
+        if self.action_mode == "continuous":
+            return self._clip_action(action.reshape(self.batch_size), 0.0, self.max_inflow)
+        index = self._check_discrete_action(action.reshape(self.batch_size), len(self.flow_rates))
+        return self.flow_rates[index]
+
+    def level_bin(self, level: torch.Tensor) -> torch.Tensor:
+        """The chapter's tabular bin of a level: ``int(clip(h, 0, 10) / 10 * (n - 1))``."""
+        frac = level.clamp(0.0, self.level_max) / self.level_max
+        return (frac * (self.n_level_bins - 1)).long().clamp(max=self.n_level_bins - 1)
+
+    def current_setpoint(self) -> torch.Tensor:
+        """Setpoint in force for each plant now (m)."""
+        return self.setpoint_schedule[self.step_count.clamp(max=self.max_steps)]
+
+    def dynamics(self, level: torch.Tensor, inflow: torch.Tensor) -> torch.Tensor:
+        """:func:`tank_dynamics` with this env's parameters."""
+        return tank_dynamics(
+            level,
+            inflow,
+            area=self.area,
+            outlet_coefficient=self.outlet_coefficient,
+            dt=self.dt,
+            level_max=self.level_max,
+        )
+
+    def reward_of(
+        self, new_level: torch.Tensor, inflow: torch.Tensor, setpoint: torch.Tensor | float
+    ) -> torch.Tensor:
+        """The chapter's reward: ``-(h' - setpoint)^2 - penalty * F_in^2``."""
+        return -((new_level - setpoint) ** 2) - self.inflow_penalty * inflow**2
+
+    def _measure(self, mask: torch.Tensor | None = None) -> None:
+        measured = self.level
+        if self.measurement_noise_std > 0:
+            measured = (self.level + self._normal(self.measurement_noise_std)).clamp(
+                0.0, self.level_max
+            )
+        if mask is None:
+            self.measured_level = measured.clone()
+        else:
+            self.measured_level = torch.where(mask, measured, self.measured_level)
+
+    def _init_state(self, mask: torch.Tensor | None) -> None:
+        fresh = self._uniform(self.init_level_low, self.init_level_high)
+        self.level = fresh if mask is None else torch.where(mask, fresh, self.level)
+        self._measure(mask)
+
+    def _advance(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        inflow = self.inflow_of(action)
+        actual = inflow
+        if self.inflow_disturbance_std > 0:
+            actual = (inflow + self._normal(self.inflow_disturbance_std)).clamp(min=0.0)
+        setpoint = self.current_setpoint()
+        self.level = self.dynamics(self.level, actual)
+        self._measure()
+        reward = self.reward_of(self.level, inflow, setpoint)
+        return reward, torch.zeros_like(reward, dtype=torch.bool)
+
+    def _observe(self) -> dict[str, torch.Tensor]:
+        setpoint = self.current_setpoint()
+        measured = self.measured_level
+        return {
+            "observation": torch.stack([measured, measured - setpoint, setpoint], dim=-1),
+            "state": self.level_bin(measured),
+            "level": self.level.unsqueeze(-1).clone(),
+            "setpoint": setpoint.unsqueeze(-1),
+            "step_count": self.step_count.unsqueeze(-1).clone(),
+        }
+
+    def episode_metrics(self, trajectory, alive):
+        """Tank metrics per episode: MSE/IAE/ISE of the level, overshoot, settling time, inflow TV.
+
+        MSE averages ``(h - setpoint)^2`` over the levels *including the start*, as the chapter
+        does (101 levels for 100 steps). IAE and ISE integrate ``|e|`` and ``e^2`` over time
+        (``dt`` per step). Overshoot is the largest excursion past the setpoint on the far side of
+        the start (m, 0 if none). Settling time is the first time (s) after which the level stays
+        within 2% of the setpoint to the end of the episode (the horizon if never). Inflow total
+        variation is ``sum |F_t - F_{t-1}|``.
+        """
+        level0 = trajectory["level"][..., :1, 0]
+        levels = torch.cat([level0, trajectory["next", "level"][..., 0]], dim=-1)
+        setpoints = torch.cat(
+            [trajectory["setpoint"][..., :1, 0], trajectory["setpoint"][..., 0]], dim=-1
+        )
+        error = levels - setpoints
+        dt = self.dt
+        mse = (error**2).mean(-1)
+        iae = error[..., 1:].abs().sum(-1) * dt
+        ise = (error[..., 1:] ** 2).sum(-1) * dt
+        start_sign = torch.sign(error[..., :1])
+        overshoot = (-error * start_sign).clamp(min=0.0).amax(-1)
+        band = 0.02 * setpoints.abs()
+        outside = error.abs() > band
+        # index of the last step outside the band, +1 => first step of the final settled stretch
+        steps = torch.arange(levels.shape[-1], device=levels.device)
+        last_outside = torch.where(outside, steps, torch.full_like(steps, -1)).amax(-1)
+        settled = last_outside + 1
+        settling_time = settled.to(levels.dtype) * dt
+        inflow = self._inflow_history(trajectory)
+        total_variation = (inflow[..., 1:] - inflow[..., :-1]).abs().sum(-1)
+        return {
+            "mse": mse,
+            "iae": iae,
+            "ise": ise,
+            "overshoot": overshoot,
+            "settling_time": settling_time,
+            "inflow_total_variation": total_variation,
+            "mean_inflow": inflow.mean(-1),
+        }
+
+    def _inflow_history(self, trajectory) -> torch.Tensor:
+        action = trajectory["action"]
+        if self.action_mode == "continuous":
+            return action[..., 0].clamp(0.0, self.max_inflow)
+        return self.flow_rates[action]
+
+
+def steady_state_inflow(level: float, outlet_coefficient: float = 0.5) -> float:
+    """Inflow (m^3/s) that holds the tank at ``level`` m: ``k * sqrt(h)``."""
+    return outlet_coefficient * math.sqrt(level)
