@@ -1,0 +1,12 @@
+# python -m rl4eng.evaluate: every baseline of a plant against its exact optimum, on the
+# standard paired evaluation set. Add checkpoint=PATH to put a trained agent beside them.
+defaults:
+  - evaluate_schema
+  - env: tank
+  - _self_
+
+hydra:
+  run:
+    dir: outputs/evaluate/${hydra:runtime.choices.env}/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,105 @@
+"""Typed Hydra configs: every config group is backed by a dataclass in the ``ConfigStore``.
+
+A misspelled key, a wrong type or an unknown choice stops a run before any work, with a one-line
+message (see :func:`rl4eng.cli.run_hydra`).
+
+Each value lives in one place:
+
+* **env** parameters: the keyword arguments of the env class (``TankLevelEnv.__init__`` ...). The
+  schema of ``conf/env/<name>.yaml`` is *generated* from that signature, so a default is never
+  written twice; the yaml only names the env and what it changes.
+* everything else: the dataclasses below (and the algorithm dataclasses registered by
+  ``rl4eng.agents``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import types
+import typing
+from collections.abc import Sequence
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+from rl4eng.envs import ENVS, EngineeringEnv
+
+__all__ = ["EVAL_SEED", "EvalConfig", "EvaluateConfig", "env_schema", "register_configs"]
+
+#: the seed of the standard evaluation set (initial states of the 200 evaluation episodes).
+EVAL_SEED = 1000
+
+# Keyword arguments of EngineeringEnv that are not physical parameters of a plant.
+_RUNTIME_ARGS = {"batch_size", "device", "seed", "check_actions", "params"}
+
+
+def _omegaconf_type(annotation: Any) -> Any:
+    """Map a constructor annotation to a type OmegaConf can validate."""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return Optional[_omegaconf_type(inner[0])]  # noqa: UP045 (OmegaConf needs typing.Optional)
+    if origin is typing.Literal:
+        return str
+    if origin in (Sequence, list, tuple) or (
+        isinstance(origin, type) and issubclass(origin, Sequence) and origin is not str
+    ):
+        return list[_omegaconf_type(args[0])] if args else list[Any]
+    return annotation
+
+
+def env_schema(env_cls: type[EngineeringEnv]) -> type:
+    """A dataclass whose fields are the physical parameters of ``env_cls`` plus ``name``."""
+    hints = typing.get_type_hints(env_cls.__init__)
+    fields: list[tuple[str, Any, Any]] = [("name", str, dataclasses.field(default=env_cls.name))]
+    for pname, param in inspect.signature(env_cls.__init__).parameters.items():
+        if pname == "self" or param.kind is param.VAR_KEYWORD or pname in _RUNTIME_ARGS:
+            continue
+        default = param.default
+        ftype = _omegaconf_type(hints.get(pname, Any))
+        if isinstance(default, (list, tuple)):
+            value = [list(v) if isinstance(v, (list, tuple)) else v for v in default]
+            spec = dataclasses.field(default_factory=lambda value=value: list(value))
+        else:
+            spec = dataclasses.field(default=default)
+        fields.append((pname, ftype, spec))
+    return dataclasses.make_dataclass(f"{env_cls.__name__}Config", fields)
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """The standard evaluation set of the paired harness."""
+
+    #: number of evaluation episodes (one start each, shared by every policy).
+    episodes: int = 200
+    #: seed of the evaluation starts; streams are derived so it never collides with training.
+    seed: int = EVAL_SEED
+    #: write the trajectory and policy plots.
+    plots: bool = True
+
+
+@dataclasses.dataclass
+class EvaluateConfig:
+    """``python -m rl4eng.evaluate``: baselines (and a saved agent) against the exact optimum."""
+
+    #: the plant (a choice of the ``env`` group).
+    env: Any = MISSING
+    #: the evaluation set.
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    #: seed of the training starts on which the tuned baselines are tuned (never the eval starts).
+    tune_seed: int = 12345
+    #: a checkpoint of a trained agent to evaluate beside the baselines (``None``: baselines only).
+    checkpoint: Optional[str] = None  # noqa: UP045
+    #: torch device of the evaluation.
+    device: str = "cpu"
+
+
+def register_configs() -> None:
+    """Register every schema in Hydra's ``ConfigStore`` (idempotent)."""
+    cs = ConfigStore.instance()
+    for name, env_cls in ENVS.items():
+        cs.store(group="env", name=f"{name}_schema", node=env_schema(env_cls))
+    cs.store(name="evaluate_schema", node=EvaluateConfig)

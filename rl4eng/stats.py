@@ -1,0 +1,75 @@
+"""Statistics of paired comparisons: bootstrap confidence intervals and win probabilities.
+
+Every interval here is a percentile bootstrap with a fixed generator, so the same data always give
+the same interval. Paired quantities (a score, a difference between two policies) resample the
+*episodes* jointly, keeping the pairing of the shared evaluation starts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+__all__ = ["bootstrap_ci", "interquartile_mean", "paired_win_probability"]
+
+
+def bootstrap_ci(
+    samples: Sequence[float] | np.ndarray | Sequence[np.ndarray],
+    statistic: Callable[..., float] = np.mean,
+    *,
+    confidence: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``statistic``.
+
+    Args:
+        samples: one array of observations, or a tuple of equally long arrays resampled jointly
+            (paired data); ``statistic`` then receives one resampled array per input.
+        statistic: function of the resampled arrays, returning a float.
+        confidence: coverage of the interval.
+        resamples: bootstrap resamples.
+        seed: seed of the resampling generator.
+
+    Returns:
+        ``(low, high)``; ``(value, value)`` when there is a single observation.
+    """
+    arrays = [np.asarray(s, dtype=np.float64) for s in samples] if _is_tuple(samples) else None
+    if arrays is None:
+        arrays = [np.asarray(samples, dtype=np.float64)]
+    n = len(arrays[0])
+    if n == 0:
+        raise ValueError("bootstrap_ci needs at least one observation")
+    if n == 1:
+        value = float(statistic(*arrays))
+        return value, value
+    rng = np.random.default_rng(seed)
+    index = rng.integers(0, n, size=(resamples, n))
+    values = np.array([statistic(*(a[i] for a in arrays)) for i in index])
+    alpha = (1.0 - confidence) / 2
+    low, high = np.quantile(values, [alpha, 1.0 - alpha])
+    return float(low), float(high)
+
+
+def _is_tuple(samples) -> bool:
+    return isinstance(samples, tuple) and len(samples) > 0 and np.ndim(samples[0]) == 1
+
+
+def interquartile_mean(values: Sequence[float] | np.ndarray) -> float:
+    """Mean of the middle 50% of ``values`` (the IQM of Agarwal et al., 2021)."""
+    x = np.sort(np.asarray(values, dtype=np.float64))
+    n = len(x)
+    if n == 0:
+        raise ValueError("interquartile_mean needs at least one value")
+    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
+    return float(x[lo:hi].mean()) if hi > lo else float(x.mean())
+
+
+def paired_win_probability(a: Sequence[float], b: Sequence[float], *, tol: float = 1e-9) -> float:
+    """P(a > b) on paired samples, ties counting one half."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples need equal shapes, got {a.shape} and {b.shape}")
+    diff = a - b
+    return float(np.mean((diff > tol) + 0.5 * (np.abs(diff) <= tol)))
