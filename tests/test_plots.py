@@ -1,0 +1,199 @@
+"""Tests of rl4eng.plots: every plot writes a readable PNG, and the grid world arrows are right."""
+
+from __future__ import annotations
+
+import matplotlib.image as mpimg
+import pytest
+import torch
+from torchrl.envs.utils import step_mdp
+
+from rl4eng import plots
+from rl4eng.envs import BatteryEnv, GridWorldEnv, TankLevelEnv
+from rl4eng.policy import FixedPolicy
+
+
+class ConstantAction(FixedPolicy):
+    """The same discrete action everywhere."""
+
+    def __init__(self, action: int) -> None:
+        super().__init__(["state"])
+        self.action = action
+
+    def act(self, tensordict):
+        return torch.full_like(tensordict["state"], self.action)
+
+
+class StateModFour(FixedPolicy):
+    """Action ``state % 4``: a different action per cell, to pin down the grid's orientation."""
+
+    def __init__(self) -> None:
+        super().__init__(["state"])
+
+    def act(self, tensordict):
+        return tensordict["state"] % 4
+
+
+def rollout(env, act, steps=None):
+    """Stacked transitions ``(batch, T)`` and the first-episode mask, as the harness gives them."""
+    td = env.reset()
+    out = []
+    for _ in range(steps or env.max_steps):
+        td["action"] = act(td)
+        td = env.step(td)
+        out.append(td.clone())
+        td = step_mdp(td, keep_other=True)
+    traj = torch.stack(out, dim=-1)
+    done = traj["next", "done"][..., 0]
+    # Alive: every step up to and including the first done.
+    alive = (done.long().cumsum(-1) - done.long()) == 0
+    return traj, alive
+
+
+def assert_png(path, min_px=300, max_px=4000):
+    assert path.exists() and path.stat().st_size > 0
+    image = mpimg.imread(path)
+    height, width = image.shape[:2]
+    assert min_px <= height <= max_px and min_px <= width <= max_px
+
+
+@pytest.fixture(scope="module")
+def tank_data():
+    env = TankLevelEnv(batch_size=1).with_batch(4, seed=0)
+    trajs, alive = {}, {}
+    trajs["pid"], alive["pid"] = rollout(
+        env, lambda td: (0.7 + 0.8 * (td["setpoint"] - td["level"])).clamp(0.0, 2.0)
+    )
+    env.set_seed(0)
+    trajs["hold"], alive["hold"] = rollout(env, lambda td: torch.full_like(td["level"], 1.1))
+    return env, trajs, alive
+
+
+@pytest.fixture(scope="module")
+def battery_data():
+    env = BatteryEnv(batch_size=1).with_batch(4, seed=0)
+    trajs, alive = {}, {}
+    for name, act in {
+        "hold": lambda td: torch.ones_like(td["hour"][..., 0]),
+        # cheap at night, dear in the afternoon
+        "rule": lambda td: torch.where(
+            td["hour"][..., 0] < 6, 0, torch.where(td["hour"][..., 0] >= 14, 2, 1)
+        ),
+    }.items():
+        env.set_seed(0)
+        trajs[name], alive[name] = rollout(env, act)
+    return env, trajs, alive
+
+
+def test_tank_trajectories(tank_data, tmp_path):
+    env, trajs, alive = tank_data
+    assert torch.allclose(trajs["pid"]["level"][:, 0], trajs["hold"]["level"][:, 0])
+    path = plots.plot_tank_trajectories(env, trajs, alive, tmp_path / "tank.png", episode=1)
+    assert_png(path)
+
+
+def test_tank_discrete_actions(tmp_path):
+    env = TankLevelEnv(action_mode="discrete", max_steps=20).with_batch(2, seed=0)
+    traj, alive = rollout(env, lambda td: torch.full_like(td["state"], 2))
+    paths = plots.plot_trajectories(env, {"qlearning": traj}, {"qlearning": alive}, tmp_path)
+    assert paths == [tmp_path / "trajectories.png"]
+    assert_png(paths[0])
+
+
+def test_battery_trajectories(battery_data, tmp_path):
+    env, trajs, alive = battery_data
+    path = plots.plot_battery_trajectories(env, trajs, alive, tmp_path / "battery.png")
+    assert_png(path)
+    assert plots.plot_trajectories(env, trajs, alive, tmp_path) == [tmp_path / "trajectories.png"]
+
+
+def test_episode_out_of_range(battery_data, tmp_path):
+    env, trajs, alive = battery_data
+    with pytest.raises(ValueError, match="episode=9"):
+        plots.plot_battery_trajectories(env, trajs, alive, tmp_path / "x.png", episode=9)
+
+
+def test_gridworld_action_grid_constant():
+    env = GridWorldEnv()
+    for action in range(4):
+        grid = plots.gridworld_action_grid(env, ConstantAction(action))
+        assert grid.shape == (4, 4)
+        assert (grid == action).all()
+
+
+def test_gridworld_action_grid_orientation():
+    env = GridWorldEnv(size=5, goal=(4, 4), pit=(2, 1))
+    grid = plots.gridworld_action_grid(env, StateModFour())
+    for y in range(5):
+        for x in range(5):
+            assert grid[y, x] == (y * 5 + x) % 4
+
+
+def test_gridworld_policies(tmp_path):
+    env = GridWorldEnv()
+    policies = {"right": ConstantAction(1), "up": ConstantAction(0), "random": ConstantAction(3)}
+    path = plots.plot_gridworld_policies(env, policies, tmp_path / "grid.png")
+    assert_png(path, min_px=200)
+    # up the left wall, then right along the top: the goal after 6 steps
+    traj, alive = rollout(
+        env.with_batch(2), lambda td: (td["position"][..., 1] >= 3).long(), steps=10
+    )
+    assert alive.sum(-1).tolist() == [6, 6]
+    paths = plots.plot_trajectories(
+        env, {"right": traj}, {"right": alive}, tmp_path, policies=policies
+    )
+    assert paths == [tmp_path / "policies.png"]
+    assert_png(paths[0], min_px=200)
+    # only random policies: the bare grid is still drawn
+    assert_png(plots.plot_gridworld_policies(env, {"random": None}, tmp_path / "g2.png"), 200)
+    with pytest.raises(ValueError, match="policies"):
+        plots.plot_trajectories(env, {"right": traj}, {"right": alive}, tmp_path)
+
+
+def test_learning_curve(tmp_path):
+    history = [
+        {
+            "frames": f,
+            "eval_return": -50 + f / 100,
+            "eval_return_ci": [-55 + f / 100, -45 + f / 100],
+        }
+        for f in range(0, 5000, 500)
+    ]
+    path = plots.plot_learning_curve(
+        history,
+        tmp_path / "lc.png",
+        baselines={"pid": -20.0, "hold": -40.0},
+        optimum=-10.0,
+        title="tank / ppo",
+    )
+    assert_png(path)
+    # no CI, no lines
+    assert_png(plots.plot_learning_curve(history[:3], tmp_path / "lc2.png"))
+
+
+def test_score_bars(tmp_path):
+    table = {
+        "tank": {"pid": (0.0, 0.0, 0.0), "ppo": (0.8, 0.7, 0.9), "optimal": (1.0, 1.0, 1.0)},
+        "battery": {"hold": (0.0, 0.0, 0.0), "dqn": (1.1, float("nan"), float("nan"))},
+    }
+    assert_png(plots.plot_score_bars(table, tmp_path / "scores.png"))
+
+
+def test_learning_curves_by_env(tmp_path):
+    frames = [0, 1000, 2000, 3000]
+    curve = {
+        "frames": frames,
+        "mean": [-5, -3, -2, -1.5],
+        "lo": [-6, -4, -3, -2],
+        "hi": [-4, -2, -1, -1],
+    }
+    curves = {"tank": {"ppo": curve, "dqn": curve}, "gridworld": {"qlearning": curve}}
+    lines = {"tank": {"optimal": -1.0, "pid": -2.5}, "gridworld": {"random": -4.0}}
+    assert_png(plots.plot_learning_curves_by_env(curves, tmp_path / "curves.png", lines=lines))
+
+
+def test_policy_style_consistent():
+    assert plots.policy_style("pid")["color"] == "tab:blue"
+    assert plots.policy_style("optimal") == {"color": "black", "linestyle": "--"}
+    first = plots.policy_style("some_new_agent")
+    assert plots.policy_style("some_new_agent") == first
+    assert plots.policy_style("another_new_agent")["color"] != first["color"]
