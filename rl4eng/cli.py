@@ -37,7 +37,9 @@ def _find_conf_dir() -> Path:
     spec = importlib.util.find_spec("rl4eng.conf")
     if spec is not None and spec.submodule_search_locations:
         return Path(next(iter(spec.submodule_search_locations)))
-    raise FileNotFoundError("rl4eng's conf/ folder was not found: reinstall with `pip install -e .`")
+    raise FileNotFoundError(
+        "rl4eng's conf/ folder was not found: reinstall with `pip install -e .`"
+    )
 
 
 CONF_DIR = _find_conf_dir()
@@ -131,7 +133,8 @@ def _preflight(config_name: str, args: list[str]) -> None:
             _error_exit(str(exc))
         except Exception as exc:
             _error_exit(
-                _describe(exc), f"`python -m rl4eng.{_COMMANDS[config_name]} --cfg job` lists every key"
+                _describe(exc),
+                f"`python -m rl4eng.{_COMMANDS[config_name]} --cfg job` lists every key",
             )
         finally:
             GlobalHydra.instance().clear()
@@ -154,7 +157,9 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
 
     register_configs()
     args = sys.argv[1:]
-    informational = any(a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args)
+    informational = any(
+        a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args
+    )
     if not informational and not any(a.startswith("--cfg") for a in args):
         _preflight(config_name, args)
 
@@ -189,5 +194,6 @@ def build_env(env_cfg, **runtime):
     try:
         return make_env(name, **params, **runtime)
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"env.{exc}" if not str(exc).startswith("unknown") else str(exc)) from None
-
+        raise ConfigError(
+            f"env.{exc}" if not str(exc).startswith("unknown") else str(exc)
+        ) from None

@@ -26,7 +26,15 @@ from omegaconf import MISSING
 
 from rl4eng.envs import ENVS, EngineeringEnv
 
-__all__ = ["EVAL_SEED", "EvalConfig", "EvaluateConfig", "env_schema", "register_configs"]
+__all__ = [
+    "EVAL_SEED",
+    "EvalConfig",
+    "EvaluateConfig",
+    "LoggerConfig",
+    "TrainConfig",
+    "env_schema",
+    "register_configs",
+]
 
 #: the seed of the standard evaluation set (initial states of the 200 evaluation episodes).
 EVAL_SEED = 1000
@@ -97,9 +105,56 @@ class EvaluateConfig:
     device: str = "cpu"
 
 
+@dataclasses.dataclass
+class LoggerConfig:
+    """Where the training metrics go (TorchRL loggers)."""
+
+    #: ``csv`` (default, nothing to start), ``tensorboard``, ``wandb``, or ``none``.
+    backend: str = "csv"
+    #: W&B project name.
+    project: str = "rl4eng"
+    #: W&B mode: ``offline`` (no network needed; sync later with ``wandb sync``) or ``online``.
+    wandb_mode: str = "offline"
+
+
+LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none")
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """``python -m rl4eng.train``: train an agent and compare it with the baselines and optimum."""
+
+    #: the plant (a choice of the ``env`` group).
+    env: Any = MISSING
+    #: the algorithm and its budget (a choice of the ``algo`` group).
+    algo: Any = MISSING
+    #: the metrics logger (a choice of the ``logger`` group).
+    logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
+    #: seed of everything random in training (network init, exploration, training starts).
+    seed: int = 0
+    #: torch device of the whole loop: ``cpu`` or ``cuda``.
+    device: str = "cpu"
+    #: the final evaluation set (the standard one: 200 paired starts).
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    #: episodes of each periodic evaluation (the first starts of the evaluation stream).
+    periodic_eval_episodes: int = 50
+    #: frames between checkpoints (0: at every periodic evaluation and at the end).
+    checkpoint_interval: int = 0
+    #: seed of the training starts on which the tuned baselines are tuned.
+    tune_seed: int = 12345
+    #: show the progress bar.
+    progress: bool = True
+
+
 def register_configs() -> None:
     """Register every schema in Hydra's ``ConfigStore`` (idempotent)."""
+    from rl4eng.agents import AGENTS
+
     cs = ConfigStore.instance()
     for name, env_cls in ENVS.items():
         cs.store(group="env", name=f"{name}_schema", node=env_schema(env_cls))
+    for name, (_, algo_cfg) in AGENTS.items():
+        cs.store(group="algo", name=f"{name}_schema", node=algo_cfg)
+    cs.store(group="logger", name="logger_schema", node=LoggerConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
+    cs.store(name="train_schema", node=TrainConfig)

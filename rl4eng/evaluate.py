@@ -303,7 +303,9 @@ def write_outputs(
     if plots:
         from rl4eng import plots as plotting
 
-        trajectories = {n: r.trajectory for n, r in evaluation.results.items() if r.trajectory is not None}
+        trajectories = {
+            n: r.trajectory for n, r in evaluation.results.items() if r.trajectory is not None
+        }
         alive = {n: r.alive for n, r in evaluation.results.items() if r.alive is not None}
         written = plotting.plot_trajectories(
             env.with_batch(1), trajectories, alive, out_dir, policies=policies
@@ -341,7 +343,9 @@ def _evaluate_job(cfg) -> float | None:
         "seed": None,
         "env_params": OmegaConf.to_container(cfg.env, resolve=True),
     }
-    results = write_outputs(out_dir, env, evaluation, header, policies=policies, plots=cfg.eval.plots)
+    results = write_outputs(
+        out_dir, env, evaluation, header, policies=policies, plots=cfg.eval.plots
+    )
     print(comparison_table(env.name, results["policies"]))
     print(f"results written to {out_dir}")
     return None

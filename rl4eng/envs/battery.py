@@ -14,7 +14,8 @@ Actions, with the chapter's energy accounting (kept exactly, including its quirk
 * 2 discharge: take ``min(charge, charge_rate)`` kWh out of the battery; it offsets
   ``efficiency`` times that of the base load (never below zero grid energy: any surplus is lost).
 
-The reward is ``-price * grid_energy`` ($). The initial charge is uniform in ``[0.2, 0.8]`` times
+The reward is ``-price * grid_energy`` ($). The end of the day is *terminal* (the objective is
+the daily cost), not a truncation. The initial charge is uniform in ``[0.2, 0.8]`` times
 the capacity. The tabular state is ``hour * n_charge_bins + int(charge / capacity * (n - 1))``,
 the chapter's binning (11 bins = 0%, 10%, ..., 100%); an extra row of states holds hour 24, the
 terminal hour.
@@ -193,7 +194,9 @@ class BatteryEnv(EngineeringEnv):
         price = self.price_at(self.step_count)
         self.charge, grid = self.dynamics(self.charge, action)
         reward = -price * grid
-        return reward, torch.zeros_like(reward, dtype=torch.bool)
+        # The day is the whole problem (a daily cost), so its end is terminal, not a time limit:
+        # nothing is owed after hour 24, and value-based agents must not bootstrap past it.
+        return reward, self.step_count + 1 >= self.hours
 
     def _observe(self) -> dict[str, torch.Tensor]:
         hour = self.step_count

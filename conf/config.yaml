@@ -1,0 +1,20 @@
+# python -m rl4eng.train: train an agent on a plant, then compare it on the standard paired
+# evaluation set with every baseline and the exact optimum.
+#   python -m rl4eng.train env=battery algo=dqn seed=0
+defaults:
+  - train_schema
+  - env: battery
+  - algo: dqn
+  - logger: csv
+  # The tuned settings of one (env, algo) pair, e.g. conf/env_algo/battery_dqn.yaml.
+  - optional env_algo: ${env}_${algo}
+  - _self_
+
+hydra:
+  run:
+    dir: outputs/train/${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}_seed${seed}
+  job:
+    chdir: false

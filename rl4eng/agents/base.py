@@ -1,0 +1,108 @@
+"""What an agent supplies to the shared trainer.
+
+An :class:`Agent` owns its networks (or table), its TorchRL loss and optimiser, and, if it learns
+off-policy, its replay buffer. It hands the trainer two policies and one update:
+
+``collection_policy``
+    the exploring policy the collector runs (epsilon-greedy, or sampling from the distribution).
+``eval_policy``
+    the greedy/deterministic policy the evaluation harness runs, exactly like a baseline.
+``update(batch, frames)``
+    learn from the batch just collected (``on_policy``: PPO, and tabular Q-learning, which learns
+    online from each transition as in the chapter) or, for off-policy agents, from the replay
+    buffer the trainer has just extended with that batch (DQN).
+
+Everything that carries learning state is in ``state_dict()`` (weights or table, optimiser,
+target network, exploration schedule, buffer), so a checkpoint restores the agent exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from rl4eng.envs import EngineeringEnv
+
+__all__ = ["Agent", "AlgoConfig", "IncompatibleEnv", "linear_schedule"]
+
+
+class IncompatibleEnv(ValueError):
+    """The algorithm cannot handle this env (its action space or its state)."""
+
+
+@dataclasses.dataclass
+class AlgoConfig:
+    """Training budget and loop sizes, shared by every algorithm (fields below each algo's own)."""
+
+    #: registry name of the algorithm.
+    name: str = ""
+    #: frames (plant-steps) to collect in total.
+    total_frames: int = 100_000
+    #: plants simulated side by side by the training collector.
+    num_envs: int = 64
+    #: steps per plant in each collected batch (frames per batch = num_envs * steps_per_batch).
+    steps_per_batch: int = 1
+    #: discount factor in [0, 1].
+    gamma: float = 0.99
+    #: frames between two periodic evaluations (0: only at the end).
+    eval_interval: int = 10_000
+    #: gradient-norm clipping (0 disables it; unused by tabular agents).
+    max_grad_norm: float = 0.0
+
+    @property
+    def frames_per_batch(self) -> int:
+        """Frames in one collected batch."""
+        return self.num_envs * self.steps_per_batch
+
+
+def linear_schedule(start: float, end: float, duration: int, frames: int) -> float:
+    """Linear interpolation from ``start`` to ``end`` over ``duration`` frames, then constant."""
+    if duration <= 0:
+        return end
+    frac = min(max(frames / duration, 0.0), 1.0)
+    return start + frac * (end - start)
+
+
+class Agent(nn.Module):
+    """Base class of the learning agents (see the module docstring for the contract)."""
+
+    #: registry name (the ``algo`` choice and the policy's name in ``results.json``).
+    name: ClassVar[str] = ""
+    #: True: ``update`` learns from the fresh batch; False: from the replay buffer.
+    on_policy: ClassVar[bool] = True
+    #: the agent needs discrete actions (an env with an ``action_mode`` is switched to discrete).
+    needs_discrete_actions: ClassVar[bool] = False
+
+    collection_policy: nn.Module
+    eval_policy: nn.Module
+    replay_buffer: Any = None
+
+    def __init__(self, env: EngineeringEnv, cfg: AlgoConfig, *, device: torch.device) -> None:
+        super().__init__()
+        self.check_env(env)
+        self.cfg = cfg
+        self.device = torch.device(device)
+
+    @classmethod
+    def check_env(cls, env: EngineeringEnv) -> None:
+        """Raise :class:`IncompatibleEnv` if the agent cannot learn on ``env``."""
+        if cls.needs_discrete_actions and not env.discrete_actions:
+            raise IncompatibleEnv(
+                f"{cls.name} needs discrete actions but env {env.name!r} has continuous ones: "
+                "use env.action_mode=discrete or algo=ppo"
+            )
+
+    def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
+        """Learn from ``batch`` (shape ``(num_envs, steps)``); ``frames`` counts frames so far."""
+        raise NotImplementedError
+
+    def extra_state(self) -> dict[str, Any]:
+        """Non-module state to checkpoint (counters, schedules); restored by ``load_extra_state``."""
+        return {}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`extra_state` returned."""

@@ -1,0 +1,145 @@
+"""Deep Q-learning with TorchRL's pieces: ``DQNLoss``, a replay buffer, a target network.
+
+An MLP maps the ``observation`` to one value per discrete action (``QValueActor``); the collector
+explores with TorchRL's annealed ``EGreedyModule``; transitions go to a
+``TensorDictReplayBuffer`` over a ``LazyTensorStorage``; ``DQNLoss`` (double DQN optional) makes
+the TD loss against a target network that ``SoftUpdate`` (Polyak averaging) or ``HardUpdate``
+(periodic copy) keeps behind the online one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+
+from rl4eng.agents.base import Agent, AlgoConfig
+from rl4eng.envs import EngineeringEnv
+
+__all__ = ["DQNAgent", "DQNConfig"]
+
+
+@dataclasses.dataclass
+class DQNConfig(AlgoConfig):
+    """DQN hyperparameters."""
+
+    name: str = "dqn"
+    #: hidden layer sizes of the Q network.
+    hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    #: Adam learning rate.
+    lr: float = 1e-3
+    #: transitions per gradient step.
+    batch_size: int = 256
+    #: replay buffer capacity (transitions).
+    buffer_size: int = 100_000
+    #: gradient steps after each collected batch.
+    updates_per_batch: int = 1
+    #: frames collected before the first gradient step.
+    learning_starts: int = 1_000
+    #: ``"soft"`` (Polyak, rate ``tau``) or ``"hard"`` (copy every ``target_update_interval``).
+    target_update: str = "soft"
+    #: Polyak rate of the soft target update.
+    tau: float = 0.01
+    #: gradient steps between hard target copies.
+    target_update_interval: int = 500
+    #: use the online network to pick the bootstrap action (double DQN).
+    double_dqn: bool = True
+    #: TD loss: ``"l2"``, ``"smooth_l1"`` or ``"l1"``.
+    loss_function: str = "l2"
+    #: exploration rate at the start.
+    epsilon: float = 1.0
+    #: exploration rate after ``epsilon_decay_frames``.
+    epsilon_end: float = 0.05
+    #: frames over which epsilon decays linearly.
+    epsilon_decay_frames: int = 20_000
+
+
+class DQNAgent(Agent):
+    """DQN on the env's ``observation`` (see the module docstring)."""
+
+    name = "dqn"
+    on_policy = False
+    needs_discrete_actions = True
+
+    def __init__(self, env: EngineeringEnv, cfg: DQNConfig, *, device) -> None:
+        super().__init__(env, cfg, device=device)
+        spec = env.action_spec_unbatched.to(self.device)
+        n_obs = env.observation_spec["observation"].shape[-1]
+        network = MLP(
+            in_features=n_obs,
+            out_features=env.n_actions,
+            num_cells=list(cfg.hidden),
+            activation_class=torch.nn.ReLU,
+            device=self.device,
+        )
+        self.eval_policy = QValueActor(
+            network, in_keys=["observation"], spec=spec, action_space="categorical"
+        )
+        self.exploration = EGreedyModule(
+            spec,
+            eps_init=cfg.epsilon,
+            eps_end=cfg.epsilon_end,
+            annealing_num_steps=max(1, cfg.epsilon_decay_frames),
+            device=self.device,
+        )
+        self.collection_policy = TensorDictSequential(self.eval_policy, self.exploration)
+        self.loss = DQNLoss(
+            self.eval_policy,
+            loss_function=cfg.loss_function,
+            delay_value=True,
+            double_dqn=cfg.double_dqn,
+            action_space="categorical",
+        )
+        self.loss.make_value_estimator(gamma=cfg.gamma)
+        if cfg.target_update == "soft":
+            self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+        elif cfg.target_update == "hard":
+            self.target_updater = HardUpdate(
+                self.loss, value_network_update_interval=cfg.target_update_interval
+            )
+        else:
+            raise ValueError(
+                f"algo.target_update={cfg.target_update!r} is invalid: choose 'soft' or 'hard'"
+            )
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
+        self.replay_buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(cfg.buffer_size, device=self.device),
+            batch_size=cfg.batch_size,
+        )
+        self.gradient_steps = 0
+
+    def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
+        self.exploration.step(batch.numel())
+        out = {"epsilon": float(self.exploration.eps)}
+        if frames < self.cfg.learning_starts:
+            return out
+        losses = []
+        for _ in range(self.cfg.updates_per_batch):
+            sample = self.replay_buffer.sample()
+            loss = self.loss(sample)["loss"]
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.cfg.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.max_grad_norm)
+            self.optimizer.step()
+            self.target_updater.step()
+            self.gradient_steps += 1
+            losses.append(loss.detach())
+        out["loss_td"] = float(torch.stack(losses).mean())
+        return out
+
+    def extra_state(self) -> dict[str, Any]:
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "gradient_steps": self.gradient_steps,
+        }
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.gradient_steps = int(state["gradient_steps"])

@@ -1,0 +1,172 @@
+"""Proximal policy optimisation with TorchRL's ``ClipPPOLoss`` and ``GAE``.
+
+The actor is a ``ProbabilisticActor``: for a continuous action (the tank's inflow) a squashed
+Gaussian (``TanhNormal``) mapped onto the action bounds, so the policy can saturate the valve the
+way a bang-bang optimum does; for discrete actions a categorical distribution over the action
+index. The critic is a ``ValueOperator`` on the same observation. Each collected batch is turned
+into advantages by ``GAE`` once, then the clipped surrogate is optimised for ``epochs`` passes of
+shuffled minibatches. Evaluation uses the distribution's deterministic action (the mode).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from rl4eng.agents.base import Agent, AlgoConfig, linear_schedule
+from rl4eng.envs import EngineeringEnv
+
+__all__ = ["PPOAgent", "PPOConfig"]
+
+
+@dataclasses.dataclass
+class PPOConfig(AlgoConfig):
+    """PPO hyperparameters."""
+
+    name: str = "ppo"
+    #: hidden layer sizes of the actor and of the critic.
+    hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    #: Adam learning rate at the start (annealed linearly to ``lr_end``).
+    lr: float = 3e-4
+    #: learning rate at the end of training.
+    lr_end: float = 3e-4
+    #: passes over each collected batch.
+    epochs: int = 10
+    #: transitions per minibatch.
+    minibatch_size: int = 1024
+    #: PPO clipping range of the probability ratio.
+    clip_epsilon: float = 0.2
+    #: GAE lambda.
+    gae_lambda: float = 0.95
+    #: weight of the entropy bonus.
+    entropy_coeff: float = 0.0
+    #: weight of the value loss.
+    critic_coeff: float = 0.5
+    #: normalise advantages within each minibatch.
+    normalize_advantage: bool = True
+    #: scale applied to the observation before the networks (per feature; empty: none).
+    obs_scale: list[float] = dataclasses.field(default_factory=list)
+
+
+class _Scale(nn.Module):
+    def __init__(self, scale: list[float], device) -> None:
+        super().__init__()
+        self.register_buffer("scale", torch.tensor(scale or [1.0], device=device))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale
+
+
+class PPOAgent(Agent):
+    """PPO on the env's ``observation`` (see the module docstring)."""
+
+    name = "ppo"
+    on_policy = True
+
+    def __init__(self, env: EngineeringEnv, cfg: PPOConfig, *, device) -> None:
+        super().__init__(env, cfg, device=device)
+        n_obs = env.observation_spec["observation"].shape[-1]
+        spec = env.action_spec_unbatched.to(self.device)
+
+        def mlp(out_features: int) -> nn.Module:
+            body = MLP(
+                in_features=n_obs,
+                out_features=out_features,
+                num_cells=list(cfg.hidden),
+                activation_class=nn.Tanh,
+                device=self.device,
+            )
+            return nn.Sequential(_Scale(cfg.obs_scale, self.device), body)
+
+        if env.discrete_actions:
+            logits = TensorDictModule(
+                mlp(env.n_actions), in_keys=["observation"], out_keys=["logits"]
+            )
+            self.eval_policy = ProbabilisticActor(
+                logits,
+                in_keys=["logits"],
+                spec=spec,
+                distribution_class=torch.distributions.Categorical,
+                return_log_prob=True,
+            )
+        else:
+            n_act = spec.shape[-1]
+            params = TensorDictModule(
+                nn.Sequential(mlp(2 * n_act), NormalParamExtractor()),
+                in_keys=["observation"],
+                out_keys=["loc", "scale"],
+            )
+            self.eval_policy = ProbabilisticActor(
+                params,
+                in_keys=["loc", "scale"],
+                spec=spec,
+                distribution_class=TanhNormal,
+                distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+                return_log_prob=True,
+            )
+        # The same actor explores (samples) in the collector and acts deterministically in
+        # evaluation: the harness sets ExplorationType.DETERMINISTIC.
+        self.collection_policy = self.eval_policy
+        self.critic = ValueOperator(mlp(1), in_keys=["observation"])
+        self.advantage = GAE(
+            gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.critic, average_gae=False
+        )
+        self.loss = ClipPPOLoss(
+            self.eval_policy,
+            self.critic,
+            clip_epsilon=cfg.clip_epsilon,
+            entropy_bonus=cfg.entropy_coeff > 0,
+            entropy_coeff=cfg.entropy_coeff,
+            critic_coeff=cfg.critic_coeff,
+            normalize_advantage=cfg.normalize_advantage,
+            loss_critic_type="smooth_l1",
+        )
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
+        self.generator = torch.Generator(device="cpu")
+        self.generator.manual_seed(0)
+
+    def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
+        cfg = self.cfg
+        lr = linear_schedule(cfg.lr, cfg.lr_end, cfg.total_frames, frames)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        with torch.no_grad():
+            self.advantage(batch)
+        flat = batch.reshape(-1)
+        n = flat.shape[0]
+        size = min(cfg.minibatch_size, n)
+        totals: dict[str, list[torch.Tensor]] = {}
+        for _ in range(cfg.epochs):
+            order = torch.randperm(n, generator=self.generator).to(flat.device)
+            for start in range(0, n - size + 1, size):
+                minibatch = flat[order[start : start + size]]
+                losses = self.loss(minibatch)
+                loss = losses["loss_objective"] + losses["loss_critic"]
+                if "loss_entropy" in losses:
+                    loss = loss + losses["loss_entropy"]
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.max_grad_norm > 0:
+                    torch.nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                for key in ("loss_objective", "loss_critic", "entropy"):
+                    if key in losses:
+                        totals.setdefault(key, []).append(losses[key].detach())
+        out = {k: float(torch.stack(v).mean()) for k, v in totals.items()}
+        out["lr"] = lr
+        return out
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state()}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,133 @@
+"""Tabular Q-learning, the chapter's algorithm, run on many plants at once.
+
+The chapter's rule, ``Q(s, a) += alpha * (r + gamma * max_a' Q(s', a') - Q(s, a))``, with
+epsilon-greedy exploration. Batched: every plant of the batch makes one transition per step and
+the table receives one update per step. When several plants hit the same ``(s, a)`` in the same
+step, their TD targets are *averaged* and applied once (a scatter-mean); applying them one after
+the other would weight the visit order, and a plain ``index_put`` would silently keep only one.
+
+The table is a TorchRL ``QValueActor`` over a lookup module, the exploration TorchRL's
+``EGreedyModule``, so the policies have exactly the interface of DQN's. Exploration and learning
+rate follow linear schedules over frames (set ``*_end`` equal to the start for constants).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torch import nn
+from torchrl.modules import EGreedyModule, QValueActor
+
+from rl4eng.agents.base import Agent, AlgoConfig, IncompatibleEnv, linear_schedule
+from rl4eng.envs import EngineeringEnv
+
+__all__ = ["QLearningAgent", "QLearningConfig"]
+
+
+@dataclasses.dataclass
+class QLearningConfig(AlgoConfig):
+    """Tabular Q-learning (defaults: the chapter's tank settings, many plants)."""
+
+    name: str = "qlearning"
+    #: learning rate at the start of training.
+    alpha: float = 0.2
+    #: learning rate at the end of ``alpha_decay_frames`` (then constant).
+    alpha_end: float = 0.2
+    #: frames over which alpha decays linearly (0: constant alpha).
+    alpha_decay_frames: int = 0
+    #: exploration rate at the start.
+    epsilon: float = 0.2
+    #: exploration rate after ``epsilon_decay_frames``.
+    epsilon_end: float = 0.2
+    #: frames over which epsilon decays linearly.
+    epsilon_decay_frames: int = 1
+    #: initial value of every table entry.
+    initial_value: float = 0.0
+
+
+class QTable(nn.Module):
+    """A table of action values indexed by the env's discrete ``state``."""
+
+    def __init__(self, n_states: int, n_actions: int, initial_value: float, device) -> None:
+        super().__init__()
+        self.register_buffer(
+            "values", torch.full((n_states, n_actions), float(initial_value), device=device)
+        )
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.values[state]
+
+
+class QLearningAgent(Agent):
+    """Batched tabular Q-learning (see the module docstring)."""
+
+    name = "qlearning"
+    on_policy = True  # learns online from each fresh transition, as in the chapter
+    needs_discrete_actions = True
+
+    def __init__(self, env: EngineeringEnv, cfg: QLearningConfig, *, device) -> None:
+        super().__init__(env, cfg, device=device)
+        self.table = QTable(env.n_states, env.n_actions, cfg.initial_value, self.device)
+        spec = env.action_spec_unbatched.to(self.device)
+        self.eval_policy = QValueActor(
+            self.table, in_keys=["state"], spec=spec, action_space="categorical"
+        )
+        self.exploration = EGreedyModule(
+            spec,
+            eps_init=cfg.epsilon,
+            eps_end=cfg.epsilon_end,
+            annealing_num_steps=max(1, cfg.epsilon_decay_frames),
+            device=self.device,
+        )
+        self.collection_policy = TensorDictSequential(self.eval_policy, self.exploration)
+        self.alpha = cfg.alpha
+
+    @classmethod
+    def check_env(cls, env: EngineeringEnv) -> None:
+        super().check_env(env)
+        if "state" not in env.observation_spec:
+            raise IncompatibleEnv(
+                f"qlearning needs a discrete 'state' but env {env.name!r} has none"
+            )
+
+    @torch.no_grad()
+    def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
+        cfg = self.cfg
+        self.alpha = linear_schedule(cfg.alpha, cfg.alpha_end, cfg.alpha_decay_frames, frames)
+        values = self.table.values
+        n_actions = values.shape[-1]
+        flat = values.view(-1)
+        td_errors = []
+        # Time steps in order: the chapter's online rule, one table update per environment step.
+        for t in range(batch.shape[-1]):
+            step = batch[..., t].reshape(-1)
+            state, action = step["state"], step["action"]
+            reward = step["next", "reward"].reshape(-1)
+            terminal = step["next", "terminated"].reshape(-1)
+            bootstrap = values[step["next", "state"]].amax(-1)
+            target = reward + cfg.gamma * bootstrap * (~terminal)
+            index = state * n_actions + action
+            # Scatter-mean of the targets of plants that share (s, a) this step.
+            total = torch.zeros_like(flat).index_add_(0, index, target)
+            count = torch.zeros_like(flat).index_add_(0, index, torch.ones_like(target))
+            visited = count > 0
+            mean_target = total[visited] / count[visited]
+            td_errors.append((mean_target - flat[visited]).abs().mean())
+            flat[visited] += self.alpha * (mean_target - flat[visited])
+        # Anneal epsilon by the frames just collected.
+        self.exploration.step(batch.numel())
+        return {
+            "td_error": float(torch.stack(td_errors).mean()),
+            "alpha": self.alpha,
+            "epsilon": float(self.exploration.eps),
+        }
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"alpha": self.alpha}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.alpha = float(state["alpha"])

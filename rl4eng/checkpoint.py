@@ -1,0 +1,99 @@
+"""Saving and loading agents: one ``checkpoint.pt`` per run, written atomically.
+
+A checkpoint holds the agent's ``state_dict`` (weights or table, target network, exploration
+state), its extra state (optimiser, counters), the training progress, the resolved config as YAML
+text, and the env and algo names. It is read back with ``torch.load(..., weights_only=True)``
+only: a checkpoint from elsewhere can hold tensors and plain containers, never code.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rl4eng.cli import ConfigError
+
+__all__ = ["CHECKPOINT_NAME", "evaluate_checkpoint", "load_checkpoint", "save_checkpoint"]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
+    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The checkpoint file of ``path`` (a file, or a run folder holding ``checkpoint.pt``)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise ConfigError(
+            f"checkpoint {str(path)!r} does not exist: give a checkpoint.pt or its run folder"
+        )
+    return path
+
+
+def load_checkpoint(
+    path: str | Path, *, map_location: str | torch.device = "cpu"
+) -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True``; a corrupt or foreign file is a ConfigError."""
+    path = resolve_checkpoint(path)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(
+            f"checkpoint {str(path)!r} cannot be loaded safely ({reason[:160]}): "
+            "it is corrupt or not an rl4eng checkpoint"
+        ) from None
+    if not isinstance(payload, dict) or "agent" not in payload or "config" not in payload:
+        raise ConfigError(f"checkpoint {str(path)!r} is not an rl4eng checkpoint")
+    return payload
+
+
+def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
+    """``python -m rl4eng.evaluate checkpoint=PATH``: a saved agent against the baselines."""
+    from omegaconf import OmegaConf
+
+    from rl4eng.train import rebuild_agent
+
+    payload = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
+    run_cfg = OmegaConf.create(payload["config"])
+    agent, eval_env = rebuild_agent(run_cfg, payload, device=cfg.device)
+    from rl4eng.evaluate import comparison_table, evaluate, reference_policies, write_outputs
+
+    policies = reference_policies(eval_env, tune_seed=run_cfg.tune_seed)
+    policies[agent.name] = agent.eval_policy
+    evaluation = evaluate(
+        policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
+    )
+    header = {
+        "env": eval_env.name,
+        "algo": agent.name,
+        "seed": int(run_cfg.seed),
+        "checkpoint": str(resolve_checkpoint(cfg.checkpoint)),
+        "train": {"frames": int(payload["train"]["frames"])},
+        "env_params": OmegaConf.to_container(run_cfg.env, resolve=True),
+    }
+    results = write_outputs(
+        out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
+    )
+    print(comparison_table(eval_env.name, results["policies"]))
+    print(f"results written to {out_dir}")
+    return results["policies"][agent.name]["score"]
