@@ -103,6 +103,8 @@ class EvaluateConfig:
     checkpoint: Optional[str] = None  # noqa: UP045
     #: torch device of the evaluation.
     device: str = "cpu"
+    #: torch CPU threads.
+    threads: int = 1
 
 
 @dataclasses.dataclass
@@ -144,6 +146,9 @@ class TrainConfig:
     tune_seed: int = 12345
     #: show the progress bar.
     progress: bool = True
+    #: torch CPU threads per run; 1 is fastest for these small networks and lets parallel sweep
+    #: jobs share the cores without oversubscription.
+    threads: int = 1
 
 
 def register_configs() -> None:

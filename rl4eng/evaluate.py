@@ -98,7 +98,7 @@ class Evaluation:
                 entry["score"] = self.score(returns)
 
                 def _score(r, rr, ro):
-                    return (r.mean() - rr.mean()) / (ro.mean() - rr.mean())
+                    return (r.mean(-1) - rr.mean(-1)) / (ro.mean(-1) - rr.mean(-1))
 
                 # Paired bootstrap: the same resampled starts for the policy, reference and optimum.
                 if name in (self.reference, "optimal"):
@@ -178,6 +178,10 @@ def evaluate(
     stream = derive_seed(seed, "eval")
     evaluation = Evaluation(env.name, episodes, seed, env.reference_policy)
     for name, policy in policies.items():
+        # A policy with its own random stream (the random baseline) restarts it, so that every
+        # evaluation of it is reproducible and paired, however often it was evaluated before.
+        if callable(getattr(policy, "reset_seed", None)):
+            policy.reset_seed()
         trajectory, alive = rollout_episodes(eval_env, policy, seed=stream)
         reward = trajectory["next", "reward"][..., 0]
         returns = (reward * alive).sum(-1)
@@ -326,6 +330,7 @@ def _evaluate_job(cfg) -> float | None:
     from rl4eng.cli import build_env, run_dir
 
     out_dir = run_dir()
+    torch.set_num_threads(cfg.threads)
     if cfg.checkpoint is not None:
         from rl4eng.checkpoint import evaluate_checkpoint
 

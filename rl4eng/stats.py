@@ -14,9 +14,13 @@ import numpy as np
 __all__ = ["bootstrap_ci", "interquartile_mean", "paired_win_probability"]
 
 
+def _mean(x: np.ndarray) -> np.ndarray:
+    return x.mean(axis=-1)
+
+
 def bootstrap_ci(
-    samples: Sequence[float] | np.ndarray | Sequence[np.ndarray],
-    statistic: Callable[..., float] = np.mean,
+    samples: Sequence[float] | np.ndarray | tuple[np.ndarray, ...],
+    statistic: Callable[..., np.ndarray] = _mean,
     *,
     confidence: float = 0.95,
     resamples: int = 2000,
@@ -27,7 +31,8 @@ def bootstrap_ci(
     Args:
         samples: one array of observations, or a tuple of equally long arrays resampled jointly
             (paired data); ``statistic`` then receives one resampled array per input.
-        statistic: function of the resampled arrays, returning a float.
+        statistic: *vectorised* function of the resampled arrays, each of shape
+            ``(resamples, n)``, returning one value per resample (default: the mean).
         confidence: coverage of the interval.
         resamples: bootstrap resamples.
         seed: seed of the resampling generator.
@@ -35,25 +40,20 @@ def bootstrap_ci(
     Returns:
         ``(low, high)``; ``(value, value)`` when there is a single observation.
     """
-    arrays = [np.asarray(s, dtype=np.float64) for s in samples] if _is_tuple(samples) else None
-    if arrays is None:
-        arrays = [np.asarray(samples, dtype=np.float64)]
+    paired = isinstance(samples, tuple)
+    arrays = [np.asarray(s, dtype=np.float64) for s in (samples if paired else (samples,))]
     n = len(arrays[0])
     if n == 0:
         raise ValueError("bootstrap_ci needs at least one observation")
     if n == 1:
-        value = float(statistic(*arrays))
+        value = float(np.asarray(statistic(*(a[None, :] for a in arrays))).reshape(-1)[0])
         return value, value
     rng = np.random.default_rng(seed)
     index = rng.integers(0, n, size=(resamples, n))
-    values = np.array([statistic(*(a[i] for a in arrays)) for i in index])
+    values = np.asarray(statistic(*(a[index] for a in arrays)))
     alpha = (1.0 - confidence) / 2
     low, high = np.quantile(values, [alpha, 1.0 - alpha])
     return float(low), float(high)
-
-
-def _is_tuple(samples) -> bool:
-    return isinstance(samples, tuple) and len(samples) > 0 and np.ndim(samples[0]) == 1
 
 
 def interquartile_mean(values: Sequence[float] | np.ndarray) -> float:

@@ -27,7 +27,7 @@ from torch import nn
 
 from rl4eng.envs import EngineeringEnv
 
-__all__ = ["Agent", "AlgoConfig", "IncompatibleEnv", "linear_schedule"]
+__all__ = ["Agent", "AlgoConfig", "IncompatibleEnv", "linear_schedule", "set_learning_rate"]
 
 
 class IncompatibleEnv(ValueError):
@@ -65,6 +65,16 @@ def linear_schedule(start: float, end: float, duration: int, frames: int) -> flo
         return end
     frac = min(max(frames / duration, 0.0), 1.0)
     return start + frac * (end - start)
+
+
+def set_learning_rate(
+    optimizer: torch.optim.Optimizer, start: float, end: float, duration: int, frames: int
+) -> float:
+    """Set the optimiser's learning rate on a linear schedule over frames; return it."""
+    lr = linear_schedule(start, end, duration, frames)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return lr
 
 
 class Agent(nn.Module):

@@ -19,7 +19,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
-from rl4eng.agents.base import Agent, AlgoConfig
+from rl4eng.agents.base import Agent, AlgoConfig, set_learning_rate
 from rl4eng.envs import EngineeringEnv
 
 __all__ = ["DQNAgent", "DQNConfig"]
@@ -32,8 +32,10 @@ class DQNConfig(AlgoConfig):
     name: str = "dqn"
     #: hidden layer sizes of the Q network.
     hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
-    #: Adam learning rate.
+    #: Adam learning rate at the start (annealed linearly to ``lr_end`` over ``total_frames``).
     lr: float = 1e-3
+    #: learning rate at the end of training.
+    lr_end: float = 1e-3
     #: transitions per gradient step.
     batch_size: int = 256
     #: replay buffer capacity (transitions).
@@ -116,7 +118,8 @@ class DQNAgent(Agent):
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         self.exploration.step(batch.numel())
-        out = {"epsilon": float(self.exploration.eps)}
+        lr = set_learning_rate(self.optimizer, self.cfg.lr, self.cfg.lr_end, self.cfg.total_frames, frames)
+        out = {"epsilon": float(self.exploration.eps), "lr": lr}
         if frames < self.cfg.learning_starts:
             return out
         losses = []

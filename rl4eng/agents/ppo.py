@@ -21,7 +21,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from rl4eng.agents.base import Agent, AlgoConfig, linear_schedule
+from rl4eng.agents.base import Agent, AlgoConfig, set_learning_rate
 from rl4eng.envs import EngineeringEnv
 
 __all__ = ["PPOAgent", "PPOConfig"]
@@ -135,9 +135,7 @@ class PPOAgent(Agent):
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         cfg = self.cfg
-        lr = linear_schedule(cfg.lr, cfg.lr_end, cfg.total_frames, frames)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
+        lr = set_learning_rate(self.optimizer, cfg.lr, cfg.lr_end, cfg.total_frames, frames)
         with torch.no_grad():
             self.advantage(batch)
         flat = batch.reshape(-1)

@@ -1,0 +1,18 @@
+# @package _global_
+# DQN on the battery: the tuned defaults of this pair (python -m rl4eng.bench quality measures them).
+# gamma = 1: the day is the whole problem (its end is terminal), so nothing is discounted.
+algo:
+  total_frames: 500000
+  num_envs: 256
+  steps_per_batch: 4
+  gamma: 1.0
+  hidden: [128, 128]
+  lr: 1.0e-3
+  lr_end: 1.0e-4
+  batch_size: 512
+  updates_per_batch: 8
+  learning_starts: 5000
+  epsilon: 1.0
+  epsilon_end: 0.02
+  epsilon_decay_frames: 200000
+  eval_interval: 50000

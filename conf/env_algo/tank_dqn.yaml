@@ -1,0 +1,19 @@
+# @package _global_
+# DQN on the tank: the chapter's five flow rates (DQN needs discrete actions), tuned defaults.
+env:
+  action_mode: discrete
+algo:
+  total_frames: 300000
+  num_envs: 256
+  steps_per_batch: 4
+  gamma: 0.99
+  hidden: [128, 128]
+  lr: 1.0e-3
+  lr_end: 1.0e-4
+  batch_size: 512
+  updates_per_batch: 4
+  learning_starts: 5000
+  epsilon: 1.0
+  epsilon_end: 0.02
+  epsilon_decay_frames: 100000
+  eval_interval: 50000
