@@ -1,0 +1,15 @@
+# @package _global_
+# DQN on the grid world (one-hot cell observation).
+algo:
+  total_frames: 50000
+  num_envs: 64
+  steps_per_batch: 1
+  gamma: 0.99
+  batch_size: 256
+  learning_starts: 1000
+  epsilon: 1.0
+  epsilon_end: 0.05
+  epsilon_decay_frames: 10000
+  eval_interval: 5000
+  lr: 1.0e-3
+  lr_end: 1.0e-4

@@ -1,0 +1,11 @@
+# @package _global_
+# PPO on the grid world (one-hot cell observation, categorical policy).
+algo:
+  total_frames: 50000
+  num_envs: 64
+  steps_per_batch: 32
+  gamma: 0.99
+  lr: 1.0e-3
+  lr_end: 1.0e-3
+  minibatch_size: 512
+  eval_interval: 10240
