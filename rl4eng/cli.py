@@ -113,10 +113,56 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
     return [[o for o in lst if o is not None] for lst in lists]
 
 
+# ---------------------------------------------------------------- launchers and sweepers (plugins)
+# Choices of hydra/launcher and hydra/sweeper that come from a plugin package of the `sweep` extra
+# (``slurm`` is conf/hydra/launcher/slurm.yaml, which extends submitit_slurm). Without the package
+# Hydra fails with a long "Could not find 'hydra/launcher/joblib'" that names no fix.
+_PLUGINS: dict[tuple[str, str], str] = {
+    ("hydra/launcher", "joblib"): "hydra_plugins.hydra_joblib_launcher",
+    ("hydra/launcher", "submitit_local"): "hydra_plugins.hydra_submitit_launcher",
+    ("hydra/launcher", "submitit_slurm"): "hydra_plugins.hydra_submitit_launcher",
+    ("hydra/launcher", "slurm"): "hydra_plugins.hydra_submitit_launcher",
+    ("hydra/sweeper", "optuna"): "hydra_plugins.hydra_optuna_sweeper",
+}
+
+
+def _check_plugins(overrides: list[str]) -> None:
+    """Exit with a one-line error naming the extra when a chosen launcher/sweeper is missing.
+
+    Looks at ``hydra/launcher=``/``hydra/sweeper=`` overrides and at the defaults of a search
+    config (``+search=NAME``: ``conf/search/NAME.yaml`` selects the Optuna sweeper).
+    """
+    from omegaconf import OmegaConf
+
+    for text in overrides:
+        key, _, value = text.lstrip("+~").partition("=")
+        chosen = []
+        if key in ("hydra/launcher", "hydra/sweeper"):
+            chosen.append((key, value))
+        elif key == "search" and (CONF_DIR / "search" / f"{value}.yaml").is_file():
+            defaults = OmegaConf.load(CONF_DIR / "search" / f"{value}.yaml").get("defaults") or []
+            for entry in defaults:
+                for group, choice in entry.items() if hasattr(entry, "items") else []:
+                    group = str(group).removeprefix("override").strip().lstrip("/")
+                    chosen.append((group, str(choice)))
+        for group, choice in chosen:
+            module = _PLUGINS.get((group, choice))
+            if module is None:
+                continue
+            try:
+                if importlib.util.find_spec(module) is not None:
+                    continue
+            except ModuleNotFoundError:  # no plugin at all: not even the namespace hydra_plugins
+                pass
+            what = f"{group}={choice}" if key == group else f"{text} uses {group}={choice}, which"
+            _error_exit(f"{what} needs the sweep extra: pip install -e '.[sweep]'")
+
+
 def _preflight(config_name: str, args: list[str]) -> None:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    _check_plugins(_user_overrides(args))
     overrides = [o for o in _user_overrides(args) if not o.lstrip("+~").startswith("hydra")]
     try:
         candidates = _expand_sweeps(overrides)

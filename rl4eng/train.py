@@ -10,9 +10,11 @@ folder. Works as a plain import too::
 
 from __future__ import annotations
 
+import os
 import random
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +27,13 @@ from rl4eng.checkpoint import CHECKPOINT_NAME, save_checkpoint
 from rl4eng.cli import ConfigError, build_env, register_validator, run_dir, run_hydra
 from rl4eng.config import LOGGER_BACKENDS
 from rl4eng.envs import EngineeringEnv
-from rl4eng.evaluate import comparison_table, evaluate, reference_policies, write_outputs
+from rl4eng.evaluate import (
+    comparison_table,
+    evaluate,
+    reference_policies,
+    write_json,
+    write_outputs,
+)
 from rl4eng.seeding import derive_seed
 from rl4eng.trainer import TrainState, train
 
@@ -50,6 +58,7 @@ def validate(cfg: DictConfig) -> None:
             "> 0",
         ),
         (cfg.checkpoint_interval >= 0, "checkpoint_interval", cfg.checkpoint_interval, ">= 0"),
+        (cfg.threads > 0, "threads", cfg.threads, "> 0"),
     ]
     for key in ("lr", "lr_end", "alpha", "alpha_end"):
         if key in algo:
@@ -185,6 +194,7 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
     out_dir = Path(out_dir) if out_dir is not None else run_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     device = cfg.device
+    torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
 
     # Create the envs
@@ -286,7 +296,60 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
 
 
 def _train_job(cfg: DictConfig) -> float | None:
-    results = run(cfg)
+    """One Hydra job: :func:`run`, returning the agent's score (what a sweeper maximises).
+
+    A job that raises leaves ``failed.json`` (the error, its traceback, the job's overrides) in its
+    run folder, and never a ``results.json``. Under multirun (``-m``) it then returns ``None``, so
+    the launcher goes on with the other jobs and an Optuna sweep records a failed trial; a single
+    run ends with a one-line error and a non-zero exit status (2 for a config error).
+    """
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    try:
+        results = run(cfg)
+    except Exception as exc:
+        if not HydraConfig.initialized():  # a plain call, outside Hydra: nowhere to record it
+            raise
+        hydra_cfg = HydraConfig.get()
+        out_dir = Path(hydra_cfg.runtime.output_dir)
+        multirun = hydra_cfg.mode == RunMode.MULTIRUN
+        lines = str(exc).strip().splitlines()
+        error = f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+        overrides = list(hydra_cfg.overrides.task)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        # A results.json written before the failure would pass the run off as finished.
+        (out_dir / "results.json").unlink(missing_ok=True)
+        write_json(
+            out_dir / "failed.json",
+            {
+                "status": "failed",
+                "env": OmegaConf.select(cfg, "env.name"),
+                "algo": OmegaConf.select(cfg, "algo.name"),
+                "seed": OmegaConf.select(cfg, "seed"),
+                "job": {
+                    "num": OmegaConf.select(hydra_cfg, "job.num") if multirun else None,
+                    "overrides": overrides,
+                },
+                "error": error,
+                "error_type": type(exc).__name__,
+                "message": str(exc),
+                "traceback": traceback.format_exc(),
+            },
+        )
+        where = out_dir / "failed.json"
+        if multirun:
+            print(
+                f"rl4eng: error: job #{OmegaConf.select(hydra_cfg, 'job.num')} "
+                f"({' '.join(overrides)}) failed: {error} (details in {where}); "
+                "the other jobs go on",
+                file=sys.stderr,
+            )
+            return None
+        if isinstance(exc, ConfigError) or os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise  # run_hydra turns a ConfigError into its one-line error (exit status 2)
+        print(f"rl4eng: error: {error} (traceback in {where})", file=sys.stderr)
+        sys.exit(1)
     # The objective a Hydra sweeper (Optuna) maximises: the agent's score on the evaluation set.
     return results["policies"][results["algo"]]["score"]
 

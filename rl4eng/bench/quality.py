@@ -1,0 +1,295 @@
+"""``python -m rl4eng.bench quality``: every env x algo x 5 seeds, the report, and the targets.
+
+One Hydra multirun of ``python -m rl4eng.train`` with the default budgets and the per-pair settings
+of ``conf/env_algo/``: every plant (tank, battery, grid world) x every algorithm (ppo, dqn,
+qlearning) x ``--seeds`` seeds. On the tank, ppo learns the continuous inflow while dqn and
+qlearning learn the 5 discrete flow rates (``rl4eng.train`` switches them), each scored against
+the optimum of its own action space. Then ``rl4eng.report`` over the sweep folder, and the table
+of the quality targets with PASS/FAIL from the measured means::
+
+    python -m rl4eng.bench quality                         # 45 runs, the targets of the README
+    python -m rl4eng.bench quality --jobs 4 --out outputs/bench/quality/main
+    python -m rl4eng.bench quality --tiny --seeds 2        # smoke test: tiny budgets (~1 min)
+    python -m rl4eng.bench quality device=cuda             # extra overrides go to every run
+
+Runs go through the joblib launcher (``--jobs`` parallel runs, default: every core) when the
+``sweep`` extra is installed, else one after the other through Hydra's basic launcher; the bench
+says which. Exit status: 0 when every target passes (always with ``--tiny``, whose budgets are far
+too small to reach them), 1 when one fails or is missing, 2 when the sweep could not start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+from rl4eng.report import GroupReport, Report, ReportError, group_table, load_report, write_report
+
+__all__ = ["ALGOS", "ENVS", "TARGETS", "Target", "check_targets", "main", "sweep_command"]
+
+ENVS = ("tank", "battery", "gridworld")
+ALGOS = ("ppo", "dqn", "qlearning")
+
+#: the overrides of ``--tiny``: budgets that finish in about a second per run.
+TINY = (
+    "algo.total_frames=2048",
+    "algo.eval_interval=1024",
+    "eval.episodes=50",
+    "periodic_eval_episodes=10",
+)
+
+# Equal-to-the-optimum targets allow for floating point in the mean over seeds.
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Target:
+    """One quality target: a mean over seeds that must reach ``threshold``.
+
+    Attributes:
+        env: the plant.
+        action_mode: the tank's action space (``None`` for the other plants).
+        algo: the algorithm.
+        metric: ``"score"`` or a metric of the report (``success``, ``optimal_savings_share``).
+        threshold: the mean over seeds must be at least this.
+    """
+
+    env: str
+    action_mode: str | None
+    algo: str
+    metric: str
+    threshold: float
+
+    def describe(self) -> str:
+        """The target as the table shows it, e.g. ``score >= 0.995``."""
+        return f"{self.metric} {'=' if self.threshold >= 1.0 else '>='} {_show(self.metric, self.threshold)}"
+
+
+def _show(metric: str, value: float) -> str:
+    if metric in ("success", "optimal_savings_share"):
+        return f"{value:.1%}" if 0 < value < 1 else f"{value:.0%}"
+    return f"{value:.3f}"
+
+
+#: the quality targets of the README.
+TARGETS: tuple[Target, ...] = (
+    *(
+        t
+        for algo in ALGOS
+        for t in (
+            Target("gridworld", None, algo, "score", 1.0),
+            Target("gridworld", None, algo, "success", 1.0),
+        )
+    ),
+    Target("battery", None, "dqn", "optimal_savings_share", 0.99),
+    Target("battery", None, "ppo", "optimal_savings_share", 0.98),
+    Target("battery", None, "qlearning", "optimal_savings_share", 0.98),
+    Target("tank", "continuous", "ppo", "score", 0.995),
+    Target("tank", "discrete", "dqn", "score", 0.97),
+    Target("tank", "discrete", "qlearning", "score", 0.97),
+)
+
+
+def _find_group(report: Report, env: str, action_mode: str | None) -> GroupReport | None:
+    for group in report.groups:
+        if group.env == env and (action_mode is None or group.action_mode == action_mode):
+            return group
+    return None
+
+
+def check_targets(report: Report, targets: Sequence[Target] = TARGETS) -> tuple[str, bool]:
+    """The markdown table of ``targets`` measured in ``report``, and whether all of them pass.
+
+    A target whose agent has no finished run is ``MISSING`` (and fails).
+    """
+    header = "| env | algo | actions | target | measured (mean over seeds) | seeds | result |"
+    lines = [header, "|---|---|---|---|---|---|---|"]
+    all_pass = True
+    for t in targets:
+        group = _find_group(report, t.env, t.action_mode)
+        rows = group.agent_rows(t.algo) if group is not None else []
+        row = rows[0] if rows else None
+        value = None
+        if row is not None:
+            value = row.score if t.metric == "score" else row.metrics.get(t.metric)
+        if value is None or not math.isfinite(value):
+            result, measured, seeds = "MISSING", "–", "0" if row is None else str(row.seeds)
+        else:
+            result = "PASS" if value >= t.threshold - _EPS else "FAIL"
+            measured = _show(t.metric, value)
+            if t.metric == "score" and row.score_ci is not None and math.isfinite(row.score_ci[0]):
+                measured += f" [{row.score_ci[0]:.3f}, {row.score_ci[1]:.3f}]"
+            seeds = str(row.seeds)
+        all_pass &= result == "PASS"
+        actions = t.action_mode or ("discrete" if t.env != "tank" else "–")
+        lines.append(
+            f"| {t.env} | {t.algo} | {actions} | {t.describe()} | {measured} | {seeds} | "
+            f"**{result}** |"
+        )
+    return "\n".join(lines) + "\n", all_pass
+
+
+def _quote(value: str) -> str:
+    """A Hydra override value that stays one string (a path with a comma is no sweep)."""
+    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def _joblib_installed() -> bool:
+    try:
+        return importlib.util.find_spec("hydra_plugins.hydra_joblib_launcher") is not None
+    except ModuleNotFoundError:  # no Hydra plugin at all
+        return False
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def sweep_command(
+    out_dir: Path,
+    *,
+    seeds: int,
+    jobs: int | None,
+    tiny: bool,
+    joblib: bool,
+    overrides: Sequence[str] = (),
+) -> list[str]:
+    """The ``python -m rl4eng.train -m ...`` command of the benchmark."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "rl4eng.train",
+        "-m",
+        f"env={','.join(ENVS)}",
+        f"algo={','.join(ALGOS)}",
+        f"seed={','.join(str(s) for s in range(seeds))}",
+        "progress=false",
+        f"hydra.sweep.dir={_quote(str(out_dir.resolve()))}",
+    ]
+    if joblib:
+        cmd += ["hydra/launcher=joblib", f"hydra.launcher.n_jobs={jobs or _cores()}"]
+    if tiny:
+        cmd += list(TINY)
+    return cmd + list(overrides)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m rl4eng.bench quality",
+        description="Every env x algo x seeds through a Hydra multirun of rl4eng.train, then the "
+        "report across seeds and the quality targets with PASS/FAIL.",
+    )
+    parser.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 per pair (default 5)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help="sweep folder (default outputs/bench/quality/<date>_<time>); the report goes there",
+    )
+    parser.add_argument(
+        "--tiny", action="store_true", help="tiny budgets: a smoke test of the whole path"
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        help="parallel runs with the joblib launcher (default: every core of this machine)",
+    )
+    parser.add_argument(
+        "overrides", nargs="*", help="extra Hydra overrides for every run, e.g. device=cuda"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m rl4eng.bench quality``; returns the exit status."""
+    parser = _parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.seeds < 1:
+        parser.error(f"--seeds={args.seeds} is invalid: it must be >= 1")
+    if args.jobs is not None and args.jobs < 1:
+        parser.error(f"--jobs={args.jobs} is invalid: it must be >= 1")
+    out_dir = args.out or Path("outputs/bench/quality") / datetime.now().strftime(
+        "%Y-%m-%d_%H-%M-%S"
+    )
+    joblib = _joblib_installed()
+    runs = len(ENVS) * len(ALGOS) * args.seeds
+    if joblib:
+        print(f"launcher: joblib, {args.jobs or _cores()} parallel runs")
+    else:
+        print(
+            "launcher: basic, one run after the other (pip install -e '.[sweep]' for the joblib "
+            "launcher and parallel runs)"
+        )
+    if args.jobs is not None and not joblib:
+        print("note: --jobs needs the joblib launcher: ignored")
+    cmd = sweep_command(
+        out_dir,
+        seeds=args.seeds,
+        jobs=args.jobs,
+        tiny=args.tiny,
+        joblib=joblib,
+        overrides=args.overrides,
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_path = out_dir / "sweep.log"
+    print(f"{runs} runs{' (tiny budgets)' if args.tiny else ''} into {out_dir}; log: {log_path}")
+    print("$ python " + " ".join(cmd[1:]), flush=True)
+    start = time.perf_counter()
+    env = dict(os.environ, RL_WARNINGS="False")
+    with log_path.open("w") as log:
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            log.write(line)
+            # The console gets the progress (Hydra's job lines) and the errors; the runs'
+            # comparison tables stay in the log.
+            if "[HYDRA]" in line or "rl4eng: error" in line or "Traceback" in line:
+                print(line.rstrip(), flush=True)
+        rc = proc.wait()
+    sweep_s = time.perf_counter() - start
+    print(f"sweep: {sweep_s:.1f} s, exit status {rc}")
+
+    start = time.perf_counter()
+    try:
+        report = load_report([out_dir])
+    except ReportError as exc:
+        print(f"rl4eng: error: {exc} (see {log_path})", file=sys.stderr)
+        return 2
+    written = write_report(report, out_dir)
+    report_s = time.perf_counter() - start
+    for group in report.groups:
+        print(f"\n## {group.label}\n\n{group_table(group)}", end="")
+    for skip in report.skipped:
+        print(f"skipped {skip.path.name}: {skip.reason}")
+    targets, all_pass = check_targets(report)
+    (out_dir / "targets.md").write_text(
+        "# Quality targets\n\n"
+        + (
+            "Tiny budgets (smoke test): the targets are not expected to pass.\n\n"
+            if args.tiny
+            else ""
+        )
+        + targets
+    )
+    print(f"\n## Targets{' (tiny budgets: not expected to pass)' if args.tiny else ''}\n")
+    print(targets, end="")
+    print(
+        f"\n{len(report.runs)}/{runs} runs finished; sweep {sweep_s:.1f} s, report "
+        f"{report_s:.1f} s; wrote {', '.join(str(p) for p in written)}, {out_dir / 'targets.md'}"
+    )
+    if rc != 0:
+        return 2 if not report.runs else 1
+    return 0 if all_pass or args.tiny else 1
