@@ -21,16 +21,19 @@ matplotlib.use("Agg")
 
 from collections.abc import Mapping, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+from typing import TYPE_CHECKING, Any  # noqa: E402
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 from matplotlib.patches import Patch, Rectangle  # noqa: E402
 from matplotlib.ticker import EngFormatter, MaxNLocator  # noqa: E402
-from tensordict import TensorDict, TensorDictBase  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+# torch, tensordict and torchrl load only where a plot needs them, so that the sweep report
+# (which draws from results.json alone) starts in a fraction of a second.
+if TYPE_CHECKING:
+    import torch
+    from tensordict import TensorDictBase
 
 __all__ = [
     "gridworld_action_grid",
@@ -117,7 +120,7 @@ def _save(fig: plt.Figure, path: str | Path) -> Path:
 
 
 def _np(x: torch.Tensor) -> np.ndarray:
-    return x.detach().to("cpu", torch.float64).numpy()
+    return x.detach().cpu().double().numpy()
 
 
 def _n_alive(alive: Mapping[str, torch.Tensor] | None, name: str, episode: int, t: int) -> int:
@@ -371,6 +374,8 @@ def _skip_policy(name: str) -> bool:
 
 def _action_index(action: torch.Tensor, n_cells: int, n_actions: int) -> torch.Tensor:
     """Action indices ``(n_cells,)`` from an index tensor or a one-hot / score tensor."""
+    import torch
+
     if action.dtype.is_floating_point or action.dtype == torch.bool:
         if action.dim() >= 2 and action.shape[-1] == n_actions:
             # One-hot (or action-value) layout: the chosen action is the largest entry.
@@ -392,6 +397,10 @@ def gridworld_action_grid(env: Any, policy: Any) -> torch.Tensor:
     Returns:
         int64 tensor ``(size, size)`` indexed ``[y, x]``.
     """
+    import torch
+    from tensordict import TensorDict, TensorDictBase
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
     size = int(env.size)
     n = size * size
     genv = env.with_batch(n)

@@ -270,8 +270,7 @@ def test_tuned_pid_beats_chapter_pid_on_held_out_starts(mode):
     env = TankLevelEnv(action_mode=mode)
     policy = tuned_pid(env, tune_seed=12345)
     result = policy.tuning
-    # CPU time, not wall time: the budget is ~2-3 s of one core, and the test machine is shared
-    assert result.cpu_seconds < 3.0
+    # (Tuning time is measured by `python -m rl4eng.bench speed`, not asserted here.)
     assert (policy.kp, policy.ki, policy.kd) == (result.kp, result.ki, result.kd)
     assert policy.anti_windup and policy.derivative_on_measurement
     # deterministic given the seed

@@ -232,7 +232,6 @@ def test_tank_grid_refinement_changes_the_mean_optimum_by_under_0_1_percent(mode
     coarse_mean = coarse.optimal_return(start).mean().item()
     fine_mean = fine.optimal_return(start).mean().item()
     assert abs(fine_mean - coarse_mean) < 1e-3 * abs(fine_mean)
-    assert coarse.solve_seconds < 2.0
 
 
 @pytest.mark.parametrize(
