@@ -23,11 +23,20 @@ from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
 from torch import nn
+from torchrl.modules import EGreedyModule, QValueActor
 
 from rl4eng.envs import EngineeringEnv
 
-__all__ = ["Agent", "AlgoConfig", "IncompatibleEnv", "linear_schedule", "set_learning_rate"]
+__all__ = [
+    "Agent",
+    "AlgoConfig",
+    "IncompatibleEnv",
+    "epsilon_greedy_policies",
+    "linear_schedule",
+    "set_learning_rate",
+]
 
 
 class IncompatibleEnv(ValueError):
@@ -65,6 +74,32 @@ def linear_schedule(start: float, end: float, duration: int, frames: int) -> flo
         return end
     frac = min(max(frames / duration, 0.0), 1.0)
     return start + frac * (end - start)
+
+
+def epsilon_greedy_policies(module: nn.Module, *, in_key: str, spec, cfg, device):
+    """The greedy and the exploring policy of a value-based agent, from TorchRL's modules.
+
+    Args:
+        module: maps ``in_key`` to one value per discrete action (a network or a table).
+        in_key: the tensordict entry the values are computed from.
+        spec: the env's unbatched action spec.
+        cfg: a config with ``epsilon``, ``epsilon_end`` and ``epsilon_decay_frames``.
+        device: where the modules live.
+
+    Returns:
+        ``(greedy, exploration, exploring)``: a ``QValueActor`` (the evaluation policy), the
+        annealed ``EGreedyModule`` (its ``step(frames)`` anneals epsilon), and the two in sequence
+        (the collection policy).
+    """
+    greedy = QValueActor(module, in_keys=[in_key], spec=spec, action_space="categorical")
+    exploration = EGreedyModule(
+        spec,
+        eps_init=cfg.epsilon,
+        eps_end=cfg.epsilon_end,
+        annealing_num_steps=max(1, cfg.epsilon_decay_frames),
+        device=device,
+    )
+    return greedy, exploration, TensorDictSequential(greedy, exploration)
 
 
 def set_learning_rate(

@@ -14,12 +14,11 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.modules import MLP
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
-from rl4eng.agents.base import Agent, AlgoConfig, set_learning_rate
+from rl4eng.agents.base import Agent, AlgoConfig, epsilon_greedy_policies, set_learning_rate
 from rl4eng.envs import EngineeringEnv
 
 __all__ = ["DQNAgent", "DQNConfig"]
@@ -80,17 +79,9 @@ class DQNAgent(Agent):
             activation_class=torch.nn.ReLU,
             device=self.device,
         )
-        self.eval_policy = QValueActor(
-            network, in_keys=["observation"], spec=spec, action_space="categorical"
+        self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
+            network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )
-        self.exploration = EGreedyModule(
-            spec,
-            eps_init=cfg.epsilon,
-            eps_end=cfg.epsilon_end,
-            annealing_num_steps=max(1, cfg.epsilon_decay_frames),
-            device=self.device,
-        )
-        self.collection_policy = TensorDictSequential(self.eval_policy, self.exploration)
         self.loss = DQNLoss(
             self.eval_policy,
             loss_function=cfg.loss_function,
@@ -118,7 +109,9 @@ class DQNAgent(Agent):
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         self.exploration.step(batch.numel())
-        lr = set_learning_rate(self.optimizer, self.cfg.lr, self.cfg.lr_end, self.cfg.total_frames, frames)
+        lr = set_learning_rate(
+            self.optimizer, self.cfg.lr, self.cfg.lr_end, self.cfg.total_frames, frames
+        )
         out = {"epsilon": float(self.exploration.eps), "lr": lr}
         if frames < self.cfg.learning_starts:
             return out

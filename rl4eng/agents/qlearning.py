@@ -18,11 +18,15 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
 from torch import nn
-from torchrl.modules import EGreedyModule, QValueActor
 
-from rl4eng.agents.base import Agent, AlgoConfig, IncompatibleEnv, linear_schedule
+from rl4eng.agents.base import (
+    Agent,
+    AlgoConfig,
+    IncompatibleEnv,
+    epsilon_greedy_policies,
+    linear_schedule,
+)
 from rl4eng.envs import EngineeringEnv
 
 __all__ = ["QLearningAgent", "QLearningConfig"]
@@ -73,17 +77,9 @@ class QLearningAgent(Agent):
         super().__init__(env, cfg, device=device)
         self.table = QTable(env.n_states, env.n_actions, cfg.initial_value, self.device)
         spec = env.action_spec_unbatched.to(self.device)
-        self.eval_policy = QValueActor(
-            self.table, in_keys=["state"], spec=spec, action_space="categorical"
+        self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
+            self.table, in_key="state", spec=spec, cfg=cfg, device=self.device
         )
-        self.exploration = EGreedyModule(
-            spec,
-            eps_init=cfg.epsilon,
-            eps_end=cfg.epsilon_end,
-            annealing_num_steps=max(1, cfg.epsilon_decay_frames),
-            device=self.device,
-        )
-        self.collection_policy = TensorDictSequential(self.eval_policy, self.exploration)
         self.alpha = cfg.alpha
 
     @classmethod
