@@ -195,13 +195,29 @@ def evaluate(
     return evaluation
 
 
+def optimum_is_exact(env: EngineeringEnv) -> bool:
+    """False when ``env`` is stochastic and ``"optimal"`` is the DP of its noise-free plant."""
+    return not getattr(env, "stochastic", False)
+
+
 def reference_policies(env: EngineeringEnv, *, tune_seed: int = 12345) -> dict[str, Any]:
-    """Every baseline of ``env``'s plant and its exact optimum, by their result names."""
+    """Every baseline of ``env``'s plant and its optimum, by their result names.
+
+    The dynamic programme solves the deterministic plant. With measurement noise or a
+    disturbance switched on, ``"optimal"`` is the DP policy of the *noise-free* plant run on the
+    noisy one (certainty equivalence): a strong controller, no longer a bound, so a learner may
+    score above 1. :func:`optimum_is_exact` tells which, and the written results say so.
+    """
     from rl4eng.baselines import make_baselines
     from rl4eng.optimal import make_optimal
 
     policies = dict(make_baselines(env, tune_seed=derive_seed(tune_seed, "tune") % (2**31)))
-    policies["optimal"] = make_optimal(env)
+    if optimum_is_exact(env):
+        policies["optimal"] = make_optimal(env)
+    else:
+        # Convention: the noise parameters of a plant are the ones named *_std.
+        nominal = {k: (0.0 if k.endswith("_std") else v) for k, v in env.params.items()}
+        policies["optimal"] = make_optimal(type(env)(**nominal, batch_size=env.batch_size))
     return policies
 
 
@@ -296,6 +312,7 @@ def write_outputs(
     results = dict(header)
     results["eval"] = {"episodes": evaluation.episodes, "seed": evaluation.seed}
     results["reference"] = evaluation.reference
+    results["optimal_is_exact"] = optimum_is_exact(env)
     results["policies"] = summary
     table = comparison_table(env.name, summary)
     title = f"# {env.name}: paired comparison on {evaluation.episodes} evaluation starts\n\n"
@@ -303,6 +320,12 @@ def write_outputs(
         f"Score: 0 = `{evaluation.reference}`, 1 = `optimal` (dynamic programming). "
         "Intervals: 95% bootstrap over the shared starts.\n\n"
     )
+    if not optimum_is_exact(env):
+        note += (
+            "**The plant is stochastic**: `optimal` is the DP policy of the noise-free plant, run on "
+            "the noisy one and reading the true state: a strong controller but not a bound; scores "
+            "above 1 are possible.\n\n"
+        )
     (out_dir / "comparison.md").write_text(title + note + table)
     if plots:
         from rl4eng import plots as plotting
@@ -319,10 +342,25 @@ def write_outputs(
     return results
 
 
+def validate(cfg) -> None:
+    """Raise ``ConfigError`` for evaluation settings that cannot work (before any work starts)."""
+    from rl4eng.cli import ConfigError, build_env
+
+    for ok, key, value, rule in (
+        (cfg.eval.episodes > 0, "eval.episodes", cfg.eval.episodes, "> 0"),
+        (cfg.threads > 0, "threads", cfg.threads, "> 0"),
+    ):
+        if not ok:
+            raise ConfigError(f"{key}={value} is invalid: it must be {rule}")
+    if cfg.checkpoint is None:
+        build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
+
+
 def main() -> None:
     """Entry point of ``python -m rl4eng.evaluate``."""
-    from rl4eng.cli import run_hydra
+    from rl4eng.cli import register_validator, run_hydra
 
+    register_validator("evaluate", validate)
     run_hydra(_evaluate_job, config_name="evaluate")
 
 
