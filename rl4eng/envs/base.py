@@ -53,6 +53,23 @@ def check_range(
         raise ValueError(f"{name}={value!r} is out of range: it must lie in {left}{low}, {high}]")
 
 
+def _out_of_range(action: torch.Tensor, n: int) -> bool:
+    """True when some entry of ``action`` lies outside ``[0, n - 1]``."""
+    if action.dtype == torch.bool or action.is_floating_point() or action.is_complex():
+        # Not an index tensor (NaN would hide other entries from a min/max): the plain test.
+        return bool(((action < 0) | (action >= n)).any())
+    if action.numel() == 0:
+        return False
+    # Integer actions: one min/max pass; two comparisons, an or and an any on bool tensors cost
+    # about 4x more at 65536 plants.
+    low, high = torch.aminmax(action)
+    return low.item() < 0 or high.item() >= n
+
+
+#: batch size up to which :meth:`EngineeringEnv.any_done` calls ``done.any()`` (see there).
+_ANY_DONE_MAX_NUMEL = 8192
+
+
 class EngineeringEnv(EnvBase):
     """Base class of the rl4eng plants: batched, seeded, stateful, with partial reset.
 
@@ -69,6 +86,9 @@ class EngineeringEnv(EnvBase):
     name: ClassVar[str] = ""
     #: the baseline that scores 0 (``score = (R - R_ref) / (R_opt - R_ref)``).
     reference_policy: ClassVar[str] = ""
+    #: names of the tensor attributes holding the plant state besides ``step_count`` (e.g.
+    #: ``("level", "measured_level")``): what :meth:`get_plant_state` saves for a checkpoint.
+    plant_state_keys: ClassVar[tuple[str, ...]] = ()
     batch_locked = True
 
     def __init__(
@@ -139,7 +159,7 @@ class EngineeringEnv(EnvBase):
 
     def _check_discrete_action(self, action: torch.Tensor, n: int) -> torch.Tensor:
         # Rule: a discrete action outside {0, ..., n-1} is a caller bug and is rejected.
-        if self.check_actions and bool(((action < 0) | (action >= n)).any()):
+        if self.check_actions and _out_of_range(action, n):
             bad = action[(action < 0) | (action >= n)][0].item()
             raise ValueError(f"action index {bad} is out of range: it must lie in [0, {n - 1}]")
         return action
@@ -147,7 +167,9 @@ class EngineeringEnv(EnvBase):
     def _clip_action(self, action: torch.Tensor, low: float, high: float) -> torch.Tensor:
         # Rule: a continuous action is clipped to its bounds (an actuator saturates); a NaN
         # action is rejected, since no physical actuator value corresponds to it.
-        if self.check_actions and bool(torch.isnan(action).any()):
+        # amax propagates NaN and is one vectorised pass; isnan(...).any() is two slow passes
+        # (about 10x slower at 65536 plants).
+        if self.check_actions and action.is_floating_point() and bool(torch.isnan(action.amax())):
             raise ValueError("action contains NaN: the policy produced an invalid action")
         return action.clamp(low, high)
 
@@ -182,10 +204,59 @@ class EngineeringEnv(EnvBase):
         out.update(self._done_entries(terminated))
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
+    def any_done(self, tensordict: TensorDictBase) -> bool:
+        """:meth:`EnvBase.any_done` (writes ``"_reset"`` where a plant is done), faster on CPU.
+
+        TorchRL calls it after every step (``maybe_reset``). For many plants ``done.any()`` on a
+        bool tensor is a slow reduction on CPU (about 35 us at 65536 plants); the max of the same
+        bytes read as uint8 is one vectorised pass (about 3 us). Same result, same ``"_reset"``.
+        """
+        if not self._simple_done:
+            return super().any_done(tensordict)
+        done = tensordict._get_str("done", default=None)
+        if done is None:
+            return False
+        if done.dtype == torch.bool and done.numel() > _ANY_DONE_MAX_NUMEL:
+            any_done = bool(done.view(torch.uint8).amax())
+        else:  # for a few plants one call costs less than two
+            any_done = bool(done.any())
+        if any_done:
+            tensordict._set_str(
+                "_reset", done.clone(), validated=True, inplace=False, non_blocking=False
+            )
+        return any_done
+
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             seed = int(torch.empty((), dtype=torch.int64).random_().item())
         self.rng.manual_seed(int(seed))
+
+    # ------------------------------------------------------------------ checkpointing
+    def get_plant_state(self) -> dict[str, torch.Tensor]:
+        """Copies of the plant-state tensors and the generator state (a plain dict of tensors).
+
+        With :meth:`set_plant_state`, a stopped training run continues exactly where it stopped:
+        same plants mid-episode, same upcoming random draws.
+        """
+        state = {
+            name: getattr(self, name).clone() for name in ("step_count", *self.plant_state_keys)
+        }
+        state["rng"] = self.rng.get_state()
+        return state
+
+    def set_plant_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore what :meth:`get_plant_state` returned (same plant, same batch size)."""
+        for name in ("step_count", *self.plant_state_keys):
+            current, value = getattr(self, name), state[name]
+            if value.shape != current.shape:
+                raise ValueError(
+                    f"plant state {name!r} has shape {tuple(value.shape)}, this env "
+                    f"{tuple(current.shape)}: the checkpoint is of another batch size"
+                )
+            # A new tensor, not an in-place copy: caches keyed on the tensor's identity (the grid
+            # world's cell memo) see that the state changed.
+            setattr(self, name, value.to(device=current.device, dtype=current.dtype).clone())
+        self.rng.set_state(state["rng"])
 
     def with_batch(self, batch_size: int | Sequence[int], *, seed: int = 0) -> EngineeringEnv:
         """A new env with the same physical parameters, ``batch_size`` plants and ``seed``."""

@@ -37,6 +37,11 @@ __all__ = ["DEFAULT_FLOW_RATES", "TankLevelEnv", "steady_state_inflow", "tank_dy
 
 DEFAULT_FLOW_RATES = (0.0, 0.5, 1.0, 1.5, 2.0)
 
+#: batch size from which the observation is written column by column (see ``_observation``).
+_COLUMNS_MIN_NUMEL = 1024
+#: batch size from which discrete actions are mapped to flow rates with ``index_select``.
+_GATHER_MIN_NUMEL = 4096
+
 
 def tank_dynamics(
     level: torch.Tensor,
@@ -83,6 +88,7 @@ class TankLevelEnv(EngineeringEnv):
 
     name = "tank"
     reference_policy = "pid"
+    plant_state_keys = ("level", "measured_level")
 
     def __init__(
         self,
@@ -158,6 +164,9 @@ class TankLevelEnv(EngineeringEnv):
         super().__init__(params=params, **kwargs)
         #: setpoint in force at each step, shape ``(max_steps + 1,)``.
         self.setpoint_schedule = torch.tensor(schedule, device=self.device)
+        # Without setpoint steps every plant reads the same setpoint: a torch.full of it is the
+        # same tensor as the gather from the schedule at a fraction of the cost (index is slow).
+        self._fixed_setpoint = float(self.setpoint_schedule[0]) if len(set(schedule)) == 1 else None
         self.flow_rates = torch.tensor(flow_rates, device=self.device)
         self.level = torch.zeros(self.batch_size, device=self.device)
         self.measured_level = torch.zeros(self.batch_size, device=self.device)
@@ -189,16 +198,30 @@ class TankLevelEnv(EngineeringEnv):
         if self.action_mode == "continuous":
             return self._clip_action(action.reshape(self.batch_size), 0.0, self.max_inflow)
         index = self._check_discrete_action(action.reshape(self.batch_size), len(self.flow_rates))
+        if self.check_actions and index.dtype == torch.int64 and index.numel() >= _GATHER_MIN_NUMEL:
+            # Checked to lie in range: index_select is the same gather as flow_rates[index],
+            # about 4x faster on CPU for many plants.
+            return self.flow_rates.index_select(0, index.reshape(-1)).reshape(index.shape)
         return self.flow_rates[index]
 
     def level_bin(self, level: torch.Tensor) -> torch.Tensor:
         """The chapter's tabular bin of a level: ``int(clip(h, 0, 10) / 10 * (n - 1))``."""
         frac = level.clamp(0.0, self.level_max) / self.level_max
-        return (frac * (self.n_level_bins - 1)).long().clamp(max=self.n_level_bins - 1)
+        # No upper clamp of the bin is needed: frac <= 1 exactly, so frac * (n - 1) <= n - 1.
+        return (frac * (self.n_level_bins - 1)).long()
 
     def current_setpoint(self) -> torch.Tensor:
         """Setpoint in force for each plant now (m)."""
-        return self.setpoint_schedule[self.step_count.clamp(max=self.max_steps)]
+        if self._fixed_setpoint is not None:
+            return torch.full(
+                self.step_count.shape,
+                self._fixed_setpoint,
+                dtype=self.setpoint_schedule.dtype,
+                device=self.device,
+            )
+        step = self.step_count.clamp(max=self.max_steps)
+        # index_select is the same gather as schedule[step], about 4x faster on CPU.
+        return self.setpoint_schedule.index_select(0, step.reshape(-1)).reshape(step.shape)
 
     def dynamics(self, level: torch.Tensor, inflow: torch.Tensor) -> torch.Tensor:
         """:func:`tank_dynamics` with this env's parameters."""
@@ -238,17 +261,33 @@ class TankLevelEnv(EngineeringEnv):
         actual = inflow
         if self.inflow_disturbance_std > 0:
             actual = (inflow + self._normal(self.inflow_disturbance_std)).clamp(min=0.0)
-        setpoint = self.current_setpoint()
+        # A fixed setpoint enters the reward as a number: the same float32 subtraction as with a
+        # tensor full of it, without making and reading one.
+        setpoint = self._fixed_setpoint
+        if setpoint is None:
+            setpoint = self.current_setpoint()
         self.level = self.dynamics(self.level, actual)
         self._measure()
         reward = self.reward_of(self.level, inflow, setpoint)
         return reward, torch.zeros_like(reward, dtype=torch.bool)
 
+    def _observation(self, measured: torch.Tensor, setpoint: torch.Tensor) -> torch.Tensor:
+        """``[measured, measured - setpoint, setpoint]`` along the last dimension."""
+        if measured.numel() < _COLUMNS_MIN_NUMEL:
+            return torch.stack([measured, measured - setpoint, setpoint], dim=-1)
+        # For many plants: each column written in place (the error straight into its column),
+        # instead of the slow strided concatenation of torch.stack (same numbers).
+        observation = torch.empty((*measured.shape, 3), dtype=measured.dtype, device=self.device)
+        observation[..., 0] = measured
+        torch.sub(measured, setpoint, out=observation[..., 1])
+        observation[..., 2] = setpoint
+        return observation
+
     def _observe(self) -> dict[str, torch.Tensor]:
         setpoint = self.current_setpoint()
         measured = self.measured_level
         return {
-            "observation": torch.stack([measured, measured - setpoint, setpoint], dim=-1),
+            "observation": self._observation(measured, setpoint),
             "state": self.level_bin(measured),
             "level": self.level.unsqueeze(-1).clone(),
             "setpoint": setpoint.unsqueeze(-1),
