@@ -1,14 +1,18 @@
 """Saving and loading agents: one ``checkpoint.pt`` per run, written atomically.
 
 A checkpoint holds the agent's ``state_dict`` (weights or table, target network, exploration
-state), its extra state (optimiser, counters), the training progress, the resolved config as YAML
-text, and the env and algo names. It is read back with ``torch.load(..., weights_only=True)``
-only: a checkpoint from elsewhere can hold tensors and plain containers, never code.
+state), its extra state (optimiser, counters), the training progress, the loop state of an exact
+resume (collector counters and carrier, plant state, RNGs, replay buffer: see
+:func:`rl4eng.trainer.loop_state`), the resolved config as plain data, and the env and algo
+names. It is read back with ``torch.load(..., weights_only=True)`` only: a checkpoint from
+elsewhere can hold tensors and plain containers, never code.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -27,9 +31,15 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
     try:
-        torch.save(payload, tmp)
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename makes it the checkpoint
+        # mkstemp makes the file private (0600): give it the permissions of any file written here.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -52,19 +62,65 @@ def resolve_checkpoint(path: str | Path) -> Path:
 def load_checkpoint(
     path: str | Path, *, map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
-    """Load a checkpoint with ``weights_only=True``; a corrupt or foreign file is a ConfigError."""
+    """Load a checkpoint with ``weights_only=True``; a corrupt or foreign file is a ConfigError.
+
+    ``weights_only=True`` unpickles tensors and plain containers only: a file that names any
+    other class or function (code that unpickling would run) is refused before it runs.
+    """
     path = resolve_checkpoint(path)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(exc))
+        if found:
+            raise ConfigError(
+                f"checkpoint {str(path)!r} is refused: loading it would run code "
+                f"({found.group(1)}), and an rl4eng checkpoint holds only tensors and plain data"
+            ) from None
         raise ConfigError(
-            f"checkpoint {str(path)!r} cannot be loaded safely ({reason[:160]}): "
-            "it is corrupt or not an rl4eng checkpoint"
+            f"checkpoint {str(path)!r} cannot be loaded: it is corrupt or not an rl4eng "
+            f"checkpoint ({_reason(exc)})"
+        ) from None
+    except Exception as exc:
+        raise ConfigError(
+            f"checkpoint {str(path)!r} cannot be loaded: it is corrupt, truncated or not an "
+            f"rl4eng checkpoint ({_reason(exc)})"
         ) from None
     if not isinstance(payload, dict) or "agent" not in payload or "config" not in payload:
         raise ConfigError(f"checkpoint {str(path)!r} is not an rl4eng checkpoint")
+    config = payload["config"]
+    if not isinstance(config, dict) or not all(
+        isinstance(config.get(k), dict) and "name" in config[k] for k in ("env", "algo")
+    ):
+        raise ConfigError(f"checkpoint {str(path)!r} is not an rl4eng checkpoint (no run config)")
+    if _has_interpolation(config):
+        # A saved config is resolved plain data: an ${...} would be evaluated by OmegaConf.
+        raise ConfigError(
+            f"checkpoint {str(path)!r} is refused: its config holds an ${{...}} interpolation, "
+            "and a saved config is plain data"
+        )
     return payload
+
+
+def _has_interpolation(value: Any) -> bool:
+    if isinstance(value, str):
+        return "${" in value
+    if isinstance(value, dict):
+        return any(_has_interpolation(k) or _has_interpolation(v) for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return any(_has_interpolation(v) for v in value)
+    return False
+
+
+def _reason(exc: BaseException) -> str:
+    """The part of a torch.load error that says what is wrong, in one short line."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))
+    found = re.search(r"WeightsUnpickler error:\s*(.+)", text)
+    if found:
+        text = found.group(1)
+    text = " ".join(text.split())
+    first = text.split(". ")[0].rstrip(".")
+    return (first or type(exc).__name__)[:160]
 
 
 def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:

@@ -8,19 +8,36 @@ Every command (``rl4eng.train``, ``rl4eng.evaluate``) goes through :func:`run_hy
    folder is created (Hydra's own report of these errors spans several lines),
 3. hands over to ``hydra.main`` (so ``-m`` multirun, launchers and sweepers work as usual), and
 4. turns a :class:`ConfigError` raised by the job into the same kind of one-line message.
+
+Before the pre-flight, a command may rewrite its command line (:func:`register_preparer`):
+``rl4eng.train resume=RUN_DIR`` reads the checkpoint there and adds the run's env and algo
+choices and its folder as ``hydra.run.dir``. The pre-flight also checks that the run folder can
+be created (``hydra.run.dir``, or ``hydra.sweep.dir`` under ``-m``) and that the launcher and
+sweeper choices exist.
 """
 
 from __future__ import annotations
 
 import functools
 import importlib.util
+import os
 import re
 import sys
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CONF_DIR", "ConfigError", "build_env", "run_dir", "run_hydra"]
+__all__ = [
+    "CONF_DIR",
+    "ConfigError",
+    "build_env",
+    "register_preparer",
+    "register_validator",
+    "run_dir",
+    "run_hydra",
+    "task_overrides",
+]
 
 
 class ConfigError(ValueError):
@@ -158,6 +175,86 @@ def _check_plugins(overrides: list[str]) -> None:
             _error_exit(f"{what} needs the sweep extra: pip install -e '.[sweep]'")
 
 
+def _multirun(args: list[str]) -> bool:
+    return any(a in ("-m", "--multirun") for a in args)
+
+
+def _check_output_dir(hydra_cfg, multirun: bool) -> None:
+    """Exit with a one-line error unless the run (or sweep) folder can be created."""
+    node = hydra_cfg.sweep if multirun else hydra_cfg.run
+    raw = str(node._get_node("dir")._value())
+    key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
+    # The literal part of the folder (before the first interpolation such as ${now:...}).
+    literal = raw.split("${", 1)[0]
+    path = Path(literal or ".")
+    if not path.is_absolute():
+        path = Path.cwd() / path
+    if path.exists() and not path.is_dir():
+        _error_exit(f"{key}={raw} cannot be the run folder: {path} is a file, not a folder")
+    ancestor = path
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        _error_exit(
+            f"{key}={raw} cannot be created: {ancestor} is a file, not a folder "
+            f"(give {key}= a writable folder)"
+        )
+    try:  # the real test (os.access says yes to root even where mkdir fails)
+        probe = tempfile.mkdtemp(dir=ancestor, prefix=".rl4eng-write-test-")
+        os.rmdir(probe)
+    except OSError as exc:
+        _error_exit(
+            f"{key}={raw} cannot be created: {ancestor} is not writable ({exc.strerror}) "
+            f"(give {key}= a writable folder)"
+        )
+
+
+def _check_hydra_choices(config_name: str, args: list[str], candidate: list[str]) -> None:
+    """Unknown launcher/sweeper choices and an unwritable run folder, in one line each."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import MissingConfigException
+
+    hydra_overrides = [
+        o
+        for o in _user_overrides(args)
+        if o.lstrip("+~").startswith("hydra/")
+        or o.split("=", 1)[0] in ("hydra.run.dir", "hydra.sweep.dir")
+    ]
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose(
+                config_name=config_name,
+                overrides=[*candidate, *hydra_overrides],
+                return_hydra_config=True,
+            )
+    except MissingConfigException as exc:
+        _error_exit(_describe(exc))
+    except Exception:  # anything else about Hydra's own config: Hydra reports it
+        return
+    finally:
+        GlobalHydra.instance().clear()
+    _check_output_dir(cfg.hydra, _multirun(args))
+
+
+#: the overrides of the config being checked by the pre-flight (see :func:`task_overrides`).
+_preflight_overrides: list[str] = []
+
+
+def task_overrides() -> list[str]:
+    """The command line's overrides of the current job (or of the pre-flight's current check).
+
+    Under Hydra: ``hydra.overrides.task``; during the pre-flight: the overrides being checked;
+    otherwise (a plain import): none.
+    """
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return list(HydraConfig.get().overrides.task)
+    except ValueError:  # not running under Hydra
+        return list(_preflight_overrides)
+
+
 def _preflight(config_name: str, args: list[str]) -> None:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -172,9 +269,8 @@ def _preflight(config_name: str, args: list[str]) -> None:
         try:
             with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
                 cfg = compose(config_name=config_name, overrides=candidate)
-            validate = _VALIDATORS.get(config_name)
-            if validate is not None:
-                validate(cfg)
+            _preflight_overrides[:] = candidate
+            _validate(config_name, cfg)
         except ConfigError as exc:
             _error_exit(str(exc))
         except Exception as exc:
@@ -183,16 +279,50 @@ def _preflight(config_name: str, args: list[str]) -> None:
                 f"`python -m rl4eng.{_COMMANDS[config_name]} --cfg job` lists every key",
             )
         finally:
+            _preflight_overrides.clear()
             GlobalHydra.instance().clear()
+    _check_hydra_choices(config_name, args, candidates[0])
 
 
 _COMMANDS = {"config": "train", "evaluate": "evaluate"}
 _VALIDATORS: dict[str, Callable[[Any], None]] = {}
+_PREPARERS: dict[str, Callable[[list[str]], list[str]]] = {}
 
 
 def register_validator(config_name: str, validate: Callable[[Any], None]) -> None:
     """Register a function that raises :class:`ConfigError` for impossible values of a config."""
     _VALIDATORS[config_name] = validate
+
+
+def register_preparer(config_name: str, prepare: Callable[[list[str]], list[str]]) -> None:
+    """Register a function that rewrites a command's arguments before the pre-flight.
+
+    It returns the arguments Hydra will run with, or raises :class:`ConfigError`.
+    """
+    _PREPARERS[config_name] = prepare
+
+
+def _check_evaluate_checkpoint(cfg) -> None:
+    # A missing, corrupt or unsafe checkpoint is refused before any run folder is made.
+    if cfg.checkpoint is not None:
+        from rl4eng.checkpoint import load_checkpoint
+
+        load_checkpoint(cfg.checkpoint)
+
+
+#: checks of a config that always run, after the registered validator.
+_BUILTIN_CHECKS: dict[str, list[Callable[[Any], None]]] = {
+    "evaluate": [_check_evaluate_checkpoint],
+}
+
+
+def _validate(config_name: str, cfg) -> None:
+    """The registered validator of ``config_name`` and its built-in checks."""
+    validate = _VALIDATORS.get(config_name)
+    if validate is not None:
+        validate(cfg)
+    for check in _BUILTIN_CHECKS.get(config_name, []):
+        check(cfg)
 
 
 def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
@@ -207,17 +337,31 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
         a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args
     )
     if not informational and not any(a.startswith("--cfg") for a in args):
+        prepare = _PREPARERS.get(config_name)
+        if prepare is not None:
+            try:
+                args = prepare(args)
+            except ConfigError as exc:
+                _error_exit(str(exc))
+            sys.argv[1:] = args
         _preflight(config_name, args)
 
     @functools.wraps(task)
     def job(cfg):
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
         try:
-            validate = _VALIDATORS.get(config_name)
-            if validate is not None:
-                validate(cfg)
+            # Under multirun a job's config error is that job's failure (the task records it and
+            # the launcher goes on with the other jobs): only a single run stops here.
+            if HydraConfig.get().mode != RunMode.MULTIRUN:
+                _validate(config_name, cfg)
             return task(cfg)
         except ConfigError as exc:
             _error_exit(str(exc))
+        except KeyboardInterrupt:
+            print("rl4eng: interrupted", file=sys.stderr)
+            sys.exit(130)
 
     hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")(job)()
 

@@ -149,6 +149,10 @@ class TrainConfig:
     #: torch CPU threads per run; 1 is fastest for these small networks and lets parallel sweep
     #: jobs share the cores without oversubscription.
     threads: int = 1
+    #: continue a stopped run: its ``checkpoint.pt`` or its run folder (``None``: a fresh run).
+    #: The run goes on with the checkpoint's config (overrides given with ``resume=`` apply on
+    #: top) in the checkpoint's folder, to the results of a run that was never stopped.
+    resume: Optional[str] = None  # noqa: UP045
 
 
 def register_configs() -> None:

@@ -6,12 +6,21 @@ folder. Works as a plain import too::
 
     from rl4eng.train import run
     results = run(cfg)            # cfg: a composed rl4eng config (see conf/config.yaml)
+
+Interrupting and resuming: SIGINT (Ctrl-C) or SIGTERM during training ends the current batch,
+writes ``checkpoint.pt`` and exits with status 130 or 143 and the command that resumes::
+
+    python -m rl4eng.train resume=RUN_DIR            # or resume=RUN_DIR/checkpoint.pt
+
+which goes on with the checkpoint's config (overrides on the same command line apply on top) in
+the same run folder, to the same results as a run that was never stopped.
 """
 
 from __future__ import annotations
 
 import os
 import random
+import signal
 import sys
 import time
 import traceback
@@ -21,10 +30,24 @@ from typing import Any
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl.checkpoint import StopOnSignal
 
 from rl4eng.agents import AGENTS, Agent, IncompatibleEnv, make_agent
-from rl4eng.checkpoint import CHECKPOINT_NAME, save_checkpoint
-from rl4eng.cli import ConfigError, build_env, register_validator, run_dir, run_hydra
+from rl4eng.checkpoint import (
+    CHECKPOINT_NAME,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+)
+from rl4eng.cli import (
+    ConfigError,
+    build_env,
+    register_preparer,
+    register_validator,
+    run_dir,
+    run_hydra,
+    task_overrides,
+)
 from rl4eng.config import LOGGER_BACKENDS
 from rl4eng.envs import EngineeringEnv
 from rl4eng.evaluate import (
@@ -35,13 +58,23 @@ from rl4eng.evaluate import (
     write_outputs,
 )
 from rl4eng.seeding import derive_seed
-from rl4eng.trainer import TrainState, train
+from rl4eng.trainer import NonFiniteError, TrainingInterrupted, TrainState, train
 
-__all__ = ["main", "rebuild_agent", "run", "validate"]
+__all__ = ["main", "prepare_resume", "rebuild_agent", "resumed_config", "run", "validate"]
 
 
 def validate(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` for values that cannot work (before any work starts)."""
+    """Raise :class:`ConfigError` for values that cannot work (before any work starts).
+
+    With ``resume`` set, the config checked is the one the run will continue with: the
+    checkpoint's, with the command line's overrides on top (:func:`resumed_config`).
+    """
+    if cfg.get("resume") is not None:
+        cfg, _ = resumed_config(load_checkpoint(cfg.resume), cfg, task_overrides())
+    _validate_values(cfg)
+
+
+def _validate_values(cfg: DictConfig) -> None:
     algo = cfg.algo
     checks = [
         (algo.total_frames > 0, "algo.total_frames", algo.total_frames, "> 0"),
@@ -83,6 +116,114 @@ def validate(cfg: DictConfig) -> None:
     _ = env_config_for(cfg)
 
 
+# ---------------------------------------------------------------------------------------- resume
+def _key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def resumed_config(
+    payload: dict[str, Any], cfg: DictConfig, overrides: list[str]
+) -> tuple[DictConfig, list[str]]:
+    """The config a resumed run continues with, and the overrides applied on top.
+
+    The base is the checkpoint's config (what the run was started with), so ``resume=RUN_DIR``
+    alone continues the same run. Each ``key=value`` of ``overrides`` (the resume command line)
+    takes its value from ``cfg``, the config Hydra composed (and type-checked) from that same
+    command line. The group choices ``env=``/``algo=`` must name the checkpoint's own (checked by
+    :func:`prepare_resume`) and ``hydra...`` overrides configure Hydra, so neither is applied.
+    """
+    resumed = OmegaConf.create(payload["config"])
+    applied = []
+    for override in overrides:
+        key = _key(override)
+        if key in ("resume", "env", "algo") or key.startswith("hydra"):
+            continue
+        if override.startswith("~") or "=" not in override:
+            raise ConfigError(
+                f"{override!r} cannot be applied when resuming: give key=value overrides only"
+            )
+        missing = object()
+        value = OmegaConf.select(cfg, key, default=missing)
+        if value is missing:
+            raise ConfigError(
+                f"{override!r} cannot be applied when resuming: only keys of the run's config "
+                "(`python -m rl4eng.train --cfg job` lists them) can change"
+            )
+        if OmegaConf.is_config(value):
+            value = OmegaConf.to_container(value, resolve=True)
+        OmegaConf.update(resumed, key, value, merge=False, force_add=True)
+        applied.append(override)
+    resumed.resume = cfg.get("resume")
+    return resumed, applied
+
+
+def prepare_resume(args: list[str]) -> list[str]:
+    """``rl4eng.train resume=PATH``: the command line Hydra runs (see :func:`run_hydra`).
+
+    Reads the checkpoint (a missing, corrupt or unsafe file is a :class:`ConfigError`), checks
+    that ``env=``/``algo=`` on the command line, if given, are the checkpoint's, and adds them if
+    not (the overrides then compose against the run's own algorithm), and points
+    ``hydra.run.dir`` at the checkpoint's run folder (unless given). Hydra's own record of the
+    resume goes to ``.hydra/resume``, so the original run's ``.hydra`` stays as it was.
+    """
+    overrides = [a for a in args if not a.startswith("-") and "=" in a]
+    values = [o.split("=", 1)[1] for o in overrides if _key(o) == "resume"]
+    if not values or values[-1] in ("", "null", "None"):
+        return args
+    if any(a in ("-m", "--multirun") for a in args):
+        raise ConfigError("resume= continues one run: it cannot be combined with -m/--multirun")
+    path = resolve_checkpoint(values[-1])
+    payload = load_checkpoint(path)
+    saved = payload["config"]
+    extra = []
+    for group in ("env", "algo"):
+        name = saved[group]["name"]
+        asked = [o.split("=", 1)[1] for o in overrides if _key(o) == group]
+        if asked and asked[-1] != name:
+            raise ConfigError(
+                f"resume={values[-1]} is a run of env={saved['env']['name']} "
+                f"algo={saved['algo']['name']}, but the command line asks for "
+                f"{group}={asked[-1]}: drop {group}=... or resume a checkpoint of "
+                f"{group}={asked[-1]}"
+            )
+        if not asked:
+            extra.append(f"{group}={name}")
+    if not any(_key(o) == "hydra.run.dir" for o in overrides):
+        folder = str(path.parent.resolve()).replace("\\", "\\\\").replace("'", "\\'")
+        extra.append(f"hydra.run.dir='{folder}'")
+    if not any(_key(o) == "hydra.output_subdir" for o in overrides):
+        extra.append("hydra.output_subdir=.hydra/resume")
+    return [*args, *extra]
+
+
+def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
+    """Drop the CSV metric rows logged after ``frames`` (and the final ones): resume appends.
+
+    A run killed after its last checkpoint logged rows the resumed run logs again; without this
+    they would appear twice. Rows are ``step,value``; a half-written row is dropped too.
+    """
+    root = out_dir / "logs" / "scalars"
+    if not root.is_dir():
+        return
+    for path in sorted(root.rglob("*.csv")):
+        final = path.parent.name == "final"
+        lines = path.read_text().splitlines(keepends=True)
+        kept = []
+        for line in lines:
+            step, _, value = line.partition(",")
+            try:
+                keep = line.endswith("\n") and int(step) <= frames and not final
+                float(value)
+            except ValueError:
+                keep = False
+            if keep:
+                kept.append(line)
+        if len(kept) != len(lines):
+            tmp = path.with_name(f".{path.name}.tmp")
+            tmp.write_text("".join(kept))
+            os.replace(tmp, path)
+
+
 def env_config_for(cfg: DictConfig) -> DictConfig:
     """The env config the algorithm will train on (discrete flow rates for DQN/Q-learning).
 
@@ -104,13 +245,8 @@ def env_config_for(cfg: DictConfig) -> DictConfig:
 
 
 def _explicit_override(key: str) -> bool:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        overrides = HydraConfig.get().overrides.task
-    except ValueError:  # not running under Hydra (plain import)
-        return False
-    return any(o.split("=", 1)[0].lstrip("+~") == key for o in overrides)
+    # Under Hydra (or its pre-flight): the command line's overrides; a plain import has none.
+    return any(_key(o) == key for o in task_overrides())
 
 
 def seed_everything(seed: int) -> None:
@@ -152,7 +288,9 @@ def make_logger(cfg: DictConfig, out_dir: Path, run_name: str):
 
 
 def _algo_config(cfg: DictConfig):
-    return OmegaConf.to_object(cfg.algo)
+    # On the algorithm's dataclass: a config read back from a checkpoint is plain data.
+    schema = OmegaConf.structured(AGENTS[cfg.algo.name][1])
+    return OmegaConf.to_object(OmegaConf.merge(schema, cfg.algo))
 
 
 def build_agent(cfg: DictConfig, env_cfg: DictConfig, device: str) -> tuple[Agent, EngineeringEnv]:
@@ -188,101 +326,179 @@ def rebuild_agent(run_cfg: DictConfig, payload: dict[str, Any], *, device: str):
 def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
     """Train the agent of ``cfg`` and write the paired comparison into ``out_dir``.
 
+    With ``cfg.resume`` (a checkpoint or its run folder) the run continues from the checkpoint,
+    with the checkpoint's config (and, under Hydra, the command line's overrides on top), in the
+    checkpoint's folder unless ``out_dir`` says otherwise.
+
     Returns the ``results.json`` content.
+
+    Raises:
+        TrainingInterrupted: SIGINT/SIGTERM arrived; its ``checkpoint`` (``None`` if training
+            had not started) and ``frames`` say where the run can resume from.
+        NonFiniteError: training produced a NaN or infinity (the last good checkpoint is kept).
     """
     wall_start = time.perf_counter()
-    out_dir = Path(out_dir) if out_dir is not None else run_dir()
+    payload = None
+    if cfg.get("resume") is not None:
+        payload = load_checkpoint(cfg.resume)
+        cfg, applied = resumed_config(payload, cfg, task_overrides())
+        done = int(payload["train"]["frames"])
+        print(
+            f"resume: continuing {resolve_checkpoint(cfg.resume)} from frame {done:,} of "
+            f"{int(cfg.algo.total_frames):,} with its saved config"
+            + (f"; overrides on top: {' '.join(applied)}" if applied else " (no overrides)")
+        )
+    _validate_values(cfg)
+    if out_dir is None:
+        try:
+            out_dir = run_dir()
+        except ValueError:  # a plain import: a resumed run stays in its folder
+            if payload is None:
+                raise
+            out_dir = resolve_checkpoint(cfg.resume).parent
+    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = out_dir / CHECKPOINT_NAME
+    if payload is not None:
+        # Whatever a stopped attempt left: results only exist for a finished run.
+        for name in ("results.json", "failed.json"):
+            (out_dir / name).unlink(missing_ok=True)
+        for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # a save killed mid-write
+            stale.unlink(missing_ok=True)
+        _truncate_csv_logs(out_dir, int(payload["train"]["frames"]))
     device = cfg.device
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
 
-    # Create the envs
-    env_cfg = env_config_for(cfg)
-    if env_cfg is not cfg.env:
-        print(
-            f"note: algo={cfg.algo.name} needs discrete actions: training on "
-            f"env.action_mode=discrete (flow rates {list(env_cfg.flow_rates)})"
+    # SIGINT/SIGTERM: inside the training loop, a stop request handled at the end of the batch
+    # (checkpoint, then TrainingInterrupted); anywhere else, an immediate TrainingInterrupted.
+    in_loop = False
+    saved_frames: list[int] = [] if payload is None else [int(payload["train"]["frames"])]
+
+    def interrupt_now(name: str) -> None:
+        if not in_loop:
+            raise _interrupted(name, saved_frames, cfg.algo.total_frames, checkpoint_path)
+
+    with StopOnSignal(on_request=interrupt_now) as stop:
+        # Create the envs
+        env_cfg = env_config_for(cfg)
+        if env_cfg is not cfg.env:
+            print(
+                f"note: algo={cfg.algo.name} needs discrete actions: training on "
+                f"env.action_mode=discrete (flow rates {list(env_cfg.flow_rates)})"
+            )
+        agent, train_env = build_agent(cfg, env_cfg, device)
+        eval_env = build_env(env_cfg, batch_size=1, device=device)
+        resolved = OmegaConf.to_container(cfg, resolve=True)
+        resolved["env"] = OmegaConf.to_container(env_cfg, resolve=True)
+        _write_text(out_dir / "config.yaml", OmegaConf.to_yaml(resolved))
+        state = None
+        if payload is not None:
+            state = _restore(agent, payload, eval_env.name)
+
+        # Baselines and optimum: once, on the periodic evaluation starts
+        references = reference_policies(eval_env, tune_seed=cfg.tune_seed)
+        periodic = evaluate(references, eval_env, cfg.periodic_eval_episodes, cfg.eval.seed)
+        reference_returns = {
+            n: float(r.returns.double().mean()) for n, r in periodic.results.items()
+        }
+
+        # Create the logger
+        logger = make_logger(cfg.logger, out_dir, f"{eval_env.name}_{agent.name}_seed{cfg.seed}")
+
+        def checkpoint(state: TrainState) -> None:
+            save_checkpoint(
+                checkpoint_path,
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "agent": agent.state_dict(),
+                    "extra": agent.extra_state(),
+                    "train": state.to_dict(),
+                    "loop": state.loop,
+                    "history": state.history,
+                    "config": OmegaConf.to_container(cfg, resolve=True),
+                    "env_config": OmegaConf.to_container(env_cfg, resolve=True),
+                    "env": eval_env.name,
+                    "algo": agent.name,
+                },
+            )
+            saved_frames.append(state.frames)
+
+        # Train
+        algo = cfg.algo
+        in_loop = True
+        try:
+            state = train(
+                agent,
+                train_env,
+                eval_env,
+                total_frames=algo.total_frames,
+                eval_interval=algo.eval_interval,
+                eval_seed=cfg.eval.seed,
+                periodic_episodes=cfg.periodic_eval_episodes,
+                reference_returns=reference_returns,
+                logger=logger,
+                state=state,
+                checkpoint_interval=cfg.checkpoint_interval or algo.eval_interval,
+                on_checkpoint=checkpoint,
+                progress=cfg.progress,
+                stop=stop,
+            )
+        except TrainingInterrupted as exc:
+            raise _interrupted(
+                exc.signal_name, saved_frames, exc.total_frames, checkpoint_path
+            ) from None
+        except NonFiniteError as exc:
+            kept = (
+                f"the last good checkpoint (frame {saved_frames[-1]:,}) is kept in "
+                f"{checkpoint_path}"
+                if saved_frames
+                else "no checkpoint had been written yet"
+            )
+            raise NonFiniteError(f"{exc}: training stopped; {kept}") from None
+        finally:
+            in_loop = False
+        if stop.requested:  # arrived during the last batch or the final checkpoint
+            raise _interrupted(stop.signal_name, saved_frames, algo.total_frames, checkpoint_path)
+
+        # Final comparison on the standard evaluation set
+        policies = {**references, agent.name: agent.eval_policy}
+        evaluation = evaluate(
+            policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
         )
-    agent, train_env = build_agent(cfg, env_cfg, device)
-    eval_env = build_env(env_cfg, batch_size=1, device=device)
-    resolved = OmegaConf.to_container(cfg, resolve=True)
-    resolved["env"] = OmegaConf.to_container(env_cfg, resolve=True)
-    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(resolved))
+        if cfg.eval.plots:
+            from rl4eng.plots import plot_learning_curve
 
-    # Baselines and optimum: once, on the periodic evaluation starts
-    references = reference_policies(eval_env, tune_seed=cfg.tune_seed)
-    periodic = evaluate(references, eval_env, cfg.periodic_eval_episodes, cfg.eval.seed)
-    reference_returns = {n: float(r.returns.double().mean()) for n, r in periodic.results.items()}
-
-    # Create the logger
-    logger = make_logger(cfg.logger, out_dir, f"{eval_env.name}_{agent.name}_seed{cfg.seed}")
-
-    def checkpoint(state: TrainState) -> None:
-        save_checkpoint(
-            out_dir / CHECKPOINT_NAME,
-            {
-                "agent": agent.state_dict(),
-                "extra": agent.extra_state(),
-                "train": {"frames": state.frames, "batches": state.batches, "wall_s": state.wall_s},
-                "history": state.history,
-                "config": OmegaConf.to_container(cfg, resolve=True),
-                "env_config": OmegaConf.to_container(env_cfg, resolve=True),
-                "env": eval_env.name,
-                "algo": agent.name,
+            plot_learning_curve(
+                state.history,
+                out_dir / "learning_curve.png",
+                baselines={n: v for n, v in reference_returns.items() if n != "optimal"},
+                optimum=reference_returns.get("optimal"),
+                title=f"{agent.name} on {eval_env.name} (seed {cfg.seed}): periodic evaluation "
+                f"on {cfg.periodic_eval_episodes} starts",
+            )
+        header = {
+            "env": eval_env.name,
+            "algo": agent.name,
+            "seed": int(cfg.seed),
+            "env_params": resolved["env"],
+            "train": {
+                "frames": state.frames,
+                "wall_s": state.wall_s,
+                "fps": state.frames / max(state.wall_s, 1e-9),
+                "episodes": len(state.episode_returns),
             },
+            "history": state.history,
+            "periodic_eval": {
+                "episodes": cfg.periodic_eval_episodes,
+                "references": reference_returns,
+            },
+        }
+        if payload is not None:
+            header["resumed_from_frame"] = int(payload["train"]["frames"])
+        results = write_outputs(
+            out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
         )
-
-    # Train
-    algo = cfg.algo
-    state = train(
-        agent,
-        train_env,
-        eval_env,
-        total_frames=algo.total_frames,
-        eval_interval=algo.eval_interval,
-        eval_seed=cfg.eval.seed,
-        periodic_episodes=cfg.periodic_eval_episodes,
-        reference_returns=reference_returns,
-        logger=logger,
-        checkpoint_interval=cfg.checkpoint_interval or algo.eval_interval,
-        on_checkpoint=checkpoint,
-        progress=cfg.progress,
-    )
-
-    # Final comparison on the standard evaluation set
-    policies = {**references, agent.name: agent.eval_policy}
-    evaluation = evaluate(
-        policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
-    )
-    if cfg.eval.plots:
-        from rl4eng.plots import plot_learning_curve
-
-        plot_learning_curve(
-            state.history,
-            out_dir / "learning_curve.png",
-            baselines={n: v for n, v in reference_returns.items() if n != "optimal"},
-            optimum=reference_returns.get("optimal"),
-            title=f"{agent.name} on {eval_env.name} (seed {cfg.seed}): periodic evaluation "
-            f"on {cfg.periodic_eval_episodes} starts",
-        )
-    header = {
-        "env": eval_env.name,
-        "algo": agent.name,
-        "seed": int(cfg.seed),
-        "env_params": resolved["env"],
-        "train": {
-            "frames": state.frames,
-            "wall_s": state.wall_s,
-            "fps": state.frames / max(state.wall_s, 1e-9),
-            "episodes": len(state.episode_returns),
-        },
-        "history": state.history,
-        "periodic_eval": {"episodes": cfg.periodic_eval_episodes, "references": reference_returns},
-    }
-    results = write_outputs(
-        out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
-    )
     if logger is not None:
         final = results["policies"][agent.name]
         logger.log_scalar("final/return", final["return_mean"], step=state.frames)
@@ -295,19 +511,97 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
     return results
 
 
+#: version of the checkpoint payload (2: with the loop state of an exact resume).
+CHECKPOINT_FORMAT = 2
+
+
+def _restore(agent: Agent, payload: dict[str, Any], env_name: str) -> TrainState:
+    """Load a checkpoint into a freshly built agent; the progress to continue from."""
+    if payload.get("env") != env_name or payload.get("algo") != agent.name:
+        raise ConfigError(
+            f"the checkpoint is a run of env={payload.get('env')} algo={payload.get('algo')}, "
+            f"not env={env_name} algo={agent.name}"
+        )
+    try:
+        agent.load_state_dict(payload["agent"])
+        agent.load_extra_state(payload["extra"])
+    except (RuntimeError, KeyError, ValueError, TypeError) as exc:
+        raise ConfigError(
+            f"the checkpoint does not fit algo={agent.name}: {str(exc).splitlines()[0]}"
+        ) from None
+    loop = payload.get("loop")
+    if loop is None:
+        print(
+            "note: this checkpoint has no loop state (an older rl4eng, or a run that had not "
+            "started training): the run goes on from its frames, but not bit for bit"
+        )
+    return TrainState.from_dict(payload["train"], loop=loop)
+
+
+def _interrupted(
+    signal_name: str, saved_frames: list[int], total_frames: int, checkpoint: Path
+) -> TrainingInterrupted:
+    """A :class:`TrainingInterrupted` that says where the run stands and how to resume."""
+    frames = saved_frames[-1] if saved_frames else 0
+    return TrainingInterrupted(
+        signal_name, frames, int(total_frames), checkpoint if saved_frames else None
+    )
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write ``text`` atomically (temporary file in the same folder, then rename)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _exit_interrupted(exc: TrainingInterrupted) -> None:
+    """Where the run stands, how to resume it, and exit status 128 + the signal number."""
+    if exc.checkpoint is None:
+        print(
+            f"rl4eng: interrupted by {exc.signal_name} before training started: nothing to resume",
+            file=sys.stderr,
+        )
+    else:
+        folder = exc.checkpoint.parent
+        where = (
+            f"at frame {exc.frames:,} of {exc.total_frames:,}"
+            if exc.frames < exc.total_frames
+            else f"after training ({exc.frames:,} frames), before the final evaluation"
+        )
+        print(
+            f"rl4eng: interrupted by {exc.signal_name} {where}: checkpoint saved in "
+            f"{exc.checkpoint}\nrl4eng: resume with: python -m rl4eng.train resume={folder}",
+            file=sys.stderr,
+        )
+    try:
+        number = int(signal.Signals[exc.signal_name])
+    except KeyError:
+        number = int(signal.SIGINT)
+    sys.exit(128 + number)
+
+
 def _train_job(cfg: DictConfig) -> float | None:
     """One Hydra job: :func:`run`, returning the agent's score (what a sweeper maximises).
 
     A job that raises leaves ``failed.json`` (the error, its traceback, the job's overrides) in its
     run folder, and never a ``results.json``. Under multirun (``-m``) it then returns ``None``, so
     the launcher goes on with the other jobs and an Optuna sweep records a failed trial; a single
-    run ends with a one-line error and a non-zero exit status (2 for a config error).
+    run ends with a one-line error and a non-zero exit status (2 for a config error). A run
+    stopped by SIGINT/SIGTERM is not a failure: it says how to resume and exits with 130/143.
     """
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
     try:
         results = run(cfg)
+    except TrainingInterrupted as exc:
+        if not HydraConfig.initialized():
+            raise
+        _exit_interrupted(exc)
+    except KeyboardInterrupt:  # a second signal while the first was being handled
+        print("rl4eng: interrupted twice: stopped at once", file=sys.stderr)
+        sys.exit(130)
     except Exception as exc:
         if not HydraConfig.initialized():  # a plain call, outside Hydra: nowhere to record it
             raise
@@ -360,6 +654,7 @@ def main() -> None:
 
 
 register_validator("config", validate)
+register_preparer("config", prepare_resume)
 
 if __name__ == "__main__":
     sys.exit(main())

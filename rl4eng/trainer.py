@@ -20,6 +20,18 @@ evaluation
 
 The loop logs through a TorchRL logger (``train/``, ``eval/``, ``time/`` namespaces), shows a
 progress bar, and calls ``on_checkpoint`` every ``checkpoint_interval`` frames and at the end.
+
+Stopping and resuming: a checkpoint is taken at the end of a batch, and holds, besides the
+agent, everything that decides what the loop does next (``TrainState.loop``, see
+:func:`loop_state`): the collector's counters and its carrier (the last observation it will feed
+the policy), the training plants' state and their generator, the global RNGs (exploration, the
+replay buffer's sampler), the replay buffer, the partial episode sums and the next evaluation and
+checkpoint frames. A run continued from it collects the same batches and makes the same updates
+as the run that was never stopped. ``stop`` (a :class:`torchrl.checkpoint.StopOnSignal`) asks the
+loop to stop: it finishes the current batch, calls ``on_checkpoint`` and raises
+:class:`TrainingInterrupted`. A NaN or infinity in a metric, a gradient (checked before every
+optimiser step) or a parameter raises :class:`NonFiniteError` before any checkpoint of the broken
+state is taken.
 """
 
 from __future__ import annotations
@@ -31,6 +43,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from tensordict import TensorDict
+from torchrl.checkpoint import GlobalRNGState
 from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
@@ -38,7 +52,7 @@ from rl4eng.agents import Agent
 from rl4eng.envs import EngineeringEnv
 from rl4eng.evaluate import evaluate
 
-__all__ = ["TrainState", "train"]
+__all__ = ["NonFiniteError", "TrainState", "TrainingInterrupted", "loop_state", "train"]
 
 
 @dataclass
@@ -50,10 +64,52 @@ class TrainState:
     wall_s: float = 0.0
     history: list[dict[str, Any]] = field(default_factory=list)
     episode_returns: list[float] = field(default_factory=list)
+    #: the loop's runtime state at the last checkpoint (see :func:`loop_state`): set by the loop
+    #: before each ``on_checkpoint`` call; given back through ``state`` it makes the loop go on
+    #: exactly where it stopped. ``None``: a fresh start.
+    loop: dict[str, Any] | None = field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The progress as plain data (checkpoint payload), without the loop state."""
+        return {
+            "frames": self.frames,
+            "batches": self.batches,
+            "wall_s": self.wall_s,
+            "history": self.history,
+            "episode_returns": self.episode_returns,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], loop: dict[str, Any] | None = None) -> TrainState:
+        """Inverse of :meth:`to_dict`."""
+        return cls(
+            frames=int(data["frames"]),
+            batches=int(data["batches"]),
+            wall_s=float(data["wall_s"]),
+            history=[dict(h) for h in data.get("history", [])],
+            episode_returns=[float(r) for r in data.get("episode_returns", [])],
+            loop=loop,
+        )
 
 
 class NonFiniteError(RuntimeError):
-    """A loss or parameter became NaN or infinite during training."""
+    """A loss, gradient or parameter became NaN or infinite during training."""
+
+
+class TrainingInterrupted(Exception):
+    """The loop stopped on a signal at the end of a batch (after ``on_checkpoint``).
+
+    ``frames``: where the run stopped; ``checkpoint``: the file to resume from, where known.
+    """
+
+    def __init__(
+        self, signal_name: str, frames: int, total_frames: int, checkpoint: Any = None
+    ) -> None:
+        super().__init__(f"{signal_name} at frame {frames} of {total_frames}")
+        self.signal_name = signal_name
+        self.frames = frames
+        self.total_frames = total_frames
+        self.checkpoint = checkpoint
 
 
 def _log(logger, metrics: Mapping[str, float], step: int) -> None:
@@ -79,6 +135,7 @@ def train(
     checkpoint_interval: int = 0,
     on_checkpoint: Callable[[TrainState], None] | None = None,
     progress: bool = True,
+    stop=None,
 ) -> TrainState:
     """Train ``agent`` on ``train_env`` until ``total_frames`` frames have been collected.
 
@@ -92,20 +149,28 @@ def train(
         periodic_episodes: episodes of each periodic evaluation.
         reference_returns: baseline/optimum name -> mean return on the same periodic starts.
         logger: a TorchRL logger, or ``None``.
-        state: progress to continue from (resume), or ``None`` for a fresh run.
+        state: progress to continue from (resume: with its ``loop`` state the run goes on
+            exactly; the agent must already hold the checkpoint's weights), or ``None``.
         checkpoint_interval: frames between checkpoints (0: at every evaluation).
-        on_checkpoint: called with the state when a checkpoint is due, and at the end.
+        on_checkpoint: called with the state (its ``loop`` set) when a checkpoint is due, when
+            ``stop`` asks to stop, and at the end.
         progress: show the tqdm progress bar.
+        stop: an object whose ``requested`` turns true to stop at the end of the current batch
+            (:class:`torchrl.checkpoint.StopOnSignal`; its ``signal_name`` names the reason).
+
+    Raises:
+        TrainingInterrupted: ``stop`` asked to stop (after the checkpoint was taken).
+        NonFiniteError: a metric, gradient or parameter became NaN or infinite (no checkpoint of
+            that state is taken).
     """
     state = state or TrainState()
     frames_per_batch = agent.cfg.frames_per_batch
-    remaining = total_frames - state.frames
-    # Create collector
+    # Create collector: endless; the loop counts the frames and stops at the budget.
     collector = Collector(
         train_env,
         agent.collection_policy,
         frames_per_batch=frames_per_batch,
-        total_frames=max(remaining, frames_per_batch),
+        total_frames=-1,
         device=agent.device,
         auto_register_policy_transforms=False,
     )
@@ -121,6 +186,36 @@ def train(
         state.history.append(point)
         return point
 
+    next_eval = _next_multiple(state.frames, eval_interval)
+    next_checkpoint = _next_multiple(state.frames, checkpoint_interval)
+    episode_sum = torch.zeros(train_env.batch_size, device=agent.device)
+    if state.loop is not None:
+        # After the collector was built: building it resets the plants (and draws from their
+        # generator), which the saved state overrides.
+        saved_eval, saved_checkpoint = _restore_loop(
+            state.loop, collector, train_env, agent, episode_sum
+        )
+        # The saved schedule, unless the resume changed an interval (then the new one from here).
+        if state.loop.get("eval_interval", eval_interval) == eval_interval:
+            next_eval = saved_eval
+        if state.loop.get("checkpoint_interval", checkpoint_interval) == checkpoint_interval:
+            next_checkpoint = saved_checkpoint
+
+    def checkpoint() -> None:
+        state.loop = loop_state(
+            collector,
+            train_env,
+            agent,
+            episode_sum,
+            next_eval=next_eval,
+            next_checkpoint=next_checkpoint,
+        )
+        state.loop.update(eval_interval=eval_interval, checkpoint_interval=checkpoint_interval)
+        try:
+            on_checkpoint(state)
+        finally:
+            state.loop = None  # the snapshot holds the replay buffer: do not keep it alive
+
     bar = tqdm(
         total=total_frames,
         initial=state.frames,
@@ -130,57 +225,164 @@ def train(
         desc=f"{agent.name} on {train_env.name}",
         dynamic_ncols=True,
     )
-    next_eval = _next_multiple(state.frames, eval_interval)
-    next_checkpoint = _next_multiple(state.frames, checkpoint_interval)
     start = time.perf_counter() - state.wall_s
     last_eval = state.history[-1] if state.history else None
-    episode_sum = torch.zeros(train_env.batch_size, device=agent.device)
+    guard = _GradientGuard(agent)
     try:
-        for batch in collector:
-            if state.frames >= total_frames:
-                break
-            state.frames += batch.numel()
-            state.batches += 1
-            # Update: the loop's only branch on the agent.
-            if agent.on_policy:
-                metrics = agent.update(batch, state.frames)
-            else:
-                agent.replay_buffer.extend(batch.reshape(-1))
-                metrics = agent.update(batch, state.frames)
-            _check_finite(agent, metrics, state.frames)
-            finished = _finished_returns(batch, episode_sum)
-            state.episode_returns.extend(finished)
-            state.wall_s = time.perf_counter() - start
-            log = {f"train/{k}": v for k, v in metrics.items()}
-            if finished:
-                log["train/episode_return"] = sum(finished) / len(finished)
-            log["time/fps"] = state.frames / max(state.wall_s, 1e-9)
-            done_training = state.frames >= total_frames
-            if done_training or (eval_interval > 0 and state.frames >= next_eval):
-                last_eval = periodic_eval()
-                log["eval/return"] = last_eval["eval_return"]
-                if "eval_score" in last_eval:
-                    log["eval/score"] = last_eval["eval_score"]
-                next_eval = _next_multiple(state.frames, eval_interval)
-            _log(logger, log, state.frames)
-            bar.update(batch.numel())
-            postfix = {"fps": f"{log['time/fps']:,.0f}"}
-            if last_eval is not None:
-                postfix["eval_return"] = f"{last_eval['eval_return']:.3f}"
-            bar.set_postfix(postfix, refresh=False)
-            due = checkpoint_interval > 0 and state.frames >= next_checkpoint
-            if on_checkpoint is not None and not done_training and due:
-                on_checkpoint(state)
-                next_checkpoint = _next_multiple(state.frames, checkpoint_interval)
-            if done_training:
-                break
+        if state.frames < total_frames:
+            for batch in collector:
+                state.frames += batch.numel()
+                state.batches += 1
+                guard.frames = state.frames
+                # Update: the loop's only branch on the agent.
+                if agent.on_policy:
+                    metrics = agent.update(batch, state.frames)
+                else:
+                    agent.replay_buffer.extend(batch.reshape(-1))
+                    metrics = agent.update(batch, state.frames)
+                _check_finite(agent, metrics, state.frames)
+                finished = _finished_returns(batch, episode_sum)
+                state.episode_returns.extend(finished)
+                state.wall_s = time.perf_counter() - start
+                log = {f"train/{k}": v for k, v in metrics.items()}
+                if finished:
+                    log["train/episode_return"] = sum(finished) / len(finished)
+                log["time/fps"] = state.frames / max(state.wall_s, 1e-9)
+                done_training = state.frames >= total_frames
+                if done_training or (eval_interval > 0 and state.frames >= next_eval):
+                    last_eval = periodic_eval()
+                    log["eval/return"] = last_eval["eval_return"]
+                    if "eval_score" in last_eval:
+                        log["eval/score"] = last_eval["eval_score"]
+                    next_eval = _next_multiple(state.frames, eval_interval)
+                _log(logger, log, state.frames)
+                bar.update(batch.numel())
+                postfix = {"fps": f"{log['time/fps']:,.0f}"}
+                if last_eval is not None:
+                    postfix["eval_return"] = f"{last_eval['eval_return']:.3f}"
+                bar.set_postfix(postfix, refresh=False)
+                if done_training:
+                    break
+                due = checkpoint_interval > 0 and state.frames >= next_checkpoint
+                stopping = stop is not None and stop.requested
+                if due:
+                    next_checkpoint = _next_multiple(state.frames, checkpoint_interval)
+                if on_checkpoint is not None and (due or stopping):
+                    checkpoint()
+                if stopping:
+                    raise TrainingInterrupted(
+                        getattr(stop, "signal_name", None) or "stop", state.frames, total_frames
+                    )
+        state.wall_s = time.perf_counter() - start
+        if on_checkpoint is not None:
+            checkpoint()
     finally:
+        guard.remove()
         bar.close()
         collector.shutdown()
-    state.wall_s = time.perf_counter() - start
-    if on_checkpoint is not None:
-        on_checkpoint(state)
     return state
+
+
+def loop_state(
+    collector: Collector,
+    train_env: EngineeringEnv,
+    agent: Agent,
+    episode_sum: torch.Tensor,
+    *,
+    next_eval: int,
+    next_checkpoint: int,
+) -> dict[str, Any]:
+    """What the loop needs, besides the agent and :class:`TrainState`, to go on exactly.
+
+    A plain dict of tensors and Python scalars (``torch.load(weights_only=True)`` reads it back).
+    """
+    counters = {
+        k: v
+        for k, v in collector.state_dict().items()
+        # The policy's weights are the agent's (saved with it); the env has no TorchRL state.
+        if k not in ("policy_state_dict", "env_state_dict")
+    }
+    buffer = agent.replay_buffer
+    return {
+        "collector": counters,
+        "carrier": collector._carrier.to_dict(),
+        "plant": train_env.get_plant_state(),
+        "global_rng": GlobalRNGState().state_dict(),
+        "episode_sum": episode_sum.clone(),
+        "next_eval": int(next_eval),
+        "next_checkpoint": int(next_checkpoint),
+        "replay_buffer": None if buffer is None else buffer.state_dict(),
+        "target_updater_counter": _target_counter(agent),
+    }
+
+
+def _restore_loop(
+    loop: Mapping[str, Any],
+    collector: Collector,
+    train_env: EngineeringEnv,
+    agent: Agent,
+    episode_sum: torch.Tensor,
+) -> tuple[int, int]:
+    """Put the state of :func:`loop_state` back; returns ``(next_eval, next_checkpoint)``."""
+    collector.load_state_dict(dict(loop["collector"]), strict=False)
+    # Workaround: Collector.load_state_dict restores the counters only, not the carrier (the
+    # observation it feeds the policy next, and the trajectory ids); the fresh collector's
+    # carrier comes from a reset of the plants. Put the saved one back, on the fresh carrier's
+    # batch size and device, so the next batch starts from the plants' saved state.
+    fresh = collector._carrier
+    carrier = TensorDict(loop["carrier"], batch_size=fresh.batch_size, device=fresh.device)
+    # (after a batch it also holds the policy's last outputs, which a fresh reset has not)
+    if not set(fresh.keys(True, True)) <= set(carrier.keys(True, True)):
+        raise ValueError("the checkpoint's collector carrier does not match this env and policy")
+    collector._carrier = carrier
+    train_env.set_plant_state(loop["plant"])
+    episode_sum.copy_(loop["episode_sum"])
+    if agent.replay_buffer is not None and loop.get("replay_buffer") is not None:
+        agent.replay_buffer.load_state_dict(loop["replay_buffer"])
+    counter = loop.get("target_updater_counter")
+    if counter is not None:
+        agent.target_updater.counter = int(counter)
+    # Last: building the agent and the collector drew from the global generators.
+    GlobalRNGState().load_state_dict(loop["global_rng"])
+    return int(loop["next_eval"]), int(loop["next_checkpoint"])
+
+
+def _target_counter(agent: Agent) -> int | None:
+    # HardUpdate counts gradient steps between target copies in a plain attribute that no
+    # state_dict holds (DQN's extra_state does not either): the loop saves it.
+    counter = getattr(getattr(agent, "target_updater", None), "counter", None)
+    return None if counter is None else int(counter)
+
+
+class _GradientGuard:
+    """Checks every gradient before each optimiser step of the agent; raises NonFiniteError.
+
+    A step pre-hook on the agent's optimisers, so a NaN or infinite gradient (after clipping,
+    which does not remove them) is caught before it reaches the parameters.
+    """
+
+    def __init__(self, agent: Agent) -> None:
+        self.frames = 0
+        self.names = {id(p): n for n, p in agent.named_parameters()}
+        optimizers = [v for v in vars(agent).values() if isinstance(v, torch.optim.Optimizer)]
+        self.handles = [opt.register_step_pre_hook(self._check) for opt in optimizers]
+
+    def _check(self, optimizer: torch.optim.Optimizer, args, kwargs) -> None:
+        params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+        if not params:
+            return
+        # max |g| per tensor propagates NaN and never overflows: one sync per step.
+        peaks = torch.stack([p.grad.detach().abs().amax() for p in params])
+        if bool(torch.isfinite(peaks).all()):
+            return
+        bad = next(i for i, v in enumerate(peaks.tolist()) if not math.isfinite(v))
+        name = self.names.get(id(params[bad]), "a parameter")
+        value = "nan" if math.isnan(peaks[bad]) else "inf"
+        raise NonFiniteError(f"the gradient of {name} became {value} at frame {self.frames}")
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            handle.remove()
 
 
 def _next_multiple(frames: int, interval: int) -> int:
@@ -207,6 +409,13 @@ def _check_finite(agent: Agent, metrics: Mapping[str, float], frames: int) -> No
     for key, value in metrics.items():
         if value is not None and not math.isfinite(value):
             raise NonFiniteError(f"{key} became {value} at frame {frames}")
-    for name, param in agent.named_parameters():
-        if not bool(torch.isfinite(param).all()):
-            raise NonFiniteError(f"parameter {name} became non-finite at frame {frames}")
+    # Parameters and floating buffers (a Q-table, target networks): one sync for all of them.
+    tensors = [(n, t) for n, t in agent.named_parameters()]
+    tensors += [(n, t) for n, t in agent.named_buffers() if t.is_floating_point()]
+    if not tensors:
+        return
+    finite = torch.stack([torch.isfinite(t.detach()).all() for _, t in tensors])
+    if bool(finite.all()):
+        return
+    name = tensors[int((~finite).nonzero()[0])][0]
+    raise NonFiniteError(f"{name} became non-finite (NaN or inf) at frame {frames}")
