@@ -145,7 +145,7 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
         "seed": int(run_cfg.seed),
         "checkpoint": str(resolve_checkpoint(cfg.checkpoint)),
         "train": {"frames": int(payload["train"]["frames"])},
-        "env_params": OmegaConf.to_container(run_cfg.env, resolve=True),
+        "env_params": payload["env_config"],  # the env the agent ran on (discrete for dqn)
     }
     results = write_outputs(
         out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots

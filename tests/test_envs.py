@@ -729,14 +729,12 @@ def test_boundary_parameters_are_accepted():
     assert BatteryEnv(hours=3, prices=[0.1, 0.2, 0.3]).max_steps == 3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="TankLevelEnv's docstring says the setpoint lies inside (0, level_max), but "
-    "check_range('setpoint', ..., 0, level_max, low_open=True) accepts setpoint == level_max",
-)
-def test_setpoint_at_the_rim_is_rejected_as_documented():
-    with pytest.raises(ValueError, match="setpoint"):
-        TankLevelEnv(setpoint=10.0)
+def test_setpoint_range_is_as_documented():
+    # (0, level_max]: a setpoint at the rim is allowed, above it or at the bottom is not.
+    assert TankLevelEnv(setpoint=10.0).setpoint == 10.0
+    for bad in (10.01, 0.0):
+        with pytest.raises(ValueError, match="setpoint"):
+            TankLevelEnv(setpoint=bad)
 
 
 def test_make_env_unknown_name_lists_the_choices():

@@ -387,12 +387,6 @@ def test_checkpoint_evaluation_reproduces_the_training_results(runs, tmp_path, e
         assert again["policies"][name]["returns"] == entry["returns"], name
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="evaluate_checkpoint writes env_params from the run's original config "
-    "(run_cfg.env, action_mode: continuous) instead of the env it rebuilt and evaluated the agent "
-    "on (payload['env_config'], action_mode: discrete)",
-)
 def test_checkpoint_evaluation_reports_the_env_the_agent_ran_on(switched, tmp_path):
     _, run, _ = switched("dqn")
     cfg = compose_cfg([f"checkpoint={run}", "eval.episodes=5", "eval.plots=false"], "evaluate")

@@ -67,7 +67,7 @@ class TankLevelEnv(EngineeringEnv):
     ``state`` = level bin; ``level`` = true level (m); ``setpoint`` (m); ``step_count``.
 
     Args:
-        setpoint: target level in m, inside ``(0, level_max)``.
+        setpoint: target level in m, in ``(0, level_max]``.
         area: cross-sectional area A in m^2 (> 0).
         outlet_coefficient: outlet coefficient k (> 0).
         dt: integration step in s (> 0).
