@@ -15,7 +15,9 @@ BENCHMARKS = {
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHMARKS:
-        given = f"unknown benchmark {argv[0]!r}; " if argv and argv[0] not in ("-h", "--help") else ""
+        given = (
+            f"unknown benchmark {argv[0]!r}; " if argv and argv[0] not in ("-h", "--help") else ""
+        )
         print(
             f"rl4eng: error: {given}usage: python -m rl4eng.bench {{{','.join(BENCHMARKS)}}} "
             "[options] (add --help after the name for its options)",
