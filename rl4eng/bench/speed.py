@@ -1,0 +1,1037 @@
+"""``python -m rl4eng.bench speed``: plant-steps/s, training frames/s, time to target, memory.
+
+::
+
+    python -m rl4eng.bench speed                       # everything (about 8 min on 2 cores)
+    python -m rl4eng.bench speed --out speed.json      # ... and the report as JSON
+    python -m rl4eng.bench speed --quick               # smoke test: tiny sizes, ~15 s
+    python -m rl4eng.bench speed --pairs tank:ppo,battery:dqn --no-env
+    python -m rl4eng.bench speed device=cuda           # extra overrides go to every training run
+
+What it measures
+----------------
+* **Env throughput**: plant-steps/s of each env (the tank in both action modes) through TorchRL's
+  ``env.step_and_maybe_reset`` with a fixed action, at batch sizes 1, 64, 4096 and 65536, one
+  torch thread, after a warm-up; the median of 7 repeats of about 0.3 s each (wall clock, and the
+  thread's CPU time beside it, which other processes on a shared machine disturb less). Beside it,
+  the same dynamics stepped by the chapter's plain-Python single-plant classes in a loop (copied
+  below with their step logic; used by this benchmark only), and the speed-up at the largest batch.
+* **Training**: every default (env, algo) pair as a subprocess ``python -m rl4eng.train env=E
+  algo=A progress=false hydra.run.dir=TMP`` with the current defaults (``conf/env_algo/``): the
+  wall time of the whole command (imports, baselines, training, final evaluation, plots), its
+  peak resident set size (``os.wait4``), and from ``results.json`` the training frames/s
+  (``train.frames / train.wall_s``, periodic evaluations included) and the time to target: the
+  first periodic evaluation whose score reaches the pair's target (:data:`SCORE_TARGETS`); the
+  loop records frames, not times, of its evaluations, so that time is *estimated* as
+  ``wall_s * frames_at_target / frames``.
+* **Targets** (:data:`TARGETS`, 2-core CPU), PASS/FAIL/SKIP from the measured numbers: plant-steps/s
+  at batch 65536 >= 50 M (tank) and >= 30 M (battery, grid world); speed-up over the plain loop
+  >= 100x; every default run <= 20 s start to finish with its final score at the target; >= 200k
+  training frames/s for dqn and ppo on the battery and the tank; peak RSS <= 1.5 GB.
+
+Exit status: 0 when every measured target passes (always with ``--quick``), 1 when one fails, 2
+when a training run failed.
+
+Where the time goes (profiles of the envs, 2 shared cores, torch 2.13 CPU, one thread)
+-------------------------------------------------------------------------------------------
+Measured with ``torch.profiler`` (aten self time per op), timers around each hook of
+``step_and_maybe_reset``, ``line_profiler`` and micro-benchmarks of single ops, under a load
+average of 1.6 to 3 from other processes (so absolute numbers carry +-20%; the before/after ratios
+below come from interleaved runs of both versions in one process, on thread CPU time).
+
+*Batch 65536, before*: 85-91% of a step was the per-plant tensor work of the env's own hooks
+(``_advance`` 29-42%, ``_observe`` 40-59%); TorchRL's bookkeeping (``step``, ``step_mdp``,
+``maybe_reset``) 7-9%, building the TensorDict and the step counter up to 6%. A few slow CPU
+kernels took most of it, not the physics:
+
+* ``torch.stack`` of the observation columns along the last dimension (a strided concatenation):
+  21-23% of the tank's aten time (300-600 us for 3 columns), 32% of the battery's (6 columns).
+* advanced indexing ``table[index]`` (the setpoint schedule twice per step, the flow rates, the
+  prices three times, ``moves[action]``, ``eye[cell]``): 13-22% on tank and battery, 47% on the
+  grid world; ``index_select`` is the same gather at about a quarter of the cost (130 -> 32 us).
+* bool reductions: ``isnan(a).any()`` and ``done.any()`` about 35-85 us each, where a NaN test by
+  ``amax`` (NaN propagates) or the max of the bools read as uint8 takes 2-7 us; the grid world's
+  ``(position == goal).all(-1)`` tests on (65536, 2) int64: 22%.
+* ``clamp`` (7 per tank step, three of them on int64 step counts and bins): 12-14% on the tank.
+
+The physics and the reward themselves were about a fifth of a step.
+
+*Batch 1*: 170-260 us per step whatever the plant: 45-80 torch ops at 1.5-2 us of dispatch each
+in the hooks (52-63% of the step), TorchRL's ``step``/``step_mdp``/``maybe_reset`` 29-36% and
+building the TensorDict with the step counter 8-13%. Below about 4096 plants this fixed cost
+dominates (at 256 plants a step still costs about 190 us: 1.3 M plant-steps/s).
+
+Changes kept in ``rl4eng/envs`` (performance only: every key, spec, dtype, stride and number
+bit-identical, checked against rollouts recorded before the changes at batch 1, 7 and 4099 with
+noise, setpoint steps, partial resets, hand-placed plants, in-place writes on outputs, inference
+mode and checkpoint restores):
+
+* base: action range check by one ``aminmax`` pass; NaN check by ``amax``; ``any_done`` (called
+  by ``maybe_reset`` after every step) reads the done flags as uint8 above 8192 plants.
+* tank: a fixed setpoint is a ``torch.full`` (and a number in the reward), a schedule is gathered
+  with ``index_select``; the observation is written column by column above 1024 plants (the error
+  straight into its column); discrete flow rates by ``index_select``; no redundant int clamp of
+  the level bin.
+* battery: the five hour-only observation columns are gathered from a per-hour table (built with
+  the same functions, and used only if bit-identical to the vectorised and the scalar kernels);
+  the step reuses the price its last observation gathered (checked by the step counter's version
+  counter); constant ``where`` branches as scalars; the state index in one integer kernel.
+* grid world: the step is tabulated over (cell, action) from :func:`gridworld_dynamics` and
+  :meth:`GridWorldEnv.outcome` themselves and gathered (positions as one complex128 per (x, y)
+  pair); the cell index is remembered while the position tensor is unchanged (identity and
+  version counter), so a hand-placed position (``env.position[:] = ...``) is recomputed.
+
+Speed-up (same process, interleaved, thread CPU time, median of 9 pairs of runs): batch 65536
+tank continuous 1.75x (35.6 -> 63.0 M plant-steps/s), tank discrete 1.78x (32.9 -> 58.1 M),
+battery 2.03x (19.0 -> 38.4 M), grid world 2.67x (15.4 -> 43.0 M); batch 4096: 1.14x, 1.19x,
+1.44x, 1.92x; batch 64: 1.05-1.21x; batch 1: 1.03-1.17x (the fixed per-step cost above stays).
+
+Tried and dropped: in-place arithmetic on the temporaries of ``tank_dynamics`` and ``reward_of``
+(0.98x at 65536, 0.83x at batch 1); ``charge.clamp(max=rate)`` for ``minimum(charge, rate)``
+(differs in the NaN payload); numpy for the column interleave (about 20% faster than the column
+copies, not worth the CPU-only path); ``TensorDict._new_unsafe`` and skipping TorchRL's
+``_step_proc_data`` (6 and 11 us per step at batch 1: private APIs). Tuning glibc's allocator
+(``MALLOC_MMAP_THRESHOLD_=67108864 MALLOC_TRIM_THRESHOLD_=268435456``) cuts the page faults of a
+65536-plant step from 18-110 to 2-3 and gains 2-10%: a process setting, not an env change.
+
+The grid world cannot reach 100x its plain loop: the chapter's step is a few integer operations
+on a tuple (2.8-3.3 M steps/s in CPython), while each batched plant-step writes about 100 bytes (a
+16-float one-hot observation, the position, the cell, the step count, reward and flags): 300 M
+plant-steps/s would need about 30 GB/s of writes from one thread.
+
+Where training time goes (cProfile of short ``rl4eng.train.run``, current defaults)
+-----------------------------------------------------------------------------------
+Collection (env, policy and collector) is 8-19% of training; the agents' updates and TorchRL's
+epsilon-greedy module are the bottleneck, and 5-7 s of every command is outside training. The
+profiles ran under load with cProfile, which inflates Python-heavy code:
+
+* ``EGreedyModule.step(frames)`` (torchrl) loops once per frame (about 13 us each): 81% of tank
+  Q-learning's training time (2.7 of 3.3 s for 204,800 frames), 86% of battery Q-learning's (3.2 of
+  3.7 s for 245,760 frames), 18% of battery DQN's. Setting epsilon once per batch from
+  ``linear_schedule`` (``exploration.eps.fill_(...)``) in the agents would make tabular Q-learning
+  train 5-7x faster (its collection alone runs at about 800k frames/s); the float32 epsilons then
+  differ in the last bits from the iterated ones.
+* DQN (battery: 8 gradient steps of 512 per 1024 frames): the update is 82% of training; one
+  gradient step about 10 ms (loss forward 4.9 ms, much of it tensordict.nn and loss
+  bookkeeping; replay sampling 1.9 ms; backward 1.2 ms; Adam 1.1 ms). 200k frames/s needs about
+  10-20x fewer gradient steps per frame (more plants per batch for the same updates, larger
+  batches, fewer updates) or cheaper steps (fused Adam, compiled loss).
+* PPO (tank: 10 epochs, 25,600-frame batches): the update is 78% of training, about 4.4 us per
+  sample per epoch (matmuls, tanh, the TanhNormal log-prob and backward), so 10 epochs cap it near
+  23k frames/s; 200k frames/s needs about 1 epoch's worth of compute per frame (fewer epochs,
+  larger minibatches) or the second core (``threads=2``).
+* Outside training (command wall minus training wall: 5.0-6.9 s per run): imports about 3.5-4 s
+  (torch 1.4 s, tensordict importing torch._dynamo 0.9 s, matplotlib for the plots 0.8 s), Hydra's
+  pre-flight 0.6 s, baselines and the optimum 0.3-0.6 s, the final evaluation and plots 1-2 s. A
+  20 s run leaves about 13-15 s for training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "BATCH_SIZES",
+    "ENV_CASES",
+    "TARGETS",
+    "EnvCase",
+    "check_targets",
+    "default_pairs",
+    "env_throughput",
+    "format_table",
+    "main",
+    "plain_throughput",
+    "time_to_target",
+    "train_pair",
+]
+
+#: batch sizes of the env throughput table (``--quick``: the first two).
+BATCH_SIZES = (1, 64, 4096, 65536)
+QUICK_BATCH_SIZES = (1, 64)
+#: pairs ``--quick`` trains (the cheapest default pair; ``--pairs`` chooses others).
+QUICK_PAIRS = (("gridworld", "qlearning"),)
+#: overrides of ``--quick``: budgets that finish in about a second per run.
+QUICK_OVERRIDES = (
+    "algo.total_frames=2000",
+    "algo.eval_interval=1000",
+    "eval.episodes=10",
+    "periodic_eval_episodes=5",
+    "eval.plots=false",
+)
+#: score at which each default (env, algo) pair counts as trained ("time to target"). The
+#: battery's reference policy is hold, so its score is the share of the optimal savings.
+SCORE_TARGETS: dict[tuple[str, str], float] = {
+    ("gridworld", "ppo"): 1.0,
+    ("gridworld", "dqn"): 1.0,
+    ("gridworld", "qlearning"): 1.0,
+    ("battery", "dqn"): 0.99,
+    ("battery", "ppo"): 0.98,
+    ("battery", "qlearning"): 0.98,
+    ("tank", "ppo"): 0.995,
+    ("tank", "dqn"): 0.97,
+    ("tank", "qlearning"): 0.97,
+}
+# Scores equal to the optimum allow for floating point (the score is a ratio of mean returns).
+_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class EnvCase:
+    """One row group of the env throughput table.
+
+    Attributes:
+        label: the row label, e.g. ``"tank continuous"``.
+        env: registry name of the env.
+        params: env parameters (e.g. ``{"action_mode": "discrete"}``).
+        action: the fixed action every plant takes at every step.
+        reference: builds the chapter-style plain-Python single plant.
+    """
+
+    label: str
+    env: str
+    params: dict[str, Any]
+    action: float | int
+    reference: Callable[[], Any]
+
+
+# ---------------------------------------------------------------------------- the plain loop
+# The chapter's classes, copied with their step logic (numpy scalars and all), as the reference
+# a plain-Python simulation of one plant reaches. Used by this benchmark only.
+
+
+class ChapterTankLevelEnv:
+    """The chapter's tabular tank (``TankLevelEnv``): 5 discrete flow rates, binned level."""
+
+    def __init__(self, setpoint=5.0, dt=0.5, max_steps=100):
+        self.A = 1.0
+        self.k = 0.5
+        self.setpoint = setpoint
+        self.dt = dt
+        self.max_steps = max_steps
+        self.n_states = 20
+        self.level_min = 0.0
+        self.level_max = 10.0
+        self.flow_rates = [0.0, 0.5, 1.0, 1.5, 2.0]
+        self.reset()
+
+    def reset(self):
+        """Reset to a random initial level."""
+        self.level = np.random.uniform(1.0, 9.0)  # noqa: NPY002 (the chapter's code)
+        self.steps = 0
+        return self._discretize_state(self.level)
+
+    def _discretize_state(self, level):
+        level = np.clip(level, self.level_min, self.level_max)
+        bin_idx = int(
+            (level - self.level_min) / (self.level_max - self.level_min) * (self.n_states - 1)
+        )
+        return min(bin_idx, self.n_states - 1)
+
+    def step(self, action):
+        """Apply flow rate index ``action``; return ``(state, reward, done)``."""
+        F_in = self.flow_rates[action]
+        F_out = self.k * np.sqrt(max(self.level, 0))
+        dh_dt = (F_in - F_out) / self.A
+        self.level = max(0, self.level + dh_dt * self.dt)
+        error = self.level - self.setpoint
+        reward = -(error**2)
+        reward -= 0.01 * F_in**2
+        self.steps += 1
+        done = self.steps >= self.max_steps
+        return self._discretize_state(self.level), reward, done
+
+
+class ChapterTankLevelGymEnv:
+    """The chapter's continuous tank (``TankLevelGymEnv``) without the Gymnasium base class."""
+
+    def __init__(self, setpoint=5.0, dt=0.5, max_steps=100):
+        self.A = 1.0
+        self.k = 0.5
+        self.setpoint = setpoint
+        self.dt = dt
+        self.max_steps = max_steps
+        self.np_random = np.random.default_rng(0)
+        self.level = 5.0
+        self.steps = 0
+
+    def reset(self):
+        """Reset to a random initial level; return ``(observation, info)``."""
+        self.level = self.np_random.uniform(1.0, 9.0)
+        self.steps = 0
+        return self._get_obs(), {}
+
+    def _get_obs(self):
+        error = self.level - self.setpoint
+        return np.array([self.level, error, self.setpoint], dtype=np.float32)
+
+    def step(self, action):
+        """Apply inflow ``action[0]``; return ``(obs, reward, terminated, truncated, info)``."""
+        F_in = float(action[0])
+        F_in = np.clip(F_in, 0.0, 2.0)
+        F_out = self.k * np.sqrt(max(self.level, 0))
+        dh_dt = (F_in - F_out) / self.A
+        self.level = max(0, min(10, self.level + dh_dt * self.dt))
+        error = self.level - self.setpoint
+        reward = -(error**2) - 0.01 * F_in**2
+        self.steps += 1
+        terminated = False
+        truncated = self.steps >= self.max_steps
+        return self._get_obs(), reward, terminated, truncated, {}
+
+
+class ChapterBatteryEnv:
+    """The chapter's battery arbitrage (``BatteryEnv``): 24 hours, charge/hold/discharge."""
+
+    def __init__(self, capacity=10.0, charge_rate=2.0, efficiency=0.9):
+        self.capacity = capacity
+        self.charge_rate = charge_rate
+        self.efficiency = efficiency
+        self.n_battery_states = 11
+        self.n_hours = 24
+        self.prices = self._generate_price_profile()
+        self.base_load = 1.0
+        self.reset()
+
+    def _generate_price_profile(self):
+        hours = np.arange(24)
+        return 0.05 + 0.10 * np.exp(-((hours - 16) ** 2) / 20) + 0.03 * np.sin(hours * np.pi / 12)
+
+    def reset(self):
+        """Reset to the start of the day with a random charge."""
+        self.hour = 0
+        self.battery = np.random.uniform(0.2, 0.8) * self.capacity  # noqa: NPY002 (chapter)
+        return self._get_state()
+
+    def _get_state(self):
+        battery_bin = int(self.battery / self.capacity * (self.n_battery_states - 1))
+        battery_bin = np.clip(battery_bin, 0, self.n_battery_states - 1)
+        return (self.hour, battery_bin)
+
+    def step(self, action):
+        """Take action 0 charge, 1 hold, 2 discharge; return ``(state, reward, done)``."""
+        price = self.prices[self.hour]
+        if action == 0:
+            energy_bought = self.charge_rate
+            energy_stored = energy_bought * self.efficiency
+            self.battery = min(self.capacity, self.battery + energy_stored)
+            grid_energy = self.base_load + energy_bought
+        elif action == 1:
+            grid_energy = self.base_load
+        else:
+            energy_available = min(self.battery, self.charge_rate)
+            self.battery -= energy_available
+            grid_energy = max(0, self.base_load - energy_available * self.efficiency)
+        cost = price * grid_energy
+        reward = -cost
+        self.hour += 1
+        done = self.hour >= self.n_hours
+        return self._get_state(), reward, done
+
+
+class ChapterSimpleGridWorld:
+    """The chapter's 4x4 ``SimpleGridWorld``, plus our env's step cap (100 steps)."""
+
+    def __init__(self, max_steps=100):
+        self.size = 4
+        self.goal = (3, 3)
+        self.pit = (1, 1)
+        # Not in the chapter: the step cap of GridWorldEnv, so a fixed action also ends episodes.
+        self.max_steps = max_steps
+        self.reset()
+
+    def reset(self):
+        """Reset to the start cell."""
+        self.position = (0, 0)
+        self.steps = 0
+        return self.position
+
+    def step(self, action):
+        """Move 0 up, 1 right, 2 down, 3 left; return ``(position, reward, done)``."""
+        x, y = self.position
+        if action == 0:
+            y = min(y + 1, self.size - 1)
+        elif action == 1:
+            x = min(x + 1, self.size - 1)
+        elif action == 2:
+            y = max(y - 1, 0)
+        elif action == 3:
+            x = max(x - 1, 0)
+        self.position = (x, y)
+        self.steps += 1
+        capped = self.steps >= self.max_steps
+        if self.position == self.goal:
+            return self.position, 10.0, True
+        elif self.position == self.pit:
+            return self.position, -10.0, True
+        else:
+            return self.position, -0.1, capped
+
+
+#: the env throughput rows: each env (the tank in both action modes) with a fixed action.
+ENV_CASES: tuple[EnvCase, ...] = (
+    EnvCase("tank continuous", "tank", {}, 1.0, ChapterTankLevelGymEnv),
+    EnvCase("tank discrete", "tank", {"action_mode": "discrete"}, 2, ChapterTankLevelEnv),
+    EnvCase("battery", "battery", {}, 2, ChapterBatteryEnv),
+    EnvCase("gridworld", "gridworld", {}, 1, ChapterSimpleGridWorld),
+)
+
+
+# ---------------------------------------------------------------------------- measuring
+def _load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):  # not on Unix
+        return None
+
+
+def _median_rate(
+    step_chunk: Callable[[int], None], per_step: int, *, repeats: int, seconds: float
+) -> dict[str, Any]:
+    """Steps/s of ``step_chunk(n)`` (``n`` steps of ``per_step`` plant-steps each).
+
+    Warm-up, then a step count chosen from the warm-up rate so that one repeat lasts about
+    ``seconds``; every repeat runs the same count. Wall-clock and this thread's CPU time are both
+    kept: the CPU time is less disturbed by other processes on a shared machine.
+    """
+    n = 1
+    warm_start = time.perf_counter()
+    while True:  # warm-up, doubling until it lasts seconds / 2
+        t0 = time.perf_counter()
+        step_chunk(n)
+        elapsed = time.perf_counter() - t0
+        if elapsed >= seconds / 2 or time.perf_counter() - warm_start > 4 * seconds + 1:
+            break
+        n *= 2
+    steps = max(1, math.ceil(n * seconds / max(elapsed, 1e-9)))
+    wall, cpu = [], []
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.thread_time()
+        step_chunk(steps)
+        wall.append(steps * per_step / max(time.perf_counter() - w0, 1e-12))
+        cpu.append(steps * per_step / max(time.thread_time() - c0, 1e-12))
+    return {
+        "steps_per_repeat": steps,
+        "plant_steps_per_s": statistics.median(wall),
+        "plant_steps_per_s_cpu": statistics.median(cpu),
+        "repeats_wall": wall,
+    }
+
+
+def env_throughput(
+    case: EnvCase, batch_size: int, *, repeats: int = 7, seconds: float = 0.3
+) -> dict[str, Any]:
+    """Plant-steps/s of ``case``'s env through ``env.step_and_maybe_reset`` at ``batch_size``.
+
+    Runs in the calling thread with torch's current thread count (the benchmark sets 1). Every
+    plant takes ``case.action`` at every step; finished episodes are reset as in a collector.
+
+    Args:
+        case: the env and its fixed action.
+        batch_size: plants stepped together.
+        repeats: timed repeats (the median is reported).
+        seconds: about how long one repeat lasts.
+
+    Returns:
+        ``{"env", "batch_size", "plant_steps_per_s", "plant_steps_per_s_cpu", ...}``.
+    """
+    import torch
+
+    from rl4eng.envs import make_env
+
+    env = make_env(case.env, batch_size=batch_size, seed=0, **case.params)
+    if env.discrete_actions:
+        action = torch.full(env.batch_size, int(case.action), dtype=torch.int64)
+    else:
+        action = torch.full((*env.batch_size, 1), float(case.action))
+    carry = env.reset()
+    carry["action"] = action
+
+    def chunk(n: int) -> None:
+        nonlocal carry
+        for _ in range(n):
+            _, carry = env.step_and_maybe_reset(carry)
+            carry["action"] = action
+
+    result = _median_rate(chunk, batch_size, repeats=repeats, seconds=seconds)
+    return {"env": case.label, "batch_size": batch_size, **result}
+
+
+def plain_throughput(case: EnvCase, *, repeats: int = 7, seconds: float = 0.3) -> dict[str, Any]:
+    """Plant-steps/s of the chapter-style plain-Python class of ``case``, one plant in a loop.
+
+    The loop steps with ``case.action`` and resets the plant when its episode ends, like
+    :func:`env_throughput` does for the batched env.
+    """
+    np.random.seed(0)  # noqa: NPY002 (the chapter's classes draw from the global generator)
+    plant = case.reference()
+    plant.reset()
+    continuous = isinstance(plant, ChapterTankLevelGymEnv)
+    action = np.array([case.action], dtype=np.float32) if continuous else int(case.action)
+
+    def chunk(n: int) -> None:
+        step, reset = plant.step, plant.reset
+        for _ in range(n):
+            out = step(action)
+            if out[2] or (continuous and out[3]):
+                reset()
+
+    result = _median_rate(chunk, 1, repeats=repeats, seconds=seconds)
+    return {"env": case.label, "batch_size": 1, "implementation": "plain python", **result}
+
+
+# ---------------------------------------------------------------------------- training runs
+def default_pairs() -> list[tuple[str, str]]:
+    """Every (env, algo) pair of the registries: what ``python -m rl4eng.train`` can run."""
+    from rl4eng.agents import AGENTS
+    from rl4eng.envs import ENVS
+
+    return [(env, algo) for env in ENVS for algo in AGENTS]
+
+
+def time_to_target(
+    history: Sequence[dict[str, Any]], frames: int, wall_s: float, target: float
+) -> dict[str, Any] | None:
+    """When the periodic evaluation score first reached ``target``, or ``None`` if it never did.
+
+    The training loop records the frame count of each periodic evaluation, not its time, so the
+    time is estimated as ``wall_s * frames_at_target / frames`` (training at a steady rate).
+
+    Args:
+        history: the ``history`` of ``results.json`` (points with ``frames``, ``eval_score``).
+        frames: frames of the whole training (``train.frames``).
+        wall_s: wall time of the whole training (``train.wall_s``).
+        target: the score to reach.
+    """
+    for point in history:
+        score = point.get("eval_score")
+        if score is not None and math.isfinite(score) and score >= target - _EPS:
+            at = int(point["frames"])
+            return {
+                "frames": at,
+                "score": float(score),
+                "seconds_estimated": wall_s * at / frames if frames > 0 else None,
+            }
+    return None
+
+
+def _wait_with_usage(proc: subprocess.Popen, timeout: float) -> tuple[int, float | None]:
+    """Wait for ``proc``; return its exit status and its peak resident set size in MB."""
+    killer = threading.Timer(timeout, proc.kill)
+    killer.start()
+    try:
+        if hasattr(os, "wait4"):
+            # The rusage of this child alone (RUSAGE_CHILDREN would be the max over all children).
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            scale = 1.0 / 2**20 if sys.platform == "darwin" else 1.0 / 1024  # bytes vs KiB
+            return proc.returncode, usage.ru_maxrss * scale
+        return proc.wait(), None
+    finally:
+        killer.cancel()
+
+
+def train_pair(
+    env: str,
+    algo: str,
+    run_dir: Path,
+    *,
+    overrides: Sequence[str] = (),
+    timeout: float = 1800.0,
+) -> dict[str, Any]:
+    """Run ``python -m rl4eng.train env=E algo=A`` with its defaults and measure it.
+
+    Args:
+        env: the plant.
+        algo: the algorithm.
+        run_dir: the run folder (``hydra.run.dir``); the command's output goes to ``train.log``.
+        overrides: extra Hydra overrides (``--quick`` budgets, ``device=...``).
+        timeout: seconds after which the run is killed.
+
+    Returns:
+        The wall time of the whole command (imports included), its peak RSS, the training
+        frames/s and time to target read from ``results.json``, and the final score.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "rl4eng.train",
+        f"env={env}",
+        f"algo={algo}",
+        "progress=false",
+        f"hydra.run.dir={run_dir.resolve()}",
+        *overrides,
+    ]
+    row: dict[str, Any] = {"env": env, "algo": algo, "command": " ".join(["python", *cmd[1:]])}
+    log_path = run_dir / "train.log"
+    with log_path.open("wb") as log:
+        start = time.perf_counter()
+        proc = subprocess.Popen(
+            cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, RL_WARNINGS="False")
+        )
+        rc, rss_mb = _wait_with_usage(proc, timeout)
+        row["command_wall_s"] = time.perf_counter() - start
+    row["exit_status"] = rc
+    row["peak_rss_mb"] = rss_mb
+    results_path = run_dir / "results.json"
+    if rc != 0 or not results_path.is_file():
+        tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
+        row["status"] = "failed"
+        row["error"] = " | ".join(tail) or f"exit status {rc}"
+        return row
+    results = json.loads(results_path.read_text())
+    train = results["train"]
+    frames, wall_s = int(train["frames"]), float(train["wall_s"])
+    policy = results["policies"][results["algo"]]
+    target = SCORE_TARGETS.get((env, algo))
+    row.update(
+        status="ok",
+        action_mode=results.get("env_params", {}).get("action_mode"),
+        frames=frames,
+        train_wall_s=wall_s,
+        train_fps=frames / wall_s if wall_s > 0 else None,
+        final_score=policy.get("score"),
+        target_score=target,
+        periodic_evaluations=len(results.get("history", [])),
+        at_target=(
+            None
+            if target is None
+            else time_to_target(results.get("history", []), frames, wall_s, target)
+        ),
+    )
+    savings = policy.get("metrics", {}).get("optimal_savings_share")
+    if savings is not None:
+        row["final_optimal_savings_share"] = savings
+    return row
+
+
+def _ratios(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """Speed-up of the batched env at its largest measured batch over the plain-Python loop."""
+    ratios = []
+    plain = {r["env"]: r["plant_steps_per_s"] for r in report.get("plain_python", [])}
+    for case in ENV_CASES:
+        rows = [r for r in report.get("env_throughput", []) if r["env"] == case.label]
+        if not rows or not plain.get(case.label):
+            continue
+        top = max(rows, key=lambda r: r["batch_size"])
+        ratios.append(
+            {
+                "env": case.label,
+                "batch_size": top["batch_size"],
+                "ratio": top["plant_steps_per_s"] / plain[case.label],
+            }
+        )
+    return ratios
+
+
+# ---------------------------------------------------------------------------- targets
+@dataclass(frozen=True)
+class SpeedTarget:
+    """One speed target.
+
+    Attributes:
+        name: what is measured, as the table shows it.
+        threshold: the bound.
+        unit: unit of the measured value.
+        higher_is_better: ``True`` for ``>=`` targets, ``False`` for ``<=``.
+    """
+
+    name: str
+    threshold: float
+    unit: str
+    higher_is_better: bool = True
+
+    def check(self, value: float | None) -> str:
+        """``PASS``, ``FAIL`` or ``SKIP`` (not measured) for ``value``."""
+        if value is None or not math.isfinite(value):
+            return "SKIP"
+        ok = value >= self.threshold if self.higher_is_better else value <= self.threshold
+        return "PASS" if ok else "FAIL"
+
+
+#: the issue's targets (2-core CPU).
+TARGETS = {
+    "env_tank": SpeedTarget("plant-steps/s at batch 65536, 1 thread", 50e6, "steps/s"),
+    "env_other": SpeedTarget("plant-steps/s at batch 65536, 1 thread", 30e6, "steps/s"),
+    "ratio": SpeedTarget("speed-up at batch 65536 over the plain-Python loop", 100.0, "x"),
+    "wall": SpeedTarget("whole command at its target quality", 20.0, "s", False),
+    "fps": SpeedTarget("training frames/s collected", 200_000.0, "frames/s"),
+    "rss": SpeedTarget("peak resident set size", 1536.0, "MB", False),
+}
+#: the pairs the training throughput target applies to.
+FPS_PAIRS = {("battery", "dqn"), ("battery", "ppo"), ("tank", "dqn"), ("tank", "ppo")}
+TARGET_BATCH = 65536
+
+
+def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """PASS/FAIL/SKIP of every target from the measured numbers of ``report``.
+
+    A target whose number was not measured (``--quick``, ``--no-train``, a failed run) is
+    ``SKIP``; a run that failed makes its targets ``FAIL``.
+    """
+    checks = []
+
+    def add(subject: str, key: str, value: float | None, note: str = "", result: str = "") -> None:
+        target = TARGETS[key]
+        sign = ">=" if target.higher_is_better else "<="
+        checks.append(
+            {
+                "subject": subject,
+                "target": f"{target.name} {sign} {_fmt(target.threshold)} {target.unit}",
+                "measured": value,
+                "unit": target.unit,
+                "result": result or target.check(value),
+                "note": note,
+            }
+        )
+
+    rates = {
+        (r["env"], r["batch_size"]): r["plant_steps_per_s"]
+        for r in report.get("env_throughput", [])
+    }
+    plain = {r["env"]: r["plant_steps_per_s"] for r in report.get("plain_python", [])}
+    for case in ENV_CASES:
+        rate = rates.get((case.label, TARGET_BATCH))
+        add(case.label, "env_tank" if case.env == "tank" else "env_other", rate)
+        ratio = rate / plain[case.label] if rate is not None and plain.get(case.label) else None
+        add(case.label, "ratio", ratio)
+    for row in report.get("training", []):
+        subject = f"{row['env']} {row['algo']}"
+        if row.get("status") == "skipped":
+            for key in ("wall", "rss"):
+                add(subject, key, None, "not run")
+            if (row["env"], row["algo"]) in FPS_PAIRS:
+                add(subject, "fps", None, "not run")
+            continue
+        failed = row.get("status") != "ok"
+        target = row.get("target_score")
+        score = row.get("final_score")
+        reached = not failed and target is not None and score is not None and score >= target - _EPS
+        note = (
+            "run failed" if failed else (f"final score {_fmt(score)}" if score is not None else "")
+        )
+        if not failed and not reached:
+            note += f" < target {_fmt(target)}"
+        wall = row.get("command_wall_s")
+        add(subject, "wall", wall, note, "FAIL" if failed or not reached else "")
+        add(subject, "rss", row.get("peak_rss_mb"), "", "FAIL" if failed else "")
+        if (row["env"], row["algo"]) in FPS_PAIRS:
+            add(subject, "fps", row.get("train_fps"), "", "FAIL" if failed else "")
+    return checks
+
+
+# ---------------------------------------------------------------------------- the table
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return str(value)
+        if abs(value) >= 1e6:
+            return f"{value / 1e6:,.1f}M"
+        if abs(value) >= 1000:
+            return f"{value:,.0f}"
+        if abs(value) >= 10:
+            return f"{value:.1f}"
+        return f"{value:.3g}"
+    return str(value)
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """The report as markdown tables: env throughput, training, targets."""
+    meta = report["meta"]
+    lines = [
+        f"# Speed benchmark ({'quick' if meta['quick'] else 'full'}), {meta['date']}",
+        "",
+        f"{meta['machine']}; torch {meta['torch']}, torchrl {meta['torchrl']}; load average "
+        f"(1, 5, 15 min) {meta['load_start']} at the start, {meta['load_end']} at the end",
+        "",
+    ]
+    if report.get("env_throughput"):
+        lines += [
+            "## Env throughput: plant-steps/s through `env.step_and_maybe_reset`, 1 thread",
+            "",
+            f"Fixed action, median of {meta['repeats']} repeats (wall clock; CPU-time rate in "
+            "brackets). Plain Python: the chapter's single-plant class in a loop.",
+            "",
+        ]
+        sizes = sorted({r["batch_size"] for r in report["env_throughput"]})
+        ratio_at = max(sizes)
+        header = ["env", *(f"batch {b}" for b in sizes), "plain Python", f"x at {ratio_at}"]
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        plain = {r["env"]: r for r in report.get("plain_python", [])}
+        for case in ENV_CASES:
+            rows = {r["batch_size"]: r for r in report["env_throughput"] if r["env"] == case.label}
+            if not rows:
+                continue
+            cells = [case.label]
+            for b in sizes:
+                r = rows.get(b)
+                cells.append(
+                    "–"
+                    if r is None
+                    else f"{_fmt(r['plant_steps_per_s'])} ({_fmt(r['plant_steps_per_s_cpu'])})"
+                )
+            p = plain.get(case.label)
+            cells.append("–" if p is None else _fmt(p["plant_steps_per_s"]))
+            top = rows.get(ratio_at)
+            ratio = top["plant_steps_per_s"] / p["plant_steps_per_s"] if top and p else None
+            cells.append(
+                "–" if ratio is None else (f"{ratio:,.0f}x" if ratio >= 10 else f"{ratio:.2g}x")
+            )
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    if report.get("training"):
+        lines += [
+            "## Training: `python -m rl4eng.train env=E algo=A` with the current defaults",
+            "",
+            "Command: wall time of the whole subprocess (imports, baselines, training, final "
+            "evaluation, plots). Train fps: frames / training wall time (periodic evaluations "
+            "included). To target: the first periodic evaluation at the target score; its time "
+            "is estimated as train wall s x frames at target / frames.",
+            "",
+            "| env | algo | frames | train s | train fps | target | to target (frames, ~s) "
+            "| final score | command s | peak RSS MB |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for row in report["training"]:
+            if row.get("status") == "skipped":
+                lines.append(f"| {row['env']} | {row['algo']} | not run (see --pairs) |")
+                continue
+            if row.get("status") != "ok":
+                lines.append(f"| {row['env']} | {row['algo']} | failed: {row.get('error')} |")
+                continue
+            at = row.get("at_target")
+            reached = (
+                "not reached"
+                if at is None
+                else (f"{at['frames']:,}, {_fmt(at['seconds_estimated'])}")
+            )
+            lines.append(
+                f"| {row['env']} | {row['algo']} | {row['frames']:,} | {_fmt(row['train_wall_s'])} "
+                f"| {_fmt(row['train_fps'])} | {_fmt(row['target_score'])} | {reached} "
+                f"| {_fmt(row['final_score'])} | {_fmt(row['command_wall_s'])} "
+                f"| {_fmt(row['peak_rss_mb'])} |"
+            )
+        lines.append("")
+    if report.get("targets"):
+        lines += ["## Targets", "", "| subject | target | measured | result | note |"]
+        lines.append("|---|---|---|---|---|")
+        for t in report["targets"]:
+            lines.append(
+                f"| {t['subject']} | {t['target']} | {_fmt(t['measured'])} | **{t['result']}** "
+                f"| {t['note']} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- command line
+def _parse_pairs(text: str) -> list[tuple[str, str]]:
+    if text == "all":
+        return default_pairs()
+    if text == "none":
+        return []
+    pairs = []
+    for item in text.split(","):
+        env, sep, algo = item.strip().partition(":")
+        if not sep or not env or not algo:
+            raise argparse.ArgumentTypeError(f"{item!r} is not env:algo (e.g. battery:dqn)")
+        pairs.append((env, algo))
+    return pairs
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m rl4eng.bench speed",
+        description="Env plant-steps/s (batched TorchRL env vs the chapter's plain-Python loop), "
+        "training frames/s, time to target and peak memory of every default training run, and "
+        "the speed targets with PASS/FAIL.",
+    )
+    parser.add_argument("--out", type=Path, help="write the report as JSON to this file")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke test: batch sizes 1 and 64, 2 short repeats, one tiny training run",
+    )
+    parser.add_argument(
+        "--pairs",
+        type=_parse_pairs,
+        help="training runs: 'all' (default), 'none', or env:algo,... "
+        f"(--quick default: {','.join(f'{e}:{a}' for e, a in QUICK_PAIRS)})",
+    )
+    parser.add_argument(
+        "--batch-sizes",
+        type=lambda s: [int(x) for x in s.split(",")],
+        help=f"env batch sizes (default {','.join(map(str, BATCH_SIZES))})",
+    )
+    parser.add_argument("--repeats", type=int, help="timed repeats per env row (default 7)")
+    parser.add_argument("--keep", type=Path, help="keep the training run folders under this folder")
+    parser.add_argument("--no-env", action="store_true", help="skip the env throughput rows")
+    parser.add_argument(
+        "--timeout", type=float, default=1800.0, help="seconds before a training run is killed"
+    )
+    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every training run")
+    return parser
+
+
+@dataclass
+class _Settings:
+    batch_sizes: list[int]
+    repeats: int
+    seconds: float
+    pairs: list[tuple[str, str]]
+    overrides: list[str] = field(default_factory=list)
+
+
+def _new_report(settings: _Settings, quick: bool) -> dict[str, Any]:
+    import tensordict
+    import torch
+    import torchrl
+
+    machine = f"{platform.machine()} {platform.processor() or ''}".strip()
+    return {
+        "meta": {
+            "date": datetime.now().isoformat(timespec="seconds"),
+            "quick": quick,
+            "machine": f"{machine}, {os.cpu_count()} logical CPUs, {platform.system()}",
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "torchrl": torchrl.__version__,
+            "tensordict": tensordict.__version__,
+            "env_threads": 1,
+            "repeats": settings.repeats,
+            "seconds_per_repeat": settings.seconds,
+            "training_overrides": settings.overrides,
+            "load_start": _load(),
+        },
+        "env_throughput": [],
+        "plain_python": [],
+        "ratios": [],
+        "training": [],
+    }
+
+
+def _measure_envs(settings: _Settings, report: dict[str, Any]) -> None:
+    """The env throughput rows, the plain-Python rows and the speed-ups, on one torch thread."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for case in ENV_CASES:
+            plain = plain_throughput(case, repeats=settings.repeats, seconds=settings.seconds)
+            report["plain_python"].append(plain)
+            rate = _fmt(plain["plant_steps_per_s"])
+            print(f"{case.label:16s} plain Python    {rate:>9s} steps/s", flush=True)
+            for batch_size in settings.batch_sizes:
+                row = env_throughput(
+                    case, batch_size, repeats=settings.repeats, seconds=settings.seconds
+                )
+                report["env_throughput"].append(row)
+                rate = _fmt(row["plant_steps_per_s"])
+                print(
+                    f"{case.label:16s} batch {batch_size:<9d} {rate:>9s} plant-steps/s", flush=True
+                )
+    finally:
+        torch.set_num_threads(threads)  # the caller's setting (e.g. a test session's)
+    report["ratios"] = _ratios(report)
+
+
+def _measure_training(
+    settings: _Settings, report: dict[str, Any], root: Path, timeout: float
+) -> None:
+    """One row per default pair: measured if chosen, else ``skipped``."""
+    chosen = set(settings.pairs)
+    for env, algo in default_pairs():
+        if (env, algo) not in chosen:
+            report["training"].append({"env": env, "algo": algo, "status": "skipped"})
+            continue
+        print(f"training {env} {algo} ...", flush=True)
+        row = train_pair(
+            env, algo, root / f"{env}_{algo}", overrides=settings.overrides, timeout=timeout
+        )
+        report["training"].append(row)
+        if row["status"] == "ok":
+            print(
+                f"  {_fmt(row['command_wall_s'])} s, {_fmt(row['train_fps'])} frames/s, final "
+                f"score {_fmt(row['final_score'])}, peak RSS {_fmt(row['peak_rss_mb'])} MB",
+                flush=True,
+            )
+        else:
+            print(f"  {row['status']}: {row.get('error')}", flush=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m rl4eng.bench speed``; returns the exit status.
+
+    Exit status: 0 when every measured target passes (always with ``--quick``, whose sizes are
+    far too small), 1 when one fails, 2 when a training run failed.
+    """
+    parser = _parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.repeats is not None and args.repeats < 1:
+        parser.error(f"--repeats={args.repeats} is invalid: it must be >= 1")
+    quick = args.quick
+    settings = _Settings(
+        batch_sizes=args.batch_sizes or list(QUICK_BATCH_SIZES if quick else BATCH_SIZES),
+        repeats=args.repeats or (2 if quick else 7),
+        seconds=0.02 if quick else 0.3,
+        pairs=(
+            args.pairs
+            if args.pairs is not None
+            else (list(QUICK_PAIRS) if quick else default_pairs())
+        ),
+        overrides=[*(QUICK_OVERRIDES if quick else ()), *args.overrides],
+    )
+    if any(b < 1 for b in settings.batch_sizes):
+        parser.error("--batch-sizes must be positive")
+    known = default_pairs()
+    for env, algo in settings.pairs:
+        if (env, algo) not in known:
+            choices = ", ".join(f"{e}:{a}" for e, a in known)
+            parser.error(f"--pairs: unknown pair {env}:{algo}; choose among {choices}")
+
+    report = _new_report(settings, quick)
+    if not args.no_env:
+        _measure_envs(settings, report)
+    if args.keep is not None:
+        _measure_training(settings, report, args.keep, args.timeout)
+    else:
+        with tempfile.TemporaryDirectory(prefix="rl4eng_speed_") as tmp:
+            _measure_training(settings, report, Path(tmp), args.timeout)
+    report["meta"]["load_end"] = _load()
+    report["targets"] = check_targets(report)
+    table = format_table(report)
+    print()
+    print(table)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    if any(r.get("status") == "failed" for r in report["training"]):
+        return 2
+    if not quick and any(t["result"] == "FAIL" for t in report["targets"]):
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

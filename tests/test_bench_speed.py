@@ -1,0 +1,213 @@
+"""Smoke test of ``python -m rl4eng.bench speed --quick`` (no timing assertions: numbers only).
+
+The benchmark's logic (time to target, PASS/FAIL) is tested on made-up numbers, and its
+plain-Python reference classes are checked to simulate the same plants as the batched envs, so
+that the speed-up it reports compares like with like.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rl4eng.bench import speed
+from rl4eng.envs import make_env
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory):
+    """The JSON report and the printed table of one ``--quick`` run."""
+    out = tmp_path_factory.mktemp("speed") / "speed.json"
+    threads = torch.get_num_threads()
+    from contextlib import redirect_stdout
+    from io import StringIO
+
+    printed = StringIO()
+    with redirect_stdout(printed):
+        status = speed.main(["--quick", "--out", str(out)])
+    assert torch.get_num_threads() == threads, "the benchmark must restore torch's thread count"
+    assert status == 0
+    return json.loads(out.read_text()), printed.getvalue()
+
+
+def _positive(value) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value) and value > 0
+
+
+def test_quick_report_has_every_env_row(quick_report):
+    report, _ = quick_report
+    rows = {(r["env"], r["batch_size"]): r for r in report["env_throughput"]}
+    for case in speed.ENV_CASES:
+        for batch_size in speed.QUICK_BATCH_SIZES:
+            row = rows[(case.label, batch_size)]
+            assert _positive(row["plant_steps_per_s"]) and _positive(row["plant_steps_per_s_cpu"])
+            assert len(row["repeats_wall"]) == report["meta"]["repeats"]
+    plain = {r["env"]: r for r in report["plain_python"]}
+    ratios = {r["env"]: r for r in report["ratios"]}
+    for case in speed.ENV_CASES:
+        assert _positive(plain[case.label]["plant_steps_per_s"])
+        assert ratios[case.label]["batch_size"] == max(speed.QUICK_BATCH_SIZES)
+        assert _positive(ratios[case.label]["ratio"])
+
+
+def test_quick_report_has_every_training_row(quick_report):
+    report, _ = quick_report
+    rows = {(r["env"], r["algo"]): r for r in report["training"]}
+    assert set(rows) == set(speed.default_pairs())
+    for pair, row in rows.items():
+        if pair not in speed.QUICK_PAIRS:
+            assert row["status"] == "skipped"
+            continue
+        assert row["status"] == "ok", row
+        for key in ("command_wall_s", "peak_rss_mb", "frames", "train_wall_s", "train_fps"):
+            assert _positive(row[key]), key
+        assert row["frames"] >= 2000 and row["periodic_evaluations"] >= 1
+        assert row["target_score"] == speed.SCORE_TARGETS[pair]
+        assert row["final_score"] is not None
+
+
+def test_quick_report_checks_every_target(quick_report):
+    report, table = quick_report
+    results = {t["result"] for t in report["targets"]}
+    assert results <= {"PASS", "FAIL", "SKIP"}
+    subjects = {t["subject"] for t in report["targets"]}
+    assert {c.label for c in speed.ENV_CASES} <= subjects
+    assert {f"{e} {a}" for e, a in speed.default_pairs()} <= subjects
+    # --quick measures no batch of 65536: those targets are skipped, not failed
+    for t in report["targets"]:
+        if "65536" in t["target"]:
+            assert t["result"] == "SKIP"
+    for case in speed.ENV_CASES:
+        assert f"| {case.label} |" in table
+    assert "## Targets" in table and report["meta"]["load_start"] is not None
+
+
+def test_time_to_target_reads_the_first_point_at_the_target():
+    history = [
+        {"frames": 1000, "eval_return": -5.0, "eval_score": 0.5},
+        {"frames": 2000, "eval_return": -1.0, "eval_score": 0.9999999},
+        {"frames": 3000, "eval_return": -1.0, "eval_score": 1.0},
+    ]
+    hit = speed.time_to_target(history, frames=4000, wall_s=8.0, target=1.0)
+    assert hit == {"frames": 2000, "score": 0.9999999, "seconds_estimated": 4.0}
+    assert speed.time_to_target(history, frames=4000, wall_s=8.0, target=1.5) is None
+    assert speed.time_to_target([{"frames": 5, "eval_return": 1.0}], 10, 1.0, 0.5) is None
+
+
+def test_targets_pass_fail_and_skip_from_the_numbers():
+    report = {
+        "env_throughput": [
+            {"env": "tank continuous", "batch_size": 65536, "plant_steps_per_s": 60e6},
+            {"env": "battery", "batch_size": 65536, "plant_steps_per_s": 20e6},
+        ],
+        "plain_python": [
+            {"env": "tank continuous", "plant_steps_per_s": 2e5},
+            {"env": "battery", "plant_steps_per_s": 1e5},
+        ],
+        "training": [
+            {
+                "env": "battery",
+                "algo": "dqn",
+                "status": "ok",
+                "target_score": 0.99,
+                "final_score": 0.995,
+                "command_wall_s": 12.0,
+                "peak_rss_mb": 400.0,
+                "train_fps": 150_000.0,
+            },
+            {
+                "env": "tank",
+                "algo": "ppo",
+                "status": "ok",
+                "target_score": 0.995,
+                "final_score": 0.9,
+                "command_wall_s": 12.0,
+                "peak_rss_mb": 2000.0,
+                "train_fps": 300_000.0,
+            },
+            {"env": "gridworld", "algo": "dqn", "status": "failed", "command_wall_s": 3.0},
+            {"env": "gridworld", "algo": "ppo", "status": "skipped"},
+        ],
+    }
+    got = {
+        (t["subject"], t["target"].split(" ")[0]): t["result"] for t in speed.check_targets(report)
+    }
+    assert got[("tank continuous", "plant-steps/s")] == "PASS"
+    assert got[("tank continuous", "speed-up")] == "PASS"  # 300x
+    assert got[("battery", "plant-steps/s")] == "FAIL"
+    assert got[("battery", "speed-up")] == "PASS"  # 200x
+    assert got[("gridworld", "plant-steps/s")] == "SKIP"
+    assert got[("battery dqn", "whole")] == "PASS"
+    assert got[("battery dqn", "training")] == "FAIL"
+    assert got[("tank ppo", "whole")] == "FAIL"  # fast, but short of its target score
+    assert got[("tank ppo", "peak")] == "FAIL"
+    assert got[("tank ppo", "training")] == "PASS"
+    assert got[("gridworld dqn", "whole")] == "FAIL"  # the run failed
+    assert got[("gridworld ppo", "whole")] == "SKIP"
+
+
+def _run_reference(plant, actions):
+    rewards = []
+    for a in actions:
+        rewards.append(float(plant.step(a)[1]))
+    return rewards
+
+
+def _run_env(env, actions):
+    td = env.reset()
+    rewards = []
+    for a in actions:
+        td["action"] = a
+        data, td = env.step_and_maybe_reset(td)
+        rewards.append(float(data["next", "reward"]))
+    return rewards
+
+
+def test_plain_python_references_simulate_the_same_plants():
+    """Same start, same actions: the chapter-style classes and the envs earn the same rewards."""
+    tank = make_env("tank", batch_size=1, seed=0)
+    start = float(tank.reset()["level"])
+    gym_tank = speed.ChapterTankLevelGymEnv()
+    gym_tank.reset()
+    gym_tank.level = start
+    inflows = [0.0, 2.0, 1.0, 0.3, 1.7] * 4
+    tank = make_env("tank", batch_size=1, seed=0)
+    env_rewards = _run_env(tank, [torch.tensor([[f]]) for f in inflows])
+    ref_rewards = _run_reference(gym_tank, [np.array([f], dtype=np.float32) for f in inflows])
+    np.testing.assert_allclose(env_rewards, ref_rewards, rtol=1e-4, atol=1e-4)
+
+    tank = make_env("tank", batch_size=1, seed=0, action_mode="discrete")
+    start = float(tank.reset()["level"])
+    chapter_tank = speed.ChapterTankLevelEnv()
+    chapter_tank.level = start
+    tank = make_env("tank", batch_size=1, seed=0, action_mode="discrete")
+    indices = [4, 0, 2, 3, 1] * 4
+    np.testing.assert_allclose(
+        _run_env(tank, [torch.tensor([i]) for i in indices]),
+        _run_reference(chapter_tank, indices),
+        rtol=1e-4,
+        atol=1e-4,
+    )
+
+    battery = make_env("battery", batch_size=1, seed=0)
+    start = float(battery.reset()["charge"])
+    chapter_battery = speed.ChapterBatteryEnv()
+    chapter_battery.battery = start
+    battery = make_env("battery", batch_size=1, seed=0)
+    moves = [0, 0, 1, 2, 2, 2, 0, 1] * 3
+    np.testing.assert_allclose(
+        _run_env(battery, [torch.tensor([m]) for m in moves]),
+        _run_reference(chapter_battery, moves),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+
+    grid = make_env("gridworld", batch_size=1, seed=0)
+    walk = [1, 1, 0, 0, 3, 0, 1, 1]  # ends in the goal
+    assert _run_env(grid, [torch.tensor([a]) for a in walk]) == pytest.approx(
+        _run_reference(speed.ChapterSimpleGridWorld(), walk)
+    )
