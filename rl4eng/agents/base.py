@@ -33,6 +33,7 @@ __all__ = [
     "Agent",
     "AlgoConfig",
     "IncompatibleEnv",
+    "anneal_epsilon",
     "epsilon_greedy_policies",
     "linear_schedule",
     "set_learning_rate",
@@ -100,6 +101,17 @@ def epsilon_greedy_policies(module: nn.Module, *, in_key: str, spec, cfg, device
         device=device,
     )
     return greedy, exploration, TensorDictSequential(greedy, exploration)
+
+
+def anneal_epsilon(exploration: EGreedyModule, cfg, frames: int) -> float:
+    """Set the exploration rate of ``exploration`` for ``frames`` frames done; return it.
+
+    The linear schedule of ``EGreedyModule.step``, computed in one go: ``step(n)`` loops once per
+    frame (13 us each), which was 80% of tabular Q-learning's training time.
+    """
+    eps = linear_schedule(cfg.epsilon, cfg.epsilon_end, cfg.epsilon_decay_frames, frames)
+    exploration.eps.fill_(eps)
+    return eps
 
 
 def set_learning_rate(

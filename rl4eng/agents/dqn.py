@@ -18,7 +18,13 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
-from rl4eng.agents.base import Agent, AlgoConfig, epsilon_greedy_policies, set_learning_rate
+from rl4eng.agents.base import (
+    Agent,
+    AlgoConfig,
+    anneal_epsilon,
+    epsilon_greedy_policies,
+    set_learning_rate,
+)
 from rl4eng.envs import EngineeringEnv
 
 __all__ = ["DQNAgent", "DQNConfig"]
@@ -108,7 +114,7 @@ class DQNAgent(Agent):
         self.gradient_steps = 0
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
-        self.exploration.step(batch.numel())
+        anneal_epsilon(self.exploration, self.cfg, frames)
         lr = set_learning_rate(
             self.optimizer, self.cfg.lr, self.cfg.lr_end, self.cfg.total_frames, frames
         )

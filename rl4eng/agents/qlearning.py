@@ -24,6 +24,7 @@ from rl4eng.agents.base import (
     Agent,
     AlgoConfig,
     IncompatibleEnv,
+    anneal_epsilon,
     epsilon_greedy_policies,
     linear_schedule,
 )
@@ -115,7 +116,7 @@ class QLearningAgent(Agent):
             td_errors.append((mean_target - flat[visited]).abs().mean())
             flat[visited] += self.alpha * (mean_target - flat[visited])
         # Anneal epsilon by the frames just collected.
-        self.exploration.step(batch.numel())
+        anneal_epsilon(self.exploration, self.cfg, frames)
         return {
             "td_error": float(torch.stack(td_errors).mean()),
             "alpha": self.alpha,
