@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import assert_one_line_error
 
 from rl4eng import evaluate as ev_cli
 from rl4eng.baselines import RandomPolicy, chapter_pid
@@ -237,44 +238,10 @@ def test_command_writes_the_documented_results(tmp_path, name, seed):
         assert policies["random"]["returns"] != pytest.approx(other.summary()["random"]["returns"])
 
 
-def assert_one_line_error(err: str) -> None:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("rl4eng: error:"), err
-    assert "Traceback" not in err
-
-
 @pytest.fixture
-def in_process_cli(monkeypatch):
-    """Run ``python -m rl4eng.evaluate ARGS`` as ``main()`` in this process.
-
-    One subprocess per bad input would spend seconds importing torch each time; ``main()`` is
-    what the module runs. Where Hydra starts (a bad input must stop before it), what it leaves
-    behind (its config singleton, log handlers) is undone afterwards.
-    """
-    import logging
-
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.core.hydra_config import HydraConfig
-
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-
-    def run(args: list[str]) -> int:
-        monkeypatch.setattr(sys, "argv", ["rl4eng.evaluate", *args])
-        try:
-            ev_cli.main()
-        except SystemExit as exc:
-            return exc.code
-        return 0
-
-    yield run
-    HydraConfig.instance().cfg = None
-    GlobalHydra.instance().clear()
-    for handler in [h for h in root.handlers if h not in handlers]:
-        root.removeHandler(handler)
-        handler.close()
-    root.setLevel(level)
+def in_process_cli(run_main):
+    """Run ``python -m rl4eng.evaluate ARGS`` as ``main()`` in this process (see conftest.run_main)."""
+    return lambda args: run_main(ev_cli.main, "rl4eng.evaluate", args)
 
 
 @pytest.mark.parametrize(

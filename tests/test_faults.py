@@ -20,7 +20,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
 import random
@@ -33,6 +32,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import assert_one_line_error
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
@@ -127,47 +127,18 @@ def compose_cfg(overrides: list[str], config_name: str = "config"):
         GlobalHydra.instance().clear()
 
 
-def assert_one_line_error(err: str, *named: str) -> None:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("rl4eng: error: "), err
-    assert "Traceback" not in err
-    for part in named:
-        assert part in err, (part, err)
-
-
 @pytest.fixture
-def in_process_cli(monkeypatch, capsys):
-    """``python -m rl4eng.<module> ARGS`` as ``main()`` here: ``(status, stdout, stderr)``.
-
-    What Hydra leaves behind when it starts (its config singleton, log handlers) is undone
-    afterwards.
-    """
-    from hydra.core.hydra_config import HydraConfig
-
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
+def in_process_cli(run_main, capsys):
+    """``python -m rl4eng.<module> ARGS`` as ``main()`` here: ``(status, stdout, stderr)``."""
     mains = {"train": train_cli.main, "evaluate": ev_cli.main}
 
     def run(module: str, args: list[str]) -> tuple[int, str, str]:
         capsys.readouterr()
-        monkeypatch.setattr(sys, "argv", [f"rl4eng.{module}", *args])
-        try:
-            mains[module]()
-            code = 0
-        except SystemExit as exc:
-            code = exc.code
-        finally:
-            HydraConfig.instance().cfg = None
-            GlobalHydra.instance().clear()
+        code = run_main(mains[module], f"rl4eng.{module}", args)
         out, err = capsys.readouterr()
         return code, out, err
 
-    yield run
-    for handler in [h for h in root.handlers if h not in handlers]:
-        root.removeHandler(handler)
-        handler.close()
-    root.setLevel(level)
+    return run
 
 
 def train_in_process(overrides: list[str], out: Path) -> dict:

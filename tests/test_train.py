@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import assert_one_line_error
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
@@ -289,42 +290,10 @@ def test_tank_with_a_discrete_algo_switches_to_the_flow_rates(runs, switched, al
 
 
 # ------------------------------------------------------------------ bad overrides
-def assert_one_line_error(err: str) -> None:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("rl4eng: error:"), err
-    assert "Traceback" not in err
-
-
 @pytest.fixture
-def in_process_cli(monkeypatch):
-    """Run ``python -m rl4eng.train ARGS`` as ``main()`` in this process.
-
-    One subprocess per bad override would spend seconds importing torch each time; ``main()`` is
-    what the module runs. Should Hydra start (it must not: these fail in the pre-flight), what it
-    leaves behind (its config singleton, whose overrides later runs would read; log handlers) is
-    undone afterwards.
-    """
-    import logging
-
-    from hydra.core.hydra_config import HydraConfig
-
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-
-    def run(args: list[str]) -> int:
-        monkeypatch.setattr(sys, "argv", ["rl4eng.train", *args])
-        with pytest.raises(SystemExit) as exit_:
-            train_cli.main()
-        return exit_.value.code
-
-    yield run
-    HydraConfig.instance().cfg = None
-    GlobalHydra.instance().clear()
-    for handler in [h for h in root.handlers if h not in handlers]:
-        root.removeHandler(handler)
-        handler.close()
-    root.setLevel(level)
+def in_process_cli(run_main):
+    """Run ``python -m rl4eng.train ARGS`` as ``main()`` in this process (see conftest.run_main)."""
+    return lambda args: run_main(train_cli.main, "rl4eng.train", args)
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,51 @@
+"""Shared test helpers: running a command's ``main()`` in-process, and its one-line errors."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import pytest
+
+
+def assert_one_line_error(err: str, *named: str) -> None:
+    """``err`` is one ``rl4eng: error: ...`` line, no traceback, naming every part of ``named``."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("rl4eng: error: "), err
+    assert "Traceback" not in err
+    for part in named:
+        assert part in err, (part, err)
+
+
+@pytest.fixture
+def run_main(monkeypatch):
+    """Run a command's ``main()`` with ``sys.argv = [prog, *args]`` in this process.
+
+    One subprocess per bad input would spend seconds importing torch each time; ``main()`` is
+    what ``python -m`` runs. Returns the exit status (0 when ``main()`` returns). Should Hydra
+    start, what it leaves behind (its config singleton, whose overrides later runs would read) is
+    cleared after each call, and the log handlers it added at teardown.
+    """
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+
+    def run(main, prog: str, args: list[str]) -> int:
+        monkeypatch.setattr(sys, "argv", [prog, *args])
+        try:
+            main()
+        except SystemExit as exc:
+            return exc.code
+        finally:
+            HydraConfig.instance().cfg = None
+            GlobalHydra.instance().clear()
+        return 0
+
+    yield run
+    for handler in [h for h in root.handlers if h not in handlers]:
+        root.removeHandler(handler)
+        handler.close()
+    root.setLevel(level)
