@@ -238,7 +238,7 @@ def train(
                 if agent.on_policy:
                     metrics = agent.update(batch, state.frames)
                 else:
-                    agent.replay_buffer.extend(batch.reshape(-1))
+                    agent.remember(batch)
                     metrics = agent.update(batch, state.frames)
                 _check_finite(agent, metrics, state.frames)
                 finished = _finished_returns(batch, episode_sum)

@@ -23,6 +23,7 @@ from rl4eng.agents.base import (
     AlgoConfig,
     anneal_epsilon,
     epsilon_greedy_policies,
+    make_adam,
     set_learning_rate,
 )
 from rl4eng.envs import EngineeringEnv
@@ -106,12 +107,21 @@ class DQNAgent(Agent):
             raise ValueError(
                 f"algo.target_update={cfg.target_update!r} is invalid: choose 'soft' or 'hard'"
             )
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
+        self.optimizer = make_adam(self.loss.parameters(), cfg.lr)
         self.replay_buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer_size, device=self.device),
-            batch_size=cfg.batch_size,
+            # one draw per collected batch: every gradient step's minibatch (see update)
+            batch_size=cfg.updates_per_batch * cfg.batch_size,
         )
         self.gradient_steps = 0
+
+    def remember(self, batch: TensorDictBase) -> None:
+        """Store the batch's transitions, only the entries ``DQNLoss`` reads.
+
+        6 of the collector's 26 entries on the battery: the buffer is 4x smaller and a draw of
+        4096 transitions gathers 4x less (1.4 s of 15.6 s training with every entry stored).
+        """
+        self.replay_buffer.extend(batch.reshape(-1).select(*self.loss.in_keys))
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         anneal_epsilon(self.exploration, self.cfg, frames)
@@ -121,10 +131,14 @@ class DQNAgent(Agent):
         out = {"epsilon": float(self.exploration.eps), "lr": lr}
         if frames < self.cfg.learning_starts:
             return out
+        # One draw for all the gradient steps of this batch: the buffer samples uniformly with
+        # replacement and does not change between the steps, so k slices of one draw of
+        # k * batch_size are k independent minibatches, for one sampling call instead of k.
+        steps, size = self.cfg.updates_per_batch, self.cfg.batch_size
+        samples = self.replay_buffer.sample()
         losses = []
-        for _ in range(self.cfg.updates_per_batch):
-            sample = self.replay_buffer.sample()
-            loss = self.loss(sample)["loss"]
+        for step in range(steps):
+            loss = self.loss(samples[step * size : (step + 1) * size])["loss"]
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.cfg.max_grad_norm > 0:

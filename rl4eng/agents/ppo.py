@@ -21,7 +21,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from rl4eng.agents.base import Agent, AlgoConfig, set_learning_rate
+from rl4eng.agents.base import Agent, AlgoConfig, make_adam, set_learning_rate
 from rl4eng.envs import EngineeringEnv
 
 __all__ = ["PPOAgent", "PPOConfig"]
@@ -129,7 +129,9 @@ class PPOAgent(Agent):
             normalize_advantage=cfg.normalize_advantage,
             loss_critic_type="smooth_l1",
         )
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
+        self.optimizer = make_adam(self.loss.parameters(), cfg.lr)
+        keys = self.loss.tensor_keys
+        self._loss_keys = [*self.loss.in_keys, keys.advantage, keys.value_target]
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(0)
 
@@ -138,14 +140,19 @@ class PPOAgent(Agent):
         lr = set_learning_rate(self.optimizer, cfg.lr, cfg.lr_end, cfg.total_frames, frames)
         with torch.no_grad():
             self.advantage(batch)
-        flat = batch.reshape(-1)
+        # Only the entries the loss reads; each epoch gathers them once in a shuffled order and
+        # its minibatches are contiguous slices (views) of that: the same minibatches as
+        # indexing the whole batch per minibatch, without copying the collector's other entries.
+        keys = self._loss_keys
+        flat = batch.reshape(-1).select(*keys, strict=False)
         n = flat.shape[0]
         size = min(cfg.minibatch_size, n)
         totals: dict[str, list[torch.Tensor]] = {}
         for _ in range(cfg.epochs):
             order = torch.randperm(n, generator=self.generator).to(flat.device)
+            shuffled = flat[order]
             for start in range(0, n - size + 1, size):
-                minibatch = flat[order[start : start + size]]
+                minibatch = shuffled[start : start + size]
                 losses = self.loss(minibatch)
                 loss = losses["loss_objective"] + losses["loss_critic"]
                 if "loss_entropy" in losses:
