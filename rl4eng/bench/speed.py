@@ -99,31 +99,49 @@ on a tuple (2.8-3.3 M steps/s in CPython), while each batched plant-step writes 
 16-float one-hot observation, the position, the cell, the step count, reward and flags): 300 M
 plant-steps/s would need about 30 GB/s of writes from one thread.
 
-Where training time goes (cProfile of short ``rl4eng.train.run``, current defaults)
------------------------------------------------------------------------------------
-Collection (env, policy and collector) is 8-19% of training; the agents' updates and TorchRL's
-epsilon-greedy module are the bottleneck, and 5-7 s of every command is outside training. The
-profiles ran under load with cProfile, which inflates Python-heavy code:
+Where training time goes (py-spy and torch.profiler of whole default runs, one thread)
+-------------------------------------------------------------------------------------
+A first profile (cProfile, under load) found TorchRL's ``EGreedyModule.step(frames)`` looping once
+per frame (about 13 us each): 81-86% of tabular Q-learning's training time and 18% of battery
+DQN's. The agents now set epsilon once per batch (``agents.base.anneal_epsilon``): Q-learning
+trains about 10x faster. What is left, measured on the quiet machine:
 
-* ``EGreedyModule.step(frames)`` (torchrl) loops once per frame (about 13 us each): 81% of tank
-  Q-learning's training time (2.7 of 3.3 s for 204,800 frames), 86% of battery Q-learning's (3.2 of
-  3.7 s for 245,760 frames), 18% of battery DQN's. Setting epsilon once per batch from
-  ``linear_schedule`` (``exploration.eps.fill_(...)``) in the agents would make tabular Q-learning
-  train 5-7x faster (its collection alone runs at about 800k frames/s); the float32 epsilons then
-  differ in the last bits from the iterated ones.
-* DQN (battery: 8 gradient steps of 512 per 1024 frames): the update is 82% of training; one
-  gradient step about 10 ms (loss forward 4.9 ms, much of it tensordict.nn and loss
-  bookkeeping; replay sampling 1.9 ms; backward 1.2 ms; Adam 1.1 ms). 200k frames/s needs about
-  10-20x fewer gradient steps per frame (more plants per batch for the same updates, larger
-  batches, fewer updates) or cheaper steps (fused Adam, compiled loss).
-* PPO (tank: 10 epochs, 25,600-frame batches): the update is 78% of training, about 4.4 us per
-  sample per epoch (matmuls, tanh, the TanhNormal log-prob and backward), so 10 epochs cap it near
-  23k frames/s; 200k frames/s needs about 1 epoch's worth of compute per frame (fewer epochs,
-  larger minibatches) or the second core (``threads=2``).
-* Outside training (command wall minus training wall: 5.0-6.9 s per run): imports about 3.5-4 s
-  (torch 1.4 s, tensordict importing torch._dynamo 0.9 s, matplotlib for the plots 0.8 s), Hydra's
-  pre-flight 0.6 s, baselines and the optimum 0.3-0.6 s, the final evaluation and plots 1-2 s. A
-  20 s run leaves about 13-15 s for training.
+* **PPO is compute-bound.** Battery, 6,144-frame batches, 10 epochs of minibatches of 2048: an
+  update takes about 165 ms against 21 ms of collection. A gradient step costs about 2.2 ms plus
+  1.9 us per sample (fitted from 6.0 ms at 2048 and 13.7 ms at 6144): the actor's and critic's
+  64x64 tanh MLPs forward and backward, about 56 kFLOP per sample at about 30 GFLOP/s. In the
+  torch profile of a full-batch update ``mm``/``addmm`` are 33% of the time, ``tanh`` and its
+  backward 17%, indexing 7%. Ten epochs make it about 29 us per frame: at most about 35k
+  frames/s on one thread, whatever the env's speed (the tank's 100-step batches likewise).
+  200k frames/s needs about a sixth of that compute per frame, and every cheaper variant tried
+  learned worse (mean share of the optimal savings over 5 seeds, target 98%; the default gives
+  98.1% on every seed): minibatches of 3072 91.3% and of 6144 86.4% (3 seeds: 64.9%, 97.2%,
+  97.2%), 4 epochs of 3072 64.8% (3 seeds), hidden [32, 32] 97.7% (3 seeds), [64] 97.2%, [128]
+  91.1%, 393k or 492k frames instead of 600k 97.7% and 97.9%. What worked: twice the plants
+  (512) with minibatches of 4096 and twice the learning rate (2e-3), the same compute per sample
+  with half the steps' fixed cost: 98.05-98.11% on seeds 0-9 in three quarters of the time (the
+  new default; 97.5% with the old rate). On the tank, hidden [32, 32]
+  scored 0.989 (target 0.995) but 409,600 frames instead of 600,000 kept 0.996-0.999 on every
+  seed: the new default (command 24.4 -> about 18 s).
+* **DQN is bound by its gradient steps.** Battery, 8 steps of 512 per 1,024 frames: a step is
+  about 3.3 ms (the loss's three forward passes of the 128x128 net, online on the observation and
+  online and target on the next one for double DQN, and a backward: about 1.5 ms of matmuls, the
+  rest tensordict and loss bookkeeping), so at most about 39k frames/s. Kept (same algorithm):
+  one replay draw per batch for all 8 steps, the buffer holding only the 6 entries the loss
+  reads (of the collector's 26), fused Adam (109 vs 279 us per step): 500,736 frames trained in
+  18.0 -> 14.5 s (same process order, quiet machine). 400,000 frames then reach the same
+  0.990-0.992 on every seed (the new default). Fewer, larger gradient steps per batch (same
+  samples per frame) scored less: 4 x 1024 98.1%, 99.0% with tau doubled (one seed at 98.8%: too
+  thin a margin to ship), 2 x 2048 with tau 0.04 98.7% (target 99%).
+* ``ClipPPOLoss(functional=False)`` saves about 6% of a PPO update (145 -> 136 ms on the
+  battery) but changes the checkpoint's parameter names; not taken. ``threads=2`` trained the
+  former battery PPO in 15.1 s instead of 17.2 s (command 21.9 -> 19.6 s), but makes DQN
+  slower (its small matmuls do not split), its float sums differ in the last bits from one
+  thread, and two jobs on two cores oversubscribe (8x slower): the default stays 1.
+* **Outside training**, 4.5-5.5 s of every command: imports about 3 s (torch 1.3 s, torchrl and
+  tensordict, which imports ``torch._dynamo``, 1.7 s, matplotlib for the plots 0.5 s), Hydra's
+  composition and pre-flight checks about 0.5 s, the baselines, the optimum, the final
+  evaluation and the plots 1.2-2 s. A 20 s command leaves about 15 s for training.
 """
 
 from __future__ import annotations
