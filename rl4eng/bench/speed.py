@@ -2,7 +2,7 @@
 
 ::
 
-    python -m rl4eng.bench speed                       # everything (about 8 min on 2 cores)
+    python -m rl4eng.bench speed                       # everything (about 2.5 min on 2 cores)
     python -m rl4eng.bench speed --out speed.json      # ... and the report as JSON
     python -m rl4eng.bench speed --quick               # smoke test: tiny sizes, ~15 s
     python -m rl4eng.bench speed --pairs tank:ppo,battery:dqn --no-env
