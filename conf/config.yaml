@@ -18,3 +18,7 @@ hydra:
     subdir: ${hydra.job.num}_${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}_seed${seed}
   job:
     chdir: false
+  callbacks:
+    # A multirun whose jobs failed ends with one line naming them and exit status 1.
+    sweep_failures:
+      _target_: rl4eng.cli.SweepFailures

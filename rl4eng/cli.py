@@ -7,7 +7,9 @@ Every command (``rl4eng.train``, ``rl4eng.evaluate``) goes through :func:`run_hy
    unknown key or a wrong type ends in one line that names the fix, with exit status 2, and no run
    folder is created (Hydra's own report of these errors spans several lines),
 3. hands over to ``hydra.main`` (so ``-m`` multirun, launchers and sweepers work as usual), and
-4. turns a :class:`ConfigError` raised by the job into the same kind of one-line message.
+4. turns a :class:`ConfigError` raised by the job into the same kind of one-line message, and
+5. after a multirun (``conf/config.yaml`` registers :class:`SweepFailures` as a Hydra callback)
+   ends with one line naming the jobs that failed and exit status 1, if any did.
 
 Before the pre-flight, a command may rewrite its command line (:func:`register_preparer`):
 ``rl4eng.train resume=RUN_DIR`` reads the checkpoint there and adds the run's env and algo
@@ -27,6 +29,8 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from hydra.experimental.callback import Callback
 
 __all__ = [
     "CONF_DIR",
@@ -364,6 +368,39 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             sys.exit(130)
 
     hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")(job)()
+
+
+class SweepFailures(Callback):
+    """Hydra callback: a multirun whose jobs failed ends with one line and exit status 1.
+
+    Under multirun a failing job records ``failed.json`` in its folder and the launcher goes on
+    with the others (see ``rl4eng.train``); without this the sweep would exit 0 whatever failed.
+    ``on_multirun_end`` runs in the launching process after every job (any launcher, Optuna
+    included) and counts the ``failed.json`` written since the sweep started.
+    """
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        import time
+
+        self.started = time.time()
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        started = getattr(self, "started", 0.0) - 1.0  # file times can lag the clock
+        failed = [
+            p.parent.name
+            for p in sorted(sweep_dir.glob("*/failed.json"))
+            if p.stat().st_mtime >= started
+        ]
+        if not failed:
+            return
+        names = ", ".join(failed[:5]) + (f" and {len(failed) - 5} more" if len(failed) > 5 else "")
+        print(
+            f"rl4eng: error: {len(failed)} job(s) of the sweep failed ({names}): the error and "
+            f"its traceback are in each one's failed.json; the other runs are in {sweep_dir}",
+            file=sys.stderr,
+        )
+        sys.exit(1)
 
 
 def run_dir() -> Path:

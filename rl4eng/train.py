@@ -359,10 +359,11 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = out_dir / CHECKPOINT_NAME
+    # Whatever an earlier attempt in this folder left: results only exist for a finished run,
+    # and a failure record only for a failed one.
+    for name in ("results.json", "failed.json"):
+        (out_dir / name).unlink(missing_ok=True)
     if payload is not None:
-        # Whatever a stopped attempt left: results only exist for a finished run.
-        for name in ("results.json", "failed.json"):
-            (out_dir / name).unlink(missing_ok=True)
         for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # a save killed mid-write
             stale.unlink(missing_ok=True)
         _truncate_csv_logs(out_dir, int(payload["train"]["frames"]))

@@ -440,7 +440,13 @@ def test_a_config_error_in_one_multirun_job_is_recorded_and_the_sweep_goes_on(
         f"hydra.sweep.dir={sweep}",
     ]
     code, _, err = in_process_cli("train", args)
-    assert code == 0, err
+    # The sweep runs every job, then ends with one line naming the failed one and status 1.
+    assert code == 1, err
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .startswith("rl4eng: error: 1 job(s) of the sweep failed (3_tank_dqn_seed0)")
+    )
     folders = sorted(p for p in sweep.iterdir() if p.is_dir())
     assert len(folders) == 6
     failed = [p for p in folders if (p / "failed.json").exists()]

@@ -1,4 +1,5 @@
-"""Hydra multirun sweeps end to end: every launcher writes every run, failures stay in their folder.
+"""Hydra multirun sweeps end to end: every launcher writes every run, failures stay in their folder
+and make the sweep exit 1 with one line that names them.
 
 Each sweep is a subprocess ``python -m rl4eng.train -m ...`` with tiny budgets on the grid world:
 2 algorithms x 2 seeds x 2 values of ``env.pit``, where ``env.pit=[0,0]`` puts the pit on the
@@ -43,13 +44,20 @@ def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.Comp
     )
 
 
-def sweep(tmp_path: Path, *launcher: str, sweep: list[str] = SWEEP) -> Path:
+def sweep(tmp_path: Path, *launcher: str, sweep: list[str] = SWEEP, failures: int = 4) -> Path:
+    """Run the sweep; with ``failures`` failed jobs it must end with one line and status 1."""
     out = tmp_path / "multirun"
     proc = run_cli(
         ["-m", "rl4eng.train", "-m", *sweep, *TINY, *launcher, f"hydra.sweep.dir={out}"],
         tmp_path,
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    if not failures:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return out
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"rl4eng: error: {failures} job(s) of the sweep failed (")
+    assert "failed.json" in last and str(out) in last
     return out
 
 
@@ -98,7 +106,7 @@ def test_submitit_local_sweep_and_report(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     # 2 algos x 2 seeds, no failing jobs: submitit starts every job at once, and 8 Python
     # processes on a 2-core machine take over a minute; the failure path is the same function.
-    out = sweep(tmp_path, "hydra/launcher=submitit_local", sweep=SWEEP[:2])
+    out = sweep(tmp_path, "hydra/launcher=submitit_local", sweep=SWEEP[:2], failures=0)
     assert len(list(out.glob("*/results.json"))) == 4
     (group,) = rep.load_report([out]).groups
     assert {r.policy: r.seeds for r in group.rows if r.kind == "agent"} == {
@@ -158,6 +166,15 @@ def test_optuna_search_maximises_the_score(tmp_path):
     # The report gives one row per tried configuration, not one pooled "dqn".
     (group,) = rep.load_report([out]).groups
     assert len([r for r in group.rows if r.kind == "agent"]) == 2
+
+
+def test_a_rerun_of_a_fixed_sweep_exits_zero(tmp_path):
+    """Failures are counted from this sweep's run: fixed and rerun into the same folder, it is 0."""
+    out = sweep(tmp_path, sweep=["algo=qlearning", "seed=0", "env.pit=[0,0]"], failures=1)
+    (failed,) = out.glob("*/failed.json")
+    sweep(tmp_path, sweep=["algo=qlearning", "seed=0", "env.pit=[1,1]"], failures=0)
+    # The same job folder now holds the finished run and no stale failure record.
+    assert not failed.exists() and (failed.parent / "results.json").exists()
 
 
 def test_single_run_failure_is_one_line_and_nonzero(tmp_path):
