@@ -257,8 +257,13 @@ def seed_everything(seed: int) -> None:
     random.seed(stream)
 
 
-def make_logger(cfg: DictConfig, out_dir: Path, run_name: str):
-    """A TorchRL logger writing into the run folder (``None`` for ``logger.backend=none``)."""
+def make_logger(cfg: DictConfig, out_dir: Path, run_name: str, *, resumed_at: int | None = None):
+    """A TorchRL logger writing into the run folder (``None`` for ``logger.backend=none``).
+
+    ``resumed_at``: the checkpoint frame a resumed run continues from. The CSV logs are trimmed
+    to it before (``_truncate_csv_logs``); TensorBoard is told to hide the stopped attempt's
+    events after it (``purge_step``).
+    """
     backend = cfg.backend
     if backend == "none":
         return None
@@ -276,7 +281,20 @@ def make_logger(cfg: DictConfig, out_dir: Path, run_name: str):
     if backend == "tensorboard":
         from torchrl.record.loggers import TensorboardLogger
 
-        return TensorboardLogger(exp_name="tensorboard", log_dir=str(out_dir))
+        class ResumableTensorboardLogger(TensorboardLogger):
+            # Workaround: TorchRL 0.15's TensorboardLogger builds its SummaryWriter without
+            # purge_step. With purge_step = checkpoint frame + 1, TensorBoard hides every event
+            # at a later step written by the attempt that stopped (a SIGKILL, a node failure),
+            # so a resumed run's curves have each step once.
+            def _create_experiment(self):
+                from torch.utils.tensorboard import SummaryWriter
+
+                purge = None if resumed_at is None else resumed_at + 1
+                return SummaryWriter(
+                    log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge
+                )
+
+        return ResumableTensorboardLogger(exp_name="tensorboard", log_dir=str(out_dir))
     from torchrl.record.loggers import WandbLogger
 
     return WandbLogger(
@@ -405,7 +423,12 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         }
 
         # Create the logger
-        logger = make_logger(cfg.logger, out_dir, f"{eval_env.name}_{agent.name}_seed{cfg.seed}")
+        logger = make_logger(
+            cfg.logger,
+            out_dir,
+            f"{eval_env.name}_{agent.name}_seed{cfg.seed}",
+            resumed_at=None if payload is None else int(payload["train"]["frames"]),
+        )
 
         def checkpoint(state: TrainState) -> None:
             save_checkpoint(
@@ -424,6 +447,11 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
                 },
             )
             saved_frames.append(state.frames)
+            # What was logged up to the checkpoint is on disk with it (CSV writes at once;
+            # TensorBoard's writer queues events).
+            flush = getattr(getattr(logger, "experiment", None), "flush", None)
+            if cfg.logger.backend == "tensorboard" and callable(flush):
+                flush()
 
         # Train
         algo = cfg.algo

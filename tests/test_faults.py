@@ -280,6 +280,54 @@ def test_interrupted_run_resumes_to_the_results_of_an_uninterrupted_run(tmp_path
     assert_same_run(reference, run)
 
 
+def tensorboard_scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
+    """What TensorBoard shows of a run: tag -> [(step, value), ...] after its purges."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def test_a_resumed_tensorboard_log_shows_each_step_once(tmp_path, monkeypatch, in_process_cli):
+    """The stopped attempt's TensorBoard events after its checkpoint are hidden on resume.
+
+    The stopped attempt is made exactly: a whole run whose first checkpoint is kept and put back
+    at the end, so its event file goes on past that checkpoint (as after a SIGKILL), then resumed.
+    """
+    pytest.importorskip("tensorboard")
+    args = ["env=battery", *EXACT["dqn"][1], *SMALL_EVAL, *QUIET, "logger=tensorboard"]
+    reference = tmp_path / "reference"
+    train_in_process(args, reference)
+
+    first: list[bytes] = []
+    save = train_cli.save_checkpoint
+
+    def keep_first(path, payload):
+        save(path, payload)
+        if not first:
+            first.append(Path(path).read_bytes())
+
+    monkeypatch.setattr(train_cli, "save_checkpoint", keep_first)
+    run = tmp_path / "run"
+    train_in_process(args, run)
+    monkeypatch.setattr(train_cli, "save_checkpoint", save)
+    (run / CHECKPOINT_NAME).write_bytes(first[0])
+    saved = load_checkpoint(run)["train"]["frames"]
+    ends = [steps[-1][0] for steps in tensorboard_scalars(run).values()]
+    assert saved < min(ends)  # the "stopped" attempt logged past its checkpoint
+
+    code, _, err = in_process_cli("train", [f"resume={run}"])
+    assert code == 0, err
+    ref, res = tensorboard_scalars(reference), tensorboard_scalars(run)
+    assert res.keys() == ref.keys()
+    for tag, points in ref.items():
+        steps = [s for s, _ in res[tag]]
+        assert steps == [s for s, _ in points], f"{tag}: repeated, missing or extra steps"
+        if tag != "time/fps":
+            assert res[tag] == points, tag
+
+
 def test_resume_applies_command_line_overrides_on_top_and_lists_them(tmp_path, in_process_cli):
     run = tmp_path / "run"
     code, out, err = in_process_cli(
