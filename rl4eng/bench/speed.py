@@ -121,7 +121,8 @@ trains about 10x faster. What is left, measured on the quiet machine:
   (512) with minibatches of 4096 and twice the learning rate (2e-3), the same compute per sample
   with half the steps' fixed cost: 98.05-98.11% on seeds 0-9 in three quarters of the time (the
   new default; 97.5% with the old rate). On the tank, hidden [32, 32]
-  scored 0.989 (target 0.995) but 409,600 frames instead of 600,000 kept 0.996-0.999 on every
+  scored 0.989 (target 0.995), and the battery's 512 plants / 4096 / 2e-3 only 0.977 (8 policy
+  iterations instead of 16), but 409,600 frames instead of 600,000 kept 0.996-0.999 on every
   seed: the new default (command 24.4 -> about 18 s).
 * **DQN is bound by its gradient steps.** Battery, 8 steps of 512 per 1,024 frames: a step is
   about 3.3 ms (the loss's three forward passes of the 128x128 net, online on the observation and
