@@ -20,6 +20,11 @@ writes ``results.json``, ``comparison.md`` and the plots into the run folder.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exits in one line
+    from rl4eng._startup import exit_quietly_on_interrupt
+
+    exit_quietly_on_interrupt()
+
 import json
 import math
 import os

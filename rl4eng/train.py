@@ -18,6 +18,11 @@ the same run folder, to the same results as a run that was never stopped.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exits in one line
+    from rl4eng._startup import exit_quietly_on_interrupt
+
+    exit_quietly_on_interrupt()
+
 import os
 import random
 import signal

@@ -232,6 +232,44 @@ def assert_same_run(reference: Path, resumed: Path) -> None:
 
 
 # ------------------------------------------------------------------ 1. interruption and resume
+def catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler for ``sig`` (Linux: SigCgt in /proc/PID/status)."""
+    status = Path(f"/proc/{pid}/status").read_text()
+    mask = int(re.search(r"^SigCgt:\s*([0-9a-f]+)$", status, re.MULTILINE).group(1), 16)
+    return bool(mask >> (sig - 1) & 1)
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_while_the_command_imports_is_one_line(tmp_path, sig):
+    """Ctrl-C or SIGTERM while torch and TorchRL load: one line, 130/143, no run folder."""
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rl4eng.train", "env=gridworld", f"hydra.run.dir={run}"],
+        cwd=tmp_path,
+        env=subprocess_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        # Python catches SIGINT from the start, SIGTERM only once the command's handler is in:
+        # it is installed before the imports, which then take seconds.
+        deadline = time.monotonic() + 30
+        while not catches(proc.pid, signal.SIGTERM):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.005)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 128 + sig
+    assert err.strip() == f"rl4eng: interrupted by {signal.Signals(sig).name}", err
+    assert not run.exists()
+
+
 @pytest.mark.parametrize("algo", list(EXACT))
 def test_interrupted_run_resumes_to_the_results_of_an_uninterrupted_run(tmp_path, algo):
     sig, algo_args = EXACT[algo]
