@@ -26,6 +26,7 @@ import os
 import re
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -380,8 +381,6 @@ class SweepFailures(Callback):
     """
 
     def on_multirun_start(self, config, **kwargs) -> None:
-        import time
-
         self.started = time.time()
 
     def on_multirun_end(self, config, **kwargs) -> None:
