@@ -13,7 +13,15 @@ except ImportError:  # no sb3 extra: everything but the Gymnasium API works with
     pass
 else:
     # gymnasium.make("rl4eng/TankLevel-v0", ...) works after `import rl4eng`. Registering imports
-    # gymnasium only; torch and the envs load at the first gymnasium.make.
+    # gymnasium only; torch and the envs load at the first gymnasium.make. The ids are the
+    # built-in plants' declared `gym_id`s, written here so that importing rl4eng stays light
+    # (tests/test_gym.py checks they agree); a plant registered later registers its own id.
     from rl4eng.gymnasium_env import register_envs as _register_envs
 
-    _register_envs()
+    _register_envs(
+        {
+            "rl4eng/TankLevel-v0": "tank",
+            "rl4eng/Battery-v0": "battery",
+            "rl4eng/GridWorld-v0": "gridworld",
+        }
+    )

@@ -10,41 +10,32 @@ elsewhere can hold tensors and plain containers, never code.
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from rl4eng.cli import ConfigError
+from rl4eng.errors import ConfigError
+from rl4eng.io import atomic_write
 
-__all__ = ["CHECKPOINT_NAME", "evaluate_checkpoint", "load_checkpoint", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT_NAME",
+    "load_checkpoint",
+    "resolve_checkpoint",
+    "restore_agent",
+    "save_checkpoint",
+]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    """Write ``payload`` to ``path`` atomically and durably (see :func:`rl4eng.io.atomic_write`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())  # on disk before the rename makes it the checkpoint
-        # mkstemp makes the file private (0600): give it the permissions of any file written here.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda f: torch.save(payload, f), fsync=True)
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -59,15 +50,32 @@ def resolve_checkpoint(path: str | Path) -> Path:
     return path
 
 
+#: the last checkpoint read, keyed by (path, modification time, size, map_location): a command
+#: checks its checkpoint before Hydra starts and uses it in the job, and reads it once.
+_last_read: tuple[tuple, dict[str, Any]] | None = None
+
+
 def load_checkpoint(
     path: str | Path, *, map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
     """Load a checkpoint with ``weights_only=True``; a corrupt or foreign file is a ConfigError.
 
     ``weights_only=True`` unpickles tensors and plain containers only: a file that names any
-    other class or function (code that unpickling would run) is refused before it runs.
+    other class or function (code that unpickling would run) is refused before it runs. The
+    payload is shared by the callers of one command: treat it as read-only.
     """
+    global _last_read
     path = resolve_checkpoint(path)
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size, str(map_location))
+    if _last_read is not None and _last_read[0] == key:
+        return _last_read[1]
+    payload = _read_checkpoint(path, map_location)
+    _last_read = (key, payload)
+    return payload
+
+
+def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -90,7 +98,8 @@ def load_checkpoint(
         raise ConfigError(f"checkpoint {str(path)!r} is not an rl4eng checkpoint")
     config = payload["config"]
     if not isinstance(config, dict) or not all(
-        isinstance(config.get(k), dict) and "name" in config[k] for k in ("env", "algo")
+        isinstance(node, dict) and "name" in node
+        for node in (config.get("env"), config.get("algo"), payload.get("env_config"))
     ):
         raise ConfigError(f"checkpoint {str(path)!r} is not an rl4eng checkpoint (no run config)")
     if _has_interpolation(config):
@@ -123,33 +132,21 @@ def _reason(exc: BaseException) -> str:
     return (first or type(exc).__name__)[:160]
 
 
-def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
-    """``python -m rl4eng.evaluate checkpoint=PATH``: a saved agent against the baselines."""
-    from omegaconf import OmegaConf
+def restore_agent(agent, payload: dict[str, Any]) -> None:
+    """Load a checkpoint's weights and extra state into a freshly built ``agent``.
 
-    from rl4eng.train import rebuild_agent
-
-    payload = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
-    run_cfg = OmegaConf.create(payload["config"])
-    agent, eval_env = rebuild_agent(run_cfg, payload, device=cfg.device)
-    from rl4eng.evaluate import comparison_table, evaluate, reference_policies, write_outputs
-
-    policies = reference_policies(eval_env, tune_seed=run_cfg.tune_seed)
-    policies[agent.name] = agent.eval_policy
-    evaluation = evaluate(
-        policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
-    )
-    header = {
-        "env": eval_env.name,
-        "algo": agent.name,
-        "seed": int(run_cfg.seed),
-        "checkpoint": str(resolve_checkpoint(cfg.checkpoint)),
-        "train": {"frames": int(payload["train"]["frames"])},
-        "env_params": payload["env_config"],  # the env the agent ran on (discrete for dqn)
-    }
-    results = write_outputs(
-        out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
-    )
-    print(comparison_table(eval_env.name, results["policies"]))
-    print(f"results written to {out_dir}")
-    return results["policies"][agent.name]["score"]
+    Raises:
+        ConfigError: the checkpoint is of another plant or algorithm, or does not fit the agent
+            (another network size, a hand-edited file).
+    """
+    if payload.get("algo") != agent.name:
+        raise ConfigError(
+            f"the checkpoint is a run of algo={payload.get('algo')}, not algo={agent.name}"
+        )
+    try:
+        agent.load_state_dict(payload["agent"])
+        agent.load_extra_state(payload["extra"])
+    except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as exc:
+        raise ConfigError(
+            f"the checkpoint does not fit algo={agent.name}: {str(exc).splitlines()[0]}"
+        ) from None

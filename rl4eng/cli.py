@@ -33,20 +33,17 @@ from typing import Any
 
 from hydra.experimental.callback import Callback
 
+from rl4eng.errors import ConfigError
+
 __all__ = [
     "CONF_DIR",
     "ConfigError",
-    "build_env",
     "register_preparer",
     "register_validator",
     "run_dir",
     "run_hydra",
     "task_overrides",
 ]
-
-
-class ConfigError(ValueError):
-    """A configuration value that cannot work; the message names the value and the fix."""
 
 
 def _find_conf_dir() -> Path:
@@ -307,27 +304,11 @@ def register_preparer(config_name: str, prepare: Callable[[list[str]], list[str]
     _PREPARERS[config_name] = prepare
 
 
-def _check_evaluate_checkpoint(cfg) -> None:
-    # A missing, corrupt or unsafe checkpoint is refused before any run folder is made.
-    if cfg.checkpoint is not None:
-        from rl4eng.checkpoint import load_checkpoint
-
-        load_checkpoint(cfg.checkpoint)
-
-
-#: checks of a config that always run, after the registered validator.
-_BUILTIN_CHECKS: dict[str, list[Callable[[Any], None]]] = {
-    "evaluate": [_check_evaluate_checkpoint],
-}
-
-
 def _validate(config_name: str, cfg) -> None:
-    """The registered validator of ``config_name`` and its built-in checks."""
+    """The registered validator of ``config_name``."""
     validate = _VALIDATORS.get(config_name)
     if validate is not None:
         validate(cfg)
-    for check in _BUILTIN_CHECKS.get(config_name, []):
-        check(cfg)
 
 
 def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
@@ -407,19 +388,3 @@ def run_dir() -> Path:
     from hydra.core.hydra_config import HydraConfig
 
     return Path(HydraConfig.get().runtime.output_dir)
-
-
-def build_env(env_cfg, **runtime):
-    """Build the env of an ``env`` config node, turning a bad parameter into a ConfigError."""
-    from omegaconf import OmegaConf
-
-    from rl4eng.envs import make_env
-
-    params = OmegaConf.to_container(env_cfg, resolve=True)
-    name = params.pop("name")
-    try:
-        return make_env(name, **params, **runtime)
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(
-            f"env.{exc}" if not str(exc).startswith("unknown") else str(exc)
-        ) from None

@@ -24,7 +24,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
-from rl4eng.envs import ENVS, EngineeringEnv
+from rl4eng.plants import PLANTS, EngineeringEnv
 
 __all__ = [
     "EVAL_SEED",
@@ -158,10 +158,15 @@ class TrainConfig:
 def register_configs() -> None:
     """Register every schema in Hydra's ``ConfigStore`` (idempotent)."""
     from rl4eng.agents import AGENTS
+    from rl4eng.cli import CONF_DIR  # TODO(lead): move the lookup here after issue 14 merges
 
     cs = ConfigStore.instance()
-    for name, env_cls in ENVS.items():
-        cs.store(group="env", name=f"{name}_schema", node=env_schema(env_cls))
+    for name, plant in PLANTS.items():
+        schema = env_schema(plant.env_cls)
+        cs.store(group="env", name=f"{name}_schema", node=schema)
+        if not (CONF_DIR / "env" / f"{name}.yaml").is_file():
+            # A plant registered from outside the package: `env=<name>` is its schema.
+            cs.store(group="env", name=name, node=schema)
     for name, (_, algo_cfg) in AGENTS.items():
         cs.store(group="algo", name=f"{name}_schema", node=algo_cfg)
     cs.store(group="logger", name="logger_schema", node=LoggerConfig)

@@ -25,10 +25,7 @@ if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exi
 
     exit_quietly_on_interrupt()
 
-import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,17 +36,23 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from rl4eng.envs import EngineeringEnv
+from rl4eng.checkpoint import load_checkpoint, resolve_checkpoint, restore_agent
+from rl4eng.errors import ConfigError
+from rl4eng.io import write_json
+from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
 from rl4eng.seeding import derive_seed
-from rl4eng.stats import bootstrap_ci
+from rl4eng.stats import bootstrap_ci, score
 
 __all__ = [
     "Evaluation",
     "PolicyResult",
+    "comparison_table",
     "evaluate",
     "reference_policies",
     "rollout_episodes",
+    "score_against",
     "write_json",
+    "write_outputs",
 ]
 
 
@@ -79,9 +82,7 @@ class Evaluation:
             return None
         ref = float(self.results[self.reference].returns.double().mean())
         opt = float(self.results["optimal"].returns.double().mean())
-        if abs(opt - ref) < 1e-12:
-            return None
-        return (float(np.mean(np.asarray(returns, dtype=np.float64))) - ref) / (opt - ref)
+        return score(float(np.mean(np.asarray(returns, dtype=np.float64))), ref, opt)
 
     def summary(self) -> dict[str, dict[str, Any]]:
         """JSON-ready statistics per policy: means, 95% bootstrap intervals, score, metrics."""
@@ -96,40 +97,28 @@ class Evaluation:
                 "return_mean": float(returns.mean()),
                 "return_ci95": list(bootstrap_ci(returns)),
                 "return_std": float(returns.std()),
-                "score": None,
+                "score": self.score(returns) if have_score else None,
                 "score_ci95": None,
             }
-            if have_score and abs(opt.mean() - ref.mean()) > 1e-12:
-                entry["score"] = self.score(returns)
-
-                def _score(r, rr, ro):
-                    return (r.mean(-1) - rr.mean(-1)) / (ro.mean(-1) - rr.mean(-1))
-
-                # Paired bootstrap: the same resampled starts for the policy, reference and optimum.
+            if entry["score"] is not None:
                 if name in (self.reference, "optimal"):
                     entry["score_ci95"] = [entry["score"], entry["score"]]
                 else:
-                    entry["score_ci95"] = list(bootstrap_ci((returns, ref, opt), _score))
+                    # Paired bootstrap: the same resampled starts for the policy, reference and
+                    # optimum.
+                    entry["score_ci95"] = list(
+                        bootstrap_ci(
+                            (returns, ref, opt),
+                            lambda r, rr, ro: score(r.mean(-1), rr.mean(-1), ro.mean(-1)),
+                        )
+                    )
             metrics = {k: v.double().numpy() for k, v in res.metrics.items()}
             entry["metrics"] = {k: float(v.mean()) for k, v in metrics.items()}
             entry["metrics_ci95"] = {k: list(bootstrap_ci(v)) for k, v in metrics.items()}
             entry["returns"] = [float(r) for r in returns]
             out[name] = entry
-        if "hold" in out and self.env_name == "battery":
-            _battery_savings(out)
+        get_plant(self.env_name).derive_metrics(out)
         return out
-
-
-def _battery_savings(summary: dict[str, dict[str, Any]]) -> None:
-    """Add battery savings vs hold and the share of the optimal savings captured."""
-    hold_cost = summary["hold"]["metrics"]["daily_cost"]
-    optimal = summary.get("optimal")
-    best = hold_cost - optimal["metrics"]["daily_cost"] if optimal else None
-    for entry in summary.values():
-        savings = hold_cost - entry["metrics"]["daily_cost"]
-        entry["metrics"]["savings_vs_hold"] = savings
-        if best is not None and best > 1e-12:
-            entry["metrics"]["optimal_savings_share"] = savings / best
 
 
 def rollout_episodes(
@@ -181,7 +170,7 @@ def evaluate(
         raise ValueError(f"episodes={episodes} is invalid: it must be > 0")
     eval_env = env.with_batch(episodes, seed=0)
     stream = derive_seed(seed, "eval")
-    evaluation = Evaluation(env.name, episodes, seed, env.reference_policy)
+    evaluation = Evaluation(env.name, episodes, seed, plant_of(env).reference)
     for name, policy in policies.items():
         # A policy with its own random stream (the random baseline) restarts it, so that every
         # evaluation of it is reproducible and paired, however often it was evaluated before.
@@ -200,102 +189,65 @@ def evaluate(
     return evaluation
 
 
-def optimum_is_exact(env: EngineeringEnv) -> bool:
-    """False when ``env`` is stochastic and ``"optimal"`` is the DP of its noise-free plant."""
-    return not getattr(env, "stochastic", False)
-
-
-def reference_policies(env: EngineeringEnv, *, tune_seed: int = 12345) -> dict[str, Any]:
+def reference_policies(
+    env: EngineeringEnv, *, tune_seed: int = 12345, trained_on: EngineeringEnv | None = None
+) -> dict[str, Any]:
     """Every baseline of ``env``'s plant and its optimum, by their result names.
 
-    The dynamic programme solves the deterministic plant. With measurement noise or a
-    disturbance switched on, ``"optimal"`` is the DP policy of the *noise-free* plant run on the
-    noisy one (certainty equivalence): a strong controller, no longer a bound, so a learner may
-    score above 1. :func:`optimum_is_exact` tells which, and the written results say so.
+    Args:
+        env: the plant the policies run on.
+        tune_seed: seed of the training starts the tuned baselines are tuned on.
+        trained_on: the plant an agent was trained on, when ``env`` differs from it. Each tuned
+            baseline then also appears as ``<name>_frozen``: tuned for the training plant, the
+            same handicap the frozen agent has, beside the one re-tuned for ``env``.
     """
-    from rl4eng.baselines import make_baselines
-    from rl4eng.optimal import make_optimal
-
-    policies = dict(make_baselines(env, tune_seed=derive_seed(tune_seed, "tune") % (2**31)))
-    if optimum_is_exact(env):
-        policies["optimal"] = make_optimal(env)
-    else:
-        # Convention: the noise parameters of a plant are the ones named *_std.
-        nominal = {k: (0.0 if k.endswith("_std") else v) for k, v in env.params.items()}
-        policies["optimal"] = make_optimal(type(env)(**nominal, batch_size=env.batch_size))
+    plant = plant_of(env)
+    seed = derive_seed(tune_seed, "tune") % (2**31)
+    policies = dict(plant.baselines(env, tune_seed=seed))
+    if trained_on is not None:
+        frozen = plant.baselines(env, tune_seed=seed, tuned_on=trained_on)
+        policies.update({f"{name}_frozen": frozen[name] for name in plant.tuned_baselines})
+    policies["optimal"] = plant.optimum(env)
     return policies
 
 
+def score_against(value: float, returns: Mapping[str, float], reference: str) -> float | None:
+    """The score of a mean return ``value`` against the mean ``returns`` of the references."""
+    ref, opt = returns.get(reference), returns.get("optimal")
+    return None if ref is None or opt is None else score(value, ref, opt)
+
+
 # ---------------------------------------------------------------------------------- writing results
-def write_json(path: str | Path, data: Any) -> None:
-    """Write ``data`` as JSON atomically (temporary file, then rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, default=_json_default)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    if isinstance(value, torch.Tensor):
-        return value.tolist()
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")
-
-
-#: the metric columns of comparison.md, per env: (key, header, format).
-TABLE_METRICS: dict[str, list[tuple[str, str, str]]] = {
-    "tank": [
-        ("mse", "MSE (m²)", "{:.4f}"),
-        ("iae", "IAE (m·s)", "{:.2f}"),
-        ("overshoot", "overshoot (m)", "{:.3f}"),
-        ("settling_time", "settling (s)", "{:.1f}"),
-        ("inflow_total_variation", "inflow TV (m³/s)", "{:.2f}"),
-    ],
-    "battery": [
-        ("daily_cost", "daily cost ($)", "{:.4f}"),
-        ("savings_vs_hold", "savings vs hold ($)", "{:.4f}"),
-        ("optimal_savings_share", "share of optimal savings", "{:.1%}"),
-        ("energy_throughput", "throughput (kWh)", "{:.1f}"),
-    ],
-    "gridworld": [
-        ("success", "success", "{:.0%}"),
-        ("pit", "pit", "{:.0%}"),
-        ("steps", "steps", "{:.1f}"),
-    ],
-}
-
-
-def comparison_table(env_name: str, summary: Mapping[str, Mapping[str, Any]]) -> str:
-    """Markdown table of a results summary, best score first."""
-    columns = TABLE_METRICS.get(env_name, [])
-    header = ["policy", "return (95% CI)", "score (95% CI)"] + [c[1] for c in columns]
+def comparison_table(plant: Plant, summary: Mapping[str, Mapping[str, Any]]) -> str:
+    """Markdown table of a results summary, best score first, with the plant's metrics."""
+    header = ["policy", "return (95% CI)", "score (95% CI)"] + [m.header for m in plant.metrics]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
 
     def order(item):
-        score = item[1].get("score")
-        return -(score if score is not None else item[1]["return_mean"])
+        value = item[1].get("score")
+        return -(value if value is not None else item[1]["return_mean"])
 
     for name, entry in sorted(summary.items(), key=order):
         lo, hi = entry["return_ci95"]
         row = [f"`{name}`", f"{entry['return_mean']:.3f} [{lo:.3f}, {hi:.3f}]"]
-        score = entry.get("score")
-        if score is None:
+        value = entry.get("score")
+        if value is None:
             row.append("–")
         else:
             slo, shi = entry["score_ci95"]
-            row.append(f"{score:.3f} [{slo:.3f}, {shi:.3f}]")
-        for key, _, fmt in columns:
-            value = entry["metrics"].get(key)
-            row.append("–" if value is None or not math.isfinite(value) else fmt.format(value))
+            row.append(f"{value:.3f} [{slo:.3f}, {shi:.3f}]")
+        for metric in plant.metrics:
+            value = entry["metrics"].get(metric.key)
+            ok = value is not None and math.isfinite(value)
+            row.append(metric.fmt.format(value) if ok else "–")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
+
+
+def plant_changes(trained: Mapping[str, Any], judged: Mapping[str, Any]) -> dict[str, list[Any]]:
+    """The env parameters that differ between two env configs: ``{key: [trained, judged]}``."""
+    keys = sorted(set(trained) | set(judged))
+    return {k: [trained.get(k), judged.get(k)] for k in keys if trained.get(k) != judged.get(k)}
 
 
 def write_outputs(
@@ -311,46 +263,54 @@ def write_outputs(
 
     ``results.json`` is written last and atomically: its presence means the run finished.
     """
+    plant = plant_of(env)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = evaluation.summary()
     results = dict(header)
+    results["plant"] = plant.describe()
     results["eval"] = {"episodes": evaluation.episodes, "seed": evaluation.seed}
     results["reference"] = evaluation.reference
-    results["optimal_is_exact"] = optimum_is_exact(env)
+    results["optimal_is_exact"] = plant.optimum_is_exact(env)
+    results["optimal_note"] = plant.optimum_note(env)
     results["policies"] = summary
-    table = comparison_table(env.name, summary)
-    title = f"# {env.name}: paired comparison on {evaluation.episodes} evaluation starts\n\n"
+    table = comparison_table(plant, summary)
+    title = f"# {plant.title}: paired comparison on {evaluation.episodes} evaluation starts\n\n"
     note = (
         f"Score: 0 = `{evaluation.reference}`, 1 = `optimal` (dynamic programming). "
         "Intervals: 95% bootstrap over the shared starts.\n\n"
     )
-    if not optimum_is_exact(env):
-        note += (
-            "**The plant is stochastic**: `optimal` is the DP policy of the noise-free plant, run on "
-            "the noisy one and reading the true state: a strong controller but not a bound; scores "
-            "above 1 are possible.\n\n"
-        )
+    if results["optimal_note"]:
+        note += results["optimal_note"] + "\n\n"
+    changed = results.get("env_changed")
+    if changed:
+        note += changed_plant_line(changed) + "\n\n"
     (out_dir / "comparison.md").write_text(title + note + table)
     if plots:
-        from rl4eng import plots as plotting
-
         trajectories = {
             n: r.trajectory for n, r in evaluation.results.items() if r.trajectory is not None
         }
         alive = {n: r.alive for n, r in evaluation.results.items() if r.alive is not None}
-        written = plotting.plot_trajectories(
-            env.with_batch(1), trajectories, alive, out_dir, policies=policies
+        written = plant.plot_trajectories(
+            env.with_batch(1), trajectories, alive, out_dir, policies=policies or {}
         )
         results["plots"] = [Path(p).name for p in written]
     write_json(out_dir / "results.json", results)
     return results
 
 
+def changed_plant_line(changed: Mapping[str, list[Any]]) -> str:
+    """One line saying that the plant judged differs from the training plant, and how."""
+    diffs = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items())
+    return (
+        f"**The plant differs from training**: {diffs}. `*_frozen` baselines are tuned for the "
+        "training plant (the agent's handicap); the others and `optimal` for this one."
+    )
+
+
+# ---------------------------------------------------------------------------------- the command
 def validate(cfg) -> None:
     """Raise ``ConfigError`` for evaluation settings that cannot work (before any work starts)."""
-    from rl4eng.cli import ConfigError, build_env
-
     for ok, key, value, rule in (
         (cfg.eval.episodes > 0, "eval.episodes", cfg.eval.episodes, "> 0"),
         (cfg.threads > 0, "threads", cfg.threads, "> 0"),
@@ -359,32 +319,130 @@ def validate(cfg) -> None:
             raise ConfigError(f"{key}={value} is invalid: it must be {rule}")
     if cfg.checkpoint is None:
         build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
+    else:
+        _judged_envs(cfg, load_checkpoint(cfg.checkpoint))
+
+
+def prepare_checkpoint(args: list[str]) -> list[str]:
+    """``rl4eng.evaluate checkpoint=PATH``: the command line Hydra runs.
+
+    The plant is the checkpoint's: ``env=`` is added (``env.<param>=...`` overrides then compose
+    against that plant), and must name it if given. The run folder is named after the agent's
+    plant and algorithm, ``outputs/evaluate/<env>_<algo>/<date>_<time>``, unless given.
+    """
+    overrides = [a for a in args if not a.startswith("-") and "=" in a]
+
+    def values(key: str) -> list[str]:
+        return [o.split("=", 1)[1] for o in overrides if o.split("=", 1)[0].lstrip("+~") == key]
+
+    given = values("checkpoint")
+    if not given or given[-1] in ("", "null", "None"):
+        return args
+    payload = load_checkpoint(given[-1])
+    name, algo = payload["env_config"]["name"], payload["config"]["algo"]["name"]
+    asked = values("env")
+    if asked and asked[-1] != name:
+        raise ConfigError(
+            f"checkpoint={given[-1]} is an agent of env={name}, but env={asked[-1]} names another "
+            f"plant: drop env=... (change the plant with env.<param>=... overrides instead)"
+        )
+    extra = [] if asked else [f"env={name}"]
+    if not values("hydra.run.dir"):
+        extra.append(f"hydra.run.dir=outputs/evaluate/{name}_{algo}/${{now:%Y-%m-%d_%H-%M-%S}}")
+    return [*args, *extra]
+
+
+def _judged_envs(cfg, payload: Mapping[str, Any]) -> tuple[Any, dict, dict]:
+    """The saved agent, the training plant's env config and the judged one (``env.*`` on top)."""
+    from omegaconf import OmegaConf
+
+    from rl4eng.agents import build_agent
+    from rl4eng.cli import task_overrides
+
+    trained = dict(payload["env_config"])
+    judged = dict(trained)
+    for override in task_overrides():
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key.startswith("env."):
+            param = key.removeprefix("env.")
+            value = OmegaConf.select(cfg.env, param)
+            judged[param] = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+    run_cfg = OmegaConf.create(payload["config"])
+    agent, _ = build_agent(run_cfg, OmegaConf.create(trained), device=cfg.device)
+    restore_agent(agent, payload)
+    trained_env, judged_env = build_env(trained, batch_size=1), build_env(judged, batch_size=1)
+    reads = tuple(agent.eval_policy.in_keys)
+    problem = plant_of(trained_env).variant_error(trained_env, judged_env, reads=reads)
+    if problem is not None:
+        changes = plant_changes(trained, judged)
+        raise ConfigError(
+            f"the agent of checkpoint={cfg.checkpoint} cannot act on this plant: {problem} "
+            f"(changed: {', '.join(changes)}); change only parameters that keep what the agent "
+            "observes and does"
+        )
+    return agent, trained, judged
+
+
+def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
+    """``python -m rl4eng.evaluate checkpoint=PATH [env.<param>=...]``: a saved agent judged.
+
+    The agent is rebuilt as it was trained and judged on the checkpoint's plant, or on the plant
+    the ``env.*`` overrides make of it, beside the baselines and the optimum of the judged plant.
+    """
+    payload = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
+    agent, trained, judged = _judged_envs(cfg, payload)
+    run_cfg = payload["config"]
+    changed = plant_changes(trained, judged)
+    eval_env = build_env(judged, batch_size=1, device=cfg.device)
+    trained_env = build_env(trained, batch_size=1, device=cfg.device) if changed else None
+    policies = reference_policies(eval_env, tune_seed=run_cfg["tune_seed"], trained_on=trained_env)
+    policies[agent.name] = agent.eval_policy
+    evaluation = evaluate(
+        policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
+    )
+    header = {
+        "env": eval_env.name,
+        "algo": agent.name,
+        "seed": int(run_cfg["seed"]),
+        "checkpoint": str(resolve_checkpoint(cfg.checkpoint)),
+        "train": {"frames": int(payload["train"]["frames"])},
+        "train_env_params": trained,
+        "env_params": judged,
+        "env_changed": changed,
+    }
+    results = write_outputs(
+        out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
+    )
+    print(comparison_table(plant_of(eval_env), results["policies"]))
+    if changed:
+        print(changed_plant_line(changed).replace("**", ""))
+    print(f"results written to {out_dir}")
+    return results["policies"][agent.name]["score"]
 
 
 def main() -> None:
     """Entry point of ``python -m rl4eng.evaluate``."""
-    from rl4eng.cli import register_validator, run_hydra
+    from rl4eng.cli import register_preparer, register_validator, run_hydra
 
     register_validator("evaluate", validate)
+    register_preparer("evaluate", prepare_checkpoint)
     run_hydra(_evaluate_job, config_name="evaluate")
 
 
 def _evaluate_job(cfg) -> float | None:
-    from rl4eng.cli import build_env, run_dir
+    from omegaconf import OmegaConf
+
+    from rl4eng.cli import run_dir
 
     out_dir = run_dir()
     torch.set_num_threads(cfg.threads)
     if cfg.checkpoint is not None:
-        from rl4eng.checkpoint import evaluate_checkpoint
-
         return evaluate_checkpoint(cfg, out_dir)
     env = build_env(cfg.env, batch_size=1, device=cfg.device)
     policies = reference_policies(env, tune_seed=cfg.tune_seed)
     evaluation = evaluate(
         policies, env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
     )
-    from omegaconf import OmegaConf
-
     header = {
         "env": env.name,
         "algo": None,
@@ -394,7 +452,7 @@ def _evaluate_job(cfg) -> float | None:
     results = write_outputs(
         out_dir, env, evaluation, header, policies=policies, plots=cfg.eval.plots
     )
-    print(comparison_table(env.name, results["policies"]))
+    print(comparison_table(plant_of(env), results["policies"]))
     print(f"results written to {out_dir}")
     return None
 

@@ -18,7 +18,7 @@ id                         plant          spaces (defaults)
 =========================  =============  ======================================================
 
 Every keyword argument of ``gymnasium.make`` is a physical parameter of the plant's TorchRL env
-(:class:`~rl4eng.envs.TankLevelEnv` and friends), so the Gymnasium env *is* that env at batch size
+(:class:`~rl4eng.plants.TankLevelEnv` and friends), so the Gymnasium env *is* that env at batch size
 1: the same physics function, the same observation vector, the same reward and episode end. Why not
 TorchRL's ``EnvBase.register_gym``: it exposes every key of the env (including the true physical
 state) as a ``Dict`` space with a batch dimension, and its first reset fails
@@ -44,63 +44,65 @@ except ImportError as exc:  # the Gymnasium API is an optional extra
 import numpy as np
 
 if TYPE_CHECKING:
-    from rl4eng.envs import EngineeringEnv
+    from rl4eng.plants import EngineeringEnv
 
-__all__ = ["GYM_IDS", "EngineeringGymEnv", "observation_bounds", "register_envs"]
+__all__ = [
+    "GYM_IDS",
+    "EngineeringGymEnv",
+    "observation_bounds",
+    "register_envs",
+    "register_gym_id",
+]
 
-#: Gymnasium id -> rl4eng plant name (a key of ``rl4eng.envs.ENVS``).
-GYM_IDS: dict[str, str] = {
-    "rl4eng/TankLevel-v0": "tank",
-    "rl4eng/Battery-v0": "battery",
-    "rl4eng/GridWorld-v0": "gridworld",
-}
+#: Gymnasium id -> rl4eng plant name, filled by :func:`register_gym_id` (each plant declares its
+#: id; the built-in ones are registered by ``import rl4eng`` without importing torch).
+GYM_IDS: dict[str, str] = {}
 
 # Keyword arguments of the TorchRL env that a single-plant Gymnasium env must not take.
 _REJECTED = {
     "batch_size": "a Gymnasium env simulates one plant: use gymnasium.make_vec, or the TorchRL "
-    "env (rl4eng.envs.make_env) for batches",
+    "env (rl4eng.plants.make_env) for batches",
     "seed": "seed a Gymnasium env with env.reset(seed=...)",
 }
 
 
-def register_envs() -> None:
-    """Register the ids of :data:`GYM_IDS` with Gymnasium (idempotent; ``import rl4eng`` calls it).
+def register_gym_id(env_id: str, plant: str) -> None:
+    """Register ``env_id`` with Gymnasium for the plant named ``plant`` (idempotent).
 
     The entry point is a string, so registering imports neither torch nor the envs: they load at
     the first ``gymnasium.make``.
     """
-    for env_id, plant in GYM_IDS.items():
-        if env_id in gymnasium.registry:
-            continue
-        gymnasium.register(
-            id=env_id,
-            entry_point="rl4eng.gymnasium_env:EngineeringGymEnv",
-            kwargs={"plant": plant},
-            # No TimeLimit wrapper: the env truncates at its own ``max_steps`` (a parameter).
-            max_episode_steps=None,
-        )
+    GYM_IDS[env_id] = plant
+    if env_id in gymnasium.registry:
+        return
+    gymnasium.register(
+        id=env_id,
+        entry_point="rl4eng.gymnasium_env:EngineeringGymEnv",
+        kwargs={"plant": plant},
+        # No TimeLimit wrapper: the env truncates at its own ``max_steps`` (a parameter).
+        max_episode_steps=None,
+    )
+
+
+def register_envs(ids: dict[str, str]) -> None:
+    """Register every ``{gym id: plant name}`` of ``ids`` (``import rl4eng`` calls it)."""
+    for env_id, plant in ids.items():
+        register_gym_id(env_id, plant)
 
 
 def observation_bounds(plant: EngineeringEnv) -> tuple[np.ndarray, np.ndarray]:
     """Finite bounds ``(low, high)`` (float32) of ``plant``'s ``observation`` vector.
 
-    They follow from the physics: the tank level lies in ``[0, level_max]`` (the env clips it, the
-    measured level too), every setpoint in ``(0, level_max]``; the battery's features are
-    fractions, a sine and cosine, and prices from its price table; the grid world's is one-hot.
-    A plant not listed here gets infinite bounds.
+    They are the plant's declaration (:meth:`rl4eng.plants.Plant.observation_bounds`); a plant
+    that declares none gets infinite bounds.
     """
-    n = int(plant.observation_spec["observation"].shape[-1])
-    if plant.name == "tank":
-        top = plant.level_max
-        low, high = [0.0, -top, 0.0], [top, top, top]
-    elif plant.name == "battery":
-        p_lo, p_hi = min(plant.prices_list), max(plant.prices_list)
-        low = [0.0, -1.0, -1.0, 0.0, p_lo, p_lo]
-        high = [1.0, 1.0, 1.0, 1.0, p_hi, p_hi]
-    elif plant.name == "gridworld":
-        low, high = [0.0] * n, [1.0] * n
-    else:
-        low, high = [-np.inf] * n, [np.inf] * n
+    from rl4eng.plants import plant_of
+
+    bounds = plant_of(plant).observation_bounds(plant)
+    if bounds is None:
+        n = int(plant.observation_spec["observation"].shape[-1])
+        return np.full(n, -np.inf, np.float32), np.full(n, np.inf, np.float32)
+    low, high = bounds
     return np.asarray(low, dtype=np.float32), np.asarray(high, dtype=np.float32)
 
 
@@ -132,7 +134,7 @@ class EngineeringGymEnv(gymnasium.Env):
     ) -> None:
         # Imported here, not at module level: ``import rl4eng`` registers the ids through this
         # module and must stay light (torchrl alone takes seconds to import).
-        from rl4eng.envs import EngineeringEnv, make_env
+        from rl4eng.plants import EngineeringEnv, make_env
 
         for key, fix in _REJECTED.items():
             if key in params:

@@ -1,4 +1,7 @@
-"""The plots a control engineer looks at: trajectories, policies, learning curves, score tables.
+"""The plots shared by every plant: learning curves and score bars, and the figures' helpers.
+
+Each plant draws its own trajectory figure (``rl4eng/plants/<name>/figures.py``) with the helpers
+here; its declaration's ``plot_trajectories`` is what the evaluation harness calls.
 
 Every function writes one PNG (dpi 120) and returns its path; nothing is shown on screen, so the
 module works on headless machines and inside the evaluation harness. A policy keeps the same
@@ -25,8 +28,6 @@ from typing import TYPE_CHECKING, Any  # noqa: E402
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.colors import ListedColormap  # noqa: E402
-from matplotlib.patches import Patch, Rectangle  # noqa: E402
 from matplotlib.ticker import EngFormatter, MaxNLocator  # noqa: E402
 
 # torch, tensordict and torchrl load only where a plot needs them, so that the sweep report
@@ -36,15 +37,15 @@ if TYPE_CHECKING:
     from tensordict import TensorDictBase
 
 __all__ = [
-    "gridworld_action_grid",
-    "plot_battery_trajectories",
-    "plot_gridworld_policies",
+    "check_episode",
+    "legend",
     "plot_learning_curve",
     "plot_learning_curves_by_env",
     "plot_score_bars",
-    "plot_tank_trajectories",
-    "plot_trajectories",
     "policy_style",
+    "save_figure",
+    "steps_alive",
+    "to_numpy",
 ]
 
 DPI = 120
@@ -80,10 +81,6 @@ _EXTRA_COLORS = (
 # process, so a harness run that draws several plots colours them consistently.
 _ASSIGNED: dict[str, str] = {}
 
-#: colours of the battery actions 0 charge, 1 hold, 2 discharge.
-BATTERY_ACTION_COLORS = ("tab:green", "#bdbdbd", "tab:red")
-BATTERY_ACTION_NAMES = ("charge", "hold", "discharge")
-
 # Names whose horizontal line marks the optimum (drawn black dashed).
 _OPTIMUM_NAMES = ("optimal", "optimum")
 
@@ -108,7 +105,7 @@ def policy_style(name: str) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------- helpers
-def _save(fig: plt.Figure, path: str | Path) -> Path:
+def save_figure(fig: plt.Figure, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -119,11 +116,11 @@ def _save(fig: plt.Figure, path: str | Path) -> Path:
     return path
 
 
-def _np(x: torch.Tensor) -> np.ndarray:
+def to_numpy(x: torch.Tensor) -> np.ndarray:
     return x.detach().cpu().double().numpy()
 
 
-def _n_alive(alive: Mapping[str, torch.Tensor] | None, name: str, episode: int, t: int) -> int:
+def steps_alive(alive: Mapping[str, torch.Tensor] | None, name: str, episode: int, t: int) -> int:
     """Steps of ``episode`` inside its first episode (the mask is a prefix of the time axis)."""
     if alive is None or name not in alive:
         return t
@@ -133,7 +130,7 @@ def _n_alive(alive: Mapping[str, torch.Tensor] | None, name: str, episode: int, 
     return int(dead[0]) if len(dead) else int(mask.shape[0])
 
 
-def _check_episode(trajectories: Mapping[str, TensorDictBase], episode: int) -> None:
+def check_episode(trajectories: Mapping[str, TensorDictBase], episode: int) -> None:
     if not trajectories:
         raise ValueError("trajectories is empty: give at least one policy's trajectory")
     for name, traj in trajectories.items():
@@ -149,357 +146,10 @@ def _check_episode(trajectories: Mapping[str, TensorDictBase], episode: int) -> 
             )
 
 
-def _legend(ax: plt.Axes, **kwargs: Any) -> None:
+def legend(ax: plt.Axes, **kwargs: Any) -> None:
     kwargs.setdefault("fontsize", 8)
     kwargs.setdefault("framealpha", 0.9)
     ax.legend(**kwargs)
-
-
-# ---------------------------------------------------------------------------------- tank
-def plot_tank_trajectories(
-    env: Any,
-    trajectories: Mapping[str, TensorDictBase],
-    alive: Mapping[str, torch.Tensor],
-    path: str | Path,
-    *,
-    episode: int = 0,
-) -> Path:
-    """Level and inflow of every policy over one tank episode, from the same start.
-
-    Top panel: the level (m) of each policy, with the setpoint as a red dashed line. Bottom panel:
-    the commanded inflow (m^3/s) of each policy as a step plot (it is held over each ``dt``).
-
-    Args:
-        env: the :class:`~rl4eng.envs.tank.TankLevelEnv` the trajectories come from (any batch
-            size; only its parameters and :meth:`_inflow_history` are used).
-        trajectories: policy name -> TensorDict of batch shape ``(episodes, T)``.
-        alive: policy name -> bool ``(episodes, T)`` mask of the steps of the first episode.
-        path: PNG file to write.
-        episode: which episode (the same start for every policy) to draw.
-
-    Returns:
-        The path written.
-    """
-    _check_episode(trajectories, episode)
-    dt = float(env.dt)
-    fig, (ax_level, ax_flow) = plt.subplots(
-        2, 1, figsize=(8.5, 6.0), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
-    )
-    starts = []
-    t_end = 0.0
-    setpoint_drawn = False
-    for name, traj in trajectories.items():
-        n = _n_alive(alive, name, episode, traj.batch_size[1])
-        if n == 0:
-            continue
-        ep = traj[episode, :n]
-        level = np.concatenate([_np(ep["level"][:1, 0]), _np(ep["next", "level"][:, 0])])
-        starts.append(float(level[0]))
-        time = np.arange(n + 1) * dt
-        t_end = max(t_end, float(time[-1]))
-        if not setpoint_drawn:
-            # The setpoint in force while each step is taken (it may step, see setpoint_steps):
-            # a step plot with the last value carried to the end of the horizon.
-            sp = _np(ep["setpoint"][:, 0])
-            ax_level.step(
-                time,
-                np.append(sp, sp[-1]),
-                where="post",
-                color="red",
-                linestyle="--",
-                linewidth=1.2,
-                label="setpoint",
-                zorder=1,
-            )
-            setpoint_drawn = True
-        style = policy_style(name)
-        ax_level.plot(time, level, label=name, linewidth=1.8, **style)
-        inflow = _np(env._inflow_history(ep))
-        ax_flow.step(
-            time, np.append(inflow, inflow[-1]), where="post", label=name, linewidth=1.5, **style
-        )
-    if starts:
-        same = max(starts) - min(starts) < 1e-6
-        start_text = f"start level $h_0$ = {starts[0]:.2f} m" + (
-            "" if same else " (starts differ!)"
-        )
-    else:
-        start_text = "no steps alive"
-    ax_level.set_title(f"Tank level control, episode {episode}: {start_text}")
-    ax_level.set_ylabel("level h (m)")
-    ax_level.grid(True, alpha=0.3)
-    # One legend, outside the axes so it never hides a trajectory; the inflow panel uses the
-    # same colours and needs none.
-    _legend(ax_level, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
-    ax_flow.set_ylabel("inflow $F_{in}$ (m$^3$/s)")
-    ax_flow.set_xlabel("time (s)")
-    ax_flow.grid(True, alpha=0.3)
-    ax_flow.set_xlim(0.0, t_end if t_end > 0 else None)
-    max_inflow = float(getattr(env, "max_inflow", 0.0))
-    if max_inflow > 0:
-        ax_flow.set_ylim(-0.05 * max_inflow, 1.08 * max_inflow)
-    fig.tight_layout()
-    return _save(fig, path)
-
-
-# ---------------------------------------------------------------------------------- battery
-def plot_battery_trajectories(
-    env: Any,
-    trajectories: Mapping[str, TensorDictBase],
-    alive: Mapping[str, torch.Tensor],
-    path: str | Path,
-    *,
-    episode: int = 0,
-) -> Path:
-    """Prices, state of charge and actions of every policy over one battery day.
-
-    Top: the hourly price ($/kWh) as bars, each over the hour it applies to. Middle: the state of
-    charge (kWh) of each policy at hours 0..24 (the start included), with the capacity dashed; the
-    legend gives each policy's daily cost. Bottom: one row of coloured cells per policy, its
-    action in each hour (green charge, grey hold, red discharge).
-
-    Args:
-        env: the :class:`~rl4eng.envs.battery.BatteryEnv` the trajectories come from.
-        trajectories: policy name -> TensorDict of batch shape ``(episodes, T)``.
-        alive: policy name -> bool ``(episodes, T)`` mask of the steps of the first episode.
-        path: PNG file to write.
-        episode: which episode (the same start for every policy) to draw.
-
-    Returns:
-        The path written.
-    """
-    _check_episode(trajectories, episode)
-    hours = int(env.hours)
-    names = list(trajectories)
-    fig, (ax_price, ax_soc, ax_act) = plt.subplots(
-        3,
-        1,
-        figsize=(9.0, 6.2 + 0.22 * len(names)),
-        sharex=True,
-        gridspec_kw={"height_ratios": [1.3, 2.5, 0.22 * len(names) + 0.3]},
-    )
-    prices = _np(env.prices)
-    ax_price.bar(
-        np.arange(hours), prices, width=0.9, align="edge", color="tab:olive", edgecolor="none"
-    )
-    ax_price.set_ylabel("price ($/kWh)")
-    ax_price.grid(True, axis="y", alpha=0.3)
-
-    # Action cells: NaN marks hours after the episode ended (drawn blank).
-    actions = np.full((len(names), hours), np.nan)
-    starts = []
-    for row, name in enumerate(names):
-        traj = trajectories[name]
-        n = min(_n_alive(alive, name, episode, traj.batch_size[1]), hours)
-        if n == 0:
-            continue
-        ep = traj[episode, :n]
-        charge = np.concatenate([_np(ep["charge"][:1, 0]), _np(ep["next", "charge"][:, 0])])
-        starts.append(float(charge[0]))
-        cost = -float(ep["next", "reward"].sum())
-        ax_soc.plot(
-            np.arange(n + 1),
-            charge,
-            marker="o",
-            markersize=3,
-            linewidth=1.6,
-            label=f"{name}: ${cost:.3f}/day",
-            **policy_style(name),
-        )
-        actions[row, :n] = _np(ep["action"].reshape(n))
-    ax_soc.axhline(
-        float(env.capacity), color="black", linestyle=":", linewidth=1.2, label="capacity"
-    )
-    ax_soc.set_ylim(-0.04 * env.capacity, 1.12 * env.capacity)
-    ax_soc.set_ylabel("state of charge (kWh)")
-    ax_soc.grid(True, alpha=0.3)
-    _legend(
-        ax_soc,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        borderaxespad=0.0,
-        title="daily cost",
-        title_fontsize=8,
-    )
-
-    cmap = ListedColormap(BATTERY_ACTION_COLORS).with_extremes(bad="white")
-    ax_act.imshow(
-        np.ma.masked_invalid(actions),
-        cmap=cmap,
-        vmin=-0.5,
-        vmax=2.5,
-        aspect="auto",
-        interpolation="nearest",
-        extent=(0, hours, len(names) - 0.5, -0.5),
-    )
-    # White separators between the cells, so consecutive equal actions still read as hours.
-    for h in range(1, hours):
-        ax_act.axvline(h, color="white", linewidth=0.6)
-    for r in range(1, len(names)):
-        ax_act.axhline(r - 0.5, color="white", linewidth=2.0)
-    ax_act.set_yticks(range(len(names)), names, fontsize=8)
-    ax_act.set_xlabel("hour of day (h)")
-    ax_act.set_xlim(0, hours)
-    ax_act.set_xticks(range(0, hours + 1, 3 if hours >= 12 else 1))
-    handles = [
-        Patch(color=c, label=lbl)
-        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
-    ]
-    ax_act.legend(
-        handles=handles,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        borderaxespad=0.0,
-        fontsize=8,
-        title="action",
-        title_fontsize=8,
-    )
-    if starts:
-        same = max(starts) - min(starts) < 1e-6
-        start_text = f"start charge {starts[0]:.2f} kWh ({starts[0] / env.capacity:.0%})" + (
-            "" if same else " (starts differ!)"
-        )
-    else:
-        start_text = "no steps alive"
-    ax_price.set_title(f"Battery arbitrage, episode {episode}: {start_text}")
-    fig.tight_layout()
-    return _save(fig, path)
-
-
-# ---------------------------------------------------------------------------------- grid world
-def _skip_policy(name: str) -> bool:
-    # A random policy has no meaningful arrow: its deterministic mode is arbitrary.
-    return name.lower().startswith("random")
-
-
-def _action_index(action: torch.Tensor, n_cells: int, n_actions: int) -> torch.Tensor:
-    """Action indices ``(n_cells,)`` from an index tensor or a one-hot / score tensor."""
-    import torch
-
-    if action.dtype.is_floating_point or action.dtype == torch.bool:
-        if action.dim() >= 2 and action.shape[-1] == n_actions:
-            # One-hot (or action-value) layout: the chosen action is the largest entry.
-            return action.reshape(n_cells, n_actions).float().argmax(-1)
-        action = action.round()
-    return action.reshape(n_cells).long()
-
-
-def gridworld_action_grid(env: Any, policy: Any) -> torch.Tensor:
-    """The deterministic action of ``policy`` in every cell of ``env``'s grid world.
-
-    Builds a batched copy of the env with one plant per cell, places plant ``y * size + x`` at
-    cell ``(x, y)`` and runs the policy once in deterministic exploration mode.
-
-    Args:
-        env: a :class:`~rl4eng.envs.gridworld.GridWorldEnv` (any batch size).
-        policy: a TensorDict module that writes ``"action"`` (0 up, 1 right, 2 down, 3 left).
-
-    Returns:
-        int64 tensor ``(size, size)`` indexed ``[y, x]``.
-    """
-    import torch
-    from tensordict import TensorDict, TensorDictBase
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    size = int(env.size)
-    n = size * size
-    genv = env.with_batch(n)
-    genv.reset()
-    cells = torch.arange(n, device=genv.device)
-    genv.position[:] = torch.stack([cells % size, cells // size], dim=-1)
-    # _observe rebuilds every key (observation, state, position) from the new positions; the done
-    # flags are added as EngineeringEnv._reset does.
-    out = genv._observe()
-    false = torch.zeros((n, 1), dtype=torch.bool, device=genv.device)
-    out.update(done=false, terminated=false.clone(), truncated=false.clone())
-    td = TensorDict(out, batch_size=genv.batch_size, device=genv.device)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        result = policy(td)
-    if not isinstance(result, TensorDictBase):
-        result = td
-    action = _action_index(result.get("action"), n, 4)
-    return action.reshape(size, size).cpu()
-
-
-def _draw_grid(
-    ax: plt.Axes, env: Any, actions: torch.Tensor | None, title: str, title_color: str = "black"
-) -> None:
-    size = int(env.size)
-    special = {tuple(env.goal): ("G", "#c7e9c0"), tuple(env.pit): ("X", "#fcbba1")}
-    for (x, y), (_, face) in special.items():
-        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, facecolor=face, edgecolor="none"))
-    sx, sy = env.start
-    ax.add_patch(Rectangle((sx - 0.5, sy - 0.5), 1, 1, facecolor="#deebf7", edgecolor="none"))
-    for k in range(size + 1):
-        ax.axhline(k - 0.5, color="0.6", linewidth=0.8)
-        ax.axvline(k - 0.5, color="0.6", linewidth=0.8)
-    for (x, y), (text, _) in special.items():
-        color = "darkgreen" if text == "G" else "darkred"
-        ax.text(x, y, text, ha="center", va="center", fontsize=16, weight="bold", color=color)
-    ax.text(sx - 0.42, sy + 0.42, "S", ha="left", va="top", fontsize=8, color="navy")
-    if actions is not None:
-        moves = ((0, 1), (1, 0), (0, -1), (-1, 0))
-        for y in range(size):
-            for x in range(size):
-                if (x, y) in special:
-                    continue  # terminal cells: the episode ends there, no action is taken
-                a = int(actions[y, x])
-                if not 0 <= a < 4:
-                    ax.text(x, y, "?", ha="center", va="center", fontsize=12)
-                    continue
-                dx, dy = moves[a]
-                ax.annotate(
-                    "",
-                    xy=(x + 0.32 * dx, y + 0.32 * dy),
-                    xytext=(x - 0.32 * dx, y - 0.32 * dy),
-                    arrowprops={"arrowstyle": "-|>", "color": "0.15", "linewidth": 1.6},
-                )
-    ax.set_xlim(-0.5, size - 0.5)
-    # Default (non-inverted) y axis: row y = size - 1 is drawn on top, as in the chapter.
-    ax.set_ylim(-0.5, size - 0.5)
-    ax.set_aspect("equal")
-    ax.set_xticks(range(size))
-    ax.set_yticks(range(size))
-    ax.tick_params(length=0, labelsize=8)
-    ax.set_xlabel("x", fontsize=9)
-    ax.set_ylabel("y", fontsize=9)
-    ax.set_title(title, fontsize=10, color=title_color)
-    for spine in ax.spines.values():
-        spine.set_visible(False)
-
-
-def plot_gridworld_policies(env: Any, policies: Mapping[str, Any], path: str | Path) -> Path:
-    """One small grid per policy with its action arrow in each cell.
-
-    The goal ("G", green), the pit ("X", red) and the start ("S", blue) are marked; the y axis
-    points up. Policies named "random..." are skipped (their arrows mean nothing); with none left
-    the bare grid is drawn.
-
-    Args:
-        env: a :class:`~rl4eng.envs.gridworld.GridWorldEnv`.
-        policies: policy name -> TensorDict module writing ``"action"``.
-        path: PNG file to write.
-
-    Returns:
-        The path written.
-    """
-    drawn = {name: p for name, p in policies.items() if not _skip_policy(name)}
-    grids = {name: gridworld_action_grid(env, p) for name, p in drawn.items()}
-    n = max(len(grids), 1)
-    ncols = min(n, 4)
-    nrows = -(-n // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(2.9 * ncols, 3.1 * nrows + 0.4), squeeze=False)
-    flat = list(axes.flat)
-    if grids:
-        for ax, (name, grid) in zip(flat, grids.items(), strict=False):
-            _draw_grid(ax, env, grid, name, policy_style(name)["color"])
-    else:
-        _draw_grid(flat[0], env, None, "no deterministic policy")
-    for ax in flat[n:]:
-        ax.set_visible(False)
-    fig.suptitle("Grid world: greedy action per cell", fontsize=11)
-    fig.tight_layout()
-    return _save(fig, path)
 
 
 # ---------------------------------------------------------------------------------- learning
@@ -570,9 +220,9 @@ def plot_learning_curve(
     _format_frames_axis(ax)
     ax.set_ylabel("evaluation return")
     ax.set_title(title or "Learning curve")
-    _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_learning_curves_by_env(
@@ -619,12 +269,12 @@ def plot_learning_curves_by_env(
         ax.set_title(env_name)
         if ax.get_legend_handles_labels()[0]:
             # Below the panel: inside it would hide the end of the curves, where they matter.
-            _legend(ax, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=7)
+            legend(ax, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=7)
     for ax in flat[len(envs) :]:
         ax.set_visible(False)
     fig.suptitle("Learning curves (mean over seeds, band = 95% CI)", fontsize=11)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------- scores
@@ -687,44 +337,4 @@ def plot_score_bars(
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="upper center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, 1.0))
     fig.tight_layout(rect=(0, 0, 1, 0.93))
-    return _save(fig, path)
-
-
-# ---------------------------------------------------------------------------------- dispatch
-def plot_trajectories(
-    env: Any,
-    trajectories: Mapping[str, TensorDictBase],
-    alive: Mapping[str, torch.Tensor],
-    out_dir: str | Path,
-    *,
-    policies: Mapping[str, Any] | None = None,
-) -> list[Path]:
-    """The env's trajectory plot: what the evaluation harness calls after a rollout.
-
-    Args:
-        env: the env the trajectories come from; its ``name`` picks the plot.
-        trajectories: policy name -> TensorDict of batch shape ``(episodes, T)``.
-        alive: policy name -> bool ``(episodes, T)`` mask of the steps of the first episode.
-        out_dir: folder to write into (created if missing).
-        policies: policy name -> policy module; needed for the grid world, whose plot shows the
-            policies' actions in every cell rather than one path.
-
-    Returns:
-        The paths written: ``out_dir/trajectories.png`` for the tank and the battery,
-        ``out_dir/policies.png`` for the grid world.
-
-    Raises:
-        ValueError: for an env with no trajectory plot, or a grid world without ``policies``.
-    """
-    out_dir = Path(out_dir)
-    if env.name == "tank":
-        return [plot_tank_trajectories(env, trajectories, alive, out_dir / "trajectories.png")]
-    if env.name == "battery":
-        return [plot_battery_trajectories(env, trajectories, alive, out_dir / "trajectories.png")]
-    if env.name == "gridworld":
-        if policies is None:
-            raise ValueError(
-                "the grid world plot draws each policy's action per cell: pass policies="
-            )
-        return [plot_gridworld_policies(env, policies, out_dir / "policies.png")]
-    raise ValueError(f"no trajectory plot for env {env.name!r}: expected tank, battery, gridworld")
+    return save_figure(fig, path)

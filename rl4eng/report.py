@@ -56,22 +56,6 @@ __all__ = [
 RESULTS = "results.json"
 FAILED = "failed.json"
 
-#: the engineering metrics of the report's tables, per env: (key, header, format).
-REPORT_METRICS: dict[str, list[tuple[str, str, str]]] = {
-    "tank": [("mse", "MSE (m²)", "{:.4f}")],
-    "battery": [
-        ("daily_cost", "daily cost ($)", "{:.4f}"),
-        ("optimal_savings_share", "share of optimal savings", "{:.1%}"),
-    ],
-    "gridworld": [("success", "success", "{:.0%}")],
-}
-
-#: what score 0 is, per env (the env's reference baseline), for the report's header.
-REFERENCE_TEXT = {"tank": "PID (`pid`)", "battery": "`hold`", "gridworld": "`random`"}
-ENV_NAMES = {"gridworld": "grid world"}
-#: the order of the tables (other envs follow, by name).
-ENV_ORDER = {"tank": 0, "battery": 1, "gridworld": 2}
-
 # Policies scoring below this are left off the bar chart (and the learning curves' lines): one
 # random baseline at score -10 would squash every bar that matters into a sliver near 1.
 SCORE_FLOOR = -1.0
@@ -107,6 +91,41 @@ class RunRecord:
     @property
     def agent(self) -> dict[str, Any]:
         return self.results["policies"][self.algo]
+
+    @property
+    def plant(self) -> dict[str, Any]:
+        """The plant's declaration this run's ``results.json`` carries (see :func:`declaration`)."""
+        return declaration(self.results)
+
+
+def declaration(results: dict[str, Any]) -> dict[str, Any]:
+    """The plant declaration of a ``results.json`` (``Plant.describe()``): title, reference,
+    metrics. A file written before results carried it gets the registered plant's (this imports
+    the plants, and torch), or a bare one for a plant not registered here."""
+    plant = results.get("plant")
+    if isinstance(plant, dict) and isinstance(plant.get("metrics"), list):
+        return plant
+    name = str(results.get("env"))
+    try:
+        from rl4eng.plants import get_plant
+
+        return get_plant(name).describe()
+    except ValueError:
+        reference = results.get("reference")
+        return {
+            "name": name,
+            "title": name,
+            "reference": reference,
+            "reference_text": f"`{reference}`",
+            "metrics": [],
+            "report_note": None,
+            "order": 100,
+        }
+
+
+def _report_metrics(plant: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """The (key, header, format) of the metrics a plant shows in the report's tables."""
+    return [(m["key"], m["header"], m["fmt"]) for m in plant["metrics"] if m.get("report")]
 
 
 @dataclass
@@ -264,6 +283,8 @@ class GroupReport:
 
     label: str
     env: str
+    #: the plant's declaration (``Plant.describe()``, from the runs' ``results.json``).
+    plant: dict[str, Any]
     action_mode: str | None
     reference: str
     episodes: int
@@ -465,7 +486,8 @@ def _metric_means(entries: Sequence[dict[str, Any]], keys: Sequence[str]) -> dic
 def _build_group(label: str, runs: list[RunRecord]) -> GroupReport:
     first = runs[0]
     env = first.env
-    metric_keys = [m[0] for m in REPORT_METRICS.get(env, [])]
+    plant = first.plant
+    metric_keys = [m[0] for m in _report_metrics(plant)]
     agent_names = {r.algo for r in runs}
     reference = str(first.results["reference"])
     baselines = [n for n in first.results["policies"] if n not in agent_names and n != "optimal"]
@@ -561,6 +583,7 @@ def _build_group(label: str, runs: list[RunRecord]) -> GroupReport:
     return GroupReport(
         label=label,
         env=env,
+        plant=plant,
         action_mode=(first.results.get("env_params") or {}).get("action_mode"),
         reference=reference,
         episodes=len(first.agent["returns"]),
@@ -589,7 +612,7 @@ def build_report(
         groups.setdefault(_group_key(run), []).append(run)
     labels = _group_labels(groups)
     built = [_build_group(labels[k], v) for k, v in groups.items()]
-    built.sort(key=lambda g: (ENV_ORDER.get(g.env, len(ENV_ORDER)), g.env, g.label))
+    built.sort(key=lambda g: (g.plant.get("order", 100), g.env, g.label))
     return Report(groups=built, runs=list(runs), skipped=list(skipped), sources=list(sources))
 
 
@@ -632,7 +655,7 @@ def _fmt_ci(mean: float | None, ci: tuple[float, float] | None, fmt: str = "{:.3
 
 def group_table(group: GroupReport) -> str:
     """The markdown table of one env config."""
-    metrics = REPORT_METRICS.get(group.env, [])
+    metrics = _report_metrics(group.plant)
     header = ["policy", "kind", "seeds", "score [95% CI]", "IQM score", "return"]
     header += [m[1] for m in metrics] + ["train (s)"]
     header += [f"P(> `{b}`) [95% CI]" for b in group.baselines]
@@ -669,10 +692,10 @@ def _seed_summary(report: Report) -> str:
 
 
 def _header(report: Report, out_dir: Path) -> str:
-    envs = list(dict.fromkeys(g.env for g in report.groups))  # in the tables' order
+    plants = {g.env: g.plant for g in report.groups}  # in the tables' order
     refs = ", ".join(
-        f"{REFERENCE_TEXT.get(e, 'its reference baseline')} for the {ENV_NAMES.get(e, e)}"
-        for e in envs
+        f"{p.get('reference_text') or 'its reference baseline'} for the {p.get('title') or e}"
+        for e, p in plants.items()
     )
     sources = ", ".join(f"`{s}`" for s in report.sources) or "–"
     text = [
@@ -701,12 +724,7 @@ def _header(report: Report, out_dir: Path) -> str:
         "- return, metrics and train (s) (training wall time, `train.wall_s`) are means over the "
         "seeds.",
     ]
-    if any(g.env == "tank" for g in report.groups):
-        text.append(
-            "- **tank**: dqn and qlearning need discrete actions and train on the 5 flow rates "
-            "(`action_mode=discrete`), ppo on the continuous inflow; each has its own table, "
-            "scored against the optimum of its own action space."
-        )
+    text += [p["report_note"] for p in plants.values() if p.get("report_note")]
     text.append("")
     return "\n".join(text) + "\n"
 
@@ -762,7 +780,7 @@ def _rel(path: Path, base: Path) -> str:
 
 
 def _write_csv(report: Report, path: Path) -> None:
-    metric_keys = list(dict.fromkeys(m[0] for ms in REPORT_METRICS.values() for m in ms))
+    metric_keys = list(dict.fromkeys(m[0] for g in report.groups for m in _report_metrics(g.plant)))
     for group in report.groups:
         for row in group.rows:
             metric_keys += [k for k in row.metrics if k not in metric_keys]

@@ -11,7 +11,21 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["bootstrap_ci", "interquartile_mean", "paired_win_probability"]
+__all__ = ["bootstrap_ci", "interquartile_mean", "paired_win_probability", "score"]
+
+
+def score(value, reference, optimum):
+    """The score ``(value - reference) / (optimum - reference)``: 0 = reference, 1 = optimum.
+
+    The one copy of the formula. Elementwise on arrays (a bootstrap passes one mean per
+    resample); for plain numbers ``None`` when the optimum does no better than the reference.
+    """
+    gap = optimum - reference
+    if np.ndim(gap) == 0:
+        if not abs(float(gap)) > 1e-12:
+            return None
+        return (float(value) - float(reference)) / float(gap)
+    return (value - reference) / gap
 
 
 def _mean(x: np.ndarray) -> np.ndarray:

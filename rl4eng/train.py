@@ -37,16 +37,16 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.checkpoint import StopOnSignal
 
-from rl4eng.agents import AGENTS, Agent, IncompatibleEnv, make_agent
+from rl4eng.agents import AGENTS, Agent, build_agent
 from rl4eng.checkpoint import (
     CHECKPOINT_NAME,
     load_checkpoint,
     resolve_checkpoint,
+    restore_agent,
     save_checkpoint,
 )
 from rl4eng.cli import (
     ConfigError,
-    build_env,
     register_preparer,
     register_validator,
     run_dir,
@@ -54,7 +54,6 @@ from rl4eng.cli import (
     task_overrides,
 )
 from rl4eng.config import LOGGER_BACKENDS
-from rl4eng.envs import EngineeringEnv
 from rl4eng.evaluate import (
     comparison_table,
     evaluate,
@@ -62,6 +61,7 @@ from rl4eng.evaluate import (
     write_json,
     write_outputs,
 )
+from rl4eng.plants import build_env, plant_of
 from rl4eng.seeding import derive_seed
 from rl4eng.trainer import NonFiniteError, TrainingInterrupted, TrainState, train
 
@@ -310,39 +310,11 @@ def make_logger(cfg: DictConfig, out_dir: Path, run_name: str, *, resumed_at: in
     )
 
 
-def _algo_config(cfg: DictConfig):
-    # On the algorithm's dataclass: a config read back from a checkpoint is plain data.
-    schema = OmegaConf.structured(AGENTS[cfg.algo.name][1])
-    return OmegaConf.to_object(OmegaConf.merge(schema, cfg.algo))
-
-
-def build_agent(cfg: DictConfig, env_cfg: DictConfig, device: str) -> tuple[Agent, EngineeringEnv]:
-    """The agent of ``cfg`` and its batched training env (seeded from ``cfg.seed``)."""
-    algo_cfg = _algo_config(cfg)
-    train_env = build_env(
-        env_cfg,
-        batch_size=algo_cfg.num_envs,
-        seed=derive_seed(cfg.seed, "train"),
-        device=device,
-    )
-    try:
-        agent = make_agent(cfg.algo.name, train_env, algo_cfg, device=device)
-    except IncompatibleEnv as exc:
-        raise ConfigError(str(exc)) from None
-    return agent, train_env
-
-
 def rebuild_agent(run_cfg: DictConfig, payload: dict[str, Any], *, device: str):
     """Rebuild a saved agent (and a batch-1 env of its plant) from a checkpoint payload."""
     env_cfg = OmegaConf.create(payload["env_config"])
-    agent, _ = build_agent(run_cfg, env_cfg, device)
-    try:
-        agent.load_state_dict(payload["agent"])
-        agent.load_extra_state(payload["extra"])
-    except (RuntimeError, KeyError, ValueError) as exc:
-        raise ConfigError(
-            f"checkpoint does not match algo={agent.name}: {str(exc).splitlines()[0]}"
-        ) from None
+    agent, _ = build_agent(run_cfg, env_cfg, device=device)
+    restore_agent(agent, payload)
     return agent, build_env(env_cfg, batch_size=1, device=device)
 
 
@@ -411,8 +383,15 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
                 f"note: algo={cfg.algo.name} needs discrete actions: training on "
                 f"env.action_mode=discrete (flow rates {list(env_cfg.flow_rates)})"
             )
-        agent, train_env = build_agent(cfg, env_cfg, device)
-        eval_env = build_env(env_cfg, batch_size=1, device=device)
+        agent, train_env = build_agent(cfg, env_cfg, device=device)
+        # The plant may judge on other draws than it trains on (a held-out split of its data).
+        plant = plant_of(train_env)
+        train_params = OmegaConf.to_container(env_cfg, resolve=True)
+        eval_env = build_env(
+            plant.eval_params(train_params, "periodic"), batch_size=1, device=device
+        )
+        final_params = plant.eval_params(train_params, "final")
+        final_env = build_env(final_params, batch_size=1, device=device)
         resolved = OmegaConf.to_container(cfg, resolve=True)
         resolved["env"] = OmegaConf.to_container(env_cfg, resolve=True)
         _write_text(out_dir / "config.yaml", OmegaConf.to_yaml(resolved))
@@ -496,9 +475,11 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
             raise _interrupted(stop.signal_name, saved_frames, algo.total_frames, checkpoint_path)
 
         # Final comparison on the standard evaluation set
+        if final_params != plant.eval_params(train_params, "periodic"):
+            references = reference_policies(final_env, tune_seed=cfg.tune_seed)
         policies = {**references, agent.name: agent.eval_policy}
         evaluation = evaluate(
-            policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
+            policies, final_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
         )
         if cfg.eval.plots:
             from rl4eng.plots import plot_learning_curve
@@ -516,6 +497,7 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
             "algo": agent.name,
             "seed": int(cfg.seed),
             "env_params": resolved["env"],
+            "eval_env_params": final_params,
             "train": {
                 "frames": state.frames,
                 "wall_s": state.wall_s,
@@ -531,14 +513,14 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         if payload is not None:
             header["resumed_from_frame"] = int(payload["train"]["frames"])
         results = write_outputs(
-            out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
+            out_dir, final_env, evaluation, header, policies=policies, plots=cfg.eval.plots
         )
     if logger is not None:
         final = results["policies"][agent.name]
         logger.log_scalar("final/return", final["return_mean"], step=state.frames)
         if final["score"] is not None:
             logger.log_scalar("final/score", final["score"], step=state.frames)
-    print(comparison_table(eval_env.name, results["policies"]))
+    print(comparison_table(plant, results["policies"]))
     total = time.perf_counter() - wall_start
     print(f"run folder: {out_dir}")
     print(f"trained {state.frames:,} frames in {state.wall_s:.1f} s; whole run {total:.1f} s")
@@ -551,18 +533,12 @@ CHECKPOINT_FORMAT = 2
 
 def _restore(agent: Agent, payload: dict[str, Any], env_name: str) -> TrainState:
     """Load a checkpoint into a freshly built agent; the progress to continue from."""
-    if payload.get("env") != env_name or payload.get("algo") != agent.name:
+    if payload.get("env") != env_name:
         raise ConfigError(
             f"the checkpoint is a run of env={payload.get('env')} algo={payload.get('algo')}, "
             f"not env={env_name} algo={agent.name}"
         )
-    try:
-        agent.load_state_dict(payload["agent"])
-        agent.load_extra_state(payload["extra"])
-    except (RuntimeError, KeyError, ValueError, TypeError) as exc:
-        raise ConfigError(
-            f"the checkpoint does not fit algo={agent.name}: {str(exc).splitlines()[0]}"
-        ) from None
+    restore_agent(agent, payload)
     loop = payload.get("loop")
     if loop is None:
         print(

@@ -49,8 +49,9 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from rl4eng.agents import Agent
-from rl4eng.envs import EngineeringEnv
-from rl4eng.evaluate import evaluate
+from rl4eng.evaluate import evaluate, score_against
+from rl4eng.plants import plant_of
+from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["NonFiniteError", "TrainState", "TrainingInterrupted", "loop_state", "train"]
 
@@ -174,15 +175,15 @@ def train(
         device=agent.device,
         auto_register_policy_transforms=False,
     )
-    score_ref = reference_returns.get(train_env.reference_policy)
-    score_opt = reference_returns.get("optimal")
+    reference = plant_of(train_env).reference
 
     def periodic_eval() -> dict[str, float]:
         result = evaluate({agent.name: agent.eval_policy}, eval_env, periodic_episodes, eval_seed)
         ret = float(result.results[agent.name].returns.double().mean())
         point = {"frames": state.frames, "eval_return": ret}
-        if score_ref is not None and score_opt is not None and score_opt != score_ref:
-            point["eval_score"] = (ret - score_ref) / (score_opt - score_ref)
+        score = score_against(ret, reference_returns, reference)
+        if score is not None:
+            point["eval_score"] = score
         state.history.append(point)
         return point
 

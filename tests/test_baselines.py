@@ -1,4 +1,4 @@
-"""Tests of rl4eng.baselines: the chapter's numbers through the envs, PID memory, tuning, batching."""
+"""Tests of the plants' baselines: the chapter's numbers through the envs, PID memory, tuning, batching."""
 
 from __future__ import annotations
 
@@ -10,25 +10,19 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
-from rl4eng.baselines import (
-    BASELINES,
-    CHAPTER_THRESHOLDS,
-    HoldPolicy,
-    PIDPolicy,
-    RandomPolicy,
-    RulePolicy,
-    chapter_pid,
-    make_baselines,
-    nearest_index,
-    pid_output,
-    rule_action,
-    tune_pid,
-    tune_rule,
-    tuned_pid,
-    tuned_rule,
-)
-from rl4eng.baselines.tuning import pid_returns, rule_returns, training_starts
-from rl4eng.envs import BatteryEnv, GridWorldEnv, TankLevelEnv, make_env
+from rl4eng.plants import PLANTS, BatteryEnv, GridWorldEnv, TankLevelEnv, make_env, plant_of
+from rl4eng.plants.battery.baselines import CHAPTER_THRESHOLDS, HoldPolicy, RulePolicy, rule_action
+from rl4eng.plants.battery.tuning import rule_returns, tune_rule, tuned_rule
+from rl4eng.plants.env import training_starts
+from rl4eng.plants.tank.baselines import PIDPolicy, chapter_pid, nearest_index, pid_output
+from rl4eng.plants.tank.tuning import pid_returns, tune_pid, tuned_pid
+from rl4eng.random_policy import RandomPolicy
+
+
+def make_baselines(env):
+    """The baselines the plant of ``env`` declares, tuned with the default tune seed."""
+    return plant_of(env).baselines(env, tune_seed=12345)
+
 
 EVAL_SEED = 1000
 
@@ -287,7 +281,7 @@ def test_tuned_pid_beats_chapter_pid_on_held_out_starts(mode):
 def test_tuner_simulation_equals_env_rollout():
     env = TankLevelEnv()
     policy = tuned_pid(env, tune_seed=12345)
-    starts = training_starts(env, 32, 12345)
+    starts = training_starts(env, 32, 12345, key="level")
     batch = env.with_batch(32, seed=12345)
     rolled = batch.rollout(100, policy)
     assert torch.allclose(rolled["level"][:, 0, 0], starts)
@@ -336,7 +330,7 @@ def test_rule_tuned_at_least_as_good_as_chapter_rule():
     chapter = mean_return(env.with_batch(512, seed=EVAL_SEED), RulePolicy(0.06, 0.10), 24)
     assert held_out >= chapter - 1e-6
     # the tuner's simulation is the env's: same returns on the training days
-    starts = training_starts(env, 64, 12345)
+    starts = training_starts(env, 64, 12345, key="charge")
     rolled = env.with_batch(64, seed=12345).rollout(24, policy)
     env_returns = rolled["next", "reward"].sum((-2, -1)).double()
     simulated = rule_returns(env, starts, torch.tensor([policy.low]), torch.tensor([policy.high]))
@@ -371,7 +365,7 @@ def test_random_policy_is_reproducible_and_in_spec(name):
 
 # ------------------------------------------------------------------ registry and batching
 def test_make_baselines_names():
-    assert set(BASELINES) == {"tank", "battery", "gridworld"}
+    assert {"tank", "battery", "gridworld"} <= set(PLANTS)
     assert list(make_baselines(TankLevelEnv())) == ["pid", "pid_tuned", "random"]
     assert list(make_baselines(BatteryEnv())) == ["hold", "rule", "rule_tuned", "random"]
     assert list(make_baselines(GridWorldEnv())) == ["random"]

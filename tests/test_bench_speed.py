@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from rl4eng.bench import speed
-from rl4eng.envs import make_env
+from rl4eng.plants import make_env
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Tests of rl4eng.envs: specs, seeding, partial reset, batching, the chapter's plants, bad input.
+"""Tests of the plants' envs: specs, seeding, partial reset, batching, the chapter's plants, bad input.
 
 The chapter's own classes are copied verbatim below (renamed where they would shadow ours) and
 serve as numpy oracles: our batched TorchRL plants, forced to the same start state and driven by
@@ -16,8 +16,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from rl4eng.envs import ENVS, BatteryEnv, GridWorldEnv, TankLevelEnv, make_env
-from rl4eng.envs.battery import chapter_prices
+from rl4eng.plants import PLANTS, BatteryEnv, GridWorldEnv, TankLevelEnv, make_env
+from rl4eng.plants.battery.env import chapter_prices
 
 try:  # the chapter's Gymnasium tank is defined only where gymnasium is installed (as there)
     import gymnasium as gym
@@ -310,7 +310,7 @@ if GYM_AVAILABLE:
 
 # ------------------------------------------------------------------ helpers
 #: every registered env, plus the tank in its discrete mode (the one DQN and Q-learning use).
-CASES = [(name, {}) for name in ENVS] + [("tank", {"action_mode": "discrete"})]
+CASES = [(name, {}) for name in PLANTS] + [("tank", {"action_mode": "discrete"})]
 CASE_IDS = [name + ("_discrete" if params else "") for name, params in CASES]
 #: the physical state each plant keeps (and the key it writes it under).
 PHYSICAL = {"tank": "level", "battery": "charge", "gridworld": "position"}
@@ -740,7 +740,7 @@ def test_setpoint_range_is_as_documented():
 def test_make_env_unknown_name_lists_the_choices():
     with pytest.raises(ValueError, match="nope") as info:
         make_env("nope")
-    for name in ENVS:
+    for name in PLANTS:
         assert name in str(info.value)
 
 

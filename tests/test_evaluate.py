@@ -23,9 +23,10 @@ import torch
 from conftest import assert_one_line_error
 
 from rl4eng import evaluate as ev_cli
-from rl4eng.baselines import RandomPolicy, chapter_pid
-from rl4eng.envs import make_env
 from rl4eng.evaluate import evaluate, reference_policies
+from rl4eng.plants import make_env
+from rl4eng.plants.tank.baselines import chapter_pid
+from rl4eng.random_policy import RandomPolicy
 from rl4eng.stats import bootstrap_ci, interquartile_mean, paired_win_probability
 
 EVAL_SEED = 1000  # the standard evaluation set (rl4eng.config.EVAL_SEED)

@@ -626,7 +626,7 @@ def test_nan_from_the_command_line_is_one_line_and_recorded(tmp_path, monkeypatc
 def test_a_nan_in_a_q_table_is_caught():
     from rl4eng.agents import make_agent
     from rl4eng.agents.qlearning import QLearningConfig
-    from rl4eng.envs import make_env
+    from rl4eng.plants import make_env
 
     agent = make_agent("qlearning", make_env("gridworld", batch_size=2), QLearningConfig())
     _check_finite(agent, {"td_error": 0.5}, 64)

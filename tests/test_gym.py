@@ -18,7 +18,7 @@ from tensordict import TensorDict
 
 import rl4eng  # noqa: F401  (registers the Gymnasium ids when gymnasium is installed)
 from rl4eng.bench.sb3 import AGENTS, SB3Policy
-from rl4eng.envs import BatteryEnv, TankLevelEnv, make_env
+from rl4eng.plants import BatteryEnv, TankLevelEnv, make_env
 
 INSTALL_HINT = "pip install -e '.[sb3]'"
 
@@ -57,7 +57,7 @@ def test_rl4eng_imports_without_gymnasium_and_the_gym_api_names_the_extra():
         "import sys\n"
         "sys.modules['gymnasium'] = None\n"
         "import rl4eng\n"
-        "from rl4eng.envs import make_env\n"
+        "from rl4eng.plants import make_env\n"
         "make_env('tank').reset()\n"
         "try:\n"
         "    import rl4eng.gymnasium_env\n"

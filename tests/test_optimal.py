@@ -9,15 +9,16 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
-from rl4eng.envs import ENVS, BatteryEnv, GridWorldEnv, TankLevelEnv, make_env
-from rl4eng.envs.gridworld import gridworld_dynamics
-from rl4eng.optimal import (
-    OPTIMA,
-    BatteryOptimal,
-    GridWorldOptimal,
-    TankOptimal,
-    make_optimal,
-)
+from rl4eng.plants import PLANTS, BatteryEnv, GridWorldEnv, TankLevelEnv, make_env, plant_of
+from rl4eng.plants.battery.optimal import BatteryOptimal
+from rl4eng.plants.gridworld.env import gridworld_dynamics
+from rl4eng.plants.gridworld.optimal import GridWorldOptimal
+from rl4eng.plants.tank.optimal import TankOptimal
+
+
+def make_optimal(env):
+    """The optimum the plant of ``env`` declares."""
+    return plant_of(env).optimum(env)
 
 
 def rollout_returns(env, policy) -> torch.Tensor:
@@ -47,7 +48,9 @@ def reset_values(env, policy) -> torch.Tensor:
 
 # ---------------------------------------------------------------------------------- registry
 def test_registry_covers_every_env():
-    assert set(OPTIMA) == set(ENVS)
+    for plant in PLANTS.values():
+        env = plant.env_cls()
+        assert hasattr(plant.optimum(env), "optimal_return"), plant.name
     assert isinstance(make_optimal(make_env("gridworld")), GridWorldOptimal)
     assert isinstance(make_optimal(make_env("battery")), BatteryOptimal)
     assert isinstance(make_optimal(make_env("tank", action_mode="discrete")), TankOptimal)
@@ -296,7 +299,11 @@ def test_any_batch_size_and_only_physical_keys(name, params, batch_size):
 def test_stochastic_tank_is_rejected(params):
     env = TankLevelEnv(**params)
     with pytest.raises(ValueError, match="deterministic tank only"):
-        make_optimal(env)
+        TankOptimal(env)
+    # The plant's declared optimum is then the noise-free tank's, and says it is not exact.
+    plant = plant_of(env)
+    assert isinstance(plant.optimum(env), TankOptimal)
+    assert not plant.optimum_is_exact(env) and "stochastic" in plant.optimum_note(env)
 
 
 def test_wrong_env_and_unknown_name_are_rejected():
@@ -310,7 +317,7 @@ def test_wrong_env_and_unknown_name_are_rejected():
     class Unknown:
         name = "reactor"
 
-    with pytest.raises(ValueError, match="no optimum for env 'reactor'"):
-        make_optimal(Unknown())
+    with pytest.raises(ValueError, match="unknown env 'reactor'"):
+        plant_of(Unknown())
     with pytest.raises(ValueError, match="n_levels"):
         TankOptimal(TankLevelEnv(), n_levels=1)

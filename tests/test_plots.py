@@ -8,8 +8,18 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from rl4eng import plots
-from rl4eng.envs import BatteryEnv, GridWorldEnv, TankLevelEnv
+from rl4eng.plants import BatteryEnv, GridWorldEnv, TankLevelEnv, plant_of
+from rl4eng.plants.battery.figures import plot_battery_trajectories
+from rl4eng.plants.gridworld.figures import gridworld_action_grid, plot_gridworld_policies
+from rl4eng.plants.tank.figures import plot_tank_trajectories
 from rl4eng.policy import FixedPolicy
+
+
+def plot_trajectories(env, trajectories, alive, out_dir, *, policies=None):
+    """The figure the plant of ``env`` declares (what the evaluation harness writes)."""
+    return plant_of(env).plot_trajectories(
+        env, trajectories, alive, out_dir, policies=policies or {}
+    )
 
 
 class ConstantAction(FixedPolicy):
@@ -87,42 +97,42 @@ def battery_data():
 def test_tank_trajectories(tank_data, tmp_path):
     env, trajs, alive = tank_data
     assert torch.allclose(trajs["pid"]["level"][:, 0], trajs["hold"]["level"][:, 0])
-    path = plots.plot_tank_trajectories(env, trajs, alive, tmp_path / "tank.png", episode=1)
+    path = plot_tank_trajectories(env, trajs, alive, tmp_path / "tank.png", episode=1)
     assert_png(path)
 
 
 def test_tank_discrete_actions(tmp_path):
     env = TankLevelEnv(action_mode="discrete", max_steps=20).with_batch(2, seed=0)
     traj, alive = rollout(env, lambda td: torch.full_like(td["state"], 2))
-    paths = plots.plot_trajectories(env, {"qlearning": traj}, {"qlearning": alive}, tmp_path)
+    paths = plot_trajectories(env, {"qlearning": traj}, {"qlearning": alive}, tmp_path)
     assert paths == [tmp_path / "trajectories.png"]
     assert_png(paths[0])
 
 
 def test_battery_trajectories(battery_data, tmp_path):
     env, trajs, alive = battery_data
-    path = plots.plot_battery_trajectories(env, trajs, alive, tmp_path / "battery.png")
+    path = plot_battery_trajectories(env, trajs, alive, tmp_path / "battery.png")
     assert_png(path)
-    assert plots.plot_trajectories(env, trajs, alive, tmp_path) == [tmp_path / "trajectories.png"]
+    assert plot_trajectories(env, trajs, alive, tmp_path) == [tmp_path / "trajectories.png"]
 
 
 def test_episode_out_of_range(battery_data, tmp_path):
     env, trajs, alive = battery_data
     with pytest.raises(ValueError, match="episode=9"):
-        plots.plot_battery_trajectories(env, trajs, alive, tmp_path / "x.png", episode=9)
+        plot_battery_trajectories(env, trajs, alive, tmp_path / "x.png", episode=9)
 
 
 def test_gridworld_action_grid_constant():
     env = GridWorldEnv()
     for action in range(4):
-        grid = plots.gridworld_action_grid(env, ConstantAction(action))
+        grid = gridworld_action_grid(env, ConstantAction(action))
         assert grid.shape == (4, 4)
         assert (grid == action).all()
 
 
 def test_gridworld_action_grid_orientation():
     env = GridWorldEnv(size=5, goal=(4, 4), pit=(2, 1))
-    grid = plots.gridworld_action_grid(env, StateModFour())
+    grid = gridworld_action_grid(env, StateModFour())
     for y in range(5):
         for x in range(5):
             assert grid[y, x] == (y * 5 + x) % 4
@@ -131,22 +141,18 @@ def test_gridworld_action_grid_orientation():
 def test_gridworld_policies(tmp_path):
     env = GridWorldEnv()
     policies = {"right": ConstantAction(1), "up": ConstantAction(0), "random": ConstantAction(3)}
-    path = plots.plot_gridworld_policies(env, policies, tmp_path / "grid.png")
+    path = plot_gridworld_policies(env, policies, tmp_path / "grid.png")
     assert_png(path, min_px=200)
     # up the left wall, then right along the top: the goal after 6 steps
     traj, alive = rollout(
         env.with_batch(2), lambda td: (td["position"][..., 1] >= 3).long(), steps=10
     )
     assert alive.sum(-1).tolist() == [6, 6]
-    paths = plots.plot_trajectories(
-        env, {"right": traj}, {"right": alive}, tmp_path, policies=policies
-    )
+    paths = plot_trajectories(env, {"right": traj}, {"right": alive}, tmp_path, policies=policies)
     assert paths == [tmp_path / "policies.png"]
     assert_png(paths[0], min_px=200)
     # only random policies: the bare grid is still drawn
-    assert_png(plots.plot_gridworld_policies(env, {"random": None}, tmp_path / "g2.png"), 200)
-    with pytest.raises(ValueError, match="policies"):
-        plots.plot_trajectories(env, {"right": traj}, {"right": alive}, tmp_path)
+    assert_png(plot_gridworld_policies(env, {"random": None}, tmp_path / "g2.png"), 200)
 
 
 def test_learning_curve(tmp_path):

@@ -27,10 +27,11 @@ from omegaconf import OmegaConf
 
 from rl4eng import train as train_cli
 from rl4eng.agents import AGENTS
-from rl4eng.checkpoint import CHECKPOINT_NAME, evaluate_checkpoint
+from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import CONF_DIR
 from rl4eng.config import register_configs
-from rl4eng.envs import ENVS
+from rl4eng.evaluate import evaluate_checkpoint
+from rl4eng.plants import PLANTS
 
 #: the smoke budget: a few batches of training, a small final evaluation, no plots.
 TINY = [
@@ -46,7 +47,7 @@ BASELINES = {
     "battery": ["hold", "rule", "rule_tuned", "random", "optimal"],
     "gridworld": ["random", "optimal"],
 }
-PAIRS = [(env, algo) for env in ENVS for algo in AGENTS]
+PAIRS = [(env, algo) for env in PLANTS for algo in AGENTS]
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -232,7 +233,7 @@ def test_every_group_choice_composes(group, choice):
 @pytest.mark.parametrize("pair", _yamls("env_algo"))
 def test_every_env_algo_file_composes_and_applies(pair):
     env, algo = pair.split("_", 1)
-    assert env in ENVS and algo in AGENTS
+    assert env in PLANTS and algo in AGENTS
     cfg = compose_cfg([f"env={env}", f"algo={algo}"])
     train_cli.validate(cfg)
     settings = OmegaConf.load(CONF_DIR / "env_algo" / f"{pair}.yaml")
@@ -241,7 +242,7 @@ def test_every_env_algo_file_composes_and_applies(pair):
             assert cfg[group][key] == value, f"{group}.{key}"
 
 
-@pytest.mark.parametrize("env", list(ENVS))
+@pytest.mark.parametrize("env", list(PLANTS))
 def test_evaluate_config_composes_for_every_env(env):
     cfg = compose_cfg([f"env={env}"], config_name="evaluate")
     assert cfg.env.name == env and cfg.checkpoint is None

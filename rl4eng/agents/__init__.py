@@ -11,7 +11,15 @@ from rl4eng.agents.dqn import DQNAgent, DQNConfig
 from rl4eng.agents.ppo import PPOAgent, PPOConfig
 from rl4eng.agents.qlearning import QLearningAgent, QLearningConfig
 
-__all__ = ["AGENTS", "Agent", "AlgoConfig", "IncompatibleEnv", "make_agent"]
+__all__ = [
+    "AGENTS",
+    "Agent",
+    "AlgoConfig",
+    "IncompatibleEnv",
+    "algo_config",
+    "build_agent",
+    "make_agent",
+]
 
 #: registry: algo name -> (agent class, config dataclass).
 AGENTS: dict[str, tuple[type[Agent], type[AlgoConfig]]] = {
@@ -28,3 +36,40 @@ def make_agent(name: str, env, cfg: AlgoConfig, *, device="cpu") -> Agent:
     except KeyError:
         raise ValueError(f"unknown algo {name!r}: choose one of {sorted(AGENTS)}") from None
     return cls(env, cfg, device=device)
+
+
+def algo_config(cfg) -> AlgoConfig:
+    """The ``algo`` node of a run config as its dataclass (a config read back is plain data)."""
+    from omegaconf import OmegaConf
+
+    schema = OmegaConf.structured(AGENTS[cfg.algo.name][1])
+    return OmegaConf.to_object(OmegaConf.merge(schema, cfg.algo))
+
+
+def build_agent(cfg, env_cfg, *, device="cpu"):
+    """The agent of run config ``cfg`` and its batched training env (seeded from ``cfg.seed``).
+
+    Args:
+        cfg: a composed run config (``algo``, ``seed``).
+        env_cfg: the env config the agent trains on.
+        device: where the agent and the env live.
+
+    Returns:
+        ``(agent, train_env)``.
+
+    Raises:
+        ConfigError: the algorithm cannot handle the env, or a parameter is bad.
+    """
+    from rl4eng.errors import ConfigError
+    from rl4eng.plants import build_env
+    from rl4eng.seeding import derive_seed
+
+    settings = algo_config(cfg)
+    train_env = build_env(
+        env_cfg, batch_size=settings.num_envs, seed=derive_seed(cfg.seed, "train"), device=device
+    )
+    try:
+        agent = make_agent(cfg.algo.name, train_env, settings, device=device)
+    except IncompatibleEnv as exc:
+        raise ConfigError(str(exc)) from None
+    return agent, train_env

@@ -27,7 +27,7 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.modules import EGreedyModule, QValueActor
 
-from rl4eng.envs import EngineeringEnv
+from rl4eng.plants.env import EngineeringEnv
 
 __all__ = [
     "Agent",

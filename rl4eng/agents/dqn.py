@@ -26,7 +26,7 @@ from rl4eng.agents.base import (
     make_adam,
     set_learning_rate,
 )
-from rl4eng.envs import EngineeringEnv
+from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["DQNAgent", "DQNConfig"]
 

@@ -22,7 +22,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from rl4eng.agents.base import Agent, AlgoConfig, make_adam, set_learning_rate
-from rl4eng.envs import EngineeringEnv
+from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["PPOAgent", "PPOConfig"]
 

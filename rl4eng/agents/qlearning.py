@@ -28,7 +28,7 @@ from rl4eng.agents.base import (
     epsilon_greedy_policies,
     linear_schedule,
 )
-from rl4eng.envs import EngineeringEnv
+from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["QLearningAgent", "QLearningConfig"]
 

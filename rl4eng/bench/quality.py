@@ -36,7 +36,6 @@ from rl4eng.report import GroupReport, Report, ReportError, group_table, load_re
 
 __all__ = ["ALGOS", "ENVS", "TARGETS", "Target", "check_targets", "main", "sweep_command"]
 
-ENVS = ("tank", "battery", "gridworld")
 ALGOS = ("ppo", "dqn", "qlearning")
 
 #: the overrides of ``--tiny``: budgets that finish in about a second per run.
@@ -80,23 +79,21 @@ def _show(metric: str, value: float) -> str:
     return f"{value:.3f}"
 
 
-#: the quality targets of the README.
-TARGETS: tuple[Target, ...] = (
-    *(
-        t
-        for algo in ALGOS
-        for t in (
-            Target("gridworld", None, algo, "score", 1.0),
-            Target("gridworld", None, algo, "success", 1.0),
-        )
-    ),
-    Target("battery", None, "dqn", "optimal_savings_share", 0.99),
-    Target("battery", None, "ppo", "optimal_savings_share", 0.98),
-    Target("battery", None, "qlearning", "optimal_savings_share", 0.98),
-    Target("tank", "continuous", "ppo", "score", 0.995),
-    Target("tank", "discrete", "dqn", "score", 0.97),
-    Target("tank", "discrete", "qlearning", "score", 0.97),
-)
+def _declared_targets() -> tuple[Target, ...]:
+    from rl4eng.plants import PLANTS
+
+    plants = sorted(PLANTS.values(), key=lambda p: p.order)
+    return tuple(
+        Target(p.name, t.action_mode, t.algo, t.metric, t.threshold)
+        for p in plants
+        for t in p.quality_targets
+    )
+
+
+#: the quality targets of the README: what each plant declares its algorithms' defaults reach.
+TARGETS: tuple[Target, ...] = _declared_targets()
+#: the plants the benchmark trains on: those that declare targets.
+ENVS = tuple(dict.fromkeys(t.env for t in TARGETS))
 
 
 def _find_group(report: Report, env: str, action_mode: str | None) -> GroupReport | None:
@@ -130,7 +127,7 @@ def check_targets(report: Report, targets: Sequence[Target] = TARGETS) -> tuple[
                 measured += f" [{row.score_ci[0]:.3f}, {row.score_ci[1]:.3f}]"
             seeds = str(row.seeds)
         all_pass &= result == "PASS"
-        actions = t.action_mode or ("discrete" if t.env != "tank" else "–")
+        actions = t.action_mode or "–"
         lines.append(
             f"| {t.env} | {t.algo} | {actions} | {t.describe()} | {measured} | {seeds} | "
             f"**{result}** |"

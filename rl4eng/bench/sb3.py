@@ -35,8 +35,8 @@ import torch
 from tensordict import TensorDictBase
 
 from rl4eng.config import EVAL_SEED
-from rl4eng.envs import EngineeringEnv, make_env
-from rl4eng.evaluate import Evaluation, evaluate, reference_policies, write_outputs
+from rl4eng.evaluate import Evaluation, evaluate, reference_policies, score_against, write_outputs
+from rl4eng.plants import EngineeringEnv, make_env, plant_of
 from rl4eng.policy import FixedPolicy
 
 __all__ = ["AGENTS", "SB3Agent", "SB3Policy", "main", "run_agent", "train_agent"]
@@ -295,13 +295,6 @@ def _references(env: EngineeringEnv, episodes: int, keep: bool) -> _References:
     return _References(policies, evaluation, build_s, eval_s, periodic_episodes, returns)
 
 
-def _score(value: float, refs: Mapping[str, float], reference: str) -> float | None:
-    ref, opt = refs.get(reference), refs.get("optimal")
-    if ref is None or opt is None or abs(opt - ref) < 1e-12:
-        return None
-    return (value - ref) / (opt - ref)
-
-
 def run_agent(
     agent: SB3Agent,
     seed: int,
@@ -335,7 +328,9 @@ def run_agent(
         periodic_episodes=references.periodic_episodes,
     )
     for point in history:
-        score = _score(point["eval_return"], references.periodic_returns, eval_env.reference_policy)
+        score = score_against(
+            point["eval_return"], references.periodic_returns, plant_of(eval_env).reference
+        )
         if score is not None:
             point["eval_score"] = score
 

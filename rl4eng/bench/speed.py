@@ -61,7 +61,7 @@ in the hooks (52-63% of the step), TorchRL's ``step``/``step_mdp``/``maybe_reset
 building the TensorDict with the step counter 8-13%. Below about 4096 plants this fixed cost
 dominates (at 256 plants a step still costs about 190 us: 1.3 M plant-steps/s).
 
-Changes kept in ``rl4eng/envs`` (performance only: every key, spec, dtype, stride and number
+Changes kept in ``rl4eng/plants`` (performance only: every key, spec, dtype, stride and number
 bit-identical, checked against rollouts recorded before the changes at batch 1, 7 and 4099 with
 noise, setpoint steps, partial resets, hand-placed plants, in-place writes on outputs, inference
 mode and checkpoint restores):
@@ -166,6 +166,8 @@ from typing import Any
 
 import numpy as np
 
+from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
+
 __all__ = [
     "BATCH_SIZES",
     "ENV_CASES",
@@ -194,19 +196,12 @@ QUICK_OVERRIDES = (
     "periodic_eval_episodes=5",
     "eval.plots=false",
 )
-#: score at which each default (env, algo) pair counts as trained ("time to target"). The
-#: battery's reference policy is hold, so its score is the share of the optimal savings.
-SCORE_TARGETS: dict[tuple[str, str], float] = {
-    ("gridworld", "ppo"): 1.0,
-    ("gridworld", "dqn"): 1.0,
-    ("gridworld", "qlearning"): 1.0,
-    ("battery", "dqn"): 0.99,
-    ("battery", "ppo"): 0.98,
-    ("battery", "qlearning"): 0.98,
-    ("tank", "ppo"): 0.995,
-    ("tank", "dqn"): 0.97,
-    ("tank", "qlearning"): 0.97,
-}
+#: score at which each default (env, algo) pair counts as trained ("time to target"): the first
+#: quality target each plant declares for it (a score, or the battery's share of the optimal
+#: savings, which is its score since its reference policy is hold).
+SCORE_TARGETS: dict[tuple[str, str], float] = {}
+for _target in QUALITY_TARGETS:
+    SCORE_TARGETS.setdefault((_target.env, _target.algo), _target.threshold)
 # Scores equal to the optimum allow for floating point (the score is a ratio of mean returns).
 _EPS = 1e-6
 
@@ -472,7 +467,7 @@ def env_throughput(
     """
     import torch
 
-    from rl4eng.envs import make_env
+    from rl4eng.plants import make_env
 
     env = make_env(case.env, batch_size=batch_size, seed=0, **case.params)
     if env.discrete_actions:
@@ -519,9 +514,9 @@ def plain_throughput(case: EnvCase, *, repeats: int = 7, seconds: float = 0.3) -
 def default_pairs() -> list[tuple[str, str]]:
     """Every (env, algo) pair of the registries: what ``python -m rl4eng.train`` can run."""
     from rl4eng.agents import AGENTS
-    from rl4eng.envs import ENVS
+    from rl4eng.plants import PLANTS
 
-    return [(env, algo) for env in ENVS for algo in AGENTS]
+    return [(env, algo) for env in PLANTS for algo in AGENTS]
 
 
 def time_to_target(

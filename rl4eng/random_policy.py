@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from rl4eng.envs.base import EngineeringEnv
+from rl4eng.plants.env import EngineeringEnv
 from rl4eng.policy import FixedPolicy
 
 __all__ = ["RandomPolicy"]

@@ -9,7 +9,7 @@ optimal undiscounted return-to-go depends on the cell *and* on the number of ste
 
 which is exact (no discounting, no approximation): from the chapter's start (0, 0) the optimum is
 ``5 * (-0.1) + 10 = 9.5`` in 6 steps. The moves and the rewards come from the env itself
-(:func:`~rl4eng.envs.gridworld.gridworld_dynamics` and :meth:`GridWorldEnv.outcome`), so the table
+(:func:`~rl4eng.plants.gridworld.env.gridworld_dynamics` and :meth:`GridWorldEnv.outcome`), so the table
 solves exactly the plant that the agents face.
 """
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from rl4eng.envs.gridworld import MOVES, GridWorldEnv, gridworld_dynamics
+from rl4eng.plants.gridworld.env import MOVES, GridWorldEnv, gridworld_dynamics
 from rl4eng.policy import FixedPolicy
 
 __all__ = ["GridWorldOptimal"]
@@ -36,7 +36,7 @@ class GridWorldOptimal(FixedPolicy):
     (nothing it does matters there).
 
     Args:
-        env: a :class:`~rl4eng.envs.gridworld.GridWorldEnv` of any batch size (only its rules are
+        env: a :class:`~rl4eng.plants.gridworld.env.GridWorldEnv` of any batch size (only its rules are
             used).
 
     Raises:
@@ -47,7 +47,7 @@ class GridWorldOptimal(FixedPolicy):
         if getattr(env, "name", None) != "gridworld":
             raise ValueError(
                 f"GridWorldOptimal needs a gridworld env, got {getattr(env, 'name', env)!r}: "
-                "use rl4eng.optimal.make_optimal(env) to pick the right optimum"
+                "use rl4eng.plants.plant_of(env).optimum(env) to pick the right optimum"
             )
         super().__init__(in_keys=["position", "step_count"])
         self.size = int(env.size)

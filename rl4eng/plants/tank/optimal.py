@@ -34,7 +34,7 @@ import time
 import torch
 from tensordict import TensorDictBase
 
-from rl4eng.envs.tank import TankLevelEnv
+from rl4eng.plants.tank.env import TankLevelEnv
 from rl4eng.policy import FixedPolicy
 
 __all__ = ["TankOptimal"]
@@ -57,7 +57,7 @@ class TankOptimal(FixedPolicy):
     :meth:`optimal_return`).
 
     Args:
-        env: a deterministic :class:`~rl4eng.envs.tank.TankLevelEnv` of any batch size.
+        env: a deterministic :class:`~rl4eng.plants.tank.env.TankLevelEnv` of any batch size.
         n_levels: nodes of the level grid on ``[0, level_max]`` (>= 2). Default: 2001 in
             continuous mode (5 mm apart); 8001 in discrete mode (1.25 mm apart), where the value
             function has more kinks (the five rates cannot hold a level exactly) and five actions
@@ -83,7 +83,7 @@ class TankOptimal(FixedPolicy):
         if getattr(env, "name", None) != "tank":
             raise ValueError(
                 f"TankOptimal needs a tank env, got {getattr(env, 'name', env)!r}: "
-                "use rl4eng.optimal.make_optimal(env) to pick the right optimum"
+                "use rl4eng.plants.plant_of(env).optimum(env) to pick the right optimum"
             )
         if env.stochastic:
             raise ValueError(

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import torch
 from torchrl.data import Categorical, Composite, Unbounded
 
-from rl4eng.envs.base import EngineeringEnv, check_positive
+from rl4eng.plants.env import EngineeringEnv, check_positive
 
 __all__ = ["MOVES", "GridWorldEnv", "gridworld_dynamics"]
 
@@ -61,7 +61,6 @@ class GridWorldEnv(EngineeringEnv):
     """
 
     name = "gridworld"
-    reference_policy = "random"
     plant_state_keys = ("position",)
     stochastic = False
 

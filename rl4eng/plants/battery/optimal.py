@@ -32,7 +32,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from rl4eng.envs.battery import CHARGE, DISCHARGE, HOLD, BatteryEnv
+from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD, BatteryEnv
 from rl4eng.policy import FixedPolicy
 
 __all__ = ["BatteryOptimal"]
@@ -71,7 +71,7 @@ class BatteryOptimal(FixedPolicy):
     "discharges" nothing.
 
     Args:
-        env: a :class:`~rl4eng.envs.battery.BatteryEnv` of any batch size.
+        env: a :class:`~rl4eng.plants.battery.env.BatteryEnv` of any batch size.
         max_seeds: number of seed states kept before the table restarts from the current query.
         max_states_per_hour: a larger reachable set at any hour raises a ``ValueError`` (it means
             the charge lattice is not finite for these parameters, or too many distinct starts).
@@ -91,7 +91,7 @@ class BatteryOptimal(FixedPolicy):
         if getattr(env, "name", None) != "battery":
             raise ValueError(
                 f"BatteryOptimal needs a battery env, got {getattr(env, 'name', env)!r}: "
-                "use rl4eng.optimal.make_optimal(env) to pick the right optimum"
+                "use rl4eng.plants.plant_of(env).optimum(env) to pick the right optimum"
             )
         if getattr(env, "stochastic", False):
             raise ValueError(

@@ -32,7 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite
 from torchrl.envs import EnvBase
 
-__all__ = ["EngineeringEnv", "check_positive", "check_range"]
+__all__ = ["EngineeringEnv", "check_positive", "check_range", "training_starts"]
 
 
 def check_positive(name: str, value: float, *, allow_zero: bool = False) -> None:
@@ -84,8 +84,6 @@ class EngineeringEnv(EnvBase):
 
     #: registry name, e.g. ``"tank"``.
     name: ClassVar[str] = ""
-    #: the baseline that scores 0 (``score = (R - R_ref) / (R_opt - R_ref)``).
-    reference_policy: ClassVar[str] = ""
     #: names of the tensor attributes holding the plant state besides ``step_count`` (e.g.
     #: ``("level", "measured_level")``): what :meth:`get_plant_state` saves for a checkpoint.
     plant_state_keys: ClassVar[tuple[str, ...]] = ()
@@ -288,3 +286,15 @@ class EngineeringEnv(EnvBase):
             alive: ``(*batch, time)`` mask of the transitions inside the first episode.
         """
         return {}
+
+
+def training_starts(env: EngineeringEnv, n: int, seed: int, *, key: str) -> torch.Tensor:
+    """``n`` initial values of ``key`` from the env's own start distribution, drawn with ``seed``.
+
+    The tuned baselines tune on these (a training seed), never on the evaluation starts.
+
+    Returns:
+        ``env``'s ``key`` (e.g. the tank's initial ``"level"``, in m) at reset, shape ``(n,)``.
+    """
+    td = env.with_batch(n, seed=seed).reset()
+    return td.get(key)[..., 0]

@@ -8,7 +8,7 @@ Two flavours share one control law (:func:`pid_output`):
   ``[0, max_inflow]``;
 * the **tuned PID**: conditional-integration anti-windup and the derivative taken on the
   measurement (no kick at the start or at setpoint steps), with gains found by
-  :func:`rl4eng.baselines.tuning.tune_pid`.
+  :func:`rl4eng.plants.tank.tuning.tune_pid`.
 
 The per-plant memory (integral, previous error or previous measurement) lives in the tensordict
 under root keys ``"<prefix>_integral"`` and ``"<prefix>_prev_error"`` /
@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from rl4eng.envs.tank import TankLevelEnv
+from rl4eng.plants.tank.env import TankLevelEnv
 from rl4eng.policy import FixedPolicy
 
 __all__ = [
@@ -109,7 +109,7 @@ def _as_gain(gain: Gain) -> Gain:
 
 
 class PIDPolicy(FixedPolicy):
-    """A batched PID controller of :class:`~rl4eng.envs.tank.TankLevelEnv`.
+    """A batched PID controller of :class:`~rl4eng.plants.tank.env.TankLevelEnv`.
 
     Reads the measured level ``observation[..., 0]`` (m), the ``"setpoint"`` (m) and
     ``"step_count"``; writes ``"action"`` (continuous: inflow in m^3/s, float ``(*batch, 1)``;

@@ -7,8 +7,8 @@ From the chapter (section "Example 3: Battery Energy Management"):
 * **rule** ("simple rule strategy"): charge when the price now is below $0.06/kWh, discharge
   when it is above $0.10/kWh, hold otherwise.
 
-The tuned rule (same form, thresholds found by :func:`rl4eng.baselines.tuning.tune_rule`) is
-built by :func:`rl4eng.baselines.tuning.tuned_rule`.
+The tuned rule (same form, thresholds found by :func:`rl4eng.plants.battery.tuning.tune_rule`) is
+built by :func:`rl4eng.plants.battery.tuning.tuned_rule`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from rl4eng.envs.battery import CHARGE, DISCHARGE, HOLD
+from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD
 from rl4eng.policy import FixedPolicy
 
 __all__ = ["CHAPTER_THRESHOLDS", "HoldPolicy", "RulePolicy", "rule_action"]

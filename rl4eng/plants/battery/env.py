@@ -29,7 +29,7 @@ from collections.abc import Sequence
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from rl4eng.envs.base import EngineeringEnv, check_positive, check_range
+from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
 
 __all__ = ["CHARGE", "DISCHARGE", "HOLD", "BatteryEnv", "battery_dynamics", "chapter_prices"]
 
@@ -109,7 +109,6 @@ class BatteryEnv(EngineeringEnv):
     """
 
     name = "battery"
-    reference_policy = "hold"
     plant_state_keys = ("charge",)
 
     def __init__(

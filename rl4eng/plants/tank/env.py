@@ -31,7 +31,7 @@ from typing import Literal
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from rl4eng.envs.base import EngineeringEnv, check_positive, check_range
+from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
 
 __all__ = ["DEFAULT_FLOW_RATES", "TankLevelEnv", "steady_state_inflow", "tank_dynamics"]
 
@@ -87,7 +87,6 @@ class TankLevelEnv(EngineeringEnv):
     """
 
     name = "tank"
-    reference_policy = "pid"
     plant_state_keys = ("level", "measured_level")
 
     def __init__(

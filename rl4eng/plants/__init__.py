@@ -1,0 +1,53 @@
+"""The engineering plants: one folder each, with its env, baselines, optimum and figure.
+
+=============  =====================================================================
+``tank/``      level control of a tank with an outlet (the chapter's PID comparison)
+``battery/``   battery arbitrage against one day's price curve (the chapter's rules)
+``gridworld/`` the chapter's 4x4 grid world (tabular Q-learning)
+=============  =====================================================================
+
+Each folder's ``__init__.py`` holds the plant's :class:`~rl4eng.plants.plant.Plant` declaration
+and registers it; :mod:`rl4eng.plants.env` is the batched TorchRL env they all build on. Plants
+from outside the package register themselves with :func:`register_plant` (see
+:mod:`rl4eng.plants.registry`).
+"""
+
+from __future__ import annotations
+
+# The built-in plants register themselves when imported.
+from rl4eng.plants.battery import BatteryEnv, BatteryPlant  # noqa: E402
+from rl4eng.plants.env import EngineeringEnv
+from rl4eng.plants.gridworld import GridWorldEnv, GridWorldPlant  # noqa: E402
+from rl4eng.plants.plant import Metric, Plant, QualityTarget
+from rl4eng.plants.registry import (
+    PLANTS,
+    build_env,
+    get_plant,
+    load_plugins,
+    make_env,
+    plant_of,
+    register_plant,
+)
+from rl4eng.plants.tank import TankLevelEnv, TankPlant  # noqa: E402
+
+load_plugins()
+
+__all__ = [
+    "PLANTS",
+    "BatteryEnv",
+    "BatteryPlant",
+    "EngineeringEnv",
+    "GridWorldEnv",
+    "GridWorldPlant",
+    "Metric",
+    "Plant",
+    "QualityTarget",
+    "TankLevelEnv",
+    "TankPlant",
+    "build_env",
+    "get_plant",
+    "load_plugins",
+    "make_env",
+    "plant_of",
+    "register_plant",
+]

@@ -1,0 +1,204 @@
+"""What a plant declares: everything the generic code needs to train on it, judge it and show it.
+
+A :class:`Plant` is a small class next to its env (``rl4eng/plants/<name>/__init__.py``). The
+evaluation harness, the report, the figures, the Gymnasium wrapper and the benchmarks read these
+declarations; none of them tests a plant's name or type. Adding a plant is one env class, one
+declaration and one call to :func:`rl4eng.plants.register_plant` (see the README's "Extending").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+if TYPE_CHECKING:
+    import numpy as np
+    import torch
+    from tensordict import TensorDictBase
+
+    from rl4eng.plants.env import EngineeringEnv
+    from rl4eng.policy import FixedPolicy
+
+__all__ = ["Metric", "Plant", "QualityTarget"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Metric:
+    """An engineering metric of one episode, as the tables show it.
+
+    Attributes:
+        key: the key in ``env.episode_metrics`` (or one :meth:`Plant.derive_metrics` adds).
+        header: the column header, with the unit (``"MSE (m²)"``).
+        fmt: how a value is printed (``"{:.4f}"``, ``"{:.1%}"``).
+        report: also a column of the report across seeds (which keeps its tables narrow).
+    """
+
+    key: str
+    header: str
+    fmt: str = "{:.3f}"
+    report: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class QualityTarget:
+    """What an algorithm's default settings must reach on this plant (``rl4eng.bench``).
+
+    Attributes:
+        algo: the algorithm (a key of ``rl4eng.agents.AGENTS``).
+        metric: ``"score"`` or a metric key of the plant.
+        threshold: the mean over seeds must be at least this.
+        action_mode: the env's ``action_mode`` the target is for (``None``: the plant has one).
+    """
+
+    algo: str
+    metric: str
+    threshold: float
+    action_mode: str | None = None
+
+
+class Plant:
+    """The declaration of one plant. Subclass it, set the class attributes, override the hooks.
+
+    Class attributes:
+        name: the registry name (``env=<name>`` on the command line).
+        env_cls: the batched TorchRL env (an :class:`~rl4eng.plants.env.EngineeringEnv`).
+        title: how tables and figures name the plant (``"grid world"``).
+        reference: the baseline that scores 0: ``score = (R - R_ref) / (R_opt - R_ref)``.
+        reference_text: how the report names it (``"PID (`pid`)"``).
+        metrics: the engineering metrics of the tables, in order.
+        tuned_baselines: the baselines tuned on the plant. Judged on a changed plant, each also
+            appears frozen (``<name>_frozen``, tuned for the training plant), beside the re-tuned.
+        gym_id: its Gymnasium id (``None``: none).
+        quality_targets: what the shipped defaults must reach (``python -m rl4eng.bench quality``).
+        report_note: a line the report adds under its header when this plant is in it.
+        order: where its tables come in a report (lower first).
+    """
+
+    name: ClassVar[str] = ""
+    env_cls: ClassVar[type[EngineeringEnv]]
+    title: ClassVar[str] = ""
+    reference: ClassVar[str] = ""
+    reference_text: ClassVar[str] = ""
+    metrics: ClassVar[tuple[Metric, ...]] = ()
+    tuned_baselines: ClassVar[tuple[str, ...]] = ()
+    gym_id: ClassVar[str | None] = None
+    quality_targets: ClassVar[tuple[QualityTarget, ...]] = ()
+    report_note: ClassVar[str | None] = None
+    order: ClassVar[int] = 100
+
+    # ------------------------------------------------------------------ baselines and optimum
+    def baselines(
+        self,
+        env: EngineeringEnv,
+        *,
+        tune_seed: int,
+        tuned_on: EngineeringEnv | None = None,
+    ) -> dict[str, FixedPolicy]:
+        """Every baseline of the plant, by name, for ``env``.
+
+        Args:
+            env: the plant the baselines will run on (any batch size).
+            tune_seed: seed of the training starts the tuned baselines are tuned on (never the
+                evaluation starts).
+            tuned_on: tune on this plant instead of ``env`` (the training plant, for the frozen
+                baselines of a changed plant).
+        """
+        raise NotImplementedError
+
+    def optimum(self, env: EngineeringEnv) -> FixedPolicy:
+        """The optimal policy of ``env`` (a FixedPolicy, with ``optimal_return(tensordict)``)."""
+        raise NotImplementedError
+
+    def optimum_is_exact(self, env: EngineeringEnv) -> bool:
+        """True when :meth:`optimum` is the optimum of ``env`` itself (an upper bound)."""
+        return True
+
+    def optimum_note(self, env: EngineeringEnv) -> str | None:
+        """What ``optimal`` is when it is not exact, said beside every score (``None``: exact)."""
+        return None
+
+    def eval_params(self, params: dict[str, Any], stage: str) -> dict[str, Any]:
+        """The env parameters an agent trained on ``params`` is judged on.
+
+        Args:
+            params: the training env's parameters (with ``name``).
+            stage: ``"periodic"`` (the evaluations during training, where settings may be
+                compared) or ``"final"`` (the table a run ends with).
+
+        Returns:
+            The parameters of the plant judged (default: the training plant itself). A plant
+            with data splits returns its validation split for ``"periodic"`` and its test split
+            for ``"final"``, so that nothing is chosen on the test draws.
+        """
+        return dict(params)
+
+    # ------------------------------------------------------------------ metrics
+    def derive_metrics(self, summary: dict[str, dict[str, Any]]) -> None:
+        """Add metrics that compare policies (the battery's savings vs ``hold``) to a summary.
+
+        ``summary`` maps a policy name to its entry, whose ``"metrics"`` dict this may extend.
+        """
+
+    # ------------------------------------------------------------------ what the user sees
+    def plot_trajectories(
+        self,
+        env: EngineeringEnv,
+        trajectories: Mapping[str, TensorDictBase],
+        alive: Mapping[str, torch.Tensor],
+        out_dir: Path,
+        *,
+        policies: Mapping[str, Any],
+    ) -> list[Path]:
+        """Write the plant's trajectory figure(s) into ``out_dir``; return their paths."""
+        return []
+
+    def observation_bounds(self, env: EngineeringEnv) -> tuple[np.ndarray, np.ndarray] | None:
+        """Finite bounds of the ``observation`` vector for Gymnasium (``None``: unbounded)."""
+        return None
+
+    # ------------------------------------------------------------------ changed plants
+    def variant_error(
+        self,
+        trained: EngineeringEnv,
+        judged: EngineeringEnv,
+        *,
+        reads: tuple[str, ...] = ("observation", "state"),
+    ) -> str | None:
+        """Why an agent trained on ``trained`` cannot act on ``judged`` (``None``: it can).
+
+        The default compares what the agent reads (``reads``: its policy's input keys, of
+        ``observation`` and ``state``) and writes (the action spec).
+        """
+        for key in ("observation", "state"):
+            if key not in reads:
+                continue
+            a, b = trained.observation_spec.get(key, None), judged.observation_spec.get(key, None)
+            if (a is None) != (b is None) or (a is not None and a.shape[-1:] != b.shape[-1:]):
+                return f"its {key!r} has another shape"
+            if key == "state" and a is not None and trained.n_states != judged.n_states:
+                return f"its tabular state has {judged.n_states} values, not {trained.n_states}"
+        if trained.discrete_actions != judged.discrete_actions:
+            return "its actions are of another kind (discrete vs continuous)"
+        if trained.discrete_actions and trained.n_actions != judged.n_actions:
+            return f"it has {judged.n_actions} actions, not {trained.n_actions}"
+        if trained.action_spec.shape[-1:] != judged.action_spec.shape[-1:]:
+            return "its action has another shape"
+        return None
+
+    def describe(self) -> dict[str, Any]:
+        """The declaration as plain data: ``results.json`` carries it, so that the report reads
+        a plant's tables without importing it (or torch)."""
+        return {
+            "name": self.name,
+            "title": self.title or self.name,
+            "reference": self.reference,
+            "reference_text": self.reference_text or f"`{self.reference}`",
+            "metrics": [dataclasses.asdict(m) for m in self.metrics],
+            "report_note": self.report_note,
+            "order": self.order,
+        }
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"

@@ -1,0 +1,131 @@
+"""The plant registry: name -> :class:`~rl4eng.plants.plant.Plant` declaration.
+
+``register_plant(MyPlant)`` is the one call that makes a plant known to every command: its
+``env=<name>`` config (generated from the env's signature when no ``conf/env/<name>.yaml``
+exists), the baselines and optimum of the evaluation, the report's tables, its figure and its
+Gymnasium id. Plants outside the package are found at start-up through the ``rl4eng.plants``
+entry-point group of an installed package, or the modules named in ``RL4ENG_PLUGINS``
+(comma-separated), each of which calls :func:`register_plant` when imported.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from importlib.metadata import entry_points
+from typing import Any
+
+from rl4eng.plants.env import EngineeringEnv
+from rl4eng.plants.plant import Plant
+
+__all__ = [
+    "PLANTS",
+    "build_env",
+    "get_plant",
+    "load_plugins",
+    "make_env",
+    "plant_of",
+    "register_plant",
+]
+
+#: registry: name used in configs and on the command line -> the plant's declaration.
+PLANTS: dict[str, Plant] = {}
+
+
+def register_plant(plant: type[Plant] | Plant) -> type[Plant] | Plant:
+    """Register a plant declaration (a :class:`Plant` subclass or instance); usable as a decorator.
+
+    Raises:
+        ValueError: the declaration has no name or env, or another plant has its name.
+    """
+    instance = plant() if isinstance(plant, type) else plant
+    name = instance.name
+    env_cls = getattr(instance, "env_cls", None)
+    if not name or not isinstance(env_cls, type) or not issubclass(env_cls, EngineeringEnv):
+        raise ValueError(
+            f"{type(instance).__name__} cannot be registered: set `name` and `env_cls` (an "
+            "EngineeringEnv subclass) on the declaration"
+        )
+    known = PLANTS.get(name)
+    if known is not None and type(known) is not type(instance):
+        raise ValueError(
+            f"a plant named {name!r} is registered already ({type(known).__name__}): "
+            "choose another name"
+        )
+    if not instance.reference:
+        raise ValueError(f"plant {name!r} declares no `reference` baseline (the one scoring 0)")
+    PLANTS[name] = instance
+    if instance.gym_id:
+        try:
+            from rl4eng.gymnasium_env import register_gym_id
+        except ImportError:  # no gymnasium (the sb3 extra): nothing to register with
+            pass
+        else:
+            register_gym_id(instance.gym_id, name)
+    return plant
+
+
+def get_plant(name: str) -> Plant:
+    """The declaration of the plant registered as ``name``."""
+    try:
+        return PLANTS[name]
+    except KeyError:
+        raise ValueError(f"unknown env {name!r}: choose one of {sorted(PLANTS)}") from None
+
+
+def plant_of(env: EngineeringEnv) -> Plant:
+    """The declaration of ``env``'s plant."""
+    return get_plant(env.name)
+
+
+def make_env(name: str, **params: Any) -> EngineeringEnv:
+    """Build the env registered as ``name`` with keyword ``params`` (``batch_size``, ``seed``, ...)."""
+    return get_plant(name).env_cls(**params)
+
+
+def build_env(env_cfg: Any, **runtime: Any) -> EngineeringEnv:
+    """Build the env of an ``env`` config node (or dict); a bad parameter is a ConfigError.
+
+    Args:
+        env_cfg: ``{"name": ..., **params}`` (an OmegaConf node or a plain dict).
+        **runtime: ``batch_size``, ``seed``, ``device``.
+    """
+    from omegaconf import OmegaConf
+
+    from rl4eng.errors import ConfigError
+
+    if OmegaConf.is_config(env_cfg):
+        env_cfg = OmegaConf.to_container(env_cfg, resolve=True)
+    params = dict(env_cfg)
+    name = params.pop("name")
+    try:
+        plant = get_plant(name)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        return plant.env_cls(**params, **runtime)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"env.{exc}") from None
+
+
+_loaded = False
+
+
+def load_plugins() -> None:
+    """Import the plant modules of installed packages and of ``RL4ENG_PLUGINS`` (once)."""
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
+    for entry in entry_points(group="rl4eng.plants"):
+        entry.load()
+    for module in filter(
+        None, (m.strip() for m in os.environ.get("RL4ENG_PLUGINS", "").split(","))
+    ):
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise ImportError(
+                f"RL4ENG_PLUGINS names {module!r}, which cannot be imported ({exc}): fix "
+                "RL4ENG_PLUGINS or PYTHONPATH"
+            ) from None
