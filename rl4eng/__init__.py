@@ -16,12 +16,11 @@ else:
     # gymnasium only; torch and the envs load at the first gymnasium.make. The ids are the
     # built-in plants' declared `gym_id`s, written here so that importing rl4eng stays light
     # (tests/test_gym.py checks they agree); a plant registered later registers its own id.
-    from rl4eng.gymnasium_env import register_envs as _register_envs
+    from rl4eng.gym_ids import register_gym_id as _register_gym_id
 
-    _register_envs(
-        {
-            "rl4eng/TankLevel-v0": "tank",
-            "rl4eng/Battery-v0": "battery",
-            "rl4eng/GridWorld-v0": "gridworld",
-        }
-    )
+    for _id, _plant in (
+        ("rl4eng/TankLevel-v0", "tank"),
+        ("rl4eng/Battery-v0", "battery"),
+        ("rl4eng/GridWorld-v0", "gridworld"),
+    ):
+        _register_gym_id(_id, _plant)

@@ -33,6 +33,7 @@ from typing import Any
 
 from hydra.experimental.callback import Callback
 
+from rl4eng.config import conf_dir
 from rl4eng.errors import ConfigError
 
 __all__ = [
@@ -46,22 +47,7 @@ __all__ = [
 ]
 
 
-def _find_conf_dir() -> Path:
-    # Editable install / source checkout: the top-level conf/ next to the package.
-    here = Path(__file__).resolve().parent
-    source = here.parent / "conf"
-    if (source / "env").is_dir():
-        return source
-    # Regular install: pyproject maps conf/ to the package rl4eng.conf.
-    spec = importlib.util.find_spec("rl4eng.conf")
-    if spec is not None and spec.submodule_search_locations:
-        return Path(next(iter(spec.submodule_search_locations)))
-    raise FileNotFoundError(
-        "rl4eng's conf/ folder was not found: reinstall with `pip install -e .`"
-    )
-
-
-CONF_DIR = _find_conf_dir()
+CONF_DIR = conf_dir()
 
 
 def _one_line(message: str) -> str:

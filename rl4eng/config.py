@@ -15,10 +15,12 @@ Each value lives in one place:
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import inspect
 import types
 import typing
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -155,16 +157,30 @@ class TrainConfig:
     resume: Optional[str] = None  # noqa: UP045
 
 
+def conf_dir() -> Path:
+    """The folder of rl4eng's Hydra configs (``conf/``)."""
+    # Editable install / source checkout: the top-level conf/ next to the package.
+    source = Path(__file__).resolve().parent.parent / "conf"
+    if (source / "env").is_dir():
+        return source
+    # Regular install: pyproject maps conf/ to the package rl4eng.conf.
+    spec = importlib.util.find_spec("rl4eng.conf")
+    if spec is not None and spec.submodule_search_locations:
+        return Path(next(iter(spec.submodule_search_locations)))
+    raise FileNotFoundError(
+        "rl4eng's conf/ folder was not found: reinstall with `pip install -e .`"
+    )
+
+
 def register_configs() -> None:
     """Register every schema in Hydra's ``ConfigStore`` (idempotent)."""
     from rl4eng.agents import AGENTS
-    from rl4eng.cli import CONF_DIR  # TODO(lead): move the lookup here after issue 14 merges
 
     cs = ConfigStore.instance()
     for name, plant in PLANTS.items():
         schema = env_schema(plant.env_cls)
         cs.store(group="env", name=f"{name}_schema", node=schema)
-        if not (CONF_DIR / "env" / f"{name}.yaml").is_file():
+        if not (conf_dir() / "env" / f"{name}.yaml").is_file():
             # A plant registered from outside the package: `env=<name>` is its schema.
             cs.store(group="env", name=name, node=schema)
     for name, (_, algo_cfg) in AGENTS.items():

@@ -46,17 +46,7 @@ import numpy as np
 if TYPE_CHECKING:
     from rl4eng.plants import EngineeringEnv
 
-__all__ = [
-    "GYM_IDS",
-    "EngineeringGymEnv",
-    "observation_bounds",
-    "register_envs",
-    "register_gym_id",
-]
-
-#: Gymnasium id -> rl4eng plant name, filled by :func:`register_gym_id` (each plant declares its
-#: id; the built-in ones are registered by ``import rl4eng`` without importing torch).
-GYM_IDS: dict[str, str] = {}
+__all__ = ["EngineeringGymEnv", "observation_bounds"]
 
 # Keyword arguments of the TorchRL env that a single-plant Gymnasium env must not take.
 _REJECTED = {
@@ -64,30 +54,6 @@ _REJECTED = {
     "env (rl4eng.plants.make_env) for batches",
     "seed": "seed a Gymnasium env with env.reset(seed=...)",
 }
-
-
-def register_gym_id(env_id: str, plant: str) -> None:
-    """Register ``env_id`` with Gymnasium for the plant named ``plant`` (idempotent).
-
-    The entry point is a string, so registering imports neither torch nor the envs: they load at
-    the first ``gymnasium.make``.
-    """
-    GYM_IDS[env_id] = plant
-    if env_id in gymnasium.registry:
-        return
-    gymnasium.register(
-        id=env_id,
-        entry_point="rl4eng.gymnasium_env:EngineeringGymEnv",
-        kwargs={"plant": plant},
-        # No TimeLimit wrapper: the env truncates at its own ``max_steps`` (a parameter).
-        max_episode_steps=None,
-    )
-
-
-def register_envs(ids: dict[str, str]) -> None:
-    """Register every ``{gym id: plant name}`` of ``ids`` (``import rl4eng`` calls it)."""
-    for env_id, plant in ids.items():
-        register_gym_id(env_id, plant)
 
 
 def observation_bounds(plant: EngineeringEnv) -> tuple[np.ndarray, np.ndarray]:

@@ -339,3 +339,13 @@ def test_bench_rejects_bad_options(capsys):
         main(["--timesteps", "0"])
     assert exc.value.code == 2
     assert "--timesteps=0 is invalid" in capsys.readouterr().err
+
+
+def test_the_ids_import_rl4eng_registers_are_the_plants_declared_ones(gymnasium):
+    from rl4eng.gym_ids import GYM_IDS
+    from rl4eng.plants import PLANTS
+
+    for plant in PLANTS.values():
+        # the light list in rl4eng/__init__.py names no other id for a plant than it declares
+        assert {i for i, n in GYM_IDS.items() if n == plant.name} == {plant.gym_id}, plant.name
+        assert plant.gym_id in gymnasium.registry

@@ -70,7 +70,7 @@ class SB3Agent:
     @property
     def plant(self) -> str:
         """The rl4eng plant name of :attr:`gym_id`."""
-        from rl4eng.gymnasium_env import GYM_IDS
+        from rl4eng.gym_ids import GYM_IDS
 
         return GYM_IDS[self.gym_id]
 

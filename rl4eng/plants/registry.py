@@ -57,7 +57,7 @@ def register_plant(plant: type[Plant] | Plant) -> type[Plant] | Plant:
     PLANTS[name] = instance
     if instance.gym_id:
         try:
-            from rl4eng.gymnasium_env import register_gym_id
+            from rl4eng.gym_ids import register_gym_id
         except ImportError:  # no gymnasium (the sb3 extra): nothing to register with
             pass
         else:
