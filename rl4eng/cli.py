@@ -34,9 +34,9 @@ from typing import Any
 from hydra.experimental.callback import Callback
 
 __all__ = [
-    "CONF_DIR",
     "ConfigError",
     "build_env",
+    "conf_dir",
     "register_preparer",
     "register_validator",
     "run_dir",
@@ -49,22 +49,34 @@ class ConfigError(ValueError):
     """A configuration value that cannot work; the message names the value and the fix."""
 
 
-def _find_conf_dir() -> Path:
-    # Editable install / source checkout: the top-level conf/ next to the package.
-    here = Path(__file__).resolve().parent
-    source = here.parent / "conf"
-    if (source / "env").is_dir():
-        return source
-    # Regular install: pyproject maps conf/ to the package rl4eng.conf.
-    spec = importlib.util.find_spec("rl4eng.conf")
-    if spec is not None and spec.submodule_search_locations:
-        return Path(next(iter(spec.submodule_search_locations)))
+@functools.cache
+def conf_dir() -> Path:
+    """The folder of rl4eng's Hydra configs, looked up when a command first needs it.
+
+    Installed from a wheel (``pip install .``), the configs are the package data ``rl4eng/conf``
+    (pyproject maps the top-level ``conf/`` there); in a source checkout or an editable install
+    they are that top-level ``conf/`` beside the package.
+
+    Raises:
+        FileNotFoundError: neither folder holds the configs; the message names both.
+    """
+    package = Path(__file__).resolve().parent
+    searched = [package / "conf", package.parent / "conf"]
+    for folder in searched:
+        if (folder / "config.yaml").is_file() and (folder / "evaluate.yaml").is_file():
+            return folder
     raise FileNotFoundError(
-        "rl4eng's conf/ folder was not found: reinstall with `pip install -e .`"
+        "rl4eng's Hydra configs (config.yaml, evaluate.yaml) are not in "
+        + " or ".join(str(folder) for folder in searched)
+        + ": reinstall rl4eng (pip install . from a checkout, or its wheel)"
     )
 
 
-CONF_DIR = _find_conf_dir()
+def __getattr__(name: str) -> Any:
+    # ``from rl4eng.cli import CONF_DIR`` keeps working, and only looks the folder up then.
+    if name == "CONF_DIR":
+        return conf_dir()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _one_line(message: str) -> str:
@@ -108,6 +120,13 @@ def _error_exit(message: str, hint: str = "") -> None:
 
 def _user_overrides(args: list[str]) -> list[str]:
     return [a for a in args if not a.startswith("-") and "=" in a]
+
+
+def _searchpath_overrides(args: list[str]) -> list[str]:
+    """``hydra.searchpath=[...]``: folders of the user's own configs, which every check composes with."""
+    return [
+        o for o in _user_overrides(args) if o.split("=", 1)[0].lstrip("+~") == "hydra.searchpath"
+    ]
 
 
 def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
@@ -161,8 +180,8 @@ def _check_plugins(overrides: list[str]) -> None:
         chosen = []
         if key in ("hydra/launcher", "hydra/sweeper"):
             chosen.append((key, value))
-        elif key == "search" and (CONF_DIR / "search" / f"{value}.yaml").is_file():
-            defaults = OmegaConf.load(CONF_DIR / "search" / f"{value}.yaml").get("defaults") or []
+        elif key == "search" and (search := conf_dir() / "search" / f"{value}.yaml").is_file():
+            defaults = OmegaConf.load(search).get("defaults") or []
             for entry in defaults:
                 for group, choice in entry.items() if hasattr(entry, "items") else []:
                     group = str(group).removeprefix("override").strip().lstrip("/")
@@ -225,9 +244,9 @@ def _check_hydra_choices(config_name: str, args: list[str], candidate: list[str]
         for o in _user_overrides(args)
         if o.lstrip("+~").startswith("hydra/")
         or o.split("=", 1)[0] in ("hydra.run.dir", "hydra.sweep.dir")
-    ]
+    ] + _searchpath_overrides(args)
     try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             cfg = compose(
                 config_name=config_name,
                 overrides=[*candidate, *hydra_overrides],
@@ -266,14 +285,15 @@ def _preflight(config_name: str, args: list[str]) -> None:
 
     _check_plugins(_user_overrides(args))
     overrides = [o for o in _user_overrides(args) if not o.lstrip("+~").startswith("hydra")]
+    searchpath = _searchpath_overrides(args)
     try:
         candidates = _expand_sweeps(overrides)
     except Exception as exc:  # a syntax error in an override
         _error_exit(str(exc), "see `python -m rl4eng.train --help` for the override syntax")
     for candidate in candidates:
         try:
-            with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-                cfg = compose(config_name=config_name, overrides=candidate)
+            with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+                cfg = compose(config_name=config_name, overrides=[*candidate, *searchpath])
             _preflight_overrides[:] = candidate
             _validate(config_name, cfg)
         except ConfigError as exc:
@@ -337,6 +357,10 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
     from rl4eng.config import register_configs
 
     register_configs()
+    try:
+        config_path = str(conf_dir())
+    except FileNotFoundError as exc:
+        _error_exit(str(exc))
     args = sys.argv[1:]
     informational = any(
         a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args
@@ -368,7 +392,7 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             print("rl4eng: interrupted", file=sys.stderr)
             sys.exit(130)
 
-    hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")(job)()
+    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(job)()
 
 
 class SweepFailures(Callback):
