@@ -37,8 +37,8 @@ from rl4eng.config import conf_dir
 from rl4eng.errors import ConfigError
 
 __all__ = [
-    "CONF_DIR",
     "ConfigError",
+    "conf_dir",
     "register_preparer",
     "register_validator",
     "run_dir",
@@ -47,7 +47,11 @@ __all__ = [
 ]
 
 
-CONF_DIR = conf_dir()
+def __getattr__(name: str) -> Any:
+    # ``from rl4eng.cli import CONF_DIR`` keeps working, and only looks the folder up then.
+    if name == "CONF_DIR":
+        return conf_dir()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _one_line(message: str) -> str:
@@ -91,6 +95,13 @@ def _error_exit(message: str, hint: str = "") -> None:
 
 def _user_overrides(args: list[str]) -> list[str]:
     return [a for a in args if not a.startswith("-") and "=" in a]
+
+
+def _searchpath_overrides(args: list[str]) -> list[str]:
+    """``hydra.searchpath=[...]``: folders of the user's own configs, which every check composes with."""
+    return [
+        o for o in _user_overrides(args) if o.split("=", 1)[0].lstrip("+~") == "hydra.searchpath"
+    ]
 
 
 def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
@@ -144,8 +155,8 @@ def _check_plugins(overrides: list[str]) -> None:
         chosen = []
         if key in ("hydra/launcher", "hydra/sweeper"):
             chosen.append((key, value))
-        elif key == "search" and (CONF_DIR / "search" / f"{value}.yaml").is_file():
-            defaults = OmegaConf.load(CONF_DIR / "search" / f"{value}.yaml").get("defaults") or []
+        elif key == "search" and (search := conf_dir() / "search" / f"{value}.yaml").is_file():
+            defaults = OmegaConf.load(search).get("defaults") or []
             for entry in defaults:
                 for group, choice in entry.items() if hasattr(entry, "items") else []:
                     group = str(group).removeprefix("override").strip().lstrip("/")
@@ -208,9 +219,9 @@ def _check_hydra_choices(config_name: str, args: list[str], candidate: list[str]
         for o in _user_overrides(args)
         if o.lstrip("+~").startswith("hydra/")
         or o.split("=", 1)[0] in ("hydra.run.dir", "hydra.sweep.dir")
-    ]
+    ] + _searchpath_overrides(args)
     try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             cfg = compose(
                 config_name=config_name,
                 overrides=[*candidate, *hydra_overrides],
@@ -249,14 +260,15 @@ def _preflight(config_name: str, args: list[str]) -> None:
 
     _check_plugins(_user_overrides(args))
     overrides = [o for o in _user_overrides(args) if not o.lstrip("+~").startswith("hydra")]
+    searchpath = _searchpath_overrides(args)
     try:
         candidates = _expand_sweeps(overrides)
     except Exception as exc:  # a syntax error in an override
         _error_exit(str(exc), "see `python -m rl4eng.train --help` for the override syntax")
     for candidate in candidates:
         try:
-            with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-                cfg = compose(config_name=config_name, overrides=candidate)
+            with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+                cfg = compose(config_name=config_name, overrides=[*candidate, *searchpath])
             _preflight_overrides[:] = candidate
             _validate(config_name, cfg)
         except ConfigError as exc:
@@ -303,6 +315,10 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
 
     from rl4eng.config import register_configs
 
+    try:
+        config_path = str(conf_dir())
+    except FileNotFoundError as exc:
+        _error_exit(str(exc))
     register_configs()
     args = sys.argv[1:]
     informational = any(
@@ -335,7 +351,7 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             print("rl4eng: interrupted", file=sys.stderr)
             sys.exit(130)
 
-    hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")(job)()
+    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(job)()
 
 
 class SweepFailures(Callback):

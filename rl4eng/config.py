@@ -15,7 +15,7 @@ Each value lives in one place:
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+import functools
 import inspect
 import types
 import typing
@@ -157,18 +157,26 @@ class TrainConfig:
     resume: Optional[str] = None  # noqa: UP045
 
 
+@functools.cache
 def conf_dir() -> Path:
-    """The folder of rl4eng's Hydra configs (``conf/``)."""
-    # Editable install / source checkout: the top-level conf/ next to the package.
-    source = Path(__file__).resolve().parent.parent / "conf"
-    if (source / "env").is_dir():
-        return source
-    # Regular install: pyproject maps conf/ to the package rl4eng.conf.
-    spec = importlib.util.find_spec("rl4eng.conf")
-    if spec is not None and spec.submodule_search_locations:
-        return Path(next(iter(spec.submodule_search_locations)))
+    """The folder of rl4eng's Hydra configs, looked up when a command first needs it.
+
+    Installed from a wheel (``pip install .``), the configs are the package data ``rl4eng/conf``
+    (pyproject maps the top-level ``conf/`` there); in a source checkout or an editable install
+    they are that top-level ``conf/`` beside the package.
+
+    Raises:
+        FileNotFoundError: neither folder holds the configs; the message names both.
+    """
+    package = Path(__file__).resolve().parent
+    searched = [package / "conf", package.parent / "conf"]
+    for folder in searched:
+        if (folder / "config.yaml").is_file() and (folder / "evaluate.yaml").is_file():
+            return folder
     raise FileNotFoundError(
-        "rl4eng's conf/ folder was not found: reinstall with `pip install -e .`"
+        "rl4eng's Hydra configs (config.yaml, evaluate.yaml) are not in "
+        + " or ".join(str(folder) for folder in searched)
+        + ": reinstall rl4eng (pip install . from a checkout, or its wheel)"
     )
 
 
