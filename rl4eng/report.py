@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from rl4eng.stats import bootstrap_ci, interquartile_mean
+from rl4eng.stats import bootstrap_ci, interquartile_mean, score, win_outcomes
 
 __all__ = [
     "GroupReport",
@@ -59,8 +59,6 @@ FAILED = "failed.json"
 # Policies scoring below this are left off the bar chart (and the learning curves' lines): one
 # random baseline at score -10 would squash every bar that matters into a sliver near 1.
 SCORE_FLOOR = -1.0
-# Two returns closer than this are a tie (the same as rl4eng.stats.paired_win_probability).
-TIE_TOL = 1e-9
 
 
 class ReportError(ValueError):
@@ -332,10 +330,9 @@ def _wins(pairs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[float, float, flo
     """P(a > b) over pooled paired returns (ties one half) and its bootstrap interval."""
     a = np.concatenate([p[0] for p in pairs])
     b = np.concatenate([p[1] for p in pairs])
-    diff = a - b
     # One outcome per (seed, start) pair: the mean of these is the win probability, so the usual
     # bootstrap of a mean gives its interval.
-    outcome = (diff > TIE_TOL) + 0.5 * (np.abs(diff) <= TIE_TOL)
+    outcome = win_outcomes(a, b)
     low, high = bootstrap_ci(outcome) if len(outcome) > 1 else (math.nan, math.nan)
     return float(outcome.mean()), low, high
 
@@ -844,9 +841,9 @@ def _write_plots(report: Report, out_dir: Path) -> dict[str, tuple[Path, str]]:
         for g in report.groups:
             ref, opt = g.lines.get(g.reference), g.lines.get("optimal")
             keep = {}
-            scale = opt - ref if ref is not None and opt is not None else 0.0
             for name, value in g.lines.items():
-                if abs(scale) > 1e-12 and (value - ref) / scale < SCORE_FLOOR:
+                value_score = None if ref is None or opt is None else score(value, ref, opt)
+                if value_score is not None and value_score < SCORE_FLOOR:
                     left_off.append(f"`{name}` ({g.label})")
                     continue
                 keep[name] = value

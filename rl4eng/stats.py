@@ -11,7 +11,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["bootstrap_ci", "interquartile_mean", "paired_win_probability", "score"]
+__all__ = [
+    "bootstrap_ci",
+    "interquartile_mean",
+    "paired_win_probability",
+    "score",
+    "win_outcomes",
+]
 
 
 def score(value, reference, optimum):
@@ -80,10 +86,15 @@ def interquartile_mean(values: Sequence[float] | np.ndarray) -> float:
     return float(x[lo:hi].mean()) if hi > lo else float(x.mean())
 
 
-def paired_win_probability(a: Sequence[float], b: Sequence[float], *, tol: float = 1e-9) -> float:
-    """P(a > b) on paired samples, ties counting one half."""
+def win_outcomes(a: Sequence[float], b: Sequence[float], *, tol: float = 1e-9) -> np.ndarray:
+    """Per pair, 1 where ``a`` beats ``b``, 0.5 for a tie (within ``tol``), 0 where it loses."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape:
         raise ValueError(f"paired samples need equal shapes, got {a.shape} and {b.shape}")
     diff = a - b
-    return float(np.mean((diff > tol) + 0.5 * (np.abs(diff) <= tol)))
+    return (diff > tol) + 0.5 * (np.abs(diff) <= tol)
+
+
+def paired_win_probability(a: Sequence[float], b: Sequence[float], *, tol: float = 1e-9) -> float:
+    """P(a > b) on paired samples, ties counting one half."""
+    return float(np.mean(win_outcomes(a, b, tol=tol)))
