@@ -140,7 +140,7 @@ class TrainConfig:
     device: str = "cpu"
     #: the final evaluation set (the standard one: 200 paired starts).
     eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
-    #: episodes of each periodic evaluation (the first starts of the evaluation stream).
+    #: episodes of each periodic evaluation (validation starts, never the final table's).
     periodic_eval_episodes: int = 50
     #: frames between checkpoints (0: at every periodic evaluation and at the end).
     checkpoint_interval: int = 0

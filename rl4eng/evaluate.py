@@ -154,6 +154,7 @@ def evaluate(
     episodes: int = 200,
     seed: int = 1000,
     *,
+    stream: str = "eval",
     keep_trajectories: bool = False,
 ) -> Evaluation:
     """Evaluate ``policies`` on the same ``episodes`` starts of ``env``'s plant.
@@ -163,13 +164,16 @@ def evaluate(
             env's reference baseline and ``"optimal"`` to get scores.
         env: any env of the plant; its parameters are reused with ``episodes`` plants.
         episodes: number of evaluation starts.
-        seed: evaluation seed; the starts come from the stream ``derive_seed(seed, "eval")``.
+        seed: evaluation seed; the starts come from the stream ``derive_seed(seed, stream)``.
+        stream: ``"eval"`` for the final tables; ``"validation"`` for the periodic evaluations
+            during training, so that what is watched (or selected) while training is never the
+            set of starts the final table is judged on.
         keep_trajectories: keep the stacked trajectories (for plots).
     """
     if episodes <= 0:
         raise ValueError(f"episodes={episodes} is invalid: it must be > 0")
     eval_env = env.with_batch(episodes, seed=0)
-    stream = derive_seed(seed, "eval")
+    stream = derive_seed(seed, stream)
     evaluation = Evaluation(env.name, episodes, seed, plant_of(env).reference)
     for name, policy in policies.items():
         # A policy with its own random stream (the random baseline) restarts it, so that every

@@ -401,7 +401,9 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
 
         # Baselines and optimum: once, on the periodic evaluation starts
         references = reference_policies(eval_env, tune_seed=cfg.tune_seed)
-        periodic = evaluate(references, eval_env, cfg.periodic_eval_episodes, cfg.eval.seed)
+        periodic = evaluate(
+            references, eval_env, cfg.periodic_eval_episodes, cfg.eval.seed, stream="validation"
+        )
         reference_returns = {
             n: float(r.returns.double().mean()) for n, r in periodic.results.items()
         }
@@ -592,7 +594,7 @@ def _exit_interrupted(exc: TrainingInterrupted) -> None:
 
 
 def _train_job(cfg: DictConfig) -> float | None:
-    """One Hydra job: :func:`run`, returning the agent's score (what a sweeper maximises).
+    """One Hydra job: :func:`run`, returning its validation score (what a sweeper maximises).
 
     A job that raises leaves ``failed.json`` (the error, its traceback, the job's overrides) in its
     run folder, and never a ``results.json``. Under multirun (``-m``) it then returns ``None``, so
@@ -654,8 +656,11 @@ def _train_job(cfg: DictConfig) -> float | None:
             raise  # run_hydra turns a ConfigError into its one-line error (exit status 2)
         print(f"rl4eng: error: {error} (traceback in {where})", file=sys.stderr)
         sys.exit(1)
-    # The objective a Hydra sweeper (Optuna) maximises: the agent's score on the evaluation set.
-    return results["policies"][results["algo"]]["score"]
+    # The objective a Hydra sweeper (Optuna) maximises: the agent's score at the last periodic
+    # evaluation, on validation starts. Never the final table's evaluation starts: what a search
+    # selects on must not be what the result is judged on.
+    history = results.get("history") or [{}]
+    return history[-1].get("eval_score")
 
 
 def main() -> None:

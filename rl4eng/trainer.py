@@ -146,7 +146,8 @@ def train(
         eval_env: an env of the same plant for periodic evaluation.
         total_frames: training budget in frames.
         eval_interval: frames between periodic evaluations (0: only at the end).
-        eval_seed: seed of the evaluation starts (the standard evaluation stream).
+        eval_seed: seed of the periodic evaluation starts (their validation stream, never the
+            final evaluation's starts).
         periodic_episodes: episodes of each periodic evaluation.
         reference_returns: baseline/optimum name -> mean return on the same periodic starts.
         logger: a TorchRL logger, or ``None``.
@@ -178,7 +179,13 @@ def train(
     reference = plant_of(train_env).reference
 
     def periodic_eval() -> dict[str, float]:
-        result = evaluate({agent.name: agent.eval_policy}, eval_env, periodic_episodes, eval_seed)
+        result = evaluate(
+            {agent.name: agent.eval_policy},
+            eval_env,
+            periodic_episodes,
+            eval_seed,
+            stream="validation",
+        )
         ret = float(result.results[agent.name].returns.double().mean())
         point = {"frames": state.frames, "eval_return": ret}
         score = score_against(ret, reference_returns, reference)

@@ -158,11 +158,13 @@ def test_optuna_search_maximises_the_score(tmp_path):
     assert len(list(out.glob("*/results.json"))) == 2
     best = (out / "optimization_results.yaml").read_text()
     assert "best_value" in best and "algo.lr" in best
-    scores = [
-        json.loads(p.read_text())["policies"]["dqn"]["score"] for p in out.glob("*/results.json")
-    ]
+    results = [json.loads(p.read_text()) for p in out.glob("*/results.json")]
+    # The objective is the last periodic evaluation's score, on validation starts, not the final
+    # table's score on the evaluation starts (selecting on those would leak them).
+    scores = [r["history"][-1]["eval_score"] for r in results]
     value = float(best.split("best_value:")[1].split()[0])
     assert value == pytest.approx(max(scores))  # direction: maximize
+    assert all(r["policies"]["dqn"]["score"] != r["history"][-1]["eval_score"] for r in results)
     # The report gives one row per tried configuration, not one pooled "dqn".
     (group,) = rep.load_report([out]).groups
     assert len([r for r in group.rows if r.kind == "agent"]) == 2

@@ -1,9 +1,5 @@
 # @package _global_
-# DQN on the battery: the tuned defaults of this pair (python -m rl4eng.bench quality measures them).
-# gamma = 1: the day is the whole problem (its end is terminal), so nothing is discounted.
-# 400,000 frames (epsilon over the first 160,000): five seeds 0.990-0.992 of the optimal savings,
-# as 500,000 frames gave, in four fifths of the time. Fewer, larger gradient steps for the same
-# samples per frame measured lower: 4 x 1024 0.981 (0.990 with tau 0.02), 2 x 2048 0.987.
+# DQN on the battery: the tuned defaults of this pair (why each value: docs/tuning.md).
 algo:
   total_frames: 400000
   num_envs: 256

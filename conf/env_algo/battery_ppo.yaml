@@ -1,9 +1,5 @@
 # @package _global_
-# PPO on the battery: the tuned defaults of this pair. Whole days per batch (24 steps x 512
-# plants), gamma = 1 (the day is the whole problem), a small entropy bonus.
-# 512 plants, minibatches of 4096 and lr 2e-3 learn what 256 plants, 2048 and 1e-3 did (seeds
-# 0-9: 98.05-98.11% of the optimal savings) in three quarters of the time. Cheaper updates
-# learned worse: 4 epochs, one-layer or [32, 32] networks, fewer frames (rl4eng/bench/speed.py).
+# PPO on the battery: whole days per batch (24 steps x 512 plants); why each value: docs/tuning.md.
 algo:
   total_frames: 600000
   num_envs: 512

@@ -1,8 +1,5 @@
 # @package _global_
-# Tabular Q-learning on the battery: the tuned defaults of this pair.
-# 21 charge bins (0.5 kWh): finer bins alias less but see each state less often; 21 measured
-# best of 11, 21, 26, 51 and 101. A pessimistic initial value (-5 $, worse than any day) keeps
-# the greedy policy off actions it never tried; epsilon and alpha decay over the run.
+# Tabular Q-learning on the battery (why each value: docs/tuning.md).
 env:
   n_charge_bins: 21
 algo:

@@ -1,8 +1,5 @@
 # @package _global_
-# Tabular Q-learning on the tank: the chapter's five flow rates, tuned defaults.
-# 100 level bins (0.1 m) instead of the chapter's 20 (0.53 m): holding the setpoint needs to
-# see errors smaller than half a metre. Pessimistic initial values keep the greedy policy on
-# tried actions; the chapter's gamma 0.95.
+# Tabular Q-learning on the tank, the chapter's five flow rates (why: docs/tuning.md).
 env:
   action_mode: discrete
   n_level_bins: 100

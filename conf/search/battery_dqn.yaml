@@ -4,13 +4,14 @@
 #   python -m rl4eng.train -m +search=battery_dqn hydra.sweeper.n_trials=50 algo.total_frames=200000
 #   python -m rl4eng.train -m +search=battery_dqn hydra/launcher=joblib hydra.sweeper.n_jobs=2
 # Each trial is one ordinary training run (its own folder with results.json); Optuna maximises the
-# score the run returns: the agent's score on the standard evaluation set (0 = hold, 1 = optimum).
+# score the run returns: the agent's score at its last periodic evaluation, on validation starts
+# (0 = hold, 1 = optimum), never on the final table's evaluation starts.
 # A trial that fails leaves failed.json in its folder and counts as a failed trial; the study goes
 # on. The best parameters are written to optimization_results.yaml in the sweep folder; read the
 # trials with `python -m rl4eng.report <sweep folder>` (one row per tried configuration).
 #
-# The score is measured on the evaluation starts, so the winner is slightly optimistic there: check
-# it with fresh seeds (seed=10,11,12,13,14) before putting it in conf/env_algo/battery_dqn.yaml.
+# The winner is slightly optimistic on the validation starts it was picked on: check it with fresh
+# seeds (seed=10,11,12,13,14) and the final table before putting it in conf/env_algo/battery_dqn.yaml.
 defaults:
   - override /env: battery
   - override /algo: dqn

@@ -220,7 +220,11 @@ def train_agent(
 
     def periodic_eval() -> None:
         result = evaluate(
-            {agent.algo: SB3Policy(model)}, eval_env, periodic_episodes, eval_seed
+            {agent.algo: SB3Policy(model)},
+            eval_env,
+            periodic_episodes,
+            eval_seed,
+            stream="validation",
         ).results[agent.algo]
         history.append(
             {"frames": int(model.num_timesteps), "eval_return": float(result.returns.mean())}
@@ -290,7 +294,7 @@ def _references(env: EngineeringEnv, episodes: int, keep: bool) -> _References:
     evaluation, eval_s = _evaluate_each(policies, env, episodes, EVAL_SEED, keep)
     # A smoke test with fewer evaluation episodes also shortens the periodic evaluations.
     periodic_episodes = min(PERIODIC_EPISODES, episodes)
-    periodic = evaluate(policies, env, periodic_episodes, EVAL_SEED)
+    periodic = evaluate(policies, env, periodic_episodes, EVAL_SEED, stream="validation")
     returns = {n: float(r.returns.double().mean()) for n, r in periodic.results.items()}
     return _References(policies, evaluation, build_s, eval_s, periodic_episodes, returns)
 
