@@ -103,74 +103,6 @@ class GridWorldEnv(EngineeringEnv):
         self._goal = torch.tensor(self.goal, device=self.device)
         self._pit = torch.tensor(self.pit, device=self.device)
         self._eye = torch.eye(self.size * self.size, device=self.device)
-        self._build_tables()
-        #: (position, its version, cell, its version, handed out) when the env itself set the
-        #: position; see :meth:`_known_cell`.
-        self._cell_memo: tuple | None = None
-
-    def _build_tables(self) -> None:
-        """Tabulate the step on the ``size * size`` cells: the env then steps by gathers.
-
-        The tables come from the physics functions themselves (:func:`gridworld_dynamics` and
-        :meth:`outcome`) evaluated on every (cell, action), so they hold the same numbers. At
-        65536 plants a few 1-D gathers cost about a quarter of the per-plant add/clamp on
-        positions, the two ``==``/``all`` tests and the two ``where`` of the outcome.
-        """
-        n = self.size * self.size
-        cells = torch.arange(n, device=self.device)
-        cell_position = torch.stack([cells % self.size, cells // self.size], dim=-1)
-        arrival = gridworld_dynamics(
-            cell_position.unsqueeze(1).expand(n, len(MOVES), 2),
-            torch.arange(len(MOVES), device=self.device).expand(n, len(MOVES)),
-            self.size,
-        )
-        #: ``cell * 4 + action`` -> the cell arrived at.
-        self._next_cell = self.cell_index(arrival).reshape(-1)
-        #: cell -> its (x, y), each int64 pair read as one complex128: a 1-D gather of 16-byte
-        #: items copies the same bytes about 3x faster than a gather of (n, 2) rows.
-        self._cell_position = cell_position.contiguous().view(torch.complex128).reshape(n)
-        #: cell -> (reward, terminated) of arriving there.
-        self._cell_reward, self._cell_ends = self.outcome(cell_position)
-
-    def _positions_of(self, cell: torch.Tensor) -> torch.Tensor:
-        """Positions ``(*batch, 2)`` of the valid cell indices ``cell`` (gathered from a table)."""
-        pairs = self._cell_position.index_select(0, cell.reshape(-1))
-        return pairs.view(torch.int64).view(*self.batch_size, 2)
-
-    def _remember_cell(self, cell: torch.Tensor | None) -> None:
-        """Record that ``cell`` is ``cell_index(self.position)`` for the position just set."""
-        if cell is None:
-            self._cell_memo = None
-            return
-        try:
-            position = self.position
-            self._cell_memo = (position, position._version, cell, cell._version, False)
-        except RuntimeError:  # tensors made under inference_mode keep no version counter
-            self._cell_memo = None
-
-    def _known_cell(self) -> torch.Tensor | None:
-        """``cell_index(self.position)`` without computing it, or ``None`` if it is not known.
-
-        Known when the env set the position itself (so it is on the grid) and neither the
-        position nor the cell tensor has been modified since: any in-place write (for example
-        ``env.position[:] = ...``) bumps the tensor's version counter, and assigning another
-        tensor to ``env.position`` changes its identity.
-        """
-        memo = self._cell_memo
-        if memo is None:
-            return None
-        position, position_version, cell, cell_version, _ = memo
-        try:
-            if (
-                position is self.position
-                and position._version == position_version
-                and cell._version == cell_version
-            ):
-                return cell
-        except RuntimeError:
-            pass
-        self._cell_memo = None
-        return None
 
     def _make_specs(self) -> None:
         b = self.batch_size
@@ -202,56 +134,20 @@ class GridWorldEnv(EngineeringEnv):
 
     def _init_state(self, mask: torch.Tensor | None) -> None:
         start = self._start.expand_as(self.position)
-        start_cell = self.cell_index(self._start)
         if mask is None:
             self.position = start.clone()
-            self._remember_cell(
-                torch.full(self.batch_size, int(start_cell), dtype=torch.int64, device=self.device)
-            )
         else:
-            cell = self._known_cell()
             self.position = torch.where(mask.unsqueeze(-1), start, self.position)
-            self._remember_cell(None if cell is None else torch.where(mask, start_cell, cell))
 
     def _advance(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        action = self._check_discrete_action(action.reshape(self.batch_size), 4)
-        cell = self._known_cell()
-        fast = self.check_actions and action.dtype == torch.int64  # actions checked in range
-        if fast and cell is None and self._on_grid(self.position):
-            cell = self.cell_index(self.position)
-        if not fast or cell is None:
-            # Unchecked actions or positions placed off the grid by hand: the plain computation.
-            self._remember_cell(None)
-            self.position = gridworld_dynamics(self.position, action, self.size)
-            return self.outcome(self.position)
-        # action + 4 * cell in one integer kernel: the row of the (cell, action) table
-        arrival = self._next_cell.index_select(
-            0, torch.add(action, cell, alpha=len(MOVES)).view(-1)
-        )
-        self.position = self._positions_of(arrival)
-        reward = self._cell_reward.index_select(0, arrival).view(self.batch_size)
-        terminated = self._cell_ends.index_select(0, arrival).view(self.batch_size)
-        self._remember_cell(arrival.view(self.batch_size))
-        return reward, terminated
-
-    def _on_grid(self, position: torch.Tensor) -> bool:
-        """True when every position is a cell of the grid (the tables cover only those)."""
-        if position.dtype != torch.int64 or position.numel() == 0:
-            return False
-        low, high = torch.aminmax(position)
-        return low.item() >= 0 and high.item() < self.size
+        action = self._check_discrete_action(action.reshape(self.batch_size), len(MOVES))
+        self.position = gridworld_dynamics(self.position, action, self.size)
+        return self.outcome(self.position)
 
     def _observe(self) -> dict[str, torch.Tensor]:
-        cell = self._known_cell()
-        if cell is None:
-            cell = self.cell_index(self.position)
-        elif self._cell_memo[4]:
-            cell = cell.clone()  # already returned once: every observation gets its own tensor
-        else:
-            self._cell_memo = (*self._cell_memo[:4], True)
-        n = self._eye.shape[-1]
+        cell = self.cell_index(self.position)
         return {
-            "observation": self._eye.index_select(0, cell.reshape(-1)).view(*cell.shape, n),
+            "observation": self._eye[cell],
             "state": cell,
             "position": self.position.clone(),
             "step_count": self.step_count.unsqueeze(-1).clone(),
