@@ -35,9 +35,6 @@ __all__ = ["CHARGE", "DISCHARGE", "HOLD", "BatteryEnv", "battery_dynamics", "cha
 
 CHARGE, HOLD, DISCHARGE = 0, 1, 2
 
-#: hours from which :meth:`BatteryEnv.price_at` gathers with ``index_select`` (see there).
-_GATHER_MIN_NUMEL = 4096
-
 
 def chapter_prices(hours: int = 24) -> list[float]:
     """The chapter's daily price profile in $/kWh, one price per hour."""
@@ -81,11 +78,6 @@ def battery_dynamics(
         ),
     )
     return charge_after, grid
-
-
-def _bits(x: torch.Tensor) -> torch.Tensor:
-    """The bit patterns of a float tensor, as integers (so that -0.0 != 0.0)."""
-    return x.contiguous().view({2: torch.int16, 4: torch.int32, 8: torch.int64}[x.element_size()])
 
 
 class BatteryEnv(EngineeringEnv):
@@ -157,10 +149,6 @@ class BatteryEnv(EngineeringEnv):
         super().__init__(params=params, **kwargs)
         self.prices = torch.tensor(prices, device=self.device)
         self.charge = torch.zeros(self.batch_size, device=self.device)
-        #: hour 0..hours -> the observation row without its state-of-charge column (or None).
-        self._hour_rows = self._observation_rows()
-        #: (step_count, its version, price now, its version) as of the last observation.
-        self._price_memo: tuple | None = None
 
     stochastic = False
 
@@ -192,16 +180,7 @@ class BatteryEnv(EngineeringEnv):
 
     def price_at(self, hour: torch.Tensor) -> torch.Tensor:
         """Price ($/kWh) at ``hour`` (the terminal hour reads the last price)."""
-        index = hour.clamp(max=self.hours - 1)
-        if (
-            index.numel() >= _GATHER_MIN_NUMEL
-            and index.dtype == torch.int64
-            and index.min().item() >= 0  # (negative hours wrap around in prices[index])
-        ):
-            # The same gather as prices[index], about 3x faster on CPU for many plants (for a
-            # few plants the range check costs more than it saves).
-            return self.prices.index_select(0, index.reshape(-1)).reshape(index.shape)
-        return self.prices[index]
+        return self.prices[hour.clamp(max=self.hours - 1)]
 
     def charge_bin(self, charge: torch.Tensor) -> torch.Tensor:
         """The chapter's bin of a charge: ``int(charge / capacity * (n - 1))``, clipped."""
@@ -214,7 +193,7 @@ class BatteryEnv(EngineeringEnv):
 
     def _advance(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         action = self._check_discrete_action(action.reshape(self.batch_size), 3)
-        price = self._price_now()
+        price = self.price_at(self.step_count)
         self.charge, grid = self.dynamics(self.charge, action)
         reward = -price * grid
         # The day is the whole problem (a daily cost), so its end is terminal, not a time limit:
@@ -222,88 +201,24 @@ class BatteryEnv(EngineeringEnv):
         # (step + 1 >= hours, without the int64 addition)
         return reward, self.step_count >= self.hours - 1
 
-    def _price_now(self) -> torch.Tensor:
-        """``price_at(step_count)``: the price of the last observation if the hour is unchanged.
-
-        The step reads the price its observation has just gathered; the step count's version
-        counter (bumped by every in-place change, e.g. the env's own ``+= 1`` and resets) and its
-        identity tell whether that price is still the one of the current hour.
-        """
-        memo = self._price_memo
-        if memo is not None:
-            step_count, version, price, price_version = memo
-            try:
-                if (
-                    step_count is self.step_count
-                    and step_count._version == version
-                    and price._version == price_version
-                ):
-                    return price
-            except RuntimeError:  # tensors made under inference_mode keep no version counter
-                pass
-        return self.price_at(self.step_count)
-
-    def _remember_price(self, price: torch.Tensor) -> None:
-        try:
-            self._price_memo = (self.step_count, self.step_count._version, price, price._version)
-        except RuntimeError:  # inference tensors
-            self._price_memo = None
-
-    def _hour_features(self, hour: torch.Tensor) -> list[torch.Tensor]:
-        """The observation columns that depend on the hour only (all but the state of charge)."""
-        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
-        return [
-            hour.to(self.charge.dtype) / self.hours,
-            torch.sin(angle),
-            torch.cos(angle),
-            self.price_at(hour),
-            self.price_at(hour + 1),
-        ]
-
-    def _observation_rows(self) -> torch.Tensor | None:
-        """Table of :meth:`_hour_features` for the hours ``0..hours`` (one row per hour).
-
-        Five of the six observation columns depend on the hour alone, so a step gathers them from
-        this table instead of computing two trigonometric functions, two price gathers and a
-        six-way stack for every plant. The table is only used if it is bit-identical to the
-        per-plant computation: torch evaluates sin/cos with a vectorised kernel for most
-        elements of a long tensor and a scalar one for the rest, so both are checked here.
-        """
-        hours = torch.arange(self.hours + 1, device=self.device)
-        width = 64  # a multiple of every SIMD width: each element takes the vectorised kernel
-        vectorised = self._hour_features(hours.repeat_interleave(width))
-        rows = torch.stack([c[::width] for c in vectorised], dim=-1)
-        for c in vectorised:
-            if not torch.equal(_bits(c.view(-1, width)), _bits(c[::width, None]).expand(-1, width)):
-                return None
-        for h in range(self.hours + 1):  # one-element tensors take the scalar kernel
-            scalar = torch.stack(self._hour_features(hours[h : h + 1]), dim=-1)[0]
-            if not torch.equal(_bits(scalar), _bits(rows[h])):
-                return None
-        return torch.cat([rows[:, :3], torch.zeros_like(rows[:, :1]), rows[:, 3:]], dim=-1)
-
-    def _observation(self, hour: torch.Tensor) -> torch.Tensor:
-        soc = self.charge / self.capacity
-        rows = self._hour_rows
-        if rows is not None and hour.numel() > 0 and hour.dtype == torch.int64:
-            low, high = torch.aminmax(hour)
-            if low.item() >= 0 and high.item() <= self.hours:
-                observation = rows.index_select(0, hour.reshape(-1)).reshape(*hour.shape, 6)
-                observation[..., 3] = soc
-                return observation
-        hour_features = self._hour_features(hour)
-        return torch.stack([*hour_features[:3], soc, *hour_features[3:]], dim=-1)
-
     def _observe(self) -> dict[str, torch.Tensor]:
         hour = self.step_count
-        observation = self._observation(hour)
-        # a copy, not a view of the observation (as before the observation was tabulated)
-        price = observation[..., 4].clone(memory_format=torch.contiguous_format)
-        self._remember_price(price)
+        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
+        price = self.price_at(hour)
+        observation = torch.stack(
+            [
+                hour.to(self.charge.dtype) / self.hours,
+                torch.sin(angle),
+                torch.cos(angle),
+                self.charge / self.capacity,
+                price,
+                self.price_at(hour + 1),
+            ],
+            dim=-1,
+        )
         return {
             "observation": observation,
-            # hour * n_charge_bins + bin in one integer kernel
-            "state": torch.add(self.charge_bin(self.charge), hour, alpha=self.n_charge_bins),
+            "state": hour * self.n_charge_bins + self.charge_bin(self.charge),
             "charge": self.charge.unsqueeze(-1).clone(),
             "hour": hour.unsqueeze(-1).clone(),
             "price": price.unsqueeze(-1),
