@@ -66,10 +66,6 @@ def _out_of_range(action: torch.Tensor, n: int) -> bool:
     return low.item() < 0 or high.item() >= n
 
 
-#: batch size up to which :meth:`EngineeringEnv.any_done` calls ``done.any()`` (see there).
-_ANY_DONE_MAX_NUMEL = 8192
-
-
 class EngineeringEnv(EnvBase):
     """Base class of the rl4eng plants: batched, seeded, stateful, with partial reset.
 
@@ -201,28 +197,6 @@ class EngineeringEnv(EnvBase):
         out["reward"] = reward.unsqueeze(-1)
         out.update(self._done_entries(terminated))
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
-
-    def any_done(self, tensordict: TensorDictBase) -> bool:
-        """:meth:`EnvBase.any_done` (writes ``"_reset"`` where a plant is done), faster on CPU.
-
-        TorchRL calls it after every step (``maybe_reset``). For many plants ``done.any()`` on a
-        bool tensor is a slow reduction on CPU (about 35 us at 65536 plants); the max of the same
-        bytes read as uint8 is one vectorised pass (about 3 us). Same result, same ``"_reset"``.
-        """
-        if not self._simple_done:
-            return super().any_done(tensordict)
-        done = tensordict._get_str("done", default=None)
-        if done is None:
-            return False
-        if done.dtype == torch.bool and done.numel() > _ANY_DONE_MAX_NUMEL:
-            any_done = bool(done.view(torch.uint8).amax())
-        else:  # for a few plants one call costs less than two
-            any_done = bool(done.any())
-        if any_done:
-            tensordict._set_str(
-                "_reset", done.clone(), validated=True, inplace=False, non_blocking=False
-            )
-        return any_done
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
