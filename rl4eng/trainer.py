@@ -196,6 +196,8 @@ def train(
 
     next_eval = _next_multiple(state.frames, eval_interval)
     next_checkpoint = _next_multiple(state.frames, checkpoint_interval)
+    # The running return of each plant's episode (not TorchRL's RewardSum transform: a transform
+    # around the env would change the keys the collector hands the agents and the checkpoint).
     episode_sum = torch.zeros(train_env.batch_size, device=agent.device)
     if state.loop is not None:
         # After the collector was built: building it resets the plants (and draws from their
@@ -320,7 +322,6 @@ def loop_state(
         "next_eval": int(next_eval),
         "next_checkpoint": int(next_checkpoint),
         "replay_buffer": None if buffer is None else buffer.state_dict(),
-        "target_updater_counter": _target_counter(agent),
     }
 
 
@@ -347,19 +348,9 @@ def _restore_loop(
     episode_sum.copy_(loop["episode_sum"])
     if agent.replay_buffer is not None and loop.get("replay_buffer") is not None:
         agent.replay_buffer.load_state_dict(loop["replay_buffer"])
-    counter = loop.get("target_updater_counter")
-    if counter is not None:
-        agent.target_updater.counter = int(counter)
     # Last: building the agent and the collector drew from the global generators.
     GlobalRNGState().load_state_dict(loop["global_rng"])
     return int(loop["next_eval"]), int(loop["next_checkpoint"])
-
-
-def _target_counter(agent: Agent) -> int | None:
-    # HardUpdate counts gradient steps between target copies in a plain attribute that no
-    # state_dict holds (DQN's extra_state does not either): the loop saves it.
-    counter = getattr(getattr(agent, "target_updater", None), "counter", None)
-    return None if counter is None else int(counter)
 
 
 class _GradientGuard:
@@ -372,7 +363,7 @@ class _GradientGuard:
     def __init__(self, agent: Agent) -> None:
         self.frames = 0
         self.names = {id(p): n for n, p in agent.named_parameters()}
-        optimizers = [v for v in vars(agent).values() if isinstance(v, torch.optim.Optimizer)]
+        optimizers = [] if agent.optimizer is None else [agent.optimizer]
         self.handles = [opt.register_step_pre_hook(self._check) for opt in optimizers]
 
     def _check(self, optimizer: torch.optim.Optimizer, args, kwargs) -> None:

@@ -144,9 +144,14 @@ class Agent(nn.Module):
     #: the agent needs discrete actions (an env with an ``action_mode`` is switched to discrete).
     needs_discrete_actions: ClassVar[bool] = False
 
+    #: what the trainer may use, and all it may use: the exploring policy the collector runs,
+    #: the deterministic policy the evaluation runs, the replay buffer of an off-policy agent
+    #: (filled by ``remember``; checkpointed by the loop) and the optimiser whose steps the loop
+    #: guards against non-finite gradients (``None``: a tabular agent).
     collection_policy: nn.Module
     eval_policy: nn.Module
     replay_buffer: Any = None
+    optimizer: torch.optim.Optimizer | None = None
 
     def __init__(self, env: EngineeringEnv, cfg: AlgoConfig, *, device: torch.device) -> None:
         super().__init__()

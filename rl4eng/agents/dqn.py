@@ -151,11 +151,16 @@ class DQNAgent(Agent):
         return out
 
     def extra_state(self) -> dict[str, Any]:
-        return {
-            "optimizer": self.optimizer.state_dict(),
-            "gradient_steps": self.gradient_steps,
-        }
+        state = {"optimizer": self.optimizer.state_dict(), "gradient_steps": self.gradient_steps}
+        # HardUpdate counts the gradient steps since the last target copy in a plain attribute
+        # that no state_dict holds.
+        counter = getattr(self.target_updater, "counter", None)
+        if counter is not None:
+            state["target_updater_counter"] = int(counter)
+        return state
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
         self.gradient_steps = int(state["gradient_steps"])
+        if "target_updater_counter" in state:
+            self.target_updater.counter = int(state["target_updater_counter"])

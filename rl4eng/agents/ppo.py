@@ -143,6 +143,8 @@ class PPOAgent(Agent):
         # Only the entries the loss reads; each epoch gathers them once in a shuffled order and
         # its minibatches are contiguous slices (views) of that: the same minibatches as
         # indexing the whole batch per minibatch, without copying the collector's other entries.
+        # Not TorchRL's SamplerWithoutReplacement: it draws from the global generator, and this
+        # permutation comes from the agent's own (checkpointed) one, which exact resume needs.
         keys = self._loss_keys
         flat = batch.reshape(-1).select(*keys, strict=False)
         n = flat.shape[0]
