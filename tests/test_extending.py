@@ -35,7 +35,12 @@ def carriage():
         module = importlib.import_module("ext_plant")
         yield module
     finally:
+        from hydra.core.config_store import ConfigStore
+
         PLANTS.pop("carriage", None)
+        group = ConfigStore.instance().repo.get("env", {})
+        for name in ("carriage.yaml", "carriage_schema.yaml"):
+            group.pop(name, None)  # the configs register_configs stored for it
         sys.modules.pop("ext_plant", None)
         sys.path.remove(str(TESTS))
 
