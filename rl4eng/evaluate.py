@@ -25,10 +25,7 @@ if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exi
 
     exit_quietly_on_interrupt()
 
-import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -228,17 +225,10 @@ def reference_policies(env: EngineeringEnv, *, tune_seed: int = 12345) -> dict[s
 
 # ---------------------------------------------------------------------------------- writing results
 def write_json(path: str | Path, data: Any) -> None:
-    """Write ``data`` as JSON atomically (temporary file, then rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, default=_json_default)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` as JSON atomically, with the umask's mode (see :mod:`rl4eng.io`)."""
+    from rl4eng import io
+
+    io.write_json(path, data)
 
 
 def _json_default(value: Any) -> Any:

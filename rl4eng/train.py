@@ -62,6 +62,7 @@ from rl4eng.evaluate import (
     write_json,
     write_outputs,
 )
+from rl4eng.io import atomic_write
 from rl4eng.seeding import derive_seed
 from rl4eng.trainer import NonFiniteError, TrainingInterrupted, TrainState, train
 
@@ -224,9 +225,7 @@ def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
             if keep:
                 kept.append(line)
         if len(kept) != len(lines):
-            tmp = path.with_name(f".{path.name}.tmp")
-            tmp.write_text("".join(kept))
-            os.replace(tmp, path)
+            atomic_write(path, "".join(kept))
 
 
 def env_config_for(cfg: DictConfig) -> DictConfig:
@@ -583,10 +582,8 @@ def _interrupted(
 
 
 def _write_text(path: Path, text: str) -> None:
-    """Write ``text`` atomically (temporary file in the same folder, then rename)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """Write ``text`` atomically (a unique temporary file in the same folder, then rename)."""
+    atomic_write(path, text)
 
 
 def _exit_interrupted(exc: TrainingInterrupted) -> None:
