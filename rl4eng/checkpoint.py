@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import pickle
 import re
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +55,7 @@ def load_checkpoint(
     other class or function (code that unpickling would run) is refused before it runs.
     """
     path = resolve_checkpoint(path)
+    _check_archive(path)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -85,6 +88,33 @@ def load_checkpoint(
             "and a saved config is plain data"
         )
     return payload
+
+
+def _check_archive(path: Path) -> None:
+    """Refuse a checkpoint whose zip entries fail their CRC-32 (``torch.load`` never checks).
+
+    ``torch.save`` writes a zip archive with a checksum per entry; bytes changed inside a tensor
+    (a damaged copy, a bad disk, a hand edit) would otherwise load as different weights and give a
+    wrong score silently. A file that is no zip at all is left to ``torch.load`` to judge.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except zipfile.BadZipFile as exc:
+        if zipfile.is_zipfile(path):  # a zip whose headers are damaged
+            raise ConfigError(
+                f"checkpoint {str(path)!r} is corrupt: {exc} (use another copy, or train again)"
+            ) from None
+        return
+    except (OSError, EOFError, ValueError, zlib.error) as exc:
+        raise ConfigError(
+            f"checkpoint {str(path)!r} is corrupt: {_reason(exc)} (use another copy, or train again)"
+        ) from None
+    if bad is not None:
+        raise ConfigError(
+            f"checkpoint {str(path)!r} is corrupt: the checksum of its entry {bad} does not match "
+            "its content (a damaged copy or an edited file; use another copy, or train again)"
+        )
 
 
 def _has_interpolation(value: Any) -> bool:

@@ -10,14 +10,20 @@ real subprocesses and synchronise on events they can observe (a file, a line), n
 from __future__ import annotations
 
 import os
+import shutil
 import stat
+import struct
+import zipfile
 from pathlib import Path
 
 import pytest
-from test_faults import TINY, nan_gradients_after
+import torch
+from conftest import assert_one_line_error
+from test_faults import TINY, nan_gradients_after, train_in_process
 
 from rl4eng import evaluate as ev_cli
 from rl4eng import train as train_cli
+from rl4eng.checkpoint import CHECKPOINT_NAME
 
 
 @pytest.fixture
@@ -97,3 +103,45 @@ def test_results_and_failure_records_get_the_umasks_mode(tmp_path, umask_022, mo
     )
     assert code == 1, err
     assert mode(failed / "failed.json") == umask_022
+
+
+# ------------------------------------------------------------------ 7. a corrupted checkpoint
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A finished grid world Q-learning run (seed 3), never modified by the tests."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    train_in_process(["env=gridworld", "algo=qlearning", "seed=3", *TINY], out)
+    return out
+
+
+def reorder_rows(checkpoint: Path) -> None:
+    """Swap the two halves of the largest tensor's bytes in place: a valid file, other weights."""
+    with zipfile.ZipFile(checkpoint) as archive:
+        tensors = [i for i in archive.infolist() if "/data/" in i.filename]
+        entry = max(tensors, key=lambda i: i.file_size)
+    data = bytearray(checkpoint.read_bytes())
+    # The entry's bytes follow its local header (30 bytes, then the name and the extra field).
+    name_len, extra_len = struct.unpack(
+        "<HH", data[entry.header_offset + 26 : entry.header_offset + 30]
+    )
+    start = entry.header_offset + 30 + name_len + extra_len
+    half = entry.file_size // 2
+    block = data[start : start + 2 * half]
+    data[start : start + 2 * half] = block[half:] + block[:half]
+    checkpoint.write_bytes(bytes(data))
+
+
+def test_a_corrupted_checkpoint_is_refused_naming_the_file(tmp_path, finished, cli):
+    run = tmp_path / "copy"
+    shutil.copytree(finished, run)
+    reorder_rows(run / CHECKPOINT_NAME)
+    torch.load(run / CHECKPOINT_NAME, weights_only=True)  # torch itself loads it without a word
+    code, _, err = cli(
+        "evaluate", [f"checkpoint={run}", "eval.episodes=5", f"hydra.run.dir={tmp_path / 'e'}"]
+    )
+    assert code == 2
+    assert_one_line_error(err, str(run / CHECKPOINT_NAME), "is corrupt", "checksum")
+    assert not (tmp_path / "e").exists()
+    code, _, err = cli("train", [f"resume={run}"])
+    assert code == 2
+    assert_one_line_error(err, str(run / CHECKPOINT_NAME), "is corrupt")
