@@ -914,11 +914,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _default_out(paths: Sequence[str]) -> Path:
-    """PATH itself for one folder; else the folder that holds every path given (or matched)."""
-    expanded = [p.parent if p.is_file() else p for p in _expand(paths)]
-    if len(expanded) == 1:
-        return expanded[0]
-    return Path(os.path.commonpath([p.resolve() for p in expanded]))
+    """The first PATH (its folder for a file, its first match for a glob), as ``--help`` says.
+
+    Never a folder above the paths: two runs on other disks once put the report into ``/``.
+    """
+    first = _expand(paths[:1])[0]
+    return first.parent if first.is_file() else first
 
 
 if __name__ == "__main__":

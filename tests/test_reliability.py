@@ -22,6 +22,7 @@ from conftest import assert_one_line_error
 from test_faults import TINY, nan_gradients_after, train_in_process
 
 from rl4eng import evaluate as ev_cli
+from rl4eng import report as rep
 from rl4eng import train as train_cli
 from rl4eng.checkpoint import CHECKPOINT_NAME
 
@@ -145,3 +146,15 @@ def test_a_corrupted_checkpoint_is_refused_naming_the_file(tmp_path, finished, c
     code, _, err = cli("train", [f"resume={run}"])
     assert code == 2
     assert_one_line_error(err, str(run / CHECKPOINT_NAME), "is corrupt")
+
+
+# ------------------------------------------------------------------ 5. the report's folder
+def test_the_report_goes_into_the_first_path_as_help_says(tmp_path, finished, capsys):
+    a, b = tmp_path / "disk1" / "A", tmp_path / "disk2" / "deep" / "B"
+    shutil.copytree(finished, a)
+    shutil.copytree(finished, b)
+    assert rep.main([str(a), str(b / "results.json"), "--quiet", "--no-plots"]) == 0
+    assert (a / "report.md").is_file() and (a / "report.csv").is_file()
+    assert not list(tmp_path.glob("report.*")) and not list(b.glob("report.*"))
+    assert rep.main([str(b / "results.json"), str(a), "--quiet", "--no-plots"]) == 0
+    assert (b / "report.md").is_file()  # a results.json given first: its folder
