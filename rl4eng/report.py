@@ -171,9 +171,21 @@ def _check_results(data: Any) -> str | None:
             return f"no per-episode 'returns' of '{name}'"
         if "return_mean" not in entry:
             return f"no 'return_mean' of '{name}'"
+        bad = _not_finite([entry["return_mean"], *entry["returns"]])
+        if bad is not None:
+            return f"'{name}' has a return of {bad} (every return must be a finite number)"
         lengths.add(len(entry["returns"]))
     if len(lengths) != 1 or 0 in lengths:
         return "the policies' 'returns' lists differ in length (they must share the starts)"
+    return None
+
+
+def _not_finite(values: Sequence[Any]) -> str | None:
+    """The first value that is not a finite number, as JSON shows it (``None``: all are)."""
+    for value in values:
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not number or not math.isfinite(value):
+            return json.dumps(value)
     return None
 
 
@@ -520,6 +532,11 @@ def _build_group(label: str, runs: list[RunRecord]) -> GroupReport:
                 f"{variant}: {len(seeds)} runs but only {len(set(map(str, seeds)))} distinct seeds "
                 "(folders from several sweeps?): every run counts as one sample."
             )
+        if len(set(map(str, seeds))) < 3:
+            notes.append(
+                f"{variant}: {len(set(map(str, seeds)))} seed(s) only: an interval over fewer "
+                "than 3 seeds means little (train more, e.g. seed=0,1,2,3,4)."
+            )
         scores = [e.get("score") for e in entries]
         have_scores = all(isinstance(s, (int, float)) for s in scores)
         walls = [(r.results.get("train") or {}).get("wall_s") for r in mine]
@@ -584,6 +601,8 @@ def build_report(
         skipped: folders that were skipped, listed in the report.
         sources: the paths the runs came from, named in the report's header.
     """
+    runs, duplicates = _drop_duplicates(runs)
+    skipped = [*skipped, *duplicates]
     groups: dict[str, list[RunRecord]] = {}
     for run in sorted(runs, key=lambda r: str(r.path)):
         groups.setdefault(_group_key(run), []).append(run)
@@ -591,6 +610,46 @@ def build_report(
     built = [_build_group(labels[k], v) for k, v in groups.items()]
     built.sort(key=lambda g: (ENV_ORDER.get(g.env, len(ENV_ORDER)), g.env, g.label))
     return Report(groups=built, runs=list(runs), skipped=list(skipped), sources=list(sources))
+
+
+#: config keys that do not change what a run computes (where it logs, how fast, how it resumed).
+_NOT_IDENTITY = ("resume", "progress", "threads", "device", "logger", "checkpoint_interval")
+
+
+def _identity(run: RunRecord) -> str:
+    """What makes two runs one: plant and its parameters, algorithm and config, seed, budget."""
+    config = {k: v for k, v in (run.config or {}).items() if k not in _NOT_IDENTITY}
+    key = {
+        "env": run.env,
+        "env_params": run.results.get("env_params"),
+        "eval": run.results.get("eval"),
+        "algo": run.algo,
+        "config": config,
+        "frames": (run.results.get("train") or {}).get("frames"),
+        "seed": run.seed,
+    }
+    return json.dumps(key, sort_keys=True, default=str)
+
+
+def _drop_duplicates(runs: Sequence[RunRecord]) -> tuple[list[RunRecord], list[Skipped]]:
+    """Each (plant, algorithm, config, seed) once: a copied or resumed copy of a run is no seed.
+
+    Three copies of one seed-3 run would otherwise be "3 seeds" with a zero-width interval.
+    The first run (by folder) is kept; the others are listed as skipped, naming it.
+    """
+    kept: dict[str, RunRecord] = {}
+    dropped: list[Skipped] = []
+    for run in sorted(runs, key=lambda r: str(r.path)):
+        first = kept.setdefault(_identity(run), run)
+        if first is not run:
+            dropped.append(
+                Skipped(
+                    run.path,
+                    f"a duplicate of {first.path} (same env, algo, config and seed {run.seed}): "
+                    "counted once",
+                )
+            )
+    return list(kept.values()), dropped
 
 
 def load_report(paths: Sequence[str | Path]) -> Report:

@@ -157,6 +157,12 @@ def resumed_config(
             )
         if OmegaConf.is_config(value):
             value = OmegaConf.to_container(value, resolve=True)
+        if key == "seed" and value != resumed.get("seed"):
+            raise ConfigError(
+                f"seed={value} cannot be applied when resuming: the seed is part of a run's "
+                f"identity and this run is seed {resumed.get('seed')} (drop seed=, or train seed "
+                f"{value} in a fresh run folder)"
+            )
         OmegaConf.update(resumed, key, value, merge=False, force_add=True)
         applied.append(override)
     resumed.resume = cfg.get("resume")

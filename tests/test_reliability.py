@@ -9,6 +9,8 @@ real subprocesses and synchronise on events they can observe (a file, a line), n
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import shutil
 import stat
@@ -158,3 +160,64 @@ def test_the_report_goes_into_the_first_path_as_help_says(tmp_path, finished, ca
     assert not list(tmp_path.glob("report.*")) and not list(b.glob("report.*"))
     assert rep.main([str(b / "results.json"), str(a), "--quiet", "--no-plots"]) == 0
     assert (b / "report.md").is_file()  # a results.json given first: its folder
+
+
+# ------------------------------------------------------------------ 4. repeated seeds
+def snapshot(folder: Path) -> list[tuple[str, int, bytes]]:
+    """Every file below ``folder`` with its modification time and content."""
+    return sorted(
+        (str(p), p.stat().st_mtime_ns, p.read_bytes()) for p in folder.rglob("*") if p.is_file()
+    )
+
+
+def test_the_seed_cannot_change_on_resume(tmp_path, finished, cli):
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    before = snapshot(run)
+    code, _, err = cli("train", [f"resume={run}", "seed=9"])
+    assert code == 2
+    assert_one_line_error(err, "seed=9", "identity", "seed 3")
+    assert snapshot(run) == before
+    code, _, err = cli("train", [f"resume={run}", "seed=3"])  # the same seed is no change
+    assert code == 0, err
+    assert json.loads((run / "results.json").read_text())["seed"] == 3
+
+
+def test_the_report_counts_each_run_once_and_says_what_it_dropped(tmp_path, finished, capsys):
+    copies = [tmp_path / name for name in ("A", "B", "C")]
+    for copy in copies:
+        shutil.copytree(finished, copy)
+    # B as a resumed copy writes it: its config.yaml names the checkpoint it resumed from.
+    config = (copies[1] / "config.yaml").read_text()
+    (copies[1] / "config.yaml").write_text(config.replace("resume: null", f"resume: {finished}"))
+    report = rep.load_report([str(c) for c in copies])
+    (row,) = [r for g in report.groups for r in g.rows if r.kind == "agent"]
+    assert row.seeds == 1
+    assert {s.path.name for s in report.skipped} == {"B", "C"}
+    assert all(f"a duplicate of {copies[0]}" in s.reason for s in report.skipped)
+    assert any("fewer than 3 seeds means little" in n for n in report.groups[0].notes)
+    assert rep.main([str(c) for c in copies] + ["--quiet", "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    assert f"skipped {copies[2]}: a duplicate of {copies[0]}" in out
+    assert "1 runs in 1 env config(s), 2 skipped" in out
+    md = (copies[0] / "report.md").read_text()
+    assert "fewer than 3 seeds means little" in md and "a duplicate of" in md
+
+
+@pytest.mark.parametrize(
+    ("returns", "why"),
+    [(["-1.0", -2.0], '"-1.0"'), ([math.nan, -2.0], "NaN"), ([-1.0, math.inf], "Infinity")],
+)
+def test_a_results_json_with_a_bad_return_is_skipped_with_its_reason(
+    tmp_path, finished, capsys, returns, why
+):
+    good, bad = tmp_path / "good", tmp_path / "bad"
+    shutil.copytree(finished, good)
+    shutil.copytree(finished, bad)
+    results = json.loads((bad / "results.json").read_text())
+    results["seed"] = 4  # another run, so that it is not dropped as a duplicate
+    results["policies"]["qlearning"]["returns"][:2] = returns
+    (bad / "results.json").write_text(json.dumps(results))
+    assert rep.main([str(good), str(bad), "--quiet", "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    assert f"skipped {bad}: unusable results.json: 'qlearning' has a return of {why}" in out
