@@ -10,6 +10,7 @@ elsewhere can hold tensors and plain containers, never code.
 
 from __future__ import annotations
 
+import contextlib
 import pickle
 import re
 import zipfile
@@ -22,7 +23,13 @@ import torch
 from rl4eng.cli import ConfigError
 from rl4eng.io import atomic_write
 
-__all__ = ["CHECKPOINT_NAME", "evaluate_checkpoint", "load_checkpoint", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT_NAME",
+    "checkpoint_in_use",
+    "evaluate_checkpoint",
+    "load_checkpoint",
+    "save_checkpoint",
+]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -88,6 +95,24 @@ def load_checkpoint(
             "and a saved config is plain data"
         )
     return payload
+
+
+@contextlib.contextmanager
+def checkpoint_in_use(path: str | Path):
+    """Any error while a checkpoint's content is used becomes a ConfigError naming the file.
+
+    A hand-edited checkpoint (a key removed, a value of the wrong type) passes the checks of
+    :func:`load_checkpoint` and fails deep inside the code that rebuilds the agent.
+    """
+    try:
+        yield
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(
+            f"checkpoint {str(path)!r} cannot be used: it does not hold what rl4eng writes "
+            f"({type(exc).__name__}: {_reason(exc)}); use another checkpoint, or train again"
+        ) from None
 
 
 def _check_archive(path: Path) -> None:

@@ -310,9 +310,17 @@ def register_preparer(config_name: str, prepare: Callable[[list[str]], list[str]
 def _check_evaluate_checkpoint(cfg) -> None:
     # A missing, corrupt or unsafe checkpoint is refused before any run folder is made.
     if cfg.checkpoint is not None:
-        from rl4eng.checkpoint import load_checkpoint
+        from omegaconf import OmegaConf
 
-        load_checkpoint(cfg.checkpoint)
+        from rl4eng.checkpoint import checkpoint_in_use, load_checkpoint, resolve_checkpoint
+        from rl4eng.train import rebuild_agent
+
+        payload = load_checkpoint(cfg.checkpoint)
+        # A hand-edited checkpoint fails here in one line, not in a traceback of the evaluation.
+        with checkpoint_in_use(resolve_checkpoint(cfg.checkpoint)):
+            run_cfg = OmegaConf.create(payload["config"])
+            int(run_cfg.seed), int(run_cfg.tune_seed), int(payload["train"]["frames"])
+            rebuild_agent(run_cfg, payload, device="cpu")
 
 
 #: checks of a config that always run, after the registered validator.
@@ -380,8 +388,12 @@ class SweepFailures(Callback):
     included) and counts the ``failed.json`` written since the sweep started.
     """
 
+    #: jobs refused without a failure record (their folder held another run), this process.
+    refused: list[str] = []
+
     def on_multirun_start(self, config, **kwargs) -> None:
         self.started = time.time()
+        SweepFailures.refused.clear()
 
     def on_multirun_end(self, config, **kwargs) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
@@ -391,6 +403,7 @@ class SweepFailures(Callback):
             for p in sorted(sweep_dir.glob("*/failed.json"))
             if p.stat().st_mtime >= started
         ]
+        failed += [name for name in SweepFailures.refused if name not in failed]
         if not failed:
             return
         names = ", ".join(failed[:5]) + (f" and {len(failed) - 5} more" if len(failed) > 5 else "")

@@ -23,6 +23,7 @@ if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exi
 
     exit_quietly_on_interrupt()
 
+import contextlib
 import os
 import random
 import signal
@@ -37,9 +38,15 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.checkpoint import StopOnSignal
 
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks; the used-folder check still applies
+    fcntl = None
+
 from rl4eng.agents import AGENTS, Agent, IncompatibleEnv, make_agent
 from rl4eng.checkpoint import (
     CHECKPOINT_NAME,
+    checkpoint_in_use,
     load_checkpoint,
     resolve_checkpoint,
     save_checkpoint,
@@ -75,9 +82,17 @@ def validate(cfg: DictConfig) -> None:
     With ``resume`` set, the config checked is the one the run will continue with: the
     checkpoint's, with the command line's overrides on top (:func:`resumed_config`).
     """
+    payload = None
     if cfg.get("resume") is not None:
-        cfg, _ = resumed_config(load_checkpoint(cfg.resume), cfg, task_overrides())
+        payload = load_checkpoint(cfg.resume)
+        cfg, _ = resumed_config(payload, cfg, task_overrides())
     _validate_values(cfg)
+    if payload is not None:
+        # A checkpoint that does not fit the config (resume=RUN 'algo.hidden=[64,64]'), or was
+        # edited by hand, is refused here: before Hydra or the run change anything in its folder.
+        with checkpoint_in_use(resolve_checkpoint(cfg.resume)):
+            agent, train_env = build_agent(cfg, env_config_for(cfg), cfg.device)
+            _restore(agent, payload, train_env.name, quiet=True)
 
 
 def _validate_values(cfg: DictConfig) -> None:
@@ -181,10 +196,12 @@ def prepare_resume(args: list[str]) -> list[str]:
     overrides = [a for a in args if not a.startswith("-") and "=" in a]
     values = [o.split("=", 1)[1] for o in overrides if _key(o) == "resume"]
     if not values or values[-1] in ("", "null", "None"):
+        _refuse_a_used_folder(args)
         return args
     if any(a in ("-m", "--multirun") for a in args):
         raise ConfigError("resume= continues one run: it cannot be combined with -m/--multirun")
     path = resolve_checkpoint(values[-1])
+    check_not_in_use(path.parent)
     payload = load_checkpoint(path)
     saved = payload["config"]
     extra = []
@@ -206,6 +223,45 @@ def prepare_resume(args: list[str]) -> list[str]:
     if not any(_key(o) == "hydra.output_subdir" for o in overrides):
         extra.append("hydra.output_subdir=.hydra/resume")
     return [*args, *extra]
+
+
+def _literal_dir(args: list[str], key: str) -> Path | None:
+    """The folder ``key=`` names on the command line, if it is given without interpolations."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    given = [o for o in args if not o.startswith("-") and _key(o) == key]
+    if not given:
+        return None
+    try:
+        value = OverridesParser.create().parse_overrides(given[-1:])[0].value()
+    except Exception:  # a syntax error: the pre-flight names it
+        return None
+    if not isinstance(value, str) or "${" in value:
+        return None
+    return Path(value)
+
+
+def _refuse_a_used_folder(args: list[str]) -> None:
+    """A fresh run (or sweep) into a folder that holds another one: refused before Hydra starts.
+
+    Hydra writes ``.hydra/`` into the run folder before the run itself can look, so a folder
+    named on the command line is checked here; :func:`claim_folder` checks again (and locks).
+    """
+    if any(a in ("-m", "--multirun") for a in args):
+        sweep = _literal_dir(args, "hydra.sweep.dir")
+        if sweep is not None and (sweep / "multirun.yaml").is_file():
+            raise ConfigError(
+                f"hydra.sweep.dir={sweep} holds another sweep (multirun.yaml); a new one would mix "
+                f"with it: continue it with `python -m rl4eng.train -m resume={sweep}`, or give "
+                "a fresh hydra.sweep.dir"
+            )
+        return
+    folder = _literal_dir(args, "hydra.run.dir")
+    if folder is not None:
+        error = used_folder_error(folder)
+        if error is not None:
+            raise error
+        check_not_in_use(folder)
 
 
 def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
@@ -364,7 +420,22 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         TrainingInterrupted: SIGINT/SIGTERM arrived; its ``checkpoint`` (``None`` if training
             had not started) and ``frames`` say where the run can resume from.
         NonFiniteError: training produced a NaN or infinity (the last good checkpoint is kept).
+        ConfigError: a value that cannot work, a checkpoint that does not fit, or a run folder
+            that another process is writing or that holds another run (see :func:`claim_folder`).
     """
+    folder = _Claim()
+    with contextlib.ExitStack() as stack:
+        try:
+            return _run(cfg, out_dir, stack, folder)
+        except Exception as exc:
+            if folder.held_a_run and not folder.writing:
+                # The folder holds a run (another process's, or the one being resumed) that this
+                # attempt never started to change: no failure record may go into it.
+                exc.keep_folder = True
+            raise
+
+
+def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) -> dict[str, Any]:
     wall_start = time.perf_counter()
     payload = None
     if cfg.get("resume") is not None:
@@ -386,15 +457,8 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
             out_dir = resolve_checkpoint(cfg.resume).parent
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    claim_folder(out_dir, stack, folder, resuming=payload is not None)
     checkpoint_path = out_dir / CHECKPOINT_NAME
-    # Whatever an earlier attempt in this folder left: results only exist for a finished run,
-    # and a failure record only for a failed one.
-    for name in ("results.json", "failed.json"):
-        (out_dir / name).unlink(missing_ok=True)
-    if payload is not None:
-        for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # a save killed mid-write
-            stale.unlink(missing_ok=True)
-        _truncate_csv_logs(out_dir, int(payload["train"]["frames"]))
     device = cfg.device
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
@@ -420,10 +484,21 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         eval_env = build_env(env_cfg, batch_size=1, device=device)
         resolved = OmegaConf.to_container(cfg, resolve=True)
         resolved["env"] = OmegaConf.to_container(env_cfg, resolve=True)
-        _write_text(out_dir / "config.yaml", OmegaConf.to_yaml(resolved))
         state = None
         if payload is not None:
             state = _restore(agent, payload, eval_env.name)
+
+        # Everything is checked: only now does this run change anything in its folder.
+        folder.writing = True
+        # Whatever an earlier attempt in this folder left: results only exist for a finished
+        # run, and a failure record only for a failed one.
+        for name in ("results.json", "failed.json"):
+            (out_dir / name).unlink(missing_ok=True)
+        if payload is not None:
+            for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # a save killed mid-write
+                stale.unlink(missing_ok=True)
+            _truncate_csv_logs(out_dir, int(payload["train"]["frames"]))
+        _write_text(out_dir / "config.yaml", OmegaConf.to_yaml(resolved))
 
         # Baselines and optimum: once, on the periodic evaluation starts
         references = reference_policies(eval_env, tune_seed=cfg.tune_seed)
@@ -550,11 +625,113 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
     return results
 
 
+#: what a run leaves in its folder: a fresh run refuses a folder holding any of them.
+RUN_FILES = (
+    CHECKPOINT_NAME,
+    "results.json",
+    "failed.json",
+    "config.yaml",
+    "comparison.md",
+    "logs",
+    "tensorboard",
+    "wandb",
+)
+#: the lock file of a run folder (``fcntl.flock``: held by the process writing into it).
+LOCK_NAME = ".rl4eng.lock"
+
+
+class _Claim:
+    """What :func:`run` knows about its folder: it held a run before, it is being written."""
+
+    held_a_run = False
+    writing = False
+
+
+def _folder_key() -> str:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        multirun = HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:  # a plain import
+        return "the run folder"
+    return "hydra.sweep.dir" if multirun else "hydra.run.dir"
+
+
+def used_folder_error(folder: Path, key: str = "hydra.run.dir") -> ConfigError | None:
+    """The error for a fresh run into ``folder`` when it holds another run's files (else None)."""
+    found = [name for name in RUN_FILES if (folder / name).exists()]
+    if not found:
+        return None
+    if (folder / CHECKPOINT_NAME).is_file():
+        ways = (
+            f"continue that run with `python -m rl4eng.train resume={folder}`, or give a fresh "
+            f"{key}"
+        )
+    else:
+        ways = f"it has no checkpoint to resume=: give a fresh {key}, or delete the folder"
+    return ConfigError(
+        f"{key}={folder} holds another run ({', '.join(found)}); a new run would mix with it: "
+        f"{ways}"
+    )
+
+
+def _in_use_error(out_dir: Path) -> ConfigError:
+    return ConfigError(
+        f"{out_dir} is in use: another process is writing a run into it; wait for it to end, "
+        f"or give a fresh {_folder_key()}"
+    )
+
+
+def check_not_in_use(out_dir: Path) -> None:
+    """Raise the error of :func:`claim_folder` if a process holds ``out_dir``'s lock now."""
+    if fcntl is None or not (out_dir / LOCK_NAME).is_file():
+        return
+    with open(out_dir / LOCK_NAME, "rb") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise _in_use_error(out_dir) from None
+        fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def claim_folder(
+    out_dir: Path, stack: contextlib.ExitStack, folder: _Claim, *, resuming: bool
+) -> None:
+    """Lock ``out_dir`` for this process (until ``stack`` closes); a fresh run wants it unused.
+
+    The lock is ``fcntl.flock`` on :data:`LOCK_NAME` (released by the kernel when the process
+    ends, however it ends); taking it changes nothing in the folder.
+
+    Raises:
+        ConfigError: another process holds the lock (two runs writing one folder), or a fresh
+            run's folder holds another run's files (it would append to its logs and replace
+            its checkpoint and results).
+    """
+    error = None if resuming else used_folder_error(out_dir, _folder_key())
+    if error is None:
+        lock = open(out_dir / LOCK_NAME, "ab")  # noqa: SIM115 (held until the stack closes)
+        stack.callback(lock.close)
+        if fcntl is not None:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                folder.held_a_run = True
+                raise _in_use_error(out_dir) from None
+        # Checked again under the lock: a run that finished into it meanwhile is refused too.
+        error = None if resuming else used_folder_error(out_dir, _folder_key())
+    folder.held_a_run = resuming or error is not None
+    if error is not None:
+        raise error
+
+
 #: version of the checkpoint payload (2: with the loop state of an exact resume).
 CHECKPOINT_FORMAT = 2
 
 
-def _restore(agent: Agent, payload: dict[str, Any], env_name: str) -> TrainState:
+def _restore(
+    agent: Agent, payload: dict[str, Any], env_name: str, *, quiet: bool = False
+) -> TrainState:
     """Load a checkpoint into a freshly built agent; the progress to continue from."""
     if payload.get("env") != env_name or payload.get("algo") != agent.name:
         raise ConfigError(
@@ -569,7 +746,7 @@ def _restore(agent: Agent, payload: dict[str, Any], env_name: str) -> TrainState
             f"the checkpoint does not fit algo={agent.name}: {str(exc).splitlines()[0]}"
         ) from None
     loop = payload.get("loop")
-    if loop is None:
+    if loop is None and not quiet:
         print(
             "note: this checkpoint has no loop state (an older rl4eng, or a run that had not "
             "started training): the run goes on from its frames, but not bit for bit"
@@ -648,6 +825,23 @@ def _train_job(cfg: DictConfig) -> float | None:
         lines = str(exc).strip().splitlines()
         error = f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
         overrides = list(hydra_cfg.overrides.task)
+        if getattr(exc, "keep_folder", False):
+            # A run (another process's, or the one being resumed) that this attempt never
+            # changed: neither its results nor a failure record of this attempt go there.
+            if multirun:
+                print(
+                    f"rl4eng: error: job #{OmegaConf.select(hydra_cfg, 'job.num')} "
+                    f"({' '.join(overrides)}) failed: {error}; the other jobs go on",
+                    file=sys.stderr,
+                )
+                from rl4eng.cli import SweepFailures
+
+                SweepFailures.refused.append(out_dir.name)
+                return None
+            if isinstance(exc, ConfigError):
+                raise
+            print(f"rl4eng: error: {error} ({out_dir} left as it was)", file=sys.stderr)
+            sys.exit(1)
         out_dir.mkdir(parents=True, exist_ok=True)
         # A results.json written before the failure would pass the run off as finished.
         (out_dir / "results.json").unlink(missing_ok=True)

@@ -9,6 +9,7 @@ real subprocesses and synchronise on events they can observe (a file, a line), n
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -21,12 +22,14 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import assert_one_line_error
-from test_faults import TINY, nan_gradients_after, train_in_process
+from test_faults import TINY, compose_cfg, nan_gradients_after, train_in_process
 
+from rl4eng import cli as cli_module
 from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
 from rl4eng import train as train_cli
 from rl4eng.checkpoint import CHECKPOINT_NAME
+from rl4eng.cli import ConfigError
 
 
 @pytest.fixture
@@ -221,3 +224,83 @@ def test_a_results_json_with_a_bad_return_is_skipped_with_its_reason(
     assert rep.main([str(good), str(bad), "--quiet", "--no-plots"]) == 0
     out = capsys.readouterr().out
     assert f"skipped {bad}: unusable results.json: 'qlearning' has a return of {why}" in out
+
+
+# ------------------------------------------------------------------ 2. a refused resume
+DQN_TINY = ["env=gridworld", "algo=dqn", "algo.hidden=[16]", "algo.learning_starts=0", *TINY]
+
+
+@pytest.fixture(scope="module")
+def finished_dqn(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("finished_dqn") / "run"
+    train_in_process(DQN_TINY, out)
+    return out
+
+
+@pytest.mark.parametrize("preflight", [True, False], ids=["preflight", "in-the-run"])
+def test_a_refused_resume_leaves_a_finished_run_untouched(
+    tmp_path, finished_dqn, cli, monkeypatch, preflight
+):
+    run = tmp_path / "fin"
+    shutil.copytree(finished_dqn, run)
+    if not preflight:  # the run's own checks, should a refusal ever get past the pre-flight
+        monkeypatch.setitem(cli_module._VALIDATORS, "config", lambda cfg: None)
+    before = snapshot(run)
+    code, _, err = cli("train", [f"resume={run}", "algo.hidden=[64,64]"])
+    assert code == 2
+    assert_one_line_error(err, "does not fit algo=dqn")
+    after = snapshot(run)
+    if not preflight:  # Hydra's own records of the attempt, made before the run starts
+        after = [f for f in after if "/.hydra/resume/" not in f[0] and "train.log" not in f[0]]
+    assert after == before
+    assert not (run / "failed.json").exists()
+
+
+# ------------------------------------------------------------------ 3. a reused run folder
+def test_a_new_run_refuses_a_folder_holding_another_run(tmp_path, finished, cli):
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    before = snapshot(run)
+    code, _, err = cli("train", ["env=gridworld", "algo=qlearning", *TINY, f"hydra.run.dir={run}"])
+    assert code == 2
+    assert_one_line_error(err, f"hydra.run.dir={run} holds another run", f"resume={run}", "fresh")
+    assert snapshot(run) == before  # not even Hydra's .hydra/ was rewritten
+
+    # A folder the command line cannot name in advance (an interpolated hydra.run.dir): the run
+    # itself refuses it, before it writes anything.
+    with pytest.raises(ConfigError, match="holds another run"):
+        train_in_process(["env=gridworld", "algo=qlearning", *TINY], run)
+    assert snapshot(run) == before
+
+
+LOCK_NAME = ".rl4eng.lock"  # rl4eng.train.LOCK_NAME
+
+
+def test_two_processes_never_write_one_run_folder(tmp_path, finished, cli):
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    before = snapshot(run)
+    # Another process writing into the folder holds its lock (flock: a second open file of the
+    # same lock conflicts as a second process would, so this is the same event, without timing).
+    with open(run / LOCK_NAME, "ab") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        code, _, err = cli("train", [f"resume={run}", "algo.total_frames=1024"])
+        assert code == 2
+        assert_one_line_error(err, f"{run} is in use", "another process")
+        # The run's own lock, should the command line not name the folder in advance.
+        with pytest.raises(ConfigError, match="is in use"):
+            train_cli.run(compose_cfg([f"resume={run}"]))
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with open(empty / LOCK_NAME, "ab") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        code, _, err = cli(
+            "train", ["env=gridworld", "algo=qlearning", *TINY, f"hydra.run.dir={empty}"]
+        )
+        assert code == 2
+        assert_one_line_error(err, f"{empty} is in use")
+    assert snapshot(run) == before
+    assert [p.name for p in empty.iterdir()] == [LOCK_NAME]
+    # Once the other process is done, the resume goes ahead.
+    code, _, err = cli("train", [f"resume={run}", "algo.total_frames=1024"])
+    assert code == 0, err
