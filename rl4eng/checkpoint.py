@@ -38,7 +38,15 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     """Write ``payload`` to ``path`` atomically and durably (see :func:`rl4eng.io.atomic_write`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write(path, lambda f: torch.save(payload, f), fsync=True)
+    try:
+        return atomic_write(path, lambda f: torch.save(payload, f), fsync=True)
+    except (OSError, RuntimeError) as exc:
+        # torch.save reports a failed write (a full disk) as "[enforce fail at
+        # inline_container.cc] unexpected pos": the OSError it met is the context.
+        cause = exc if isinstance(exc, OSError) else exc.__context__
+        if isinstance(cause, OSError) and cause.errno is not None:
+            raise OSError(cause.errno, cause.strerror or str(cause), str(path)) from None
+        raise
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -106,8 +114,11 @@ def checkpoint_in_use(path: str | Path):
     """
     try:
         yield
-    except ConfigError:
-        raise
+    except ConfigError as exc:
+        text = str(exc)
+        if str(path) in text or not text.startswith(("checkpoint ", "the checkpoint ")):
+            raise
+        raise ConfigError(f"{text} ({path})") from None
     except Exception as exc:
         raise ConfigError(
             f"checkpoint {str(path)!r} cannot be used: it does not hold what rl4eng writes "

@@ -20,6 +20,7 @@ sweeper choices exist.
 
 from __future__ import annotations
 
+import errno
 import functools
 import importlib.util
 import os
@@ -37,6 +38,7 @@ __all__ = [
     "CONF_DIR",
     "ConfigError",
     "build_env",
+    "disk_full_message",
     "register_preparer",
     "register_validator",
     "run_dir",
@@ -107,7 +109,40 @@ def _error_exit(message: str, hint: str = "") -> None:
 
 
 def _user_overrides(args: list[str]) -> list[str]:
-    return [a for a in args if not a.startswith("-") and "=" in a]
+    # key=value, +key=value and ~key=value, and the deletion ~key (which has no '=').
+    return [a for a in args if not a.startswith("-") and ("=" in a or a.startswith("~"))]
+
+
+#: config groups a command line chooses from (``env=tank``): a choice is a name, never a path.
+_GROUPS = ("env", "algo", "logger", "env_algo", "search")
+
+
+def _check_choices(overrides: list[str]) -> None:
+    """Refuse a path-like group choice (``env=../env/tank``) and a ``+key`` nothing reads.
+
+    Hydra resolves ``env=../env/tank`` as a file path: it drops the tuned ``env_algo`` settings
+    and, in a run folder pattern, can point outside ``outputs/``. ``+key=value`` adds a key to
+    a config that no code reads, so the value would be silently ignored.
+    """
+    for text in overrides:
+        key, _, value = text.partition("=")
+        name = key.lstrip("+~")
+        if name in _GROUPS:
+            folder = CONF_DIR / name
+            choices = sorted(p.stem for p in folder.glob("*.yaml")) if folder.is_dir() else []
+            if key.startswith("~") and name in ("env", "algo", "logger"):
+                _error_exit(f"{text} removes the {name} a run needs: choose one with {name}=NAME")
+            for choice in value.split(","):
+                if "/" in choice or "\\" in choice or ".." in choice:
+                    _error_exit(
+                        f"{name}={choice} is not a choice of '{name}': give one of "
+                        f"{', '.join(choices)} (a name, not a path)"
+                    )
+        elif key.startswith("+") and not key.startswith("++") and not name.startswith("hydra"):
+            _error_exit(
+                f"{text} adds a key that rl4eng never reads: drop the '+' to set an existing key "
+                "(`--cfg job` lists every key)"
+            )
 
 
 def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
@@ -265,6 +300,7 @@ def _preflight(config_name: str, args: list[str]) -> None:
     from hydra.core.global_hydra import GlobalHydra
 
     _check_plugins(_user_overrides(args))
+    _check_choices(_user_overrides(args))
     overrides = [o for o in _user_overrides(args) if not o.lstrip("+~").startswith("hydra")]
     try:
         candidates = _expand_sweeps(overrides)
@@ -323,9 +359,31 @@ def _check_evaluate_checkpoint(cfg) -> None:
             rebuild_agent(run_cfg, payload, device="cpu")
 
 
+def _check_evaluate_values(cfg) -> None:
+    # What evaluate's own validator does not check: the device and the seeds.
+    for key in ("eval.seed", "tune_seed"):
+        value = cfg.eval.seed if key == "eval.seed" else cfg.tune_seed
+        if value < 0:
+            raise ConfigError(f"{key}={value} is invalid: it must be >= 0")
+    check_device(cfg.device)
+
+
+def check_device(device: str) -> None:
+    """Raise :class:`ConfigError` unless ``device`` is cpu or a CUDA device that is visible."""
+    if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
+        raise ConfigError(f"device={device!r} is invalid: choose cpu or cuda")
+    if str(device).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"device={device} was asked for but no CUDA device is visible: use device=cpu"
+            )
+
+
 #: checks of a config that always run, after the registered validator.
 _BUILTIN_CHECKS: dict[str, list[Callable[[Any], None]]] = {
-    "evaluate": [_check_evaluate_checkpoint],
+    "evaluate": [_check_evaluate_values, _check_evaluate_checkpoint],
 }
 
 
@@ -375,6 +433,12 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
         except KeyboardInterrupt:
             print("rl4eng: interrupted", file=sys.stderr)
             sys.exit(130)
+        except OSError as exc:
+            full = disk_full_message(exc, run_dir())
+            if full is None:
+                raise
+            print(f"rl4eng: error: {full}", file=sys.stderr)
+            sys.exit(1)
 
     hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")(job)()
 
@@ -415,6 +479,20 @@ class SweepFailures(Callback):
         sys.exit(1)
 
 
+def disk_full_message(exc: BaseException, folder: Path) -> str | None:
+    """One line for a write that failed on a full disk (or quota), naming the path; else None.
+
+    A failure record cannot be written either then, so the line is all there is.
+    """
+    if not isinstance(exc, OSError) or exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+        return None
+    where = exc.filename or folder
+    return (
+        f"{exc.strerror or os.strerror(exc.errno)}: writing {where} failed (free some space, or "
+        "give hydra.run.dir= a folder on another disk); no failure record could be written"
+    )
+
+
 def run_dir() -> Path:
     """The folder of the current Hydra run (``outputs/<date>/<time>`` by default)."""
     from hydra.core.hydra_config import HydraConfig
@@ -430,9 +508,31 @@ def build_env(env_cfg, **runtime):
 
     params = OmegaConf.to_container(env_cfg, resolve=True)
     name = params.pop("name")
+    _check_setpoint_steps(params.get("setpoint_steps"))
     try:
         return make_env(name, **params, **runtime)
     except (ValueError, TypeError) as exc:
         raise ConfigError(
             f"env.{exc}" if not str(exc).startswith("unknown") else str(exc)
         ) from None
+
+
+def _check_setpoint_steps(steps) -> None:
+    """``env.setpoint_steps`` (the tank): [step, value] pairs, each step a whole number.
+
+    Its schema is a list of anything (OmegaConf cannot type a list of lists of floats: it
+    refused the README's own ``[[50,6.0]]``), so the shape is checked here; the plant itself
+    turned a step of 50.5 into 50 without a word.
+    """
+    if steps is None:
+        return
+    for entry in steps if isinstance(steps, list) else [steps]:
+        numbers = isinstance(entry, list) and len(entry) == 2
+        numbers = numbers and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry
+        )
+        if not numbers or float(entry[0]) != int(entry[0]):
+            raise ConfigError(
+                f"env.setpoint_steps entry {entry!r} is invalid: give [step, value] pairs with a "
+                "whole step number, e.g. env.setpoint_steps=[[50,6.0]]"
+            )

@@ -55,6 +55,8 @@ def _omegaconf_type(annotation: Any) -> Any:
     if origin in (Sequence, list, tuple) or (
         isinstance(origin, type) and issubclass(origin, Sequence) and origin is not str
     ):
+        if args and typing.get_origin(args[0]) in (Sequence, list, tuple):
+            return list[Any]  # OmegaConf 2.3 refuses an int in a list[list[float]]: checked later
         return list[_omegaconf_type(args[0])] if args else list[Any]
     return annotation
 

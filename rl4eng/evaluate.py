@@ -147,6 +147,8 @@ def rollout_episodes(
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(env.max_steps):
             td = policy(td)
+            if not steps:
+                _check_action(env, td)
             td = env.step(td)
             steps.append(td)
             td = step_mdp(td, keep_other=True)
@@ -154,6 +156,22 @@ def rollout_episodes(
     done = trajectory["next", "done"][..., 0].long()
     alive = (done.cumsum(-1) - done) == 0
     return trajectory, alive
+
+
+def _check_action(env: EngineeringEnv, td: TensorDictBase) -> None:
+    """A policy's first action has the env's action shape, or a one-line ValueError says so.
+
+    A continuous action of shape ``(B,)`` where the plant takes ``(B, 1)`` broadcasts through
+    the dynamics and only failed, after the whole rollout, deep inside the statistics.
+    """
+    action = td.get("action", None)
+    want = tuple(env.action_spec.shape)
+    if action is None or tuple(action.shape) != want:
+        got = "no 'action'" if action is None else f"an action of shape {tuple(action.shape)}"
+        raise ValueError(
+            f"the policy wrote {got}, but the {env.name} plant (batch {tuple(env.batch_size)}) "
+            f"takes actions of shape {want}: write td['action'] with that shape"
+        )
 
 
 def evaluate(
@@ -184,7 +202,12 @@ def evaluate(
         # evaluation of it is reproducible and paired, however often it was evaluated before.
         if callable(getattr(policy, "reset_seed", None)):
             policy.reset_seed()
-        trajectory, alive = rollout_episodes(eval_env, policy, seed=stream)
+        try:
+            trajectory, alive = rollout_episodes(eval_env, policy, seed=stream)
+        except ValueError as exc:
+            if "takes actions of shape" not in str(exc):
+                raise
+            raise ValueError(f"policy {name!r}: {exc}") from None
         reward = trajectory["next", "reward"][..., 0]
         returns = (reward * alive).sum(-1)
         metrics = eval_env.episode_metrics(trajectory, alive)

@@ -54,6 +54,7 @@ from rl4eng.checkpoint import (
 from rl4eng.cli import (
     ConfigError,
     build_env,
+    disk_full_message,
     register_preparer,
     register_validator,
     run_dir,
@@ -85,8 +86,11 @@ def validate(cfg: DictConfig) -> None:
     payload = None
     if cfg.get("resume") is not None:
         payload = load_checkpoint(cfg.resume)
-        cfg, _ = resumed_config(payload, cfg, task_overrides())
-    _validate_values(cfg)
+        with checkpoint_in_use(resolve_checkpoint(cfg.resume)):  # a hand-edited saved config
+            cfg, _ = resumed_config(payload, cfg, task_overrides())
+            _validate_values(cfg)
+    else:
+        _validate_values(cfg)
     if payload is not None:
         # A checkpoint that does not fit the config (resume=RUN 'algo.hidden=[64,64]'), or was
         # edited by hand, is refused here: before Hydra or the run change anything in its folder.
@@ -113,7 +117,24 @@ def _validate_values(cfg: DictConfig) -> None:
         ),
         (cfg.checkpoint_interval >= 0, "checkpoint_interval", cfg.checkpoint_interval, ">= 0"),
         (cfg.threads > 0, "threads", cfg.threads, "> 0"),
+        (cfg.seed >= 0, "seed", cfg.seed, ">= 0"),
+        (cfg.tune_seed >= 0, "tune_seed", cfg.tune_seed, ">= 0"),
+        (cfg.eval.seed >= 0, "eval.seed", cfg.eval.seed, ">= 0"),
     ]
+    for key in ("clip_epsilon", "target_update_interval"):
+        if key in algo:
+            checks.append((algo[key] > 0, f"algo.{key}", algo[key], "> 0"))
+    for key in ("entropy_coeff", "critic_coeff", "learning_starts", "epsilon_decay_frames"):
+        if key in algo:
+            checks.append((algo[key] >= 0, f"algo.{key}", algo[key], ">= 0"))
+    if "hidden" in algo:
+        sizes = list(algo.hidden)
+        checks.append(
+            (all(h > 0 for h in sizes), "algo.hidden", sizes, "a list of layer sizes > 0")
+        )
+    for key, allowed in _ALGO_CHOICES.items():
+        if key in algo and algo[key] not in allowed:
+            checks.append((False, f"algo.{key}", repr(algo[key]), f"one of {', '.join(allowed)}"))
     for key in ("lr", "lr_end", "alpha", "alpha_end"):
         if key in algo:
             checks.append((algo[key] > 0, f"algo.{key}", algo[key], "> 0"))
@@ -134,7 +155,12 @@ def _validate_values(cfg: DictConfig) -> None:
         raise ConfigError(f"device={cfg.device!r} is invalid: choose cpu or cuda")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device=cuda was asked for but no CUDA device is visible: use device=cpu")
-    _ = env_config_for(cfg)
+    # A bad env parameter fails here, with its message, before Hydra makes the run folder.
+    build_env(env_config_for(cfg), batch_size=1)
+
+
+#: string settings of the algorithms and the values they accept (checked before any work).
+_ALGO_CHOICES = {"loss_function": ("l2", "l1", "smooth_l1"), "target_update": ("soft", "hard")}
 
 
 # ---------------------------------------------------------------------------------------- resume
@@ -402,7 +428,7 @@ def rebuild_agent(run_cfg: DictConfig, payload: dict[str, Any], *, device: str):
         agent.load_extra_state(payload["extra"])
     except (RuntimeError, KeyError, ValueError) as exc:
         raise ConfigError(
-            f"checkpoint does not match algo={agent.name}: {str(exc).splitlines()[0]}"
+            f"checkpoint does not match algo={agent.name}: {' '.join(str(exc).split())[:200]}"
         ) from None
     return agent, build_env(env_cfg, batch_size=1, device=device)
 
@@ -743,7 +769,7 @@ def _restore(
         agent.load_extra_state(payload["extra"])
     except (RuntimeError, KeyError, ValueError, TypeError) as exc:
         raise ConfigError(
-            f"the checkpoint does not fit algo={agent.name}: {str(exc).splitlines()[0]}"
+            f"the checkpoint does not fit algo={agent.name}: {' '.join(str(exc).split())[:200]}"
         ) from None
     loop = payload.get("loop")
     if loop is None and not quiet:
@@ -825,7 +851,10 @@ def _train_job(cfg: DictConfig) -> float | None:
         lines = str(exc).strip().splitlines()
         error = f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
         overrides = list(hydra_cfg.overrides.task)
-        if getattr(exc, "keep_folder", False):
+        full = disk_full_message(exc, out_dir)
+        if full is not None:
+            error = full
+        if getattr(exc, "keep_folder", False) or full is not None:
             # A run (another process's, or the one being resumed) that this attempt never
             # changed: neither its results nor a failure record of this attempt go there.
             if multirun:
@@ -840,7 +869,8 @@ def _train_job(cfg: DictConfig) -> float | None:
                 return None
             if isinstance(exc, ConfigError):
                 raise
-            print(f"rl4eng: error: {error} ({out_dir} left as it was)", file=sys.stderr)
+            kept = "" if full is not None else f" ({out_dir} left as it was)"
+            print(f"rl4eng: error: {error}{kept}", file=sys.stderr)
             sys.exit(1)
         out_dir.mkdir(parents=True, exist_ok=True)
         # A results.json written before the failure would pass the run off as finished.

@@ -9,6 +9,7 @@ real subprocesses and synchronise on events they can observe (a file, a line), n
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import math
@@ -16,6 +17,7 @@ import os
 import shutil
 import stat
 import struct
+import types
 import zipfile
 from pathlib import Path
 
@@ -304,3 +306,152 @@ def test_two_processes_never_write_one_run_folder(tmp_path, finished, cli):
     # Once the other process is done, the resume goes ahead.
     code, _, err = cli("train", [f"resume={run}", "algo.total_frames=1024"])
     assert code == 0, err
+
+
+# ------------------------------------------------------- 8. input that slipped through or failed late
+def test_the_readmes_setpoint_steps_work_and_a_fractional_step_is_refused():
+    cfg = compose_cfg(["env=tank", "algo=ppo", "env.setpoint_steps=[[50,6.0]]"])
+    train_cli.validate(cfg)
+    env = cli_module.build_env(cfg.env, batch_size=1)
+    assert float(env.setpoint_schedule[49]) == 5.0 and float(env.setpoint_schedule[50]) == 6.0
+
+
+BAD_INPUT = [
+    (
+        "train",
+        ["env=tank", "env.setpoint_steps=[[50.5,6.0]]"],
+        ["env.setpoint_steps", "whole step"],
+    ),
+    ("train", ["env=tank", "env.setpoint_steps=[[50,x]]"], ["env.setpoint_steps"]),
+    ("train", ["env=../env/tank"], ["env=../env/tank", "not a choice", "tank"]),
+    ("train", ["env=battery/../tank"], ["not a choice"]),
+    ("train", ["env=tank,../env/tank", "-m"], ["../env/tank", "not a choice"]),
+    ("train", ["algo=../algo/dqn"], ["algo=../algo/dqn", "not a choice"]),
+    ("train", ["logger=/etc/csv"], ["logger=/etc/csv", "not a choice"]),
+    ("train", ["+nope=1"], ["+nope=1", "never reads"]),
+    ("train", ["~env"], ["~env", "env=NAME"]),
+    ("train", ["seed=-1"], ["seed=-1", ">= 0"]),
+    ("train", ["tune_seed=-5"], ["tune_seed=-5"]),
+    ("train", ["eval.seed=-1"], ["eval.seed=-1"]),
+    ("train", ["algo=dqn", "algo.hidden=[0]"], ["algo.hidden=[0]", "> 0"]),
+    ("train", ["algo=ppo", "algo.hidden=[64,-1]"], ["algo.hidden=[64, -1]"]),
+    ("train", ["algo=dqn", "algo.loss_function=foo"], ["algo.loss_function='foo'", "l2"]),
+    ("train", ["algo=dqn", "algo.target_update=foo"], ["algo.target_update='foo'", "soft"]),
+    ("train", ["algo=ppo", "algo.clip_epsilon=-1"], ["algo.clip_epsilon=-1.0", "> 0"]),
+    ("train", ["algo=ppo", "algo.entropy_coeff=-1"], ["algo.entropy_coeff=-1.0"]),
+    ("evaluate", ["device=cuda"], ["device=cuda", "no CUDA device", "device=cpu"]),
+    ("evaluate", ["device=gpu"], ["device='gpu'", "cpu or cuda"]),
+    ("evaluate", ["~env"], ["~env", "env=NAME"]),
+    ("evaluate", ["env=../env/tank"], ["not a choice"]),
+    ("evaluate", ["eval.seed=-1"], ["eval.seed=-1", ">= 0"]),
+    ("evaluate", ["tune_seed=-1"], ["tune_seed=-1"]),
+    ("evaluate", ["env=tank", "env.setpoint_steps=[[50.5,6.0]]"], ["env.setpoint_steps"]),
+]
+
+
+@pytest.mark.parametrize(
+    ("command", "args", "named"), BAD_INPUT, ids=[f"{c} {' '.join(a)}" for c, a, _ in BAD_INPUT]
+)
+def test_bad_input_is_one_line_before_any_work(tmp_path, cli, command, args, named):
+    if command == "evaluate" and args == ["device=cuda"] and torch.cuda.is_available():
+        pytest.skip("a CUDA device is visible here")
+    out = tmp_path / "out"
+    folder = "hydra.sweep.dir" if "-m" in args else "hydra.run.dir"
+    budget = [*TINY] if command == "train" else ["eval.episodes=5", "eval.plots=false"]
+    code, _, err = cli(command, [*args, *budget, f"{folder}={out}"])
+    assert code == 2, err
+    assert_one_line_error(err, *named)
+    assert not out.exists()  # before any work: not even a run folder
+
+
+def hand_edit(run: Path, edit) -> None:
+    payload = torch.load(run / CHECKPOINT_NAME, weights_only=True)
+    edit(payload)
+    torch.save(payload, run / CHECKPOINT_NAME)
+
+
+# edit -> (the edit, whether resume= refuses it too: a resumed run never reads env_config).
+HAND_EDITS = {
+    "no env_config": (lambda p: p.pop("env_config"), False),
+    "no train": (lambda p: p.pop("train"), True),
+    "frames a string": (lambda p: p["train"].__setitem__("frames", "many"), True),
+    "alpha a string": (lambda p: p["config"]["algo"].__setitem__("alpha", "abc"), True),
+    "seed a list": (lambda p: p["config"].__setitem__("seed", [1, 2]), True),
+    "a missing weight": (lambda p: p["agent"].clear(), True),
+}
+
+
+@pytest.mark.parametrize("edit", list(HAND_EDITS))
+def test_a_hand_edited_checkpoint_is_one_line(tmp_path, finished, cli, edit):
+    run = tmp_path / "edited"
+    shutil.copytree(finished, run)
+    change, resume_refuses = HAND_EDITS[edit]
+    hand_edit(run, change)
+    out = tmp_path / "e"
+    code, _, err = cli("evaluate", [f"checkpoint={run}", "eval.episodes=5", f"hydra.run.dir={out}"])
+    assert code == 2, err
+    assert_one_line_error(err, str(run / CHECKPOINT_NAME))
+    assert not out.exists()
+    if resume_refuses:
+        before = snapshot(run)
+        code, _, err = cli("train", [f"resume={run}"])
+        assert code == 2, err
+        assert_one_line_error(err, str(run / CHECKPOINT_NAME))
+        assert snapshot(run) == before
+
+
+def test_a_continuous_action_of_the_wrong_shape_is_named_before_the_rollout():
+    from tensordict.nn import TensorDictModule
+
+    from rl4eng.envs import make_env
+
+    class Flat(torch.nn.Module):
+        def forward(self, observation):
+            return torch.ones(observation.shape[:-1])  # (B,), where the tank takes (B, 1)
+
+    env = make_env("tank", batch_size=1)
+    policy = TensorDictModule(Flat(), in_keys=["observation"], out_keys=["action"])
+    with pytest.raises(ValueError, match=r"policy 'flat'.*shape \(5,\).*shape \(5, 1\)") as info:
+        ev_cli.evaluate({"flat": policy}, env, episodes=5)
+    assert "\n" not in str(info.value)
+
+
+class _FullDisk:
+    """A file on a full disk: every write fails with ENOSPC, as the kernel reports it."""
+
+    def __init__(self, f) -> None:
+        self._f = f
+
+    def write(self, data) -> int:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._f.close()
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs Linux /proc")
+def test_a_full_disk_is_one_line_naming_the_file(tmp_path, cli, monkeypatch):
+    from rl4eng import io as rl4eng_io
+
+    fdopen = os.fdopen
+
+    def full_for_checkpoints(fd, *args, **kwargs):
+        f = fdopen(fd, *args, **kwargs)
+        return _FullDisk(f) if ".checkpoint.pt." in os.readlink(f"/proc/self/fd/{fd}") else f
+
+    proxy = types.SimpleNamespace(**{k: getattr(os, k) for k in dir(os) if not k.startswith("__")})
+    proxy.fdopen = full_for_checkpoints
+    monkeypatch.setattr(rl4eng_io, "os", proxy)
+    run = tmp_path / "run"
+    code, _, err = cli("train", ["env=gridworld", "algo=qlearning", *TINY, f"hydra.run.dir={run}"])
+    assert code == 1
+    assert_one_line_error(err, "No space left on device", str(run / CHECKPOINT_NAME))
+    assert "inline_container" not in err
+    assert not (run / "results.json").exists()
+    assert not list(run.glob(".checkpoint.pt.*"))  # the temporary file is removed
