@@ -400,8 +400,10 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
     """Run ``task(cfg)`` as a Hydra app over ``conf/<config_name>.yaml`` with clear errors."""
     import hydra
 
+    from rl4eng._startup import imports_done
     from rl4eng.config import register_configs
 
+    imports_done()
     register_configs()
     args = sys.argv[1:]
     informational = any(

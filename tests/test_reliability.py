@@ -15,8 +15,11 @@ import json
 import math
 import os
 import shutil
+import signal
 import stat
 import struct
+import subprocess
+import sys
 import types
 import zipfile
 from pathlib import Path
@@ -455,3 +458,49 @@ def test_a_full_disk_is_one_line_naming_the_file(tmp_path, cli, monkeypatch):
     assert "inline_container" not in err
     assert not (run / "results.json").exists()
     assert not list(run.glob(".checkpoint.pt.*"))  # the temporary file is removed
+
+
+# ------------------------------------------------------- 9. a signal swallowed during the imports
+SWALLOWING_IMPORT = """
+import os, signal
+from rl4eng._startup import exit_quietly_on_interrupt
+
+exit_quietly_on_interrupt()  # what `python -m rl4eng.train` does before its imports
+
+
+class Finalizer:
+    def __del__(self):  # the garbage collector runs such code at any point of an import
+        os.write(1, b"ready\\n")
+        signal.pause()
+
+
+Finalizer()
+print("the imports went on", flush=True)
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_during_the_imports_cannot_be_swallowed(tmp_path, sig):
+    """The flaky ``[15]`` case of test_faults: the run went on after the signal and exited 0.
+
+    The signal lands while Python runs a finalizer, where a ``SystemExit`` is "ignored"; the
+    child says when it is there (a line on stdout), and only then is it signalled: no timing.
+    """
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SWALLOWING_IMPORT],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline() == "ready\n"
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 128 + sig, (out, err)
+    assert err.strip() == f"rl4eng: interrupted by {signal.Signals(sig).name}", err
+    assert "went on" not in out
