@@ -396,6 +396,15 @@ def _validate(config_name: str, cfg) -> None:
         check(cfg)
 
 
+def _register_launcher() -> None:
+    # hydra/launcher=joblib is rl4eng's launcher (conf/hydra/launcher/joblib.yaml): it needs the
+    # sweep extra (cloudpickle comes with joblib); without it, _check_plugins names the extra.
+    if importlib.util.find_spec("cloudpickle") is not None:
+        from rl4eng.launcher import register
+
+        register()
+
+
 def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
     """Run ``task(cfg)`` as a Hydra app over ``conf/<config_name>.yaml`` with clear errors."""
     import hydra
@@ -405,6 +414,7 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
 
     imports_done()
     register_configs()
+    _register_launcher()
     args = sys.argv[1:]
     informational = any(
         a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args

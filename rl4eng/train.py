@@ -26,6 +26,7 @@ if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exi
 import contextlib
 import os
 import random
+import shutil
 import signal
 import sys
 import time
@@ -71,6 +72,7 @@ from rl4eng.evaluate import (
     write_outputs,
 )
 from rl4eng.io import atomic_write
+from rl4eng.launcher import WORKER_ENV
 from rl4eng.seeding import derive_seed
 from rl4eng.trainer import NonFiniteError, TrainingInterrupted, TrainState, train
 
@@ -84,6 +86,9 @@ def validate(cfg: DictConfig) -> None:
     checkpoint's, with the command line's overrides on top (:func:`resumed_config`).
     """
     payload = None
+    if cfg.get("resume") is not None and is_sweep_folder(cfg.resume):
+        cfg = cfg.copy()
+        cfg.resume = None  # -m resume=SWEEP_DIR: each job resumes from its own folder
     if cfg.get("resume") is not None:
         payload = load_checkpoint(cfg.resume)
         with checkpoint_in_use(resolve_checkpoint(cfg.resume)):  # a hand-edited saved config
@@ -225,7 +230,12 @@ def prepare_resume(args: list[str]) -> list[str]:
         _refuse_a_used_folder(args)
         return args
     if any(a in ("-m", "--multirun") for a in args):
-        raise ConfigError("resume= continues one run: it cannot be combined with -m/--multirun")
+        return prepare_sweep_resume(values[-1], overrides)
+    if is_sweep_folder(values[-1]):
+        raise ConfigError(
+            f"resume={values[-1]} is a sweep (it holds multirun.yaml): continue every unfinished "
+            f"job of it with `python -m rl4eng.train -m resume={values[-1]}`"
+        )
     path = resolve_checkpoint(values[-1])
     check_not_in_use(path.parent)
     payload = load_checkpoint(path)
@@ -249,6 +259,90 @@ def prepare_resume(args: list[str]) -> list[str]:
     if not any(_key(o) == "hydra.output_subdir" for o in overrides):
         extra.append("hydra.output_subdir=.hydra/resume")
     return [*args, *extra]
+
+
+def is_sweep_folder(path: str | Path) -> bool:
+    """Whether ``path`` is the folder of a sweep (``-m``): Hydra's ``multirun.yaml`` is there."""
+    return (Path(path) / "multirun.yaml").is_file()
+
+
+def _quote(path: Path) -> str:
+    text = str(path.resolve()).replace("\\", "\\\\").replace("'", "\\'")
+    return f"'{text}'"
+
+
+def prepare_sweep_resume(value: str, overrides: list[str]) -> list[str]:
+    """``rl4eng.train -m resume=SWEEP_DIR``: the sweep's own command line, resumed job by job.
+
+    The overrides and Hydra settings (launcher, ``n_jobs``) come from the sweep's
+    ``multirun.yaml``; ``hydra.*`` overrides given here apply on top (``hydra.launcher.n_jobs=8``).
+    The jobs expand to the same folders, and each one (see :func:`_sweep_job`) is skipped if it
+    finished, resumes from its checkpoint if it has one, and starts afresh otherwise.
+    """
+    sweep = Path(value)
+    if not is_sweep_folder(sweep):
+        raise ConfigError(
+            f"-m resume={value} continues a sweep, but {value} holds no multirun.yaml: give the "
+            "sweep's folder (outputs/multirun/<date>_<time>), or resume one run without -m"
+        )
+    saved = OmegaConf.load(sweep / "multirun.yaml")
+    sweeper = OmegaConf.select(saved, "hydra.runtime.choices", default={}).get("hydra/sweeper")
+    if sweeper not in (None, "basic"):
+        raise ConfigError(
+            f"-m resume={value}: a hydra/sweeper={sweeper} search draws its trials as it goes and "
+            "cannot be resumed job by job; resume its runs one by one with resume=RUN_DIR"
+        )
+    others = [o for o in overrides if _key(o) != "resume" and not _key(o).startswith("hydra")]
+    if others:
+        raise ConfigError(
+            f"-m resume={value} continues the sweep with its own overrides: drop "
+            f"{' '.join(others)} (hydra.* settings such as hydra.launcher.n_jobs may be given)"
+        )
+    task = OmegaConf.select(saved, "hydra.overrides.task", default=[]) or []
+    task = [str(o) for o in task if _key(str(o)) != "resume"]
+    settings = OmegaConf.select(saved, "hydra.overrides.hydra", default=[]) or []
+    dropped = ("hydra.sweep.dir", "hydra.mode", "hydra.output_subdir")
+    settings = [str(o) for o in settings if _key(str(o)) not in dropped]
+    given = [o for o in overrides if _key(o).startswith("hydra")]
+    folder = _quote(sweep)
+    # Hydra's records of the resume go to .hydra/resume in each job's folder; the originals stay.
+    return [
+        "-m",
+        *task,
+        f"resume={folder}",
+        *settings,
+        *given,
+        f"hydra.sweep.dir={folder}",
+        "hydra.output_subdir=.hydra/resume",
+    ]
+
+
+def _sweep_job(cfg: DictConfig) -> tuple[DictConfig, dict[str, Any] | None]:
+    """A job of ``-m resume=SWEEP_DIR``: its own folder says what is left to do.
+
+    Returns the config to run (``resume`` pointing at the job's checkpoint, or ``None`` for a
+    fresh start) and, for a job that had finished, its results (nothing is run again).
+    """
+    import json
+
+    folder = run_dir()
+    cfg = cfg.copy()
+    if (folder / "results.json").is_file() and not (folder / "failed.json").exists():
+        print(f"resume: {folder} finished before: skipped")
+        return cfg, json.loads((folder / "results.json").read_text())
+    if (folder / CHECKPOINT_NAME).is_file():
+        cfg.resume = str(folder)
+        return cfg, None
+    # Started but killed before its first checkpoint (or never started): start it afresh, and
+    # drop what the attempt left, so that its logs hold this run's rows only.
+    for name in RUN_FILES:
+        path = folder / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+    cfg.resume = None
+    return cfg, None
 
 
 def _literal_dir(args: list[str], key: str) -> Path | None:
@@ -464,6 +558,10 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
 def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) -> dict[str, Any]:
     wall_start = time.perf_counter()
     payload = None
+    if cfg.get("resume") is not None and is_sweep_folder(cfg.resume):
+        cfg, finished = _sweep_job(cfg)
+        if finished is not None:
+            return finished
     if cfg.get("resume") is not None:
         payload = load_checkpoint(cfg.resume)
         cfg, applied = resumed_config(payload, cfg, task_overrides())
@@ -795,9 +893,22 @@ def _write_text(path: Path, text: str) -> None:
     atomic_write(path, text)
 
 
-def _exit_interrupted(exc: TrainingInterrupted) -> None:
-    """Where the run stands, how to resume it, and exit status 128 + the signal number."""
-    if exc.checkpoint is None:
+def _exit_interrupted(exc: TrainingInterrupted, sweep: Path | None = None) -> None:
+    """Where the run stands, how to resume it, and exit status 128 + the signal number.
+
+    A job of a sweep (``sweep``: its folder) says where it stopped; the command that resumes is
+    the sweep's, printed once by rl4eng's launcher (or here, for jobs run one after another).
+    """
+    if sweep is not None:
+        where = "before training started" if exc.checkpoint is None else f"at frame {exc.frames:,}"
+        saved = "" if exc.checkpoint is None else f": checkpoint saved in {exc.checkpoint}"
+        print(f"rl4eng: a job interrupted by {exc.signal_name} {where}{saved}", file=sys.stderr)
+        if not os.environ.get(WORKER_ENV):
+            print(
+                f"rl4eng: resume the sweep with: python -m rl4eng.train -m resume={sweep}",
+                file=sys.stderr,
+            )
+    elif exc.checkpoint is None:
         print(
             f"rl4eng: interrupted by {exc.signal_name} before training started: nothing to resume",
             file=sys.stderr,
@@ -838,7 +949,9 @@ def _train_job(cfg: DictConfig) -> float | None:
     except TrainingInterrupted as exc:
         if not HydraConfig.initialized():
             raise
-        _exit_interrupted(exc)
+        hydra_cfg = HydraConfig.get()
+        multirun = hydra_cfg.mode == RunMode.MULTIRUN
+        _exit_interrupted(exc, Path(hydra_cfg.sweep.dir).absolute() if multirun else None)
     except KeyboardInterrupt:  # a second signal while the first was being handled
         print("rl4eng: interrupted twice: stopped at once", file=sys.stderr)
         sys.exit(130)

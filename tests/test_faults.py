@@ -447,7 +447,7 @@ TRAIN_BAD_INPUT = [
     (["resume={run}", "env=battery"], ["env=gridworld algo=qlearning", "env=battery"]),
     (["resume={run}", "algo=dqn"], ["env=gridworld algo=qlearning", "algo=dqn"]),
     (["resume={run}", "algo.alpha=-1"], ["algo.alpha=-1.0"]),
-    (["resume={run}", "-m"], ["-m/--multirun"]),
+    (["resume={run}", "-m"], ["holds no multirun.yaml", "without -m"]),
     (["hydra.run.dir={afile}/run"], ["hydra.run.dir", "is a file, not a folder"]),
     (["-m", "seed=0,1", "hydra.sweep.dir={afile}/sweep"], ["hydra.sweep.dir", "not a folder"]),
 ]

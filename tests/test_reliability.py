@@ -14,6 +14,7 @@ import fcntl
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import stat
@@ -504,3 +505,123 @@ def test_a_signal_during_the_imports_cannot_be_swallowed(tmp_path, sig):
     assert proc.returncode == 128 + sig, (out, err)
     assert err.strip() == f"rl4eng: interrupted by {signal.Signals(sig).name}", err
     assert "went on" not in out
+
+
+# ------------------------------------------------------------- 1. a killed worker, a Ctrl-C'd sweep
+SWEEP = [
+    "-m",
+    "rl4eng.train",
+    "-m",
+    "hydra/launcher=joblib",
+    "env=gridworld",
+    "algo=qlearning",
+    "algo.total_frames=2048",
+    "checkpoint_interval=512",
+    "algo.eval_interval=0",
+    "eval.episodes=5",
+    "periodic_eval_episodes=2",
+    "progress=false",
+    "eval.plots=false",
+]
+
+
+def run_sweep(args: list[str], cwd: Path, *, fault: bool) -> subprocess.CompletedProcess:
+    env = dict(os.environ, RL_WARNINGS="False", PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), env.get("PYTHONPATH", "")])
+    env.pop("RL4ENG_TEST_FAULT", None)
+    if fault:
+        env["RL4ENG_TEST_FAULT"] = "1"
+    return subprocess.run(
+        [sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
+
+
+def test_a_killed_worker_fails_its_job_only_and_the_sweep_resumes(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    sweep = tmp_path / "sw"
+    fault = [
+        "+hydra.callbacks.fault._target_=sweep_faults.KillAfterFirstCheckpoint",
+        "+hydra.callbacks.fault.job=1",
+    ]
+    args = [*SWEEP, "hydra.launcher.n_jobs=2", "seed=0,1,2", *fault, f"hydra.sweep.dir={sweep}"]
+    proc = run_sweep(args, tmp_path, fault=True)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "TerminatedWorkerError" not in proc.stderr and "Traceback" not in proc.stderr
+    assert (
+        "rl4eng: error: 1 job(s) of the sweep failed (1_gridworld_qlearning_seed1)" in proc.stderr
+    )
+    jobs = {p.name: p for p in sweep.iterdir() if p.is_dir()}
+    killed = jobs.pop("1_gridworld_qlearning_seed1")
+    assert sorted(jobs) == ["0_gridworld_qlearning_seed0", "2_gridworld_qlearning_seed2"]
+    assert all((p / "results.json").is_file() for p in jobs.values())  # the others finished
+    record = json.loads((killed / "failed.json").read_text())
+    assert record["error"] == "WorkerKilled: the job's worker process was killed by SIGKILL"
+    assert not (killed / "results.json").exists()
+    assert torch.load(killed / CHECKPOINT_NAME, weights_only=True)["train"]["frames"] == 512
+    finished = {name: snapshot(p) for name, p in jobs.items()}
+
+    resumed = run_sweep(["-m", "rl4eng.train", "-m", f"resume={sweep}"], tmp_path, fault=False)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"{killed}/checkpoint.pt from frame 512 of 2,048" in resumed.stdout
+    assert resumed.stdout.count("finished before: skipped") == 2
+    results = json.loads((killed / "results.json").read_text())
+    assert results["resumed_from_frame"] == 512 and results["train"]["frames"] == 2048
+    assert not (killed / "failed.json").exists()
+    steps = [int(line.split(",")[0]) for line in (killed / "logs/scalars/time/fps.csv").open()]
+    assert steps == list(range(64, 2049, 64))  # each step once
+    for name, p in jobs.items():  # skipped: not one byte changed
+        assert [f for f in snapshot(p) if "/.hydra/" not in f[0] and "train.log" not in f[0]] == [
+            f for f in finished[name] if "/.hydra/" not in f[0] and "train.log" not in f[0]
+        ]
+
+
+def test_ctrl_c_to_a_parallel_sweep_checkpoints_its_jobs_and_prints_the_resume_command(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    sweep = tmp_path / "sw"
+    fault = [
+        "+hydra.callbacks.fault._target_=sweep_faults.InterruptAfterFirstCheckpoint",
+        "+hydra.callbacks.fault.job=0",
+    ]
+    args = [*SWEEP, "hydra.launcher.n_jobs=1", "seed=0,1", *fault, f"hydra.sweep.dir={sweep}"]
+    proc = run_sweep(args, tmp_path, fault=True)
+    assert proc.returncode == 130, proc.stderr[-3000:]
+    lines = proc.stderr.strip().splitlines()
+    assert "Traceback" not in proc.stderr
+    stopped = re.search(
+        r"a job interrupted by SIGINT at frame ([\d,]+): checkpoint saved", proc.stderr
+    )
+    assert stopped, proc.stderr
+    frame = int(stopped.group(1).replace(",", ""))
+    job = sweep / "0_gridworld_qlearning_seed0"
+    # The checkpoint is at the frame it stopped at, past the periodic one (512).
+    assert torch.load(job / CHECKPOINT_NAME, weights_only=True)["train"]["frames"] == frame > 512
+    assert lines[-1].endswith(f"resume with: python -m rl4eng.train -m resume={sweep}")
+    assert sum("resume" in line for line in lines) == 1  # one command, the sweep's
+    assert not (sweep / "1_gridworld_qlearning_seed1").exists()  # queued: never started
+
+    resumed = run_sweep(["-m", "rl4eng.train", "-m", f"resume={sweep}"], tmp_path, fault=False)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"from frame {frame:,} of 2,048" in resumed.stdout
+    for seed in (0, 1):
+        results = json.loads(
+            (sweep / f"{seed}_gridworld_qlearning_seed{seed}/results.json").read_text()
+        )
+        assert results["seed"] == seed and results["train"]["frames"] == 2048
+
+
+def test_resume_and_multirun_say_what_they_take(tmp_path, finished, cli):
+    code, _, err = cli("train", ["-m", f"resume={finished}"])
+    assert code == 2
+    assert_one_line_error(err, "holds no multirun.yaml", "without -m")
+    sweep = tmp_path / "sw"
+    sweep.mkdir()
+    (sweep / "multirun.yaml").write_text("hydra:\n  overrides:\n    task: []\n    hydra: []\n")
+    code, _, err = cli("train", [f"resume={sweep}"])
+    assert code == 2
+    assert_one_line_error(err, "is a sweep", f"-m resume={sweep}")
+    code, _, err = cli("train", ["-m", f"resume={sweep}", "seed=4"])
+    assert code == 2
+    assert_one_line_error(err, "its own overrides", "seed=4")
+    code, _, err = cli("train", ["-m", "seed=0,1", f"hydra.sweep.dir={sweep}"])
+    assert code == 2
+    assert_one_line_error(err, "holds another sweep", f"-m resume={sweep}", "fresh")
