@@ -414,7 +414,6 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
 
     imports_done()
     register_configs()
-    _register_launcher()
     args = sys.argv[1:]
     informational = any(
         a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args
@@ -428,6 +427,10 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
                 _error_exit(str(exc))
             sys.argv[1:] = args
         _preflight(config_name, args)
+
+    # After the pre-flight: registering scans the installed plugins, which would hide from
+    # _check_plugins that the sweep extra is missing.
+    _register_launcher()
 
     @functools.wraps(task)
     def job(cfg):

@@ -96,6 +96,11 @@ def validate(cfg: DictConfig) -> None:
             _validate_values(cfg)
     else:
         _validate_values(cfg)
+    if not any(a in ("-m", "--multirun") for a in sys.argv[1:]):
+        # A bad env parameter of a single run fails here, before Hydra makes the run folder. In
+        # a sweep it is the failure of the jobs with that value (each records it), and the
+        # other jobs go on.
+        build_env(env_config_for(cfg), batch_size=1)
     if payload is not None:
         # A checkpoint that does not fit the config (resume=RUN 'algo.hidden=[64,64]'), or was
         # edited by hand, is refused here: before Hydra or the run change anything in its folder.
@@ -160,8 +165,7 @@ def _validate_values(cfg: DictConfig) -> None:
         raise ConfigError(f"device={cfg.device!r} is invalid: choose cpu or cuda")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device=cuda was asked for but no CUDA device is visible: use device=cpu")
-    # A bad env parameter fails here, with its message, before Hydra makes the run folder.
-    build_env(env_config_for(cfg), batch_size=1)
+    _ = env_config_for(cfg)
 
 
 #: string settings of the algorithms and the values they accept (checked before any work).

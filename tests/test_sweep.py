@@ -169,12 +169,25 @@ def test_optuna_search_maximises_the_score(tmp_path):
 
 
 def test_a_rerun_of_a_fixed_sweep_exits_zero(tmp_path):
-    """Failures are counted from this sweep's run: fixed and rerun into the same folder, it is 0."""
+    """A fixed sweep into the failed one's folder is refused (the two would mix): a fresh one is 0.
+
+    Issue 12 item 3: a new sweep never writes into a folder holding another (its multirun.yaml);
+    ``-m resume=`` continues that one with its own overrides.
+    """
     out = sweep(tmp_path, sweep=["algo=qlearning", "seed=0", "env.pit=[0,0]"], failures=1)
     (failed,) = out.glob("*/failed.json")
-    sweep(tmp_path, sweep=["algo=qlearning", "seed=0", "env.pit=[1,1]"], failures=0)
-    # The same job folder now holds the finished run and no stale failure record.
-    assert not failed.exists() and (failed.parent / "results.json").exists()
+    proc = run_cli(
+        ["-m", "rl4eng.train", "-m", "algo=qlearning", "seed=0", "env.pit=[1,1]", *TINY]
+        + [f"hydra.sweep.dir={out}"],
+        tmp_path,
+    )
+    assert proc.returncode == 2
+    assert "holds another sweep" in proc.stderr and f"-m resume={out}" in proc.stderr
+    assert failed.exists()  # the failed sweep as it was
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    out = sweep(fresh, sweep=["algo=qlearning", "seed=0", "env.pit=[1,1]"], failures=0)
+    assert [p.name for p in out.glob("*/results.json")] == ["results.json"]
 
 
 def test_single_run_failure_is_one_line_and_nonzero(tmp_path):
@@ -184,19 +197,28 @@ def test_single_run_failure_is_one_line_and_nonzero(tmp_path):
             "-m",
             "rl4eng.train",
             *TINY,
-            "algo=dqn",
-            "algo.target_update=bogus",
+            "algo=ppo",
+            # The scale of a 16-feature observation with 7 entries: fails once the network runs
+            # (algo.target_update=bogus, used here before, is now refused before any work).
+            "algo.obs_scale=[1,2,3,4,5,6,7]",
             f"hydra.run.dir={out}",
         ],
         tmp_path,
     )
     assert proc.returncode == 1
     err = proc.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("rl4eng: error: ValueError: algo.target_update=")
+    assert len(err) == 1 and err[0].startswith("rl4eng: error: RuntimeError: The size of tensor")
     assert (out / "failed.json").exists() and not (out / "results.json").exists()
-    # A config error found inside the job keeps its exit status 2.
+    # A config error keeps its exit status 2 (in a fresh folder: the one above holds a run).
     proc = run_cli(
-        ["-m", "rl4eng.train", *TINY, "algo=qlearning", "env.pit=[0,0]", f"hydra.run.dir={out}"],
+        [
+            "-m",
+            "rl4eng.train",
+            *TINY,
+            "algo=qlearning",
+            "env.pit=[0,0]",
+            f"hydra.run.dir={tmp_path / 'other'}",
+        ],
         tmp_path,
     )
     assert proc.returncode == 2
