@@ -21,4 +21,4 @@ hydra:
   callbacks:
     # A multirun whose jobs failed ends with one line naming them and exit status 1.
     sweep_failures:
-      _target_: rl4eng.cli.SweepFailures
+      _target_: rl4eng.sweeps.SweepFailures

@@ -10,8 +10,11 @@ elsewhere can hold tensors and plain containers, never code.
 
 from __future__ import annotations
 
+import contextlib
 import pickle
 import re
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +25,7 @@ from rl4eng.io import atomic_write
 
 __all__ = [
     "CHECKPOINT_NAME",
+    "checkpoint_in_use",
     "load_checkpoint",
     "resolve_checkpoint",
     "restore_agent",
@@ -35,7 +39,15 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     """Write ``payload`` to ``path`` atomically and durably (see :func:`rl4eng.io.atomic_write`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write(path, lambda f: torch.save(payload, f), fsync=True)
+    try:
+        return atomic_write(path, lambda f: torch.save(payload, f), fsync=True)
+    except (OSError, RuntimeError) as exc:
+        # torch.save reports a failed write (a full disk) as "[enforce fail at
+        # inline_container.cc] unexpected pos": the OSError it met is the context.
+        cause = exc if isinstance(exc, OSError) else exc.__context__
+        if isinstance(cause, OSError) and cause.errno is not None:
+            raise OSError(cause.errno, cause.strerror or str(cause), str(path)) from None
+        raise
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -76,6 +88,7 @@ def load_checkpoint(
 
 
 def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict[str, Any]:
+    _check_archive(path)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -109,6 +122,54 @@ def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict[str, 
             "and a saved config is plain data"
         )
     return payload
+
+
+@contextlib.contextmanager
+def checkpoint_in_use(path: str | Path):
+    """Any error while a checkpoint's content is used becomes a ConfigError naming the file.
+
+    A hand-edited checkpoint (a key removed, a value of the wrong type) passes the checks of
+    :func:`load_checkpoint` and fails deep inside the code that rebuilds the agent.
+    """
+    try:
+        yield
+    except ConfigError as exc:
+        text = str(exc)
+        if str(path) in text or not text.startswith(("checkpoint ", "the checkpoint ")):
+            raise
+        raise ConfigError(f"{text} ({path})") from None
+    except Exception as exc:
+        raise ConfigError(
+            f"checkpoint {str(path)!r} cannot be used: it does not hold what rl4eng writes "
+            f"({type(exc).__name__}: {_reason(exc)}); use another checkpoint, or train again"
+        ) from None
+
+
+def _check_archive(path: Path) -> None:
+    """Refuse a checkpoint whose zip entries fail their CRC-32 (``torch.load`` never checks).
+
+    ``torch.save`` writes a zip archive with a checksum per entry; bytes changed inside a tensor
+    (a damaged copy, a bad disk, a hand edit) would otherwise load as different weights and give a
+    wrong score silently. A file that is no zip at all is left to ``torch.load`` to judge.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except zipfile.BadZipFile as exc:
+        if zipfile.is_zipfile(path):  # a zip whose headers are damaged
+            raise ConfigError(
+                f"checkpoint {str(path)!r} is corrupt: {exc} (use another copy, or train again)"
+            ) from None
+        return
+    except (OSError, EOFError, ValueError, zlib.error) as exc:
+        raise ConfigError(
+            f"checkpoint {str(path)!r} is corrupt: {_reason(exc)} (use another copy, or train again)"
+        ) from None
+    if bad is not None:
+        raise ConfigError(
+            f"checkpoint {str(path)!r} is corrupt: the checksum of its entry {bad} does not match "
+            "its content (a damaged copy or an edited file; use another copy, or train again)"
+        )
 
 
 def _has_interpolation(value: Any) -> bool:
@@ -148,5 +209,5 @@ def restore_agent(agent, payload: dict[str, Any]) -> None:
         agent.load_extra_state(payload["extra"])
     except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as exc:
         raise ConfigError(
-            f"the checkpoint does not fit algo={agent.name}: {str(exc).splitlines()[0]}"
+            f"the checkpoint does not fit algo={agent.name}: {' '.join(str(exc).split())[:200]}"
         ) from None

@@ -8,7 +8,7 @@ Every command (``rl4eng.train``, ``rl4eng.evaluate``) goes through :func:`run_hy
    folder is created (Hydra's own report of these errors spans several lines),
 3. hands over to ``hydra.main`` (so ``-m`` multirun, launchers and sweepers work as usual), and
 4. turns a :class:`ConfigError` raised by the job into the same kind of one-line message, and
-5. after a multirun (``conf/config.yaml`` registers :class:`SweepFailures` as a Hydra callback)
+5. after a multirun (``conf/config.yaml`` registers :class:`rl4eng.sweeps.SweepFailures` as a Hydra callback)
    ends with one line naming the jobs that failed and exit status 1, if any did.
 
 Before the pre-flight, a command may rewrite its command line (:func:`register_preparer`):
@@ -20,18 +20,16 @@ sweeper choices exist.
 
 from __future__ import annotations
 
+import errno
 import functools
 import importlib.util
 import os
 import re
 import sys
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-from hydra.experimental.callback import Callback
 
 from rl4eng.config import conf_dir
 from rl4eng.errors import ConfigError
@@ -39,6 +37,7 @@ from rl4eng.errors import ConfigError
 __all__ = [
     "ConfigError",
     "conf_dir",
+    "disk_full_message",
     "register_preparer",
     "register_validator",
     "run_dir",
@@ -94,7 +93,40 @@ def _error_exit(message: str, hint: str = "") -> None:
 
 
 def _user_overrides(args: list[str]) -> list[str]:
-    return [a for a in args if not a.startswith("-") and "=" in a]
+    # key=value, +key=value and ~key=value, and the deletion ~key (which has no '=').
+    return [a for a in args if not a.startswith("-") and ("=" in a or a.startswith("~"))]
+
+
+#: config groups a command line chooses from (``env=tank``): a choice is a name, never a path.
+_GROUPS = ("env", "algo", "logger", "env_algo", "search")
+
+
+def _check_choices(overrides: list[str]) -> None:
+    """Refuse a path-like group choice (``env=../env/tank``) and a ``+key`` nothing reads.
+
+    Hydra resolves ``env=../env/tank`` as a file path: it drops the tuned ``env_algo`` settings
+    and, in a run folder pattern, can point outside ``outputs/``. ``+key=value`` adds a key to
+    a config that no code reads, so the value would be silently ignored.
+    """
+    for text in overrides:
+        key, _, value = text.partition("=")
+        name = key.lstrip("+~")
+        if name in _GROUPS:
+            folder = conf_dir() / name
+            choices = sorted(p.stem for p in folder.glob("*.yaml")) if folder.is_dir() else []
+            if key.startswith("~") and name in ("env", "algo", "logger"):
+                _error_exit(f"{text} removes the {name} a run needs: choose one with {name}=NAME")
+            for choice in value.split(","):
+                if "/" in choice or "\\" in choice or ".." in choice:
+                    _error_exit(
+                        f"{name}={choice} is not a choice of '{name}': give one of "
+                        f"{', '.join(choices)} (a name, not a path)"
+                    )
+        elif key.startswith("+") and not key.startswith("++") and not name.startswith("hydra"):
+            _error_exit(
+                f"{text} adds a key that rl4eng never reads: drop the '+' to set an existing key "
+                "(`--cfg job` lists every key)"
+            )
 
 
 def _searchpath_overrides(args: list[str]) -> list[str]:
@@ -259,6 +291,7 @@ def _preflight(config_name: str, args: list[str]) -> None:
     from hydra.core.global_hydra import GlobalHydra
 
     _check_plugins(_user_overrides(args))
+    _check_choices(_user_overrides(args))
     overrides = [o for o in _user_overrides(args) if not o.lstrip("+~").startswith("hydra")]
     searchpath = _searchpath_overrides(args)
     try:
@@ -302,6 +335,19 @@ def register_preparer(config_name: str, prepare: Callable[[list[str]], list[str]
     _PREPARERS[config_name] = prepare
 
 
+def check_device(device: str) -> None:
+    """Raise :class:`ConfigError` unless ``device`` is cpu or a CUDA device that is visible."""
+    if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
+        raise ConfigError(f"device={device!r} is invalid: choose cpu or cuda")
+    if str(device).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"device={device} was asked for but no CUDA device is visible: use device=cpu"
+            )
+
+
 def _validate(config_name: str, cfg) -> None:
     """The registered validator of ``config_name``."""
     validate = _VALIDATORS.get(config_name)
@@ -309,16 +355,27 @@ def _validate(config_name: str, cfg) -> None:
         validate(cfg)
 
 
+def _register_launcher() -> None:
+    # hydra/launcher=joblib is rl4eng's launcher (conf/hydra/launcher/joblib.yaml): it needs the
+    # sweep extra (cloudpickle comes with joblib); without it, _check_plugins names the extra.
+    if importlib.util.find_spec("cloudpickle") is not None:
+        from rl4eng.launcher import register
+
+        register()
+
+
 def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
     """Run ``task(cfg)`` as a Hydra app over ``conf/<config_name>.yaml`` with clear errors."""
     import hydra
 
+    from rl4eng._startup import imports_done
     from rl4eng.config import register_configs
 
     try:
         config_path = str(conf_dir())
     except FileNotFoundError as exc:
         _error_exit(str(exc))
+    imports_done()
     register_configs()
     args = sys.argv[1:]
     informational = any(
@@ -333,6 +390,10 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
                 _error_exit(str(exc))
             sys.argv[1:] = args
         _preflight(config_name, args)
+
+    # After the pre-flight: registering scans the installed plugins, which would hide from
+    # _check_plugins that the sweep extra is missing.
+    _register_launcher()
 
     @functools.wraps(task)
     def job(cfg):
@@ -350,39 +411,28 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
         except KeyboardInterrupt:
             print("rl4eng: interrupted", file=sys.stderr)
             sys.exit(130)
+        except OSError as exc:
+            full = disk_full_message(exc, run_dir())
+            if full is None:
+                raise
+            print(f"rl4eng: error: {full}", file=sys.stderr)
+            sys.exit(1)
 
     hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(job)()
 
 
-class SweepFailures(Callback):
-    """Hydra callback: a multirun whose jobs failed ends with one line and exit status 1.
+def disk_full_message(exc: BaseException, folder: Path) -> str | None:
+    """One line for a write that failed on a full disk (or quota), naming the path; else None.
 
-    Under multirun a failing job records ``failed.json`` in its folder and the launcher goes on
-    with the others (see ``rl4eng.train``); without this the sweep would exit 0 whatever failed.
-    ``on_multirun_end`` runs in the launching process after every job (any launcher, Optuna
-    included) and counts the ``failed.json`` written since the sweep started.
+    A failure record cannot be written either then, so the line is all there is.
     """
-
-    def on_multirun_start(self, config, **kwargs) -> None:
-        self.started = time.time()
-
-    def on_multirun_end(self, config, **kwargs) -> None:
-        sweep_dir = Path(config.hydra.sweep.dir)
-        started = getattr(self, "started", 0.0) - 1.0  # file times can lag the clock
-        failed = [
-            p.parent.name
-            for p in sorted(sweep_dir.glob("*/failed.json"))
-            if p.stat().st_mtime >= started
-        ]
-        if not failed:
-            return
-        names = ", ".join(failed[:5]) + (f" and {len(failed) - 5} more" if len(failed) > 5 else "")
-        print(
-            f"rl4eng: error: {len(failed)} job(s) of the sweep failed ({names}): the error and "
-            f"its traceback are in each one's failed.json; the other runs are in {sweep_dir}",
-            file=sys.stderr,
-        )
-        sys.exit(1)
+    if not isinstance(exc, OSError) or exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+        return None
+    where = exc.filename or folder
+    return (
+        f"{exc.strerror or os.strerror(exc.errno)}: writing {where} failed (free some space, or "
+        "give hydra.run.dir= a folder on another disk); no failure record could be written"
+    )
 
 
 def run_dir() -> Path:

@@ -36,7 +36,12 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from rl4eng.checkpoint import load_checkpoint, resolve_checkpoint, restore_agent
+from rl4eng.checkpoint import (
+    checkpoint_in_use,
+    load_checkpoint,
+    resolve_checkpoint,
+    restore_agent,
+)
 from rl4eng.errors import ConfigError
 from rl4eng.io import write_json
 from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
@@ -139,6 +144,8 @@ def rollout_episodes(
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(env.max_steps):
             td = policy(td)
+            if not steps:
+                _check_action(env, td)
             td = env.step(td)
             steps.append(td)
             td = step_mdp(td, keep_other=True)
@@ -146,6 +153,22 @@ def rollout_episodes(
     done = trajectory["next", "done"][..., 0].long()
     alive = (done.cumsum(-1) - done) == 0
     return trajectory, alive
+
+
+def _check_action(env: EngineeringEnv, td: TensorDictBase) -> None:
+    """A policy's first action has the env's action shape, or a one-line ValueError says so.
+
+    A continuous action of shape ``(B,)`` where the plant takes ``(B, 1)`` broadcasts through
+    the dynamics and only failed, after the whole rollout, deep inside the statistics.
+    """
+    action = td.get("action", None)
+    want = tuple(env.action_spec.shape)
+    if action is None or tuple(action.shape) != want:
+        got = "no 'action'" if action is None else f"an action of shape {tuple(action.shape)}"
+        raise ValueError(
+            f"the policy wrote {got}, but the {env.name} plant (batch {tuple(env.batch_size)}) "
+            f"takes actions of shape {want}: write td['action'] with that shape"
+        )
 
 
 def evaluate(
@@ -180,7 +203,12 @@ def evaluate(
         # evaluation of it is reproducible and paired, however often it was evaluated before.
         if callable(getattr(policy, "reset_seed", None)):
             policy.reset_seed()
-        trajectory, alive = rollout_episodes(eval_env, policy, seed=stream)
+        try:
+            trajectory, alive = rollout_episodes(eval_env, policy, seed=stream)
+        except ValueError as exc:
+            if "takes actions of shape" not in str(exc):
+                raise
+            raise ValueError(f"policy {name!r}: {exc}") from None
         reward = trajectory["next", "reward"][..., 0]
         returns = (reward * alive).sum(-1)
         metrics = eval_env.episode_metrics(trajectory, alive)
@@ -321,10 +349,22 @@ def validate(cfg) -> None:
     ):
         if not ok:
             raise ConfigError(f"{key}={value} is invalid: it must be {rule}")
+    from rl4eng.cli import check_device
+
+    for key, value in (("eval.seed", cfg.eval.seed), ("tune_seed", cfg.tune_seed)):
+        if value < 0:
+            raise ConfigError(f"{key}={value} is invalid: it must be >= 0")
+    check_device(cfg.device)
     if cfg.checkpoint is None:
         build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
-    else:
-        _judged_envs(cfg, load_checkpoint(cfg.checkpoint))
+        return
+    # A missing, corrupt, unsafe or hand-edited checkpoint is refused here, in one line, before
+    # any run folder is made.
+    payload = load_checkpoint(cfg.checkpoint)
+    with checkpoint_in_use(resolve_checkpoint(cfg.checkpoint)):
+        run_cfg = payload["config"]
+        int(run_cfg["seed"]), int(run_cfg["tune_seed"]), int(payload["train"]["frames"])
+        _judged_envs(cfg, payload)
 
 
 def prepare_checkpoint(args: list[str]) -> list[str]:

@@ -23,8 +23,10 @@ if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exi
 
     exit_quietly_on_interrupt()
 
+import contextlib
 import os
 import random
+import shutil
 import signal
 import sys
 import time
@@ -37,9 +39,15 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.checkpoint import StopOnSignal
 
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks; the used-folder check still applies
+    fcntl = None
+
 from rl4eng.agents import AGENTS, Agent, build_agent
 from rl4eng.checkpoint import (
     CHECKPOINT_NAME,
+    checkpoint_in_use,
     load_checkpoint,
     resolve_checkpoint,
     restore_agent,
@@ -47,6 +55,7 @@ from rl4eng.checkpoint import (
 )
 from rl4eng.cli import (
     ConfigError,
+    disk_full_message,
     register_preparer,
     register_validator,
     run_dir,
@@ -61,6 +70,8 @@ from rl4eng.evaluate import (
     write_json,
     write_outputs,
 )
+from rl4eng.io import atomic_write
+from rl4eng.launcher import WORKER_ENV
 from rl4eng.plants import build_env, plant_of
 from rl4eng.seeding import derive_seed
 from rl4eng.trainer import NonFiniteError, TrainingInterrupted, TrainState, train
@@ -74,9 +85,28 @@ def validate(cfg: DictConfig) -> None:
     With ``resume`` set, the config checked is the one the run will continue with: the
     checkpoint's, with the command line's overrides on top (:func:`resumed_config`).
     """
+    payload = None
+    if cfg.get("resume") is not None and is_sweep_folder(cfg.resume):
+        cfg = cfg.copy()
+        cfg.resume = None  # -m resume=SWEEP_DIR: each job resumes from its own folder
     if cfg.get("resume") is not None:
-        cfg, _ = resumed_config(load_checkpoint(cfg.resume), cfg, task_overrides())
-    _validate_values(cfg)
+        payload = load_checkpoint(cfg.resume)
+        with checkpoint_in_use(resolve_checkpoint(cfg.resume)):  # a hand-edited saved config
+            cfg, _ = resumed_config(payload, cfg, task_overrides())
+            _validate_values(cfg)
+    else:
+        _validate_values(cfg)
+    if not any(a in ("-m", "--multirun") for a in sys.argv[1:]):
+        # A bad env parameter of a single run fails here, before Hydra makes the run folder. In
+        # a sweep it is the failure of the jobs with that value (each records it), and the
+        # other jobs go on.
+        build_env(env_config_for(cfg), batch_size=1)
+    if payload is not None:
+        # A checkpoint that does not fit the config (resume=RUN 'algo.hidden=[64,64]'), or was
+        # edited by hand, is refused here: before Hydra or the run change anything in its folder.
+        with checkpoint_in_use(resolve_checkpoint(cfg.resume)):
+            agent, train_env = build_agent(cfg, env_config_for(cfg), device=cfg.device)
+            _restore(agent, payload, train_env.name, quiet=True)
 
 
 def _validate_values(cfg: DictConfig) -> None:
@@ -97,7 +127,24 @@ def _validate_values(cfg: DictConfig) -> None:
         ),
         (cfg.checkpoint_interval >= 0, "checkpoint_interval", cfg.checkpoint_interval, ">= 0"),
         (cfg.threads > 0, "threads", cfg.threads, "> 0"),
+        (cfg.seed >= 0, "seed", cfg.seed, ">= 0"),
+        (cfg.tune_seed >= 0, "tune_seed", cfg.tune_seed, ">= 0"),
+        (cfg.eval.seed >= 0, "eval.seed", cfg.eval.seed, ">= 0"),
     ]
+    for key in ("clip_epsilon", "target_update_interval"):
+        if key in algo:
+            checks.append((algo[key] > 0, f"algo.{key}", algo[key], "> 0"))
+    for key in ("entropy_coeff", "critic_coeff", "learning_starts", "epsilon_decay_frames"):
+        if key in algo:
+            checks.append((algo[key] >= 0, f"algo.{key}", algo[key], ">= 0"))
+    if "hidden" in algo:
+        sizes = list(algo.hidden)
+        checks.append(
+            (all(h > 0 for h in sizes), "algo.hidden", sizes, "a list of layer sizes > 0")
+        )
+    for key, allowed in _ALGO_CHOICES.items():
+        if key in algo and algo[key] not in allowed:
+            checks.append((False, f"algo.{key}", repr(algo[key]), f"one of {', '.join(allowed)}"))
     for key in ("lr", "lr_end", "alpha", "alpha_end"):
         if key in algo:
             checks.append((algo[key] > 0, f"algo.{key}", algo[key], "> 0"))
@@ -119,6 +166,10 @@ def _validate_values(cfg: DictConfig) -> None:
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device=cuda was asked for but no CUDA device is visible: use device=cpu")
     _ = env_config_for(cfg)
+
+
+#: string settings of the algorithms and the values they accept (checked before any work).
+_ALGO_CHOICES = {"loss_function": ("l2", "l1", "smooth_l1"), "target_update": ("soft", "hard")}
 
 
 # ---------------------------------------------------------------------------------------- resume
@@ -156,6 +207,12 @@ def resumed_config(
             )
         if OmegaConf.is_config(value):
             value = OmegaConf.to_container(value, resolve=True)
+        if key == "seed" and value != resumed.get("seed"):
+            raise ConfigError(
+                f"seed={value} cannot be applied when resuming: the seed is part of a run's "
+                f"identity and this run is seed {resumed.get('seed')} (drop seed=, or train seed "
+                f"{value} in a fresh run folder)"
+            )
         OmegaConf.update(resumed, key, value, merge=False, force_add=True)
         applied.append(override)
     resumed.resume = cfg.get("resume")
@@ -174,10 +231,17 @@ def prepare_resume(args: list[str]) -> list[str]:
     overrides = [a for a in args if not a.startswith("-") and "=" in a]
     values = [o.split("=", 1)[1] for o in overrides if _key(o) == "resume"]
     if not values or values[-1] in ("", "null", "None"):
+        _refuse_a_used_folder(args)
         return args
     if any(a in ("-m", "--multirun") for a in args):
-        raise ConfigError("resume= continues one run: it cannot be combined with -m/--multirun")
+        return prepare_sweep_resume(values[-1], overrides)
+    if is_sweep_folder(values[-1]):
+        raise ConfigError(
+            f"resume={values[-1]} is a sweep (it holds multirun.yaml): continue every unfinished "
+            f"job of it with `python -m rl4eng.train -m resume={values[-1]}`"
+        )
     path = resolve_checkpoint(values[-1])
+    check_not_in_use(path.parent)
     payload = load_checkpoint(path)
     saved = payload["config"]
     extra = []
@@ -199,6 +263,129 @@ def prepare_resume(args: list[str]) -> list[str]:
     if not any(_key(o) == "hydra.output_subdir" for o in overrides):
         extra.append("hydra.output_subdir=.hydra/resume")
     return [*args, *extra]
+
+
+def is_sweep_folder(path: str | Path) -> bool:
+    """Whether ``path`` is the folder of a sweep (``-m``): Hydra's ``multirun.yaml`` is there."""
+    return (Path(path) / "multirun.yaml").is_file()
+
+
+def _quote(path: Path) -> str:
+    text = str(path.resolve()).replace("\\", "\\\\").replace("'", "\\'")
+    return f"'{text}'"
+
+
+def prepare_sweep_resume(value: str, overrides: list[str]) -> list[str]:
+    """``rl4eng.train -m resume=SWEEP_DIR``: the sweep's own command line, resumed job by job.
+
+    The overrides and Hydra settings (launcher, ``n_jobs``) come from the sweep's
+    ``multirun.yaml``; ``hydra.*`` overrides given here apply on top (``hydra.launcher.n_jobs=8``).
+    The jobs expand to the same folders, and each one (see :func:`_sweep_job`) is skipped if it
+    finished, resumes from its checkpoint if it has one, and starts afresh otherwise.
+    """
+    sweep = Path(value)
+    if not is_sweep_folder(sweep):
+        raise ConfigError(
+            f"-m resume={value} continues a sweep, but {value} holds no multirun.yaml: give the "
+            "sweep's folder (outputs/multirun/<date>_<time>), or resume one run without -m"
+        )
+    saved = OmegaConf.load(sweep / "multirun.yaml")
+    sweeper = OmegaConf.select(saved, "hydra.runtime.choices", default={}).get("hydra/sweeper")
+    if sweeper not in (None, "basic"):
+        raise ConfigError(
+            f"-m resume={value}: a hydra/sweeper={sweeper} search draws its trials as it goes and "
+            "cannot be resumed job by job; resume its runs one by one with resume=RUN_DIR"
+        )
+    others = [o for o in overrides if _key(o) != "resume" and not _key(o).startswith("hydra")]
+    if others:
+        raise ConfigError(
+            f"-m resume={value} continues the sweep with its own overrides: drop "
+            f"{' '.join(others)} (hydra.* settings such as hydra.launcher.n_jobs may be given)"
+        )
+    task = OmegaConf.select(saved, "hydra.overrides.task", default=[]) or []
+    task = [str(o) for o in task if _key(str(o)) != "resume"]
+    settings = OmegaConf.select(saved, "hydra.overrides.hydra", default=[]) or []
+    dropped = ("hydra.sweep.dir", "hydra.mode", "hydra.output_subdir")
+    settings = [str(o) for o in settings if _key(str(o)) not in dropped]
+    given = [o for o in overrides if _key(o).startswith("hydra")]
+    folder = _quote(sweep)
+    # Hydra's records of the resume go to .hydra/resume in each job's folder; the originals stay.
+    return [
+        "-m",
+        *task,
+        f"resume={folder}",
+        *settings,
+        *given,
+        f"hydra.sweep.dir={folder}",
+        "hydra.output_subdir=.hydra/resume",
+    ]
+
+
+def _sweep_job(cfg: DictConfig) -> tuple[DictConfig, dict[str, Any] | None]:
+    """A job of ``-m resume=SWEEP_DIR``: its own folder says what is left to do.
+
+    Returns the config to run (``resume`` pointing at the job's checkpoint, or ``None`` for a
+    fresh start) and, for a job that had finished, its results (nothing is run again).
+    """
+    import json
+
+    folder = run_dir()
+    cfg = cfg.copy()
+    if (folder / "results.json").is_file() and not (folder / "failed.json").exists():
+        print(f"resume: {folder} finished before: skipped")
+        return cfg, json.loads((folder / "results.json").read_text())
+    if (folder / CHECKPOINT_NAME).is_file():
+        cfg.resume = str(folder)
+        return cfg, None
+    # Started but killed before its first checkpoint (or never started): start it afresh, and
+    # drop what the attempt left, so that its logs hold this run's rows only.
+    for name in RUN_FILES:
+        path = folder / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+    cfg.resume = None
+    return cfg, None
+
+
+def _literal_dir(args: list[str], key: str) -> Path | None:
+    """The folder ``key=`` names on the command line, if it is given without interpolations."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    given = [o for o in args if not o.startswith("-") and _key(o) == key]
+    if not given:
+        return None
+    try:
+        value = OverridesParser.create().parse_overrides(given[-1:])[0].value()
+    except Exception:  # a syntax error: the pre-flight names it
+        return None
+    if not isinstance(value, str) or "${" in value:
+        return None
+    return Path(value)
+
+
+def _refuse_a_used_folder(args: list[str]) -> None:
+    """A fresh run (or sweep) into a folder that holds another one: refused before Hydra starts.
+
+    Hydra writes ``.hydra/`` into the run folder before the run itself can look, so a folder
+    named on the command line is checked here; :func:`claim_folder` checks again (and locks).
+    """
+    if any(a in ("-m", "--multirun") for a in args):
+        sweep = _literal_dir(args, "hydra.sweep.dir")
+        if sweep is not None and (sweep / "multirun.yaml").is_file():
+            raise ConfigError(
+                f"hydra.sweep.dir={sweep} holds another sweep (multirun.yaml); a new one would mix "
+                f"with it: continue it with `python -m rl4eng.train -m resume={sweep}`, or give "
+                "a fresh hydra.sweep.dir"
+            )
+        return
+    folder = _literal_dir(args, "hydra.run.dir")
+    if folder is not None:
+        error = used_folder_error(folder)
+        if error is not None:
+            raise error
+        check_not_in_use(folder)
 
 
 def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
@@ -224,9 +411,7 @@ def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
             if keep:
                 kept.append(line)
         if len(kept) != len(lines):
-            tmp = path.with_name(f".{path.name}.tmp")
-            tmp.write_text("".join(kept))
-            os.replace(tmp, path)
+            atomic_write(path, "".join(kept))
 
 
 def env_config_for(cfg: DictConfig) -> DictConfig:
@@ -331,9 +516,28 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         TrainingInterrupted: SIGINT/SIGTERM arrived; its ``checkpoint`` (``None`` if training
             had not started) and ``frames`` say where the run can resume from.
         NonFiniteError: training produced a NaN or infinity (the last good checkpoint is kept).
+        ConfigError: a value that cannot work, a checkpoint that does not fit, or a run folder
+            that another process is writing or that holds another run (see :func:`claim_folder`).
     """
+    folder = _Claim()
+    with contextlib.ExitStack() as stack:
+        try:
+            return _run(cfg, out_dir, stack, folder)
+        except Exception as exc:
+            if folder.held_a_run and not folder.writing:
+                # The folder holds a run (another process's, or the one being resumed) that this
+                # attempt never started to change: no failure record may go into it.
+                exc.keep_folder = True
+            raise
+
+
+def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) -> dict[str, Any]:
     wall_start = time.perf_counter()
     payload = None
+    if cfg.get("resume") is not None and is_sweep_folder(cfg.resume):
+        cfg, finished = _sweep_job(cfg)
+        if finished is not None:
+            return finished
     if cfg.get("resume") is not None:
         payload = load_checkpoint(cfg.resume)
         cfg, applied = resumed_config(payload, cfg, task_overrides())
@@ -353,15 +557,8 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
             out_dir = resolve_checkpoint(cfg.resume).parent
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    claim_folder(out_dir, stack, folder, resuming=payload is not None)
     checkpoint_path = out_dir / CHECKPOINT_NAME
-    # Whatever an earlier attempt in this folder left: results only exist for a finished run,
-    # and a failure record only for a failed one.
-    for name in ("results.json", "failed.json"):
-        (out_dir / name).unlink(missing_ok=True)
-    if payload is not None:
-        for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # a save killed mid-write
-            stale.unlink(missing_ok=True)
-        _truncate_csv_logs(out_dir, int(payload["train"]["frames"]))
     device = cfg.device
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
@@ -394,10 +591,21 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         final_env = build_env(final_params, batch_size=1, device=device)
         resolved = OmegaConf.to_container(cfg, resolve=True)
         resolved["env"] = OmegaConf.to_container(env_cfg, resolve=True)
-        _write_text(out_dir / "config.yaml", OmegaConf.to_yaml(resolved))
         state = None
         if payload is not None:
             state = _restore(agent, payload, eval_env.name)
+
+        # Everything is checked: only now does this run change anything in its folder.
+        folder.writing = True
+        # Whatever an earlier attempt in this folder left: results only exist for a finished
+        # run, and a failure record only for a failed one.
+        for name in ("results.json", "failed.json"):
+            (out_dir / name).unlink(missing_ok=True)
+        if payload is not None:
+            for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # a save killed mid-write
+                stale.unlink(missing_ok=True)
+            _truncate_csv_logs(out_dir, int(payload["train"]["frames"]))
+        _write_text(out_dir / "config.yaml", OmegaConf.to_yaml(resolved))
 
         # Baselines and optimum: once, on the periodic evaluation starts
         references = reference_policies(eval_env, tune_seed=cfg.tune_seed)
@@ -529,11 +737,113 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
     return results
 
 
+#: what a run leaves in its folder: a fresh run refuses a folder holding any of them.
+RUN_FILES = (
+    CHECKPOINT_NAME,
+    "results.json",
+    "failed.json",
+    "config.yaml",
+    "comparison.md",
+    "logs",
+    "tensorboard",
+    "wandb",
+)
+#: the lock file of a run folder (``fcntl.flock``: held by the process writing into it).
+LOCK_NAME = ".rl4eng.lock"
+
+
+class _Claim:
+    """What :func:`run` knows about its folder: it held a run before, it is being written."""
+
+    held_a_run = False
+    writing = False
+
+
+def _folder_key() -> str:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        multirun = HydraConfig.get().mode == RunMode.MULTIRUN
+    except ValueError:  # a plain import
+        return "the run folder"
+    return "hydra.sweep.dir" if multirun else "hydra.run.dir"
+
+
+def used_folder_error(folder: Path, key: str = "hydra.run.dir") -> ConfigError | None:
+    """The error for a fresh run into ``folder`` when it holds another run's files (else None)."""
+    found = [name for name in RUN_FILES if (folder / name).exists()]
+    if not found:
+        return None
+    if (folder / CHECKPOINT_NAME).is_file():
+        ways = (
+            f"continue that run with `python -m rl4eng.train resume={folder}`, or give a fresh "
+            f"{key}"
+        )
+    else:
+        ways = f"it has no checkpoint to resume=: give a fresh {key}, or delete the folder"
+    return ConfigError(
+        f"{key}={folder} holds another run ({', '.join(found)}); a new run would mix with it: "
+        f"{ways}"
+    )
+
+
+def _in_use_error(out_dir: Path) -> ConfigError:
+    return ConfigError(
+        f"{out_dir} is in use: another process is writing a run into it; wait for it to end, "
+        f"or give a fresh {_folder_key()}"
+    )
+
+
+def check_not_in_use(out_dir: Path) -> None:
+    """Raise the error of :func:`claim_folder` if a process holds ``out_dir``'s lock now."""
+    if fcntl is None or not (out_dir / LOCK_NAME).is_file():
+        return
+    with open(out_dir / LOCK_NAME, "rb") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise _in_use_error(out_dir) from None
+        fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def claim_folder(
+    out_dir: Path, stack: contextlib.ExitStack, folder: _Claim, *, resuming: bool
+) -> None:
+    """Lock ``out_dir`` for this process (until ``stack`` closes); a fresh run wants it unused.
+
+    The lock is ``fcntl.flock`` on :data:`LOCK_NAME` (released by the kernel when the process
+    ends, however it ends); taking it changes nothing in the folder.
+
+    Raises:
+        ConfigError: another process holds the lock (two runs writing one folder), or a fresh
+            run's folder holds another run's files (it would append to its logs and replace
+            its checkpoint and results).
+    """
+    error = None if resuming else used_folder_error(out_dir, _folder_key())
+    if error is None:
+        lock = open(out_dir / LOCK_NAME, "ab")  # noqa: SIM115 (held until the stack closes)
+        stack.callback(lock.close)
+        if fcntl is not None:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                folder.held_a_run = True
+                raise _in_use_error(out_dir) from None
+        # Checked again under the lock: a run that finished into it meanwhile is refused too.
+        error = None if resuming else used_folder_error(out_dir, _folder_key())
+    folder.held_a_run = resuming or error is not None
+    if error is not None:
+        raise error
+
+
 #: version of the checkpoint payload (2: with the loop state of an exact resume).
 CHECKPOINT_FORMAT = 2
 
 
-def _restore(agent: Agent, payload: dict[str, Any], env_name: str) -> TrainState:
+def _restore(
+    agent: Agent, payload: dict[str, Any], env_name: str, *, quiet: bool = False
+) -> TrainState:
     """Load a checkpoint into a freshly built agent; the progress to continue from."""
     if payload.get("env") != env_name:
         raise ConfigError(
@@ -542,7 +852,7 @@ def _restore(agent: Agent, payload: dict[str, Any], env_name: str) -> TrainState
         )
     restore_agent(agent, payload)
     loop = payload.get("loop")
-    if loop is None:
+    if loop is None and not quiet:
         print(
             "note: this checkpoint has no loop state (an older rl4eng, or a run that had not "
             "started training): the run goes on from its frames, but not bit for bit"
@@ -561,15 +871,26 @@ def _interrupted(
 
 
 def _write_text(path: Path, text: str) -> None:
-    """Write ``text`` atomically (temporary file in the same folder, then rename)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """Write ``text`` atomically (a unique temporary file in the same folder, then rename)."""
+    atomic_write(path, text)
 
 
-def _exit_interrupted(exc: TrainingInterrupted) -> None:
-    """Where the run stands, how to resume it, and exit status 128 + the signal number."""
-    if exc.checkpoint is None:
+def _exit_interrupted(exc: TrainingInterrupted, sweep: Path | None = None) -> None:
+    """Where the run stands, how to resume it, and exit status 128 + the signal number.
+
+    A job of a sweep (``sweep``: its folder) says where it stopped; the command that resumes is
+    the sweep's, printed once by rl4eng's launcher (or here, for jobs run one after another).
+    """
+    if sweep is not None:
+        where = "before training started" if exc.checkpoint is None else f"at frame {exc.frames:,}"
+        saved = "" if exc.checkpoint is None else f": checkpoint saved in {exc.checkpoint}"
+        print(f"rl4eng: a job interrupted by {exc.signal_name} {where}{saved}", file=sys.stderr)
+        if not os.environ.get(WORKER_ENV):
+            print(
+                f"rl4eng: resume the sweep with: python -m rl4eng.train -m resume={sweep}",
+                file=sys.stderr,
+            )
+    elif exc.checkpoint is None:
         print(
             f"rl4eng: interrupted by {exc.signal_name} before training started: nothing to resume",
             file=sys.stderr,
@@ -610,7 +931,9 @@ def _train_job(cfg: DictConfig) -> float | None:
     except TrainingInterrupted as exc:
         if not HydraConfig.initialized():
             raise
-        _exit_interrupted(exc)
+        hydra_cfg = HydraConfig.get()
+        multirun = hydra_cfg.mode == RunMode.MULTIRUN
+        _exit_interrupted(exc, Path(hydra_cfg.sweep.dir).absolute() if multirun else None)
     except KeyboardInterrupt:  # a second signal while the first was being handled
         print("rl4eng: interrupted twice: stopped at once", file=sys.stderr)
         sys.exit(130)
@@ -623,6 +946,27 @@ def _train_job(cfg: DictConfig) -> float | None:
         lines = str(exc).strip().splitlines()
         error = f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
         overrides = list(hydra_cfg.overrides.task)
+        full = disk_full_message(exc, out_dir)
+        if full is not None:
+            error = full
+        if getattr(exc, "keep_folder", False) or full is not None:
+            # A run (another process's, or the one being resumed) that this attempt never
+            # changed: neither its results nor a failure record of this attempt go there.
+            if multirun:
+                print(
+                    f"rl4eng: error: job #{OmegaConf.select(hydra_cfg, 'job.num')} "
+                    f"({' '.join(overrides)}) failed: {error}; the other jobs go on",
+                    file=sys.stderr,
+                )
+                from rl4eng.sweeps import SweepFailures
+
+                SweepFailures.refused.append(out_dir.name)
+                return None
+            if isinstance(exc, ConfigError):
+                raise
+            kept = "" if full is not None else f" ({out_dir} left as it was)"
+            print(f"rl4eng: error: {error}{kept}", file=sys.stderr)
+            sys.exit(1)
         out_dir.mkdir(parents=True, exist_ok=True)
         # A results.json written before the failure would pass the run off as finished.
         (out_dir / "results.json").unlink(missing_ok=True)

@@ -136,9 +136,15 @@ class TankLevelEnv(EngineeringEnv):
             raise ValueError(f"n_level_bins={n_level_bins!r} is invalid: it must be >= 2")
         schedule = [float(setpoint)] * (int(max_steps) + 1)
         for entry in setpoint_steps:
-            if len(entry) != 2:
+            pair = isinstance(entry, (list, tuple)) and len(entry) == 2
+            numbers = pair and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry
+            )
+            # A step of 50.5 is refused, not cut to 50 without a word.
+            if not numbers or float(entry[0]) != int(entry[0]):
                 raise ValueError(
-                    f"setpoint_steps entry {list(entry)!r} is invalid: give [step, value] pairs"
+                    f"setpoint_steps entry {entry!r} is invalid: give [step, value] pairs with a "
+                    "whole step number, e.g. env.setpoint_steps=[[50,6.0]]"
                 )
             step, value = int(entry[0]), float(entry[1])
             check_range("setpoint_steps step", step, 0, max_steps)
