@@ -40,6 +40,7 @@ from rl4eng.checkpoint import load_checkpoint, resolve_checkpoint, restore_agent
 from rl4eng.errors import ConfigError
 from rl4eng.io import write_json
 from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
+from rl4eng.provenance import provenance
 from rl4eng.seeding import derive_seed
 from rl4eng.stats import bootstrap_ci, score
 
@@ -278,6 +279,8 @@ def write_outputs(
     results["optimal_is_exact"] = plant.optimum_is_exact(env)
     results["optimal_note"] = plant.optimum_note(env)
     results["policies"] = summary
+    # What made these numbers: commit, library versions, machine, command line, time.
+    results["provenance"] = provenance()
     table = comparison_table(plant, summary)
     title = f"# {plant.title}: paired comparison on {evaluation.episodes} evaluation starts\n\n"
     note = (

@@ -722,8 +722,39 @@ def _header(report: Report, out_dir: Path) -> str:
         "seeds.",
     ]
     text += [p["report_note"] for p in plants.values() if p.get("report_note")]
-    text.append("")
+    text += ["", *provenance_lines(report.runs), ""]
     return "\n".join(text) + "\n"
+
+
+def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
+    """What made the runs (``results.json``'s ``provenance``), and a warning where they differ."""
+    from rl4eng.provenance import differences
+
+    records = [r.results.get("provenance") for r in runs]
+    known = [p for p in records if isinstance(p, dict)]
+    if not known:
+        return ["Provenance: none recorded (results.json written before rl4eng recorded it)."]
+    first = known[0]
+    commit = first.get("commit")
+    code = "no git checkout" if commit is None else f"commit `{commit[:10]}`"
+    if first.get("dirty"):
+        code += " with uncommitted changes"
+    versions = ", ".join(f"{k} {v}" for k, v in (first.get("versions") or {}).items())
+    lines = [
+        f"Provenance (first run): {code}; {versions}; Python {first.get('python')}; "
+        f"{first.get('cpu')}, {first.get('threads')} thread(s); {first.get('time')}."
+    ]
+    diff = differences(records)
+    if diff:
+        what = "; ".join(
+            f"{key}: {', '.join('none recorded' if v is None else str(v) for v in values)}"
+            for key, values in diff.items()
+        )
+        lines.append(
+            f"**The runs come from different code or libraries** ({what}): their numbers may "
+            "differ for reasons other than the seed."
+        )
+    return lines
 
 
 def write_report(report: Report, out_dir: str | Path, *, plots: bool = True) -> list[Path]:

@@ -210,6 +210,7 @@ def assert_same_run(reference: Path, resumed: Path) -> None:
     assert res.pop("resumed_from_frame") > 0
     for results in (ref, res):
         del results["train"]["wall_s"], results["train"]["fps"]
+        del results["provenance"]  # its time and command line are the run's own
     for name, entry in ref["policies"].items():
         assert res["policies"][name]["returns"] == entry["returns"], name
         assert res["policies"][name] == entry, name
