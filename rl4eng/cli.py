@@ -35,6 +35,7 @@ from hydra.experimental.callback import Callback
 
 from rl4eng.config import conf_dir
 from rl4eng.errors import ConfigError
+from rl4eng.logs import logged
 
 __all__ = [
     "ConfigError",
@@ -351,7 +352,10 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             print("rl4eng: interrupted", file=sys.stderr)
             sys.exit(130)
 
-    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(job)()
+    # logged(job): what the job prints and warns also goes to its log file (train.log).
+    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(
+        logged(job)
+    )()
 
 
 class SweepFailures(Callback):

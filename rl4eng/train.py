@@ -61,6 +61,7 @@ from rl4eng.evaluate import (
     write_json,
     write_outputs,
 )
+from rl4eng.logs import CSV_HEADER, csv_logger
 from rl4eng.plants import build_env, plant_of
 from rl4eng.seeding import derive_seed
 from rl4eng.trainer import NonFiniteError, TrainingInterrupted, TrainState, train
@@ -205,7 +206,8 @@ def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
     """Drop the CSV metric rows logged after ``frames`` (and the final ones): resume appends.
 
     A run killed after its last checkpoint logged rows the resumed run logs again; without this
-    they would appear twice. Rows are ``step,value``; a half-written row is dropped too.
+    they would appear twice. Rows are ``step,value`` under the header ``CSV_HEADER``, which is
+    kept; a half-written row is dropped too.
     """
     root = out_dir / "logs" / "scalars"
     if not root.is_dir():
@@ -214,7 +216,10 @@ def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
         final = path.parent.name == "final"
         lines = path.read_text().splitlines(keepends=True)
         kept = []
-        for line in lines:
+        for i, line in enumerate(lines):
+            if i == 0 and line.rstrip("\r\n") == CSV_HEADER:
+                kept.append(line)
+                continue
             step, _, value = line.partition(",")
             try:
                 keep = line.endswith("\n") and int(step) <= frames and not final
@@ -272,10 +277,8 @@ def make_logger(cfg: DictConfig, out_dir: Path, run_name: str, *, resumed_at: in
     backend = cfg.backend
     if backend == "none":
         return None
-    from torchrl.record.loggers import CSVLogger
-
     if backend == "csv":
-        return CSVLogger(exp_name="logs", log_dir=str(out_dir))
+        return csv_logger(out_dir)
     extra = {"tensorboard": "tensorboard", "wandb": "wandb"}[backend]
     try:
         __import__("tensorboard" if backend == "tensorboard" else "wandb")

@@ -42,6 +42,7 @@ from rl4eng import train as train_cli
 from rl4eng.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from rl4eng.cli import CONF_DIR, ConfigError
 from rl4eng.config import register_configs
+from rl4eng.logs import CSV_HEADER
 from rl4eng.trainer import NonFiniteError, _check_finite
 
 QUIET = ["progress=false", "eval.plots=false"]
@@ -153,8 +154,9 @@ def csv_rows(run: Path) -> dict[str, list[tuple[int, str]]]:
     rows = {}
     for path in sorted(root.rglob("*.csv")):
         lines = path.read_text().splitlines()
+        assert lines[0] == CSV_HEADER, path  # one header row, then step,value rows
         rows[str(path.relative_to(root))] = [
-            (int(step), value) for step, value in (line.split(",") for line in lines)
+            (int(step), value) for step, value in (line.split(",") for line in lines[1:])
         ]
     return rows
 
