@@ -1,4 +1,4 @@
-"""The plots shared by every plant: learning curves and score bars, and the figures' helpers.
+"""The plots shared by every plant: learning curves in score, gap bars, and the figures' helpers.
 
 Each plant draws its own trajectory figure (``rl4eng/plants/<name>/figures.py``) with the helpers
 here; its declaration's ``plot_trajectories`` is what the evaluation harness calls.
@@ -6,7 +6,10 @@ here; its declaration's ``plot_trajectories`` is what the evaluation harness cal
 Every function writes one PNG (dpi 120) and returns its path; nothing is shown on screen, so the
 module works on headless machines and inside the evaluation harness. A policy keeps the same
 colour in every plot (see :func:`policy_style`), so "pid" in the trajectory plot is the same blue
-as "pid" in the score bars.
+as "pid" in the gap bars.
+
+Scores are read on two scales: the score itself (0 = the reference baseline, 1 = the optimum) and
+the gap to the optimum, ``1 - score``, on a log axis, where 0.98 and 0.997 are far apart.
 
 Inputs follow the evaluation harness: ``trajectories`` maps a policy name to a TensorDict of batch
 shape ``(episodes, T)`` stacked over time from the env's steps (root keys at time ``t`` plus
@@ -22,6 +25,7 @@ import matplotlib
 # files on machines without a display.
 matplotlib.use("Agg")
 
+import textwrap  # noqa: E402
 from collections.abc import Mapping, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import TYPE_CHECKING, Any  # noqa: E402
@@ -39,9 +43,12 @@ if TYPE_CHECKING:
 __all__ = [
     "check_episode",
     "legend",
+    "gap",
+    "plot_gap_bars",
     "plot_learning_curve",
     "plot_learning_curves_by_env",
-    "plot_score_bars",
+    "reference_scores",
+    "scores_of",
     "policy_style",
     "save_figure",
     "steps_alive",
@@ -153,74 +160,230 @@ def legend(ax: plt.Axes, **kwargs: Any) -> None:
 
 
 # ---------------------------------------------------------------------------------- learning
-def _hlines(ax: plt.Axes, lines: Mapping[str, float] | None) -> None:
-    """Horizontal reference returns: the optimum black dashed, baselines dotted in their colour."""
-    for name, value in (lines or {}).items():
+#: scores below this are off the score panel's scale (one random baseline at -10 would squash
+#: every curve that matters into a line at 1); the gap panel, on a log axis, still shows them.
+SCORE_FLOOR = -1.0
+#: gaps to the optimum at or below this are drawn on it (the optimum to four digits): a log axis
+#: has no zero.
+GAP_FLOOR = 1e-4
+# Reference lines sit below the policies' curves (zorder), so no curve hides under the optimum.
+_Z_REFERENCE, _Z_BAND, _Z_CURVE = 1.5, 2.0, 3.0
+
+
+def gap(score: float | np.ndarray) -> np.ndarray:
+    """The gap to the optimum, ``1 - score``, floored at :data:`GAP_FLOOR` for a log axis."""
+    return np.maximum(1.0 - np.asarray(score, dtype=float), GAP_FLOOR)
+
+
+def _reference_lines(ax_score, ax_gap, lines: Mapping[str, float]) -> list[str]:
+    """Every reference's score as a horizontal line in both panels; the names left off the score
+    panel (below :data:`SCORE_FLOOR`), with their scores."""
+    off = []
+    for name, value in lines.items():
         if value is None or not np.isfinite(float(value)):
             continue
-        if name in _OPTIMUM_NAMES:
-            ax.axhline(float(value), color="black", linestyle="--", linewidth=1.4, label=name)
+        value = float(value)
+        optimum = name in _OPTIMUM_NAMES
+        style = (
+            {"color": "black", "linestyle": "--", "linewidth": 1.3}
+            if optimum
+            else {"color": policy_style(name)["color"], "linestyle": ":", "linewidth": 1.6}
+        )
+        if value >= SCORE_FLOOR:
+            ax_score.axhline(value, label=name, zorder=_Z_REFERENCE, **style)
         else:
-            ax.axhline(
-                float(value),
-                color=policy_style(name)["color"],
-                linestyle=":",
-                linewidth=1.6,
-                label=name,
-            )
+            off.append(f"{name} ({value:.2g})")
+        if not optimum:  # the optimum's gap is 0: the log axis has no place for it
+            ax_gap.axhline(float(gap(value)), label=name, zorder=_Z_REFERENCE, **style)
+    return off
 
 
-def _format_frames_axis(ax: plt.Axes) -> None:
+def _curve(ax_score, ax_gap, name: str, frames, score, lo=None, hi=None) -> bool:
+    """One policy's score curve (and band) in both panels; True if a point fell below the floor."""
+    frames = np.asarray(frames, dtype=float)
+    score = np.asarray(score, dtype=float)
+    color = policy_style(name)["color"]
+    low_points = score < SCORE_FLOOR
+    shown = np.maximum(score, SCORE_FLOOR)
+    ax_score.plot(
+        frames,
+        shown,
+        color=color,
+        marker="o",
+        markersize=3,
+        linewidth=1.8,
+        label=name,
+        zorder=_Z_CURVE,
+    )
+    if low_points.any():  # on the panel's floor, marked as below it
+        ax_score.plot(
+            frames[low_points],
+            shown[low_points],
+            linestyle="none",
+            marker="v",
+            markersize=7,
+            color=color,
+            zorder=_Z_CURVE,
+        )
+    ax_gap.plot(
+        frames,
+        gap(score),
+        color=color,
+        marker="o",
+        markersize=3,
+        linewidth=1.8,
+        label=name,
+        zorder=_Z_CURVE,
+    )
+    if lo is not None and hi is not None:
+        lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        band = {"color": color, "alpha": 0.2, "linewidth": 0, "zorder": _Z_BAND}
+        ax_score.fill_between(
+            frames, np.maximum(lo, SCORE_FLOOR), np.maximum(hi, SCORE_FLOOR), **band
+        )
+        ax_gap.fill_between(frames, gap(hi), gap(lo), **band)
+    return bool(low_points.any())
+
+
+def _format_frames_axis(ax: plt.Axes, *, label: bool = True) -> None:
     # 1.5M instead of 1500000: frame counts span orders of magnitude.
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
     ax.xaxis.set_major_locator(MaxNLocator(6))
-    ax.set_xlabel("environment frames")
+    if label:
+        ax.set_xlabel("environment frames")
     ax.grid(True, alpha=0.3)
+
+
+#: what the gap panel cannot show, said beside it.
+GAP_NOTE = f"gap panel: the optimum's gap is 0 (not drawn); gaps ≤ {GAP_FLOOR:g} sit on the floor"
+
+
+def _format_panels(ax_score, ax_gap) -> None:
+    ax_score.set_ylabel("score (0 = reference, 1 = optimum)")
+    bottom, top = ax_score.get_ylim()
+    ax_score.set_ylim(max(bottom, SCORE_FLOOR - 0.05), max(top, 1.02))
+    ax_gap.set_yscale("log")
+    ax_gap.set_ylabel("gap to the optimum, 1 − score")
+    _format_frames_axis(ax_score, label=False)
+    _format_frames_axis(ax_gap)
+    ax_gap.grid(True, which="minor", alpha=0.12)
+
+
+def _panel_notes(off: list[str], clipped: bool) -> list[str]:
+    """What the score panel leaves out, in words."""
+    notes = []
+    if off:
+        notes.append(f"not in the score panel (score < {SCORE_FLOOR:g}): {', '.join(off)}")
+    if clipped:
+        notes.append(f"▼: a point below {SCORE_FLOOR:g}, drawn on the score panel's edge")
+    return notes
+
+
+def _merged_legend_entries(*axes: plt.Axes) -> tuple[list, list[str]]:
+    """Legend handles of several panels, each label once (a baseline off one panel is in the other)."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            entries.setdefault(label, handle)
+    return list(entries.values()), list(entries)
+
+
+def scores_of(
+    history: Sequence[Mapping[str, Any]], references: Mapping[str, float], reference: str
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(frames, score)`` of a learning curve; ``None`` without the reference and the optimum.
+
+    Each point's ``"eval_score"`` where recorded, else its ``"eval_return"`` scored against
+    ``references`` (mean returns on the same periodic starts).
+    """
+    ref, opt = references.get(reference), references.get("optimal")
+    points = sorted(history, key=lambda h: float(h["frames"]))
+    frames, scores = [], []
+    for h in points:
+        value = h.get("eval_score")
+        if value is None:
+            if ref is None or opt is None or abs(opt - ref) < 1e-12:
+                return None
+            value = (float(h["eval_return"]) - ref) / (opt - ref)
+        frames.append(float(h["frames"]))
+        scores.append(float(value))
+    return np.array(frames), np.array(scores)
+
+
+def reference_scores(references: Mapping[str, float], reference: str) -> dict[str, float]:
+    """The score of every reference return (the reference 0, the optimum 1); ``{}`` without them."""
+    ref, opt = references.get(reference), references.get("optimal")
+    if ref is None or opt is None or abs(opt - ref) < 1e-12:
+        return {}
+    return {n: (float(v) - ref) / (opt - ref) for n, v in references.items() if v is not None}
 
 
 def plot_learning_curve(
     history: Sequence[Mapping[str, Any]],
     path: str | Path,
     *,
-    baselines: Mapping[str, float] | None = None,
-    optimum: float | None = None,
+    references: Mapping[str, float],
+    reference: str,
+    name: str = "agent",
     title: str = "",
 ) -> Path:
-    """Evaluation return of one training run against frames, with baselines and the optimum.
+    """Score of one training run against frames, and its gap to the optimum on a log axis.
+
+    Top panel: the score of each periodic evaluation (0 = the reference baseline, 1 = the
+    optimum, on the same periodic starts), the baselines' scores as dotted lines and the optimum
+    dashed. Bottom panel: the gap to the optimum, ``1 - score``, on a log axis, where 0.98 and
+    0.997 are far apart. A baseline below :data:`SCORE_FLOOR` is left off the top panel, and the
+    panel says so; points of the curve below it are drawn on its edge as ``▼``.
 
     Args:
-        history: evaluation points, each with ``"frames"`` and ``"eval_return"`` and optionally
-            ``"eval_return_ci"`` = ``[lo, hi]`` (drawn as a shaded band).
+        history: evaluation points, each with ``"frames"`` and ``"eval_return"`` (and
+            ``"eval_score"`` where the run recorded it).
         path: PNG file to write.
-        baselines: baseline name -> its return, drawn as dotted horizontal lines.
-        optimum: the optimal return, drawn as a black dashed line.
+        references: baseline/optimum name -> mean return on the same periodic starts.
+        reference: the baseline that scores 0.
+        name: the agent's name (its colour).
         title: figure title.
 
     Returns:
         The path written.
     """
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
-    points = sorted(history, key=lambda h: float(h["frames"]))
-    frames = np.array([float(h["frames"]) for h in points])
-    returns = np.array([float(h["eval_return"]) for h in points])
-    if len(points):
-        ax.plot(frames, returns, color="tab:green", marker="o", markersize=3, label="eval return")
-        with_ci = [h for h in points if h.get("eval_return_ci") is not None]
-        if with_ci:
-            ci_frames = np.array([float(h["frames"]) for h in with_ci])
-            lo = np.array([float(h["eval_return_ci"][0]) for h in with_ci])
-            hi = np.array([float(h["eval_return_ci"][1]) for h in with_ci])
-            ax.fill_between(
-                ci_frames, lo, hi, color="tab:green", alpha=0.2, linewidth=0, label="95% CI"
+    curve = scores_of(history, references, reference)
+    lines = reference_scores(references, reference)
+    if curve is None or not lines:
+        raise ValueError(
+            f"a learning curve in score needs the returns of {reference!r} and 'optimal' on the "
+            "periodic starts"
+        )
+    fig, (ax_score, ax_gap) = plt.subplots(
+        2, 1, figsize=(7.8, 6.4), sharex=True, gridspec_kw={"height_ratios": [1, 1]}
+    )
+    off = _reference_lines(ax_score, ax_gap, lines)
+    clipped = _curve(ax_score, ax_gap, name, *curve)
+    _format_panels(ax_score, ax_gap)
+    ax_score.set_title(title or "Learning curve", fontsize=10)
+    handles, labels = _merged_legend_entries(ax_score, ax_gap)
+    ax_score.legend(
+        handles,
+        labels,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        borderaxespad=0.0,
+        fontsize=8,
+        framealpha=0.9,
+    )
+    # What a panel leaves out, in the margin beside it (inside, it would cover the curve).
+    for ax, notes in ((ax_score, _panel_notes(off, clipped)), (ax_gap, [GAP_NOTE])):
+        if notes:
+            ax.text(
+                1.01,
+                0.0,
+                "\n".join(textwrap.fill(n, 30) for n in notes),
+                transform=ax.transAxes,
+                ha="left",
+                va="bottom",
+                fontsize=7,
+                color="0.3",
             )
-    lines = dict(baselines or {})
-    if optimum is not None:
-        lines["optimum"] = optimum
-    _hlines(ax, lines)
-    _format_frames_axis(ax)
-    ax.set_ylabel("evaluation return")
-    ax.set_title(title or "Learning curve")
-    legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -231,109 +394,152 @@ def plot_learning_curves_by_env(
     *,
     lines: Mapping[str, Mapping[str, float]] | None = None,
 ) -> Path:
-    """Learning curves of every algorithm, one panel per env, for the sweep report.
+    """Learning curves in score of every algorithm, one column per env, for the sweep report.
+
+    Each column: the score (top, 0 = reference, 1 = optimum) and the gap to the optimum,
+    ``1 - score``, on a log axis (bottom), as in :func:`plot_learning_curve`.
 
     Args:
-        curves: env -> algo -> ``{"frames", "mean", "lo", "hi"}`` (lists of equal length; ``lo``
-            and ``hi`` bound the shaded band and may be missing).
+        curves: env -> algo -> ``{"frames", "mean", "lo", "hi"}``: scores (lists of equal length;
+            ``lo`` and ``hi`` bound the shaded band and may be missing).
         path: PNG file to write.
-        lines: env -> name -> return drawn as horizontal lines (``"optimal"``/``"optimum"``
-            black dashed, baselines dotted in their colour).
+        lines: env -> name -> score drawn as horizontal lines (``"optimal"`` black dashed,
+            baselines dotted in their colour).
 
     Returns:
         The path written.
     """
     envs = list(curves) or ["(none)"]
-    ncols = min(len(envs), 3)
-    nrows = -(-len(envs) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 3.9 * nrows), squeeze=False)
-    flat = list(axes.flat)
-    for ax, env_name in zip(flat, envs, strict=False):
+    fig, axes = plt.subplots(
+        2, len(envs), figsize=(4.9 * len(envs), 7.4), squeeze=False, sharex="col"
+    )
+    for col, env_name in enumerate(envs):
+        ax_score, ax_gap = axes[0, col], axes[1, col]
+        off = _reference_lines(ax_score, ax_gap, (lines or {}).get(env_name, {}))
+        clipped = False
         for algo, curve in curves.get(env_name, {}).items():
-            frames = np.asarray(curve["frames"], dtype=float)
-            mean = np.asarray(curve["mean"], dtype=float)
-            color = policy_style(algo)["color"]
-            ax.plot(frames, mean, color=color, linewidth=1.8, label=algo)
-            if curve.get("lo") is not None and curve.get("hi") is not None:
-                ax.fill_between(
-                    frames,
-                    np.asarray(curve["lo"], dtype=float),
-                    np.asarray(curve["hi"], dtype=float),
-                    color=color,
-                    alpha=0.2,
-                    linewidth=0,
-                )
-        _hlines(ax, (lines or {}).get(env_name))
-        _format_frames_axis(ax)
-        ax.set_ylabel("evaluation return")
-        ax.set_title(env_name)
-        if ax.get_legend_handles_labels()[0]:
-            # Below the panel: inside it would hide the end of the curves, where they matter.
-            legend(ax, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=7)
-    for ax in flat[len(envs) :]:
-        ax.set_visible(False)
-    fig.suptitle("Learning curves (mean over seeds, band = 95% CI)", fontsize=11)
+            clipped |= _curve(
+                ax_score,
+                ax_gap,
+                algo,
+                curve["frames"],
+                curve["mean"],
+                curve.get("lo"),
+                curve.get("hi"),
+            )
+        _format_panels(ax_score, ax_gap)
+        if col:
+            ax_score.set_ylabel("")
+            ax_gap.set_ylabel("")
+        ax_score.set_title(env_name, fontsize=10)
+        handles, labels = _merged_legend_entries(ax_score, ax_gap)
+        notes = _panel_notes(off, clipped)
+        if handles:
+            # Below the panels: inside they would hide the end of the curves, where they matter.
+            ax_gap.legend(
+                handles,
+                labels,
+                loc="upper center",
+                bbox_to_anchor=(0.5, -0.2),
+                ncol=3,
+                fontsize=7,
+                framealpha=0.9,
+                title="\n".join(textwrap.fill(n, 60) for n in notes) or None,
+                title_fontsize=7,
+            )
+    fig.suptitle(
+        f"Learning curves in score (mean over seeds, band = 95% CI)\n{GAP_NOTE}", fontsize=10
+    )
     fig.tight_layout()
     return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------- scores
-def plot_score_bars(
+def plot_gap_bars(
     table: Mapping[str, Mapping[str, tuple[float, float, float]]],
     path: str | Path,
-    *,
-    ylabel: str = "score",
 ) -> Path:
-    """Bar chart of the normalised score of every policy, one panel per env, for the sweep report.
+    """Bars of every policy's gap to the optimum, ``1 - score``, on a log axis, one panel per env.
 
-    A score of 1 is the optimum and 0 the env's reference baseline; both are drawn as lines.
+    A score of 0.98 and one of 0.997 differ by a factor of almost 7 here, where score bars would
+    both touch 1. The reference baseline's bar reaches 1 (a line marks it); the optimum's gap is
+    0 and has no bar (each panel says so), nor has any policy at the optimum to four digits,
+    which gets a ``●`` on the floor instead.
 
     Args:
-        table: env -> policy/agent -> ``(mean, lo, hi)`` (the 95% CI bounds the error bar).
+        table: env -> policy/agent -> ``(score, lo, hi)`` (the 95% CI of the score bounds the
+            error bar; NaN: none).
         path: PNG file to write.
-        ylabel: label of the y axis.
 
     Returns:
         The path written.
     """
     envs = list(table) or ["(none)"]
-    width = max(3.2, 0.55 * max((len(table.get(e, {})) for e in envs), default=1) + 1.2)
-    fig, axes = plt.subplots(1, len(envs), figsize=(width * len(envs), 4.4), squeeze=False)
+    widths = [max(3.0, 0.55 * len(table.get(e, {})) + 1.2) for e in envs]
+    fig, axes = plt.subplots(
+        1,
+        len(envs),
+        figsize=(sum(widths), 4.6),
+        squeeze=False,
+        gridspec_kw={"width_ratios": widths},
+    )
     for i, (ax, env_name) in enumerate(zip(axes.flat, envs, strict=True)):
-        rows = table.get(env_name, {})
+        rows = {k: v for k, v in table.get(env_name, {}).items() if k not in _OPTIMUM_NAMES}
+        left_off = [k for k in table.get(env_name, {}) if k in _OPTIMUM_NAMES]
         names = list(rows)
-        mean = np.array([float(rows[k][0]) for k in names])
+        score = np.array([float(rows[k][0]) for k in names])
         lo = np.array([float(rows[k][1]) for k in names])
         hi = np.array([float(rows[k][2]) for k in names])
-        # A missing CI (one seed) is NaN: draw no error bar rather than fail.
-        err = np.nan_to_num(np.stack([mean - lo, hi - mean]).clip(min=0.0), nan=0.0)
+        height = gap(score)
+        # The score's interval, as a gap: the higher score bounds the lower gap.
+        err_lo = np.nan_to_num(height - gap(hi), nan=0.0).clip(min=0.0)
+        err_hi = np.nan_to_num(gap(lo) - height, nan=0.0).clip(min=0.0)
         x = np.arange(len(names))
         colors = [policy_style(k)["color"] for k in names]
-        ax.bar(x, mean, color=colors, yerr=err, capsize=3, error_kw={"linewidth": 1.0})
-        ax.axhline(1.0, color="black", linestyle="--", linewidth=1.2, label="optimum")
-        ax.axhline(0.0, color="0.4", linestyle="-", linewidth=1.0, label="reference")
-        # Value labels sit beyond the error bar's end, so they never cross it.
-        tips = np.where(mean >= 0, mean + err[1], mean - err[0])
-        for xi, m, tip in zip(x, mean, tips, strict=True):
-            if np.isfinite(m):
+        at_optimum = 1.0 - score <= GAP_FLOOR
+        ax.bar(
+            x,
+            np.where(at_optimum, np.nan, height),
+            bottom=GAP_FLOOR / 2,
+            color=colors,
+            yerr=np.stack([err_lo, err_hi]),
+            capsize=3,
+            error_kw={"linewidth": 1.0},
+        )
+        for xi in x[at_optimum]:  # no bar of zero height on a log axis: a dot on the floor
+            ax.plot(xi, GAP_FLOOR, marker="o", color=colors[xi], zorder=3, clip_on=False)
+        ax.axhline(1.0, color="0.4", linestyle="-", linewidth=1.0, label="reference (score 0)")
+        for xi, g, s in zip(x, height, score, strict=True):
+            if np.isfinite(g):
                 ax.annotate(
-                    f"{m:.2f}",
-                    (xi, tip),
-                    xytext=(0, 3 if m >= 0 else -3),
+                    "0" if 1.0 - s <= GAP_FLOOR else f"{1.0 - s:.2g}",
+                    (xi, g),
+                    xytext=(0, 3),
                     textcoords="offset points",
                     ha="center",
-                    va="bottom" if m >= 0 else "top",
+                    va="bottom",
                     fontsize=7,
-                    # A white box keeps the number legible where it crosses the optimum line.
-                    bbox={"boxstyle": "square,pad=0.15", "facecolor": "white", "edgecolor": "none"},
+                    bbox={"boxstyle": "square,pad=0.1", "facecolor": "white", "edgecolor": "none"},
                 )
+        ax.set_yscale("log")
+        ax.set_ylim(GAP_FLOOR / 2, max(2.0, float(np.nanmax(height, initial=1.0)) * 3))
         ax.set_xticks(x, names, rotation=35, ha="right", fontsize=8)
-        ax.set_title(env_name)
+        ax.set_title(env_name, fontsize=10)
         ax.grid(True, axis="y", alpha=0.3)
-        ax.margins(y=0.12)
+        ax.grid(True, axis="y", which="minor", alpha=0.1)
+        if left_off:
+            ax.text(
+                0.98,
+                0.98,
+                f"not drawn: {', '.join(left_off)} (gap 0)",
+                transform=ax.transAxes,
+                ha="right",
+                va="top",
+                fontsize=7,
+                color="0.3",
+            )
         if i == 0:
-            ax.set_ylabel(ylabel)
-    # One legend for the two reference lines, above the panels where it covers no bar.
+            ax.set_ylabel("gap to the optimum, 1 − score (log)")
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="upper center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, 1.0))
     fig.tight_layout(rect=(0, 0, 1, 0.93))

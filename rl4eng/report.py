@@ -2,7 +2,9 @@
 
 Reads every ``results.json`` below the given folders (a Hydra multirun folder, several, or a glob
 of run folders), skips the runs that failed or did not finish (saying which, and why), and writes
-``report.md``, ``report.csv`` and two plots into the first folder (or ``--out``)::
+``report.md``, ``report.csv`` and two plots (``learning_curves.png``: score and gap to the optimum
+during training; ``gap_bars.png``: each policy's gap to the optimum) into the first folder (or
+``--out``)::
 
     python -m rl4eng.train -m env=battery,tank algo=dqn,ppo seed=0,1,2,3,4
     python -m rl4eng.report outputs/multirun/2026-01-01_12-00-00
@@ -55,10 +57,6 @@ __all__ = [
 
 RESULTS = "results.json"
 FAILED = "failed.json"
-
-# Policies scoring below this are left off the bar chart (and the learning curves' lines): one
-# random baseline at score -10 would squash every bar that matters into a sliver near 1.
-SCORE_FLOOR = -1.0
 
 
 class ReportError(ValueError):
@@ -289,7 +287,7 @@ class GroupReport:
     eval_seed: Any
     rows: list[Row]
     baselines: list[str]
-    #: agent row -> learning curve {"frames", "mean", "lo", "hi"} (mean over seeds).
+    #: agent row -> learning curve in score {"frames", "mean", "lo", "hi"} (mean over seeds).
     curves: dict[str, dict[str, list[float]]]
     #: baseline/optimum -> mean return on the periodic evaluation starts (the curves' scale).
     lines: dict[str, float]
@@ -441,17 +439,26 @@ def _observation_note(runs: Sequence[RunRecord], labels: Sequence[str]) -> str |
     )
 
 
+def _run_scores(run: RunRecord) -> list[tuple[float, float]]:
+    """``(frames, score)`` of a run's learning curve (its periodic evaluations)."""
+    periodic = run.results.get("periodic_eval") or {}
+    refs = {k: float(v) for k, v in (periodic.get("references") or {}).items() if v is not None}
+    ref, opt = refs.get(str(run.results["reference"])), refs.get("optimal")
+    points = []
+    for h in run.results.get("history") or []:
+        if not isinstance(h, dict) or "frames" not in h:
+            continue
+        value = h.get("eval_score")
+        if value is None and h.get("eval_return") is not None and None not in (ref, opt):
+            value = score(float(h["eval_return"]), ref, opt)
+        if value is not None:
+            points.append((float(h["frames"]), float(value)))
+    return sorted(points)
+
+
 def _curve(runs: Sequence[RunRecord]) -> dict[str, list[float]] | None:
-    """Mean learning curve over seeds, with a 95% bootstrap band across seeds."""
-    histories = []
-    for run in runs:
-        points = sorted(
-            (float(h["frames"]), float(h["eval_return"]))
-            for h in run.results.get("history") or []
-            if isinstance(h, dict) and "frames" in h and h.get("eval_return") is not None
-        )
-        if points:
-            histories.append(np.asarray(points))
+    """Mean learning curve in score over seeds, with a 95% bootstrap band across seeds."""
+    histories = [np.asarray(p) for p in map(_run_scores, runs) if p]
     if not histories:
         return None
     grid = np.unique(np.concatenate([h[:, 0] for h in histories]))
@@ -783,7 +790,7 @@ def write_report(report: Report, out_dir: str | Path, *, plots: bool = True) -> 
         parts.append(group_table(group))
         for note in group.notes:
             parts.append(f"> note: {note}\n")
-    for key, title in (("curves", "Learning curves"), ("bars", "Scores")):
+    for key, title in (("curves", "Learning curves"), ("bars", "Gap to the optimum")):
         if key in pictures:
             path, caption = pictures[key]
             parts.append(f"## {title}\n\n![{title}]({path.name})\n\n{caption}\n")
@@ -862,58 +869,55 @@ def _write_csv(report: Report, path: Path) -> None:
 
 
 def _write_plots(report: Report, out_dir: Path) -> dict[str, tuple[Path, str]]:
-    from rl4eng.plots import plot_learning_curves_by_env, plot_score_bars
+    from rl4eng.plots import SCORE_FLOOR, plot_gap_bars, plot_learning_curves_by_env
 
     out: dict[str, tuple[Path, str]] = {}
-    left_off: list[str] = []
     curves = {g.label: g.curves for g in report.groups if g.curves}
     if curves:
         lines: dict[str, dict[str, float]] = {}
+        left_off: list[str] = []
         for g in report.groups:
             ref, opt = g.lines.get(g.reference), g.lines.get("optimal")
-            keep = {}
-            for name, value in g.lines.items():
-                value_score = None if ref is None or opt is None else score(value, ref, opt)
-                if value_score is not None and value_score < SCORE_FLOOR:
-                    left_off.append(f"`{name}` ({g.label})")
-                    continue
-                keep[name] = value
-            lines[g.label] = keep
+            if ref is None or opt is None or score(opt, ref, opt) is None:
+                continue
+            lines[g.label] = {n: score(v, ref, opt) for n, v in g.lines.items()}
+            left_off += [
+                f"`{n}` ({g.label}, {v:.2g})" for n, v in lines[g.label].items() if v < SCORE_FLOOR
+            ]
         path = plot_learning_curves_by_env(curves, out_dir / "learning_curves.png", lines=lines)
         periodic = sorted({g.periodic_episodes for g in report.groups if g.periodic_episodes})
         caption = (
-            "Evaluation return during training against environment frames: mean over seeds, band "
-            "= 95% bootstrap across seeds; horizontal lines: the baselines (dotted) and the "
-            "optimum (dashed) on the same periodic evaluation starts "
-            f"({', '.join(map(str, periodic)) or '?'} starts)."
+            "Score during training against environment frames (0 = the reference baseline, 1 = "
+            "the optimum; frame 0 is the untrained agent), top, and the gap to the optimum, "
+            "1 − score, on a log axis, bottom: mean over seeds, band = 95% bootstrap across "
+            "seeds; horizontal lines: the baselines (dotted) and the optimum (dashed) on the same "
+            f"periodic evaluation starts ({', '.join(map(str, periodic)) or '?'} starts)."
         )
         if left_off:
-            caption += f" Left off (far below the reference, they would flatten the curves): {', '.join(left_off)}."
+            caption += (
+                f" Left off the score panels (below {SCORE_FLOOR:g}, shown in the gap panels): "
+                f"{', '.join(left_off)}."
+            )
         out["curves"] = (path, caption)
 
     table: dict[str, dict[str, tuple[float, float, float]]] = {}
-    dropped: list[str] = []
     for g in report.groups:
         bars = {}
         for row in g.rows:
             if row.score is None:
-                continue
-            if row.score < SCORE_FLOOR:
-                dropped.append(f"`{row.policy}` ({g.label}, score {row.score:.2f})")
                 continue
             lo, hi = row.score_ci if row.score_ci is not None else (math.nan, math.nan)
             bars[row.policy] = (row.score, lo, hi)
         if bars:
             table[g.label] = bars
     if table:
-        path = plot_score_bars(table, out_dir / "score_bars.png")
+        path = plot_gap_bars(table, out_dir / "gap_bars.png")
         caption = (
-            "Score per env config (0 = reference baseline, 1 = optimum): agents with their 95% "
-            "bootstrap interval across seeds; baselines and optimum without one (they do not "
-            "depend on the seed)."
+            "Gap to the optimum, 1 − score, per env config on a log axis (the reference baseline "
+            "at 1): agents with their 95% bootstrap interval across seeds; baselines without one "
+            "(they do not depend on the seed). `optimal` (gap 0) has no bar; a policy at the "
+            "optimum to four digits is a dot on the floor."
         )
-        if dropped:
-            caption += f" Left off, below {SCORE_FLOOR:g} (see the tables): {', '.join(dropped)}."
         out["bars"] = (path, caption)
     return out
 
@@ -925,7 +929,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m rl4eng.report",
         description="One report across the seeds of a sweep: tables per env config (score with "
         "its bootstrap interval across seeds, paired win probabilities against every baseline), "
-        "learning curves and score bars.",
+        "learning curves in score and bars of the gap to the optimum.",
     )
     parser.add_argument(
         "paths",

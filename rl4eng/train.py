@@ -492,8 +492,9 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
             plot_learning_curve(
                 state.history,
                 out_dir / "learning_curve.png",
-                baselines={n: v for n, v in reference_returns.items() if n != "optimal"},
-                optimum=reference_returns.get("optimal"),
+                references=reference_returns,
+                reference=plant.reference,
+                name=agent.name,
                 title=f"{agent.name} on {eval_env.name} (seed {cfg.seed}): periodic evaluation "
                 f"on {cfg.periodic_eval_episodes} starts",
             )

@@ -13,10 +13,11 @@ update
     the batch itself; off-policy agents (DQN) first have the batch added to their replay buffer
     and learn from samples of it. This is the loop's only branch on the agent.
 evaluation
-    every ``eval_interval`` frames, the agent's deterministic policy runs on a small fixed set of
-    evaluation starts (the first ``periodic_episodes`` of the standard evaluation stream); the
-    baselines' and the optimum's returns on the same starts are computed once, so the learning
-    curve is read against them.
+    before the first batch (frame 0: the untrained agent), every ``eval_interval`` frames and at
+    the end, the agent's deterministic policy runs on a small fixed set of evaluation starts (the
+    first ``periodic_episodes`` of the standard evaluation stream); the baselines' and the
+    optimum's returns on the same starts are computed once, so the learning curve is read against
+    them.
 
 The loop logs through a TorchRL logger (``train/``, ``eval/``, ``time/`` namespaces), shows a
 progress bar, and calls ``on_checkpoint`` every ``checkpoint_interval`` frames and at the end.
@@ -239,6 +240,11 @@ def train(
     last_eval = state.history[-1] if state.history else None
     guard = _GradientGuard(agent)
     try:
+        if state.frames == 0 and not state.history:
+            # The untrained agent: the learning curve starts at frame 0. (A resumed run has
+            # this point in its saved history already.)
+            last_eval = periodic_eval()
+            _log(logger, _eval_log(last_eval), 0)
         if state.frames < total_frames:
             for batch in collector:
                 state.frames += batch.numel()
@@ -261,9 +267,7 @@ def train(
                 done_training = state.frames >= total_frames
                 if done_training or (eval_interval > 0 and state.frames >= next_eval):
                     last_eval = periodic_eval()
-                    log["eval/return"] = last_eval["eval_return"]
-                    if "eval_score" in last_eval:
-                        log["eval/score"] = last_eval["eval_score"]
+                    log.update(_eval_log(last_eval))
                     next_eval = _next_multiple(state.frames, eval_interval)
                 _log(logger, log, state.frames)
                 bar.update(batch.numel())
@@ -291,6 +295,14 @@ def train(
         bar.close()
         collector.shutdown()
     return state
+
+
+def _eval_log(point: Mapping[str, Any]) -> dict[str, float]:
+    """The logged metrics of one periodic evaluation point."""
+    log = {"eval/return": point["eval_return"]}
+    if "eval_score" in point:
+        log["eval/score"] = point["eval_score"]
+    return log
 
 
 def loop_state(

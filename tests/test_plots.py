@@ -155,46 +155,61 @@ def test_gridworld_policies(tmp_path):
     assert_png(plot_gridworld_policies(env, {"random": None}, tmp_path / "g2.png"), 200)
 
 
-def test_learning_curve(tmp_path):
-    history = [
-        {
-            "frames": f,
-            "eval_return": -50 + f / 100,
-            "eval_return_ci": [-55 + f / 100, -45 + f / 100],
-        }
-        for f in range(0, 5000, 500)
+def test_learning_curve_in_score_and_gap(tmp_path):
+    references = {"pid": -20.0, "pid_tuned": -10.5, "random": -200.0, "optimal": -10.0}
+    # From the untrained agent (frame 0, far below the reference) to near the optimum.
+    history = [{"frames": 0, "eval_return": -60.0}] + [
+        {"frames": f, "eval_return": -10.0 - 10.0 / f} for f in range(1000, 5001, 1000)
     ]
+    x, score = plots.scores_of(history, references, "pid")
+    assert x.tolist() == [0, 1000, 2000, 3000, 4000, 5000]
+    assert score[0] == pytest.approx(-4.0) and score[-1] == pytest.approx(0.9998)
+    # a recorded score is used as it is
+    assert plots.scores_of([{"frames": 5, "eval_score": 0.5}], {}, "pid")[1].tolist() == [0.5]
+    lines = plots.reference_scores(references, "pid")
+    assert lines == pytest.approx({"pid": 0.0, "pid_tuned": 0.95, "random": -18.0, "optimal": 1.0})
+    assert plots.gap([0.98, 0.997, 1.0, 1.2]).tolist() == pytest.approx(
+        [0.02, 0.003, plots.GAP_FLOOR, plots.GAP_FLOOR]
+    )
     path = plots.plot_learning_curve(
-        history,
-        tmp_path / "lc.png",
-        baselines={"pid": -20.0, "hold": -40.0},
-        optimum=-10.0,
-        title="tank / ppo",
+        history, tmp_path / "lc.png", references=references, reference="pid", name="ppo"
     )
     assert_png(path)
-    # no CI, no lines
-    assert_png(plots.plot_learning_curve(history[:3], tmp_path / "lc2.png"))
+    with pytest.raises(ValueError, match="'optimal'"):
+        plots.plot_learning_curve(history, tmp_path / "x.png", references={}, reference="pid")
 
 
-def test_score_bars(tmp_path):
+def test_gap_bars(tmp_path):
     table = {
-        "tank": {"pid": (0.0, 0.0, 0.0), "ppo": (0.8, 0.7, 0.9), "optimal": (1.0, 1.0, 1.0)},
-        "battery": {"hold": (0.0, 0.0, 0.0), "dqn": (1.1, float("nan"), float("nan"))},
+        "tank": {"pid": (0.0, 0.0, 0.0), "ppo": (0.997, 0.996, 0.998), "optimal": (1.0, 1.0, 1.0)},
+        "battery": {"hold": (0.0, 0.0, 0.0), "dqn": (1.0, float("nan"), float("nan"))},
     }
-    assert_png(plots.plot_score_bars(table, tmp_path / "scores.png"))
+    assert_png(plots.plot_gap_bars(table, tmp_path / "gaps.png"))
 
 
 def test_learning_curves_by_env(tmp_path):
     frames = [0, 1000, 2000, 3000]
     curve = {
         "frames": frames,
-        "mean": [-5, -3, -2, -1.5],
-        "lo": [-6, -4, -3, -2],
-        "hi": [-4, -2, -1, -1],
+        "mean": [-3, 0.5, 0.9, 0.99],
+        "lo": [-4, 0.4, 0.85, 0.985],
+        "hi": [-2, 0.6, 0.95, 0.995],
     }
     curves = {"tank": {"ppo": curve, "dqn": curve}, "gridworld": {"qlearning": curve}}
-    lines = {"tank": {"optimal": -1.0, "pid": -2.5}, "gridworld": {"random": -4.0}}
+    lines = {"tank": {"optimal": 1.0, "pid": 0.0, "random": -9.5}, "gridworld": {"random": 0.0}}
     assert_png(plots.plot_learning_curves_by_env(curves, tmp_path / "curves.png", lines=lines))
+
+
+def test_agents_have_colours_no_reference_has():
+    """An agent's line is never the colour of the tank's setpoint or of a battery action cell."""
+    from matplotlib.colors import to_rgb
+
+    from rl4eng.plants.battery.figures import BATTERY_ACTION_COLORS
+    from rl4eng.plants.tank.figures import SETPOINT_COLOR
+
+    references = {to_rgb(c) for c in (SETPOINT_COLOR, *BATTERY_ACTION_COLORS)}
+    for agent in ("dqn", "ppo", "qlearning", "sb3_ppo", "sb3_dqn"):
+        assert to_rgb(plots.policy_style(agent)["color"]) not in references, agent
 
 
 def test_policy_style_consistent():

@@ -302,27 +302,77 @@ def test_observation_settings_share_a_group_other_plants_do_not(tmp_path):
     assert any("`env.n_level_bins` (dqn: 20; qlearning: 100)" in n for n in shared.notes)
 
 
-def test_learning_curve_is_the_mean_over_seeds(sweep):
+def test_learning_curve_is_the_mean_score_over_seeds(sweep):
     group = rep.load_report([sweep]).groups[0]
     curve = group.curves["ppo"]
     assert curve["frames"] == [500.0, 1000.0]
-    assert curve["mean"][0] == pytest.approx(np.mean([-20.0, -19.0, -18.0, -17.0]))
-    assert curve["mean"][1] == pytest.approx(np.mean([np.mean(r) for r in PPO.values()]))
-    assert (curve["lo"][0], curve["hi"][0]) == pytest.approx(
-        np_bootstrap([-20.0, -19.0, -18.0, -17.0]), abs=1e-12
+    # In score against the periodic references of each run (here: the mean returns).
+    ref, opt = np.mean(PID), np.mean(OPTIMAL)
+    first = [(r - ref) / (opt - ref) for r in (-20.0, -19.0, -18.0, -17.0)]
+    assert curve["mean"][0] == pytest.approx(np.mean(first))
+    scores = [score_of(PPO[s], PID, OPTIMAL) for s in sorted(PPO)]
+    assert curve["mean"][1] == pytest.approx(np.mean(scores))
+    assert (curve["lo"][0], curve["hi"][0]) == pytest.approx(np_bootstrap(first), abs=1e-12)
+
+
+def test_a_recorded_score_is_the_curve(tmp_path):
+    run = write_run(
+        tmp_path / "0_tank_ppo_seed0",
+        env="tank",
+        algo="ppo",
+        seed=0,
+        agent=PPO[0],
+        baselines={"pid": PID},
+        optimal=OPTIMAL,
+        reference="pid",
+        env_params={},
+        history=[{"frames": 0, "eval_return": -99.0, "eval_score": 0.25}],
     )
+    assert rep.load_report([run]).groups[0].curves["ppo"]["mean"] == [0.25]
+
+
+def test_provenance_is_in_the_report_and_a_mix_is_named(sweep, tmp_path):
+    def stamp(folder: Path, commit: str, torch_version: str) -> None:
+        path = folder / "results.json"
+        data = json.loads(path.read_text())
+        data["provenance"] = {
+            "commit": commit,
+            "dirty": False,
+            "versions": {"torch": torch_version, "numpy": "2.0"},
+            "python": "3.11.7",
+            "cpu": "a CPU",
+            "threads": 1,
+            "time": "2026-01-01T00:00:00+00:00",
+        }
+        path.write_text(json.dumps(data))
+
+    runs = [r.path for r in rep.find_runs([sweep])[0]]
+    for run in runs:
+        stamp(run, "a" * 40, "2.13.0")
+    out = tmp_path / "same"
+    rep.write_report(rep.load_report([sweep]), out, plots=False)
+    md = (out / "report.md").read_text()
+    assert "commit `aaaaaaaaaa`" in md and "torch 2.13.0" in md
+    assert "different code or libraries" not in md
+    stamp(runs[0], "b" * 40, "2.14.0")
+    rep.write_report(rep.load_report([sweep]), out, plots=False)
+    md = (out / "report.md").read_text()
+    assert "**The runs come from different code or libraries**" in md
+    assert f"commit: {'b' * 40}, {'a' * 40}" in md  # in the order of the runs
+    assert "torch: 2.14.0, 2.13.0" in md and "numpy" not in md.split("different code")[1]
 
 
 def test_main_writes_markdown_csv_and_plots(sweep, capsys):
     assert rep.main([str(sweep)]) == 0
     md = (sweep / "report.md").read_text()
     assert "## tank (continuous)" in md and "## tank (discrete)" in md
-    assert "![Learning curves](learning_curves.png)" in md and "![Scores](score_bars.png)" in md
+    assert "![Learning curves](learning_curves.png)" in md
+    assert "![Gap to the optimum](gap_bars.png)" in md
     header = md.split("## tank")[0]
     assert "PID (`pid`) for the tank" in header and "**1** the exact optimum" in header
     assert "2 to 4 seeds per agent" in header and "4 run folder(s) skipped" in header
     assert "6_tank_dqn_seed2`: failed: NonFiniteError" in md
-    for png in ("learning_curves.png", "score_bars.png"):
+    for png in ("learning_curves.png", "gap_bars.png"):
         assert (sweep / png).stat().st_size > 1000
     with (sweep / "report.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -342,7 +392,7 @@ def test_glob_and_out(sweep, tmp_path):
     assert rep.main([str(sweep / "*_tank_ppo_*"), "--out", str(out), "--no-plots"]) == 0
     md = (out / "report.md").read_text()
     assert "## tank (continuous)" in md and "tank (discrete)" not in md
-    assert not (out / "score_bars.png").exists()
+    assert not (out / "gap_bars.png").exists()
 
 
 @pytest.mark.parametrize("make", ["empty", "missing", "only_failed"])

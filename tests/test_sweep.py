@@ -266,5 +266,5 @@ def test_bench_quality_tiny(tmp_path, capsys):
     assert "launcher: " in printed and "## Targets" in printed
     assert printed.count("**PASS**") + printed.count("**FAIL**") == 12  # none MISSING
     assert "9/9 runs finished" in printed
-    for name in ("report.md", "report.csv", "targets.md", "score_bars.png"):
+    for name in ("report.md", "report.csv", "targets.md", "gap_bars.png"):
         assert (out / name).exists()

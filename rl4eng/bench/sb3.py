@@ -241,6 +241,8 @@ def train_agent(
 
     start = time.perf_counter()
     with _torch_threads(1):
+        if eval_env is not None:  # the untrained model: the learning curve starts at frame 0
+            periodic_eval()
         model.learn(total_timesteps=total, callback=on_step)
         if eval_env is not None and (not history or history[-1]["frames"] != model.num_timesteps):
             periodic_eval()
@@ -386,8 +388,9 @@ def run_agent(
         plot_learning_curve(
             history,
             out_dir / "learning_curve.png",
-            baselines={n: v for n, v in refs.items() if n != "optimal"},
-            optimum=refs.get("optimal"),
+            references=refs,
+            reference=plant_of(eval_env).reference,
+            name=agent.algo,
             title=f"{agent.algo} on {eval_env.name} (seed {seed}): periodic evaluation "
             f"on {references.periodic_episodes} starts",
         )

@@ -17,8 +17,10 @@ if TYPE_CHECKING:
     import torch
     from tensordict import TensorDictBase
 
-#: colours of the battery actions 0 charge, 1 hold, 2 discharge.
-BATTERY_ACTION_COLORS = ("tab:green", "#bdbdbd", "tab:red")
+#: colours of the battery actions 0 charge, 1 hold, 2 discharge: pale tints (blue, grey,
+#: orange) that no policy's line has (the agents are green, red and purple), so a cell is never
+#: read as a policy.
+BATTERY_ACTION_COLORS = ("#92c5de", "#d9d9d9", "#f4a582")
 BATTERY_ACTION_NAMES = ("charge", "hold", "discharge")
 
 
@@ -35,7 +37,7 @@ def plot_battery_trajectories(
     Top: the hourly price ($/kWh) as bars, each over the hour it applies to. Middle: the state of
     charge (kWh) of each policy at hours 0..24 (the start included), with the capacity dashed; the
     legend gives each policy's daily cost. Bottom: one row of coloured cells per policy, its
-    action in each hour (green charge, grey hold, red discharge).
+    action in each hour (blue charge, light grey hold, orange discharge).
 
     Args:
         env: the :class:`~rl4eng.plants.battery.env.BatteryEnv` the trajectories come from.

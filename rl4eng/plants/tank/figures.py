@@ -15,6 +15,9 @@ if TYPE_CHECKING:
     import torch
     from tensordict import TensorDictBase
 
+#: the setpoint's colour: a pale grey that no policy has (see ``rl4eng.plots.POLICY_COLORS``).
+SETPOINT_COLOR = "#d0d0d0"
+
 
 def plot_tank_trajectories(
     env: Any,
@@ -26,7 +29,7 @@ def plot_tank_trajectories(
 ) -> Path:
     """Level and inflow of every policy over one tank episode, from the same start.
 
-    Top panel: the level (m) of each policy, with the setpoint as a red dashed line. Bottom panel:
+    Top panel: the level (m) of each policy, with the setpoint as a wide pale grey band. Bottom panel:
     the commanded inflow (m^3/s) of each policy as a step plot (it is held over each ``dt``).
 
     Args:
@@ -61,13 +64,15 @@ def plot_tank_trajectories(
             # The setpoint in force while each step is taken (it may step, see setpoint_steps):
             # a step plot with the last value carried to the end of the horizon.
             sp = to_numpy(ep["setpoint"][:, 0])
+            # A wide pale band under the curves: no policy's colour is the setpoint's.
             ax_level.step(
                 time,
                 np.append(sp, sp[-1]),
                 where="post",
-                color="red",
-                linestyle="--",
-                linewidth=1.2,
+                color=SETPOINT_COLOR,
+                linestyle="-",
+                linewidth=4.0,
+                solid_capstyle="butt",
                 label="setpoint",
                 zorder=1,
             )
