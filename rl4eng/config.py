@@ -87,8 +87,14 @@ class EvalConfig:
     episodes: int = 200
     #: seed of the evaluation starts; streams are derived so it never collides with training.
     seed: int = EVAL_SEED
-    #: write the trajectory and policy plots.
+    #: write the trajectory figure (trajectories.png; the grid world: policies.png).
     plots: bool = True
+    #: also write policy_view.png: what the agent and the optimum do over the plant's states.
+    policy_view: bool = False
+    #: the start of the trajectory figure: ``'eval.start={level:2.0}'`` (tank, m),
+    #: ``'eval.start={charge:3.0,step_count:6}'`` (battery: kWh, hour), ``'eval.start={position:
+    #: [0,2]}'`` (grid world); ``None``: the first evaluation start. The table is unchanged.
+    start: Any = None
 
 
 @dataclasses.dataclass

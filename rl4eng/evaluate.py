@@ -123,12 +123,13 @@ class Evaluation:
 
 
 def rollout_episodes(
-    env: EngineeringEnv, policy, *, seed: int
+    env: EngineeringEnv, policy, *, seed: int, start: Mapping[str, Any] | None = None
 ) -> tuple[TensorDictBase, torch.Tensor]:
     """Run one episode per plant of ``env`` with ``policy``, from the starts of ``seed``.
 
-    The env is re-seeded and reset, then stepped ``env.max_steps`` times without auto-reset. A
-    plant that finishes early keeps stepping; ``alive`` masks those steps out.
+    The env is re-seeded and reset (then, with ``start``, every plant is placed in that state:
+    :meth:`~rl4eng.plants.env.EngineeringEnv.place`), and stepped ``env.max_steps`` times without
+    auto-reset. A plant that finishes early keeps stepping; ``alive`` masks those steps out.
 
     Returns:
         ``(trajectory, alive)``: the stacked transitions, shape ``(*batch, max_steps)``, and the
@@ -136,6 +137,8 @@ def rollout_episodes(
     """
     env.set_seed(seed)
     td = env.reset()
+    if start:
+        td = env.place(**start)
     steps = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(env.max_steps):
@@ -157,6 +160,7 @@ def evaluate(
     *,
     stream: str = "eval",
     keep_trajectories: bool = False,
+    start: Mapping[str, Any] | None = None,
 ) -> Evaluation:
     """Evaluate ``policies`` on the same ``episodes`` starts of ``env``'s plant.
 
@@ -170,6 +174,8 @@ def evaluate(
             during training, so that what is watched (or selected) while training is never the
             set of starts the final table is judged on.
         keep_trajectories: keep the stacked trajectories (for plots).
+        start: a state every episode starts from instead (``{"level": 2.0}``; see
+            :meth:`~rl4eng.plants.env.EngineeringEnv.place`), for a figure from a chosen start.
     """
     if episodes <= 0:
         raise ValueError(f"episodes={episodes} is invalid: it must be > 0")
@@ -181,7 +187,7 @@ def evaluate(
         # evaluation of it is reproducible and paired, however often it was evaluated before.
         if callable(getattr(policy, "reset_seed", None)):
             policy.reset_seed()
-        trajectory, alive = rollout_episodes(eval_env, policy, seed=stream)
+        trajectory, alive = rollout_episodes(eval_env, policy, seed=stream, start=start)
         reward = trajectory["next", "reward"][..., 0]
         returns = (reward * alive).sum(-1)
         metrics = eval_env.episode_metrics(trajectory, alive)
@@ -263,10 +269,24 @@ def write_outputs(
     *,
     policies: Mapping[str, Any] | None = None,
     plots: bool = True,
+    policy_view: bool = False,
+    start: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write ``results.json``, ``comparison.md`` and the plots of an evaluation into ``out_dir``.
 
     ``results.json`` is written last and atomically: its presence means the run finished.
+
+    Args:
+        out_dir: the run folder.
+        env: the plant evaluated.
+        evaluation: the paired evaluation (its trajectories, if kept, make the figure).
+        header: what ``results.json`` starts with (``env``, ``algo``, ``seed``, ...).
+        policies: the policies evaluated, by name (the figures of some plants run them).
+        plots: write the plant's trajectory figure.
+        policy_view: write the plant's policy view of the agent (``header["algo"]``) and the
+            optimum (:meth:`~rl4eng.plants.plant.Plant.plot_policy_view`).
+        start: draw the trajectory figure from this state instead of the first evaluation start
+            (``eval.start``); the table is the evaluation set's either way.
     """
     plant = plant_of(env)
     out_dir = Path(out_dir)
@@ -293,14 +313,26 @@ def write_outputs(
     if changed:
         note += changed_plant_line(changed) + "\n\n"
     (out_dir / "comparison.md").write_text(title + note + table)
+    written = []
     if plots:
+        shown = evaluation
+        if start:  # one episode from the chosen start, for the figure only
+            shown = evaluate(
+                policies or {}, env, 1, evaluation.seed, keep_trajectories=True, start=start
+            )
+            results["plots_start"] = dict(start)
         trajectories = {
-            n: r.trajectory for n, r in evaluation.results.items() if r.trajectory is not None
+            n: r.trajectory for n, r in shown.results.items() if r.trajectory is not None
         }
-        alive = {n: r.alive for n, r in evaluation.results.items() if r.alive is not None}
-        written = plant.plot_trajectories(
+        alive = {n: r.alive for n, r in shown.results.items() if r.alive is not None}
+        written += plant.plot_trajectories(
             env.with_batch(1), trajectories, alive, out_dir, policies=policies or {}
         )
+    if policy_view and policies:
+        # The agent beside the optimum (the baselines' memory, a PID's integral, is no map).
+        viewed = {n: policies[n] for n in (header.get("algo"), "optimal") if n in policies}
+        written += plant.plot_policy_view(env.with_batch(1), viewed, out_dir)
+    if plots or policy_view:
         results["plots"] = [Path(p).name for p in written]
     write_json(out_dir / "results.json", results)
     return results
@@ -316,6 +348,39 @@ def changed_plant_line(changed: Mapping[str, list[Any]]) -> str:
 
 
 # ---------------------------------------------------------------------------------- the command
+def figure_options(cfg) -> dict[str, Any]:
+    """``write_outputs``'s figure options from a command's ``eval`` config, as plain data."""
+    from omegaconf import OmegaConf
+
+    # .get: the config of a checkpoint from an older rl4eng may lack the newer options.
+    start = cfg.eval.get("start")
+    if start is not None:
+        if not OmegaConf.is_dict(start):
+            raise ConfigError(
+                f"eval.start={start!r} is invalid: give the state to start from as a dict, "
+                "e.g. 'eval.start={level:2.0}' (tank) or 'eval.start={charge:3.0}' (battery)"
+            )
+        start = OmegaConf.to_container(start, resolve=True) or None
+    return {
+        "plots": cfg.eval.plots,
+        "policy_view": bool(cfg.eval.get("policy_view", False)),
+        "start": start,
+    }
+
+
+def check_start(env: EngineeringEnv, start: Mapping[str, Any] | None) -> None:
+    """Raise ``ConfigError`` unless ``start`` (``eval.start``) is a state ``env`` can be put in."""
+    if not start:
+        return
+    try:
+        env.with_batch(1).place(**start)
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise ConfigError(
+            f"eval.start is not a start of the {env.name}: {exc} (give "
+            "'eval.start={<state>:VALUE,...}')"
+        ) from None
+
+
 def validate(cfg) -> None:
     """Raise ``ConfigError`` for evaluation settings that cannot work (before any work starts)."""
     for ok, key, value, rule in (
@@ -325,9 +390,10 @@ def validate(cfg) -> None:
         if not ok:
             raise ConfigError(f"{key}={value} is invalid: it must be {rule}")
     if cfg.checkpoint is None:
-        build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
+        env = build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
     else:
-        _judged_envs(cfg, load_checkpoint(cfg.checkpoint))
+        env = build_env(_judged_envs(cfg, load_checkpoint(cfg.checkpoint))[2], batch_size=1)
+    check_start(env, figure_options(cfg)["start"])
 
 
 def prepare_checkpoint(args: list[str]) -> list[str]:
@@ -418,7 +484,7 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
         "env_changed": changed,
     }
     results = write_outputs(
-        out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
+        out_dir, eval_env, evaluation, header, policies=policies, **figure_options(cfg)
     )
     print(comparison_table(plant_of(eval_env), results["policies"]))
     if changed:
@@ -457,7 +523,7 @@ def _evaluate_job(cfg) -> float | None:
         "env_params": OmegaConf.to_container(cfg.env, resolve=True),
     }
     results = write_outputs(
-        out_dir, env, evaluation, header, policies=policies, plots=cfg.eval.plots
+        out_dir, env, evaluation, header, policies=policies, **figure_options(cfg)
     )
     print(comparison_table(plant_of(env), results["policies"]))
     print(f"results written to {out_dir}")

@@ -55,8 +55,10 @@ from rl4eng.cli import (
 )
 from rl4eng.config import LOGGER_BACKENDS
 from rl4eng.evaluate import (
+    check_start,
     comparison_table,
     evaluate,
+    figure_options,
     reference_policies,
     write_json,
     write_outputs,
@@ -119,7 +121,7 @@ def _validate_values(cfg: DictConfig) -> None:
         raise ConfigError(f"device={cfg.device!r} is invalid: choose cpu or cuda")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device=cuda was asked for but no CUDA device is visible: use device=cpu")
-    _ = env_config_for(cfg)
+    check_start(build_env(env_config_for(cfg), batch_size=1), figure_options(cfg)["start"])
 
 
 # ---------------------------------------------------------------------------------------- resume
@@ -519,7 +521,7 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         if payload is not None:
             header["resumed_from_frame"] = int(payload["train"]["frames"])
         results = write_outputs(
-            out_dir, final_env, evaluation, header, policies=policies, plots=cfg.eval.plots
+            out_dir, final_env, evaluation, header, policies=policies, **figure_options(cfg)
         )
     if logger is not None:
         final = results["policies"][agent.name]

@@ -259,6 +259,9 @@ def in_process_cli(run_main):
         (["env=gridworld", "eval.episodes=0"], "eval.episodes"),  # impossible value
         (["env=gridworld", "threads=0"], "threads"),  # impossible value
         (["env=battery", "env.capacity=-1"], "env.capacity"),  # env parameter out of range
+        (["env=tank", "eval.start={{level:12.0}}"], "level=12.0 is out of range"),  # bad start
+        (["env=battery", "eval.start={{level:2}}"], "'level' is not a state of the battery"),
+        (["env=tank", "eval.start=2"], "eval.start=2 is invalid"),  # not a state
     ],
     ids=[
         "unknown-env",
@@ -272,6 +275,9 @@ def in_process_cli(run_main):
         "eval.episodes=0",
         "threads=0",
         "bad-env-parameter",
+        "start-out-of-range",
+        "start-unknown-state",
+        "start-not-a-dict",
     ],
 )
 def test_bad_input_is_a_one_line_error(tmp_path, in_process_cli, capsys, args, named):
@@ -283,6 +289,24 @@ def test_bad_input_is_a_one_line_error(tmp_path, in_process_cli, capsys, args, n
     assert_one_line_error(err)
     assert named in err
     assert not (out / "results.json").exists()
+
+
+def test_policy_view_and_a_chosen_start(tmp_path, in_process_cli, capsys):
+    out = tmp_path / "run"
+    args = ["env=battery", "eval.episodes=5", "eval.policy_view=true", f"hydra.run.dir={out}"]
+    assert in_process_cli([*args, "eval.start={charge:1.5,step_count:2}"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["plots"] == ["trajectories.png", "policy_view.png"]
+    assert results["plots_start"] == {"charge": 1.5, "step_count": 2}
+    for plot in results["plots"]:
+        assert_png(out / plot)
+    # The table is still the paired evaluation set's, not the chosen start's.
+    env = make_env("battery")
+    library = evaluate(reference_policies(env), env, 5, EVAL_SEED).summary()
+    assert results["policies"]["rule"]["returns"] == pytest.approx(library["rule"]["returns"])
+    # What the command printed is in its log file too.
+    log = (out / "evaluate.log").read_text()
+    assert "| `optimal` |" in log and f"results written to {out}" in log
 
 
 @pytest.mark.parametrize(

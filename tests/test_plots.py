@@ -33,6 +33,17 @@ class ConstantAction(FixedPolicy):
         return torch.full_like(tensordict["state"], self.action)
 
 
+class ConstantInflow(FixedPolicy):
+    """The same continuous inflow (m^3/s) everywhere."""
+
+    def __init__(self, inflow: float) -> None:
+        super().__init__(["level"])
+        self.inflow = inflow
+
+    def act(self, tensordict):
+        return torch.full_like(tensordict["level"], self.inflow)
+
+
 class StateModFour(FixedPolicy):
     """Action ``state % 4``: a different action per cell, to pin down the grid's orientation."""
 
@@ -210,6 +221,64 @@ def test_agents_have_colours_no_reference_has():
     references = {to_rgb(c) for c in (SETPOINT_COLOR, *BATTERY_ACTION_COLORS)}
     for agent in ("dqn", "ppo", "qlearning", "sb3_ppo", "sb3_dqn"):
         assert to_rgb(plots.policy_style(agent)["color"]) not in references, agent
+
+
+def test_tank_policy_view_matches_the_policies(tmp_path):
+    env = TankLevelEnv()
+    full, half = ConstantInflow(2.0), ConstantInflow(0.5)
+    levels = torch.tensor([1.0, 5.0, 9.0])
+    from rl4eng.plants.tank.figures import tank_inflow_map
+
+    assert tank_inflow_map(env, full, levels).tolist() == [2.0, 2.0, 2.0]
+    optimum = plant_of(env).optimum(env)
+    inflow = tank_inflow_map(env, optimum, levels)
+    assert inflow[0] == 2.0 and inflow[2] == 0.0  # fill when low, close when high
+    paths = plant_of(env).plot_policy_view(env, {"ppo": half, "optimal": optimum}, tmp_path)
+    assert paths == [tmp_path / "policy_view.png"]
+    assert_png(paths[0])
+    # a setpoint that varies: one map over level and setpoint per policy
+    stepped = TankLevelEnv(max_steps=20, setpoint_steps=[[10, 7.0]])
+    paths = plant_of(stepped).plot_policy_view(stepped, {"ppo": half, "optimal": None}, tmp_path)
+    assert_png(paths[0])
+
+
+def test_battery_policy_view_matches_the_policies(tmp_path):
+    env = BatteryEnv()
+    from rl4eng.plants.battery.figures import battery_action_map
+
+    charges = torch.tensor([0.0, 5.0, 10.0])
+    actions = battery_action_map(env, StateModFour(), charges)
+    assert actions.shape == (3, 24)
+    # the policy saw the state of each (charge, hour): hour * bins + charge bin
+    expected = (torch.arange(24) * env.n_charge_bins + torch.tensor([[0], [5], [10]])) % 4
+    assert torch.equal(actions, expected)
+    optimum = plant_of(env).optimum(env)
+    paths = plant_of(env).plot_policy_view(
+        env, {"dqn": ConstantAction(1), "optimal": optimum}, tmp_path
+    )
+    assert paths == [tmp_path / "policy_view.png"]
+    assert_png(paths[0])
+
+
+def test_gridworld_policy_view(tmp_path):
+    env = GridWorldEnv()
+    policies = {"qlearning": ConstantAction(1), "optimal": plant_of(env).optimum(env)}
+    paths = plant_of(env).plot_policy_view(env, policies, tmp_path)
+    assert paths == [tmp_path / "policy_view.png"]
+    assert_png(paths[0], min_px=200)
+
+
+def test_place_puts_plants_in_a_chosen_state():
+    env = TankLevelEnv().with_batch(2)
+    td = env.place(level=2.5)
+    assert td["level"].flatten().tolist() == [2.5, 2.5] and td["state"].tolist() == [4, 4]
+    assert td["observation"][0].tolist() == [2.5, -2.5, 5.0]
+    with pytest.raises(ValueError, match=r"level=12.0 is out of range: it must lie in \[0, 10\]"):
+        env.place(level=12.0)
+    with pytest.raises(ValueError, match="'lvl' is not a state of the tank"):
+        env.place(lvl=1.0)
+    with pytest.raises(ValueError, match="off the grid"):
+        GridWorldEnv().place(position=[4, 0])
 
 
 def test_policy_style_consistent():

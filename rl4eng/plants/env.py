@@ -230,6 +230,54 @@ class EngineeringEnv(EnvBase):
             setattr(self, name, value.to(device=current.device, dtype=current.dtype).clone())
         self.rng.set_state(state["rng"])
 
+    # ------------------------------------------------------------------ chosen states
+    def place(self, **state: Any) -> TensorDictBase:
+        """Put every plant in a chosen state and return its observation, as a reset would.
+
+        Policy views and trajectories from a start the user picks (``eval.start``) go through
+        this: ``env.place(level=2.0)`` puts every tank at 2 m, ``env.place(charge=c,
+        step_count=h)`` each battery at its own charge and hour (tensors of the batch shape).
+
+        Args:
+            **state: values of :attr:`plant_state_keys` and ``step_count``: a number, a list
+                (one value per plant, or the trailing shape, e.g. a grid cell ``[x, y]``) or a
+                tensor that broadcasts to the state tensor. A key inside a bounded observation
+                spec (the tank's ``level``, the battery's ``charge``) must lie in its bounds.
+
+        Raises:
+            ValueError: an unknown key, or a value out of range (the message names both).
+        """
+        known = ("step_count", *self.plant_state_keys)
+        for name, value in state.items():
+            if name not in known:
+                raise ValueError(
+                    f"{name!r} is not a state of the {self.name}: choose from {', '.join(known)}"
+                )
+            current = getattr(self, name)
+            value = torch.as_tensor(value, device=current.device)
+            spec = self.observation_spec.get(name, None)
+            low, high = getattr(getattr(spec, "space", None), "low", None), None
+            if low is not None:
+                low, high = float(spec.space.low.min()), float(spec.space.high.max())
+                if bool((value < low).any() or (value > high).any()):
+                    raise ValueError(
+                        f"{name}={value.tolist()} is out of range: it must lie in [{low:g}, {high:g}]"
+                    )
+            if name == "step_count" and bool(((value < 0) | (value >= self.max_steps)).any()):
+                raise ValueError(
+                    f"step_count={value.tolist()} is out of range: it must lie in "
+                    f"[0, {self.max_steps - 1}]"
+                )
+            setattr(self, name, value.to(current.dtype).expand_as(current).clone())
+        self._placed(set(state))
+        out = self._observe()
+        false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update(done=false, terminated=false.clone(), truncated=false.clone())
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _placed(self, names: set[str]) -> None:
+        """Hook of :meth:`place`: bring derived state in line with the state just placed."""
+
     def with_batch(self, batch_size: int | Sequence[int], *, seed: int = 0) -> EngineeringEnv:
         """A new env with the same physical parameters, ``batch_size`` plants and ``seed``."""
         return type(self)(

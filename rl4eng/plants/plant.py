@@ -154,6 +154,24 @@ class Plant:
         """Write the plant's trajectory figure(s) into ``out_dir``; return their paths."""
         return []
 
+    def plot_policy_view(
+        self, env: EngineeringEnv, policies: Mapping[str, Any], out_dir: Path
+    ) -> list[Path]:
+        """Write what each policy does over the plant's states, beside the optimum's.
+
+        ``python -m rl4eng.evaluate checkpoint=RUN eval.policy_view=true`` (and a training run
+        with ``eval.policy_view=true``) calls this with the agent and ``"optimal"``.
+
+        Args:
+            env: the plant the policies act on (batch size 1; copies of it are placed in states).
+            policies: name -> policy (memoryless ones: the agents and the optimum).
+            out_dir: the run folder.
+
+        Returns:
+            The paths written (default: none, the plant has no policy view).
+        """
+        return []
+
     def observation_bounds(self, env: EngineeringEnv) -> tuple[np.ndarray, np.ndarray] | None:
         """Finite bounds of the ``observation`` vector for Gymnasium (``None``: unbounded)."""
         return None

@@ -5,7 +5,7 @@
 ``baselines.py``   ``hold`` and the price-threshold rule
 ``tuning.py``      the rule's thresholds, searched exactly on training days
 ``optimal.py``     the exact optimum by dynamic programming over the reachable charges
-``figures.py``     prices, charge and actions of every policy over one day
+``figures.py``     prices, charge and actions of every policy over one day; the action map
 =================  ==========================================================================
 """
 
@@ -15,7 +15,7 @@ import numpy as np
 
 from rl4eng.plants.battery.baselines import CHAPTER_THRESHOLDS, HoldPolicy, RulePolicy
 from rl4eng.plants.battery.env import BatteryEnv, battery_dynamics, chapter_prices
-from rl4eng.plants.battery.figures import plot_battery_trajectories
+from rl4eng.plants.battery.figures import plot_battery_policy_view, plot_battery_trajectories
 from rl4eng.plants.battery.optimal import BatteryOptimal
 from rl4eng.plants.battery.tuning import tuned_rule
 from rl4eng.plants.plant import Metric, Plant, QualityTarget
@@ -95,6 +95,10 @@ class BatteryPlant(Plant):
 
     def plot_trajectories(self, env, trajectories, alive, out_dir, *, policies):
         return [plot_battery_trajectories(env, trajectories, alive, out_dir / "trajectories.png")]
+
+    def plot_policy_view(self, env, policies, out_dir):
+        """The action over hour and charge of each policy, beside the optimum's."""
+        return [plot_battery_policy_view(env, policies, out_dir / "policy_view.png")]
 
     def observation_bounds(self, env):
         # Fractions of the day and of the capacity, a sine and a cosine, and two prices.

@@ -147,3 +147,107 @@ def plot_battery_trajectories(
     ax_price.set_title(f"Battery arbitrage, episode {episode}: {start_text}")
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def battery_action_map(env: Any, policy: Any, charges: torch.Tensor) -> torch.Tensor:
+    """The action ``policy`` takes at every (charge, hour): int64 ``(len(charges), hours)``.
+
+    Every plant of a batched copy of ``env`` is placed at one charge (kWh) and hour, and the
+    policy acts once, deterministically.
+    """
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    hours = int(env.hours)
+    charge = charges.repeat_interleave(hours)
+    hour = torch.arange(hours).repeat(len(charges))
+    batch = env.with_batch(len(charge))
+    batch.reset()
+    td = batch.place(charge=charge, step_count=hour)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = policy(td)
+    return td.get("action").reshape(len(charges), hours).cpu()
+
+
+def _effect(env: Any, charges: torch.Tensor, actions: np.ndarray) -> np.ndarray:
+    """What each action does at each charge: the (charge after, grid energy) pair, as complex."""
+    import torch
+
+    charge = charges.unsqueeze(-1).expand(-1, actions.shape[1])
+    after, grid = env.dynamics(charge, torch.as_tensor(actions))
+    return (after + 1j * grid).numpy()
+
+
+def plot_battery_policy_view(env: Any, policies: Mapping[str, Any], path: str | Path) -> Path:
+    """The action each policy takes over hour (x) and state of charge (y), beside the optimum's.
+
+    One map per policy in the action colours of the trajectory figure. Where a policy's action
+    differs from the optimum's, its cell carries a dot. A tabular agent (Q-learning) reads its
+    charge bin: its map is its greedy Q-table, one block per bin and hour.
+
+    Args:
+        env: the :class:`~rl4eng.plants.battery.env.BatteryEnv` the policies act on.
+        policies: name -> policy (agents and ``"optimal"``).
+        path: PNG file to write.
+
+    Returns:
+        The path written.
+    """
+    import torch
+
+    hours = int(env.hours)
+    charges = torch.linspace(0.0, float(env.capacity), 41)
+    step = float(charges[1] - charges[0])
+    maps = {name: battery_action_map(env, p, charges).numpy() for name, p in policies.items()}
+    best = maps.get("optimal")
+    cmap = ListedColormap(BATTERY_ACTION_COLORS)
+    fig, axes = plt.subplots(
+        1, len(maps), figsize=(4.3 * len(maps) + 1.4, 4.4), squeeze=False, sharey=True
+    )
+    extent = (0, hours, -step / 2, float(env.capacity) + step / 2)
+    for ax, (name, actions) in zip(axes.flat, maps.items(), strict=True):
+        ax.imshow(
+            actions,
+            origin="lower",
+            aspect="auto",
+            cmap=cmap,
+            vmin=-0.5,
+            vmax=2.5,
+            interpolation="nearest",
+            extent=extent,
+        )
+        title = name
+        if best is not None and name != "optimal":
+            # Another action with the same effect (discharging an empty battery is holding) is
+            # no difference.
+            differ = _effect(env, charges, actions) != _effect(env, charges, best)
+            rows, cols = np.nonzero(differ)
+            ax.plot(
+                cols + 0.5,
+                charges.numpy()[rows],
+                linestyle="none",
+                marker=".",
+                markersize=2.5,
+                color="black",
+            )
+            title += f"\n(dots: not what the optimum does, {differ.mean():.0%} of the cells)"
+        ax.set_title(title, fontsize=9, color=policy_style(name)["color"])
+        ax.set_xlabel("hour of day (h)")
+        ax.set_xticks(range(0, hours + 1, 3 if hours >= 12 else 1))
+    axes.flat[0].set_ylabel("state of charge (kWh)")
+    handles = [
+        Patch(color=c, label=lbl)
+        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
+    ]
+    axes.flat[-1].legend(
+        handles=handles,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+        fontsize=8,
+        title="action",
+        title_fontsize=8,
+    )
+    fig.suptitle("Battery: the action each policy takes, by hour and state of charge", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)

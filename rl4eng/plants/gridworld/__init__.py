@@ -61,6 +61,10 @@ class GridWorldPlant(Plant):
         # The policies' actions in every cell say more than one path.
         return [plot_gridworld_policies(env, policies, out_dir / "policies.png")]
 
+    def plot_policy_view(self, env, policies, out_dir):
+        """Each policy's greedy action in every cell (Q-learning's greedy table), beside the optimum's."""
+        return [plot_gridworld_policies(env, policies, out_dir / "policy_view.png")]
+
     def observation_bounds(self, env):
         n = int(env.observation_spec["observation"].shape[-1])  # one-hot cells
         return np.zeros(n, np.float32), np.ones(n, np.float32)

@@ -132,6 +132,13 @@ class GridWorldEnv(EngineeringEnv):
         )
         return reward, at_goal | at_pit
 
+    def _placed(self, names: set[str]) -> None:
+        if "position" in names and bool(((self.position < 0) | (self.position >= self.size)).any()):
+            raise ValueError(
+                f"position={self.position[0].tolist()} is off the grid: x and y must lie in "
+                f"[0, {self.size - 1}]"
+            )
+
     def _init_state(self, mask: torch.Tensor | None) -> None:
         start = self._start.expand_as(self.position)
         if mask is None:

@@ -5,7 +5,7 @@
 ``baselines.py``   the PID control law; the chapter's PID
 ``tuning.py``      the anti-windup PID's gains, tuned on training starts
 ``optimal.py``     the optimum by dynamic programming over a fine level grid
-``figures.py``     level and inflow of every policy from one start
+``figures.py``     level and inflow of every policy from one start; the inflow over level
 =================  ==========================================================================
 """
 
@@ -17,7 +17,7 @@ from rl4eng.plants.plant import Metric, Plant, QualityTarget
 from rl4eng.plants.registry import register_plant
 from rl4eng.plants.tank.baselines import PIDPolicy, chapter_pid
 from rl4eng.plants.tank.env import TankLevelEnv, steady_state_inflow, tank_dynamics
-from rl4eng.plants.tank.figures import plot_tank_trajectories
+from rl4eng.plants.tank.figures import plot_tank_policy_view, plot_tank_trajectories
 from rl4eng.plants.tank.optimal import TankOptimal
 from rl4eng.plants.tank.tuning import tuned_pid
 from rl4eng.random_policy import RandomPolicy
@@ -93,6 +93,11 @@ class TankPlant(Plant):
 
     def plot_trajectories(self, env, trajectories, alive, out_dir, *, policies):
         return [plot_tank_trajectories(env, trajectories, alive, out_dir / "trajectories.png")]
+
+    def plot_policy_view(self, env, policies, out_dir):
+        """The inflow over level (and setpoint, where it varies) of each policy."""
+        path = out_dir / "policy_view.png"
+        return [plot_tank_policy_view(env, policies, path, optimum=self.optimum)]
 
     def observation_bounds(self, env):
         # [measured level, measured - setpoint, setpoint]: the env clips the (measured) level to

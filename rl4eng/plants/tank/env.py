@@ -250,6 +250,11 @@ class TankLevelEnv(EngineeringEnv):
         else:
             self.measured_level = torch.where(mask, measured, self.measured_level)
 
+    def _placed(self, names: set[str]) -> None:
+        # A level placed by hand is read without noise at first (the reset's first reading).
+        if "level" in names and "measured_level" not in names:
+            self.measured_level = self.level.clone()
+
     def _init_state(self, mask: torch.Tensor | None) -> None:
         fresh = self._uniform(self.init_level_low, self.init_level_high)
         self.level = fresh if mask is None else torch.where(mask, fresh, self.level)

@@ -105,3 +105,127 @@ def plot_tank_trajectories(
         ax_flow.set_ylim(-0.05 * max_inflow, 1.08 * max_inflow)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def tank_inflow_map(env: Any, policy: Any, levels: torch.Tensor, *, step: int = 0) -> torch.Tensor:
+    """The inflow (m^3/s) ``policy`` commands at each level of ``levels``, at episode step ``step``.
+
+    Every plant of a batched copy of ``env`` is placed at one level (measured without noise) and
+    the policy acts once, deterministically.
+
+    Args:
+        env: a :class:`~rl4eng.plants.tank.env.TankLevelEnv` (its setpoint is the one read).
+        policy: a TensorDict module that writes ``"action"``.
+        levels: levels in m, shape ``(n,)``.
+        step: the step of the episode the states are at (the finite-horizon optimum reads it).
+
+    Returns:
+        float tensor ``(n,)``.
+    """
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    batch = env.with_batch(len(levels))
+    batch.reset()
+    td = batch.place(level=levels, step_count=step)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = policy(td)
+    return batch.inflow_of(td.get("action")).reshape(-1).cpu()
+
+
+def plot_tank_policy_view(
+    env: Any, policies: Mapping[str, Any], path: str | Path, *, optimum: Any = None
+) -> Path:
+    """The inflow each policy chooses over the level (and the setpoint, where it varies).
+
+    A fixed setpoint: one panel, the inflow (m^3/s) against the level (m) for every policy, with
+    the setpoint and the inflow that holds it marked. A setpoint that varies (``setpoint_steps``):
+    one heat map per policy over level (x) and setpoint (y), each row judged on a tank held at
+    that setpoint; the optimum is solved again for each row (``optimum(env_at_setpoint)``). A
+    tabular agent (it reads only the level bin) shows its greedy table: one step per bin.
+
+    Args:
+        env: the :class:`~rl4eng.plants.tank.env.TankLevelEnv` the policies act on.
+        policies: name -> policy (agents and ``"optimal"``; memoryless policies: a PID's action
+            depends on its integral, not on the level alone, and is not one map).
+        path: PNG file to write.
+        optimum: ``env -> policy``, the optimum of a tank with another setpoint (needed where the
+            setpoint varies).
+
+    Returns:
+        The path written.
+    """
+    import torch
+
+    from rl4eng.plants.tank.env import steady_state_inflow
+
+    levels = torch.linspace(0.0, env.level_max, 201)
+    setpoints = sorted({float(v) for v in env.setpoint_schedule.tolist()})
+    steps = f"at step 0 of {env.max_steps}"
+    if len(setpoints) == 1:
+        fig, ax = plt.subplots(figsize=(8.0, 4.6))
+        ax.axvline(setpoints[0], color=SETPOINT_COLOR, linewidth=4.0, zorder=1, label="setpoint")
+        hold = steady_state_inflow(setpoints[0], env.outlet_coefficient)
+        ax.axhline(
+            hold,
+            color="0.55",
+            linestyle=":",
+            linewidth=1.2,
+            zorder=1,
+            label=f"inflow that holds it ({hold:.3f} m³/s)",
+        )
+        for name, policy in policies.items():
+            inflow = tank_inflow_map(env, policy, levels).numpy()
+            # The five flow rates jump between levels: steps; a continuous inflow: a line.
+            draw = ax.step if env.discrete_actions else ax.plot
+            draw(
+                levels.numpy(),
+                inflow,
+                **({"where": "mid"} if env.discrete_actions else {}),
+                linewidth=1.8,
+                label=name,
+                zorder=3,
+                **policy_style(name),
+            )
+        ax.set_xlabel("level h (m)")
+        ax.set_ylabel("inflow $F_{in}$ (m$^3$/s)")
+        ax.set_xlim(0.0, env.level_max)
+        ax.set_ylim(-0.05 * env.max_inflow, 1.08 * env.max_inflow)
+        ax.grid(True, alpha=0.3)
+        ax.set_title(f"Tank: the inflow each policy chooses, by level ({steps})", fontsize=10)
+        legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+        fig.tight_layout()
+        return save_figure(fig, path)
+
+    grid = np.linspace(setpoints[0], setpoints[-1], 11)  # one optimum solved per row
+    names = list(policies)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names) + 1.0, 4.2), squeeze=False)
+    image = None
+    for ax, name in zip(axes.flat, names, strict=True):
+        rows = []
+        for value in grid:
+            params = {**env.params, "setpoint": float(value), "setpoint_steps": []}
+            fixed = type(env)(**params, device=env.device)
+            policy = policies[name]
+            if name == "optimal" and optimum is not None:
+                policy = optimum(fixed)
+            rows.append(tank_inflow_map(fixed, policy, levels).numpy())
+        image = ax.imshow(
+            np.stack(rows),
+            origin="lower",
+            aspect="auto",
+            cmap="viridis",
+            vmin=0.0,
+            vmax=env.max_inflow,
+            extent=(0.0, env.level_max, grid[0], grid[-1]),
+            interpolation="nearest",
+        )
+        ax.plot(grid, grid, color="white", linewidth=1.0, linestyle="--")  # level = setpoint
+        ax.set_title(name, fontsize=10, color=policy_style(name)["color"])
+        ax.set_xlabel("level h (m)")
+    axes.flat[0].set_ylabel("setpoint (m)")
+    fig.colorbar(image, ax=list(axes.flat), label="inflow $F_{in}$ (m$^3$/s)")
+    fig.suptitle(
+        f"Tank: inflow by level and setpoint ({steps}; dashed: level = setpoint)", fontsize=10
+    )
+    return save_figure(fig, path)
