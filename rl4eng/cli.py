@@ -322,6 +322,10 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
         _error_exit(str(exc))
     register_configs()
     args = sys.argv[1:]
+    if any(a in ("--help", "-h") for a in args):  # groups, choices, fields and their docs
+        from rl4eng.help import print_help
+
+        return print_help(config_name, args)
     informational = any(
         a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args
     )

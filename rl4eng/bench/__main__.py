@@ -6,25 +6,26 @@ import importlib
 import sys
 
 BENCHMARKS = {
-    "quality": "rl4eng.bench.quality",
-    "speed": "rl4eng.bench.speed",
-    "sb3": "rl4eng.bench.sb3",
+    "quality": ("rl4eng.bench.quality", "every env x algo, 5 seeds, against the quality targets"),
+    "speed": ("rl4eng.bench.speed", "plant-steps/s, training frames/s, time to target, memory"),
+    "sb3": ("rl4eng.bench.sb3", "Stable-Baselines3's PPO and DQN in the same paired comparison"),
 }
+USAGE = f"usage: python -m rl4eng.bench {{{','.join(BENCHMARKS)}}} [options]"
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHMARKS:
-        given = (
-            f"unknown benchmark {argv[0]!r}; " if argv and argv[0] not in ("-h", "--help") else ""
-        )
-        print(
-            f"rl4eng: error: {given}usage: python -m rl4eng.bench {{{','.join(BENCHMARKS)}}} "
-            "[options] (add --help after the name for its options)",
-            file=sys.stderr,
-        )
-        return 2 if given or not argv else 0
-    module = importlib.import_module(BENCHMARKS[argv[0]])
+    if argv and argv[0] in ("-h", "--help"):
+        lines = [USAGE, "", "benchmarks:"]
+        lines += [f"  {name:<8} {what}" for name, (_, what) in BENCHMARKS.items()]
+        lines += ["", "python -m rl4eng.bench NAME --help lists the options of NAME."]
+        print("\n".join(lines))
+        return 0
+    if not argv or argv[0] not in BENCHMARKS:
+        given = f"unknown benchmark {argv[0]!r}" if argv else "no benchmark given"
+        print(f"rl4eng: error: {given}: {USAGE} (--help lists them)", file=sys.stderr)
+        return 2
+    module = importlib.import_module(BENCHMARKS[argv[0]][0])
     return int(module.main(argv[1:]) or 0)
 
 
