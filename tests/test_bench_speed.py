@@ -84,6 +84,11 @@ def test_quick_report_checks_every_target(quick_report):
     for case in speed.ENV_CASES:
         assert f"| {case.label} |" in table
     assert "## Targets" in table and report["meta"]["load_start"] is not None
+    # What --quick does not measure is one line of the table, not a SKIP row each
+    assert "**SKIP**" not in table and "not run (see --pairs)" not in table
+    skipped = sum(t["result"] == "SKIP" for t in report["targets"])
+    assert f"{skipped} of {len(report['targets'])} targets not measured in this run" in table
+    assert "Not run (choose with --pairs): " in table
 
 
 def test_time_to_target_reads_the_first_point_at_the_target():

@@ -311,6 +311,8 @@ def test_bench_sb3_smoke_writes_results(sb3, tmp_path, capsys):
     assert results["sb3"]["class"] == "DQN" and results["sb3"]["total_timesteps"] == 256
     printed = capsys.readouterr().out
     assert "| `sb3_dqn` |" in printed and "| `optimal` |" in printed
+    # the table rl4eng.train prints: intervals and the plant's metrics
+    assert "| policy | return (95% CI) | score (95% CI) | daily cost ($) |" in printed
     assert (tmp_path / "summary.md").is_file()
     # The saved model is SB3's own format and acts as the evaluated one did.
     model = sb3.DQN.load(tmp_path / "battery_sb3_dqn_seed1" / "model.zip", device="cpu")

@@ -35,7 +35,14 @@ import torch
 from tensordict import TensorDictBase
 
 from rl4eng.config import EVAL_SEED
-from rl4eng.evaluate import Evaluation, evaluate, reference_policies, score_against, write_outputs
+from rl4eng.evaluate import (
+    Evaluation,
+    comparison_table,
+    evaluate,
+    reference_policies,
+    score_against,
+    write_outputs,
+)
 from rl4eng.plants import EngineeringEnv, make_env, plant_of
 from rl4eng.policy import FixedPolicy
 
@@ -407,41 +414,22 @@ def _jsonable(params: Mapping[str, Any]) -> dict[str, Any]:
     return {k: convert(v) for k, v in params.items()}
 
 
-def side_by_side(results: Mapping[str, Any]) -> str:
-    """Markdown table of one run: the SB3 agent, the baselines and the optimum, best score first.
-
-    Columns: score (0 = reference baseline, 1 = optimum), mean return, the agent's training wall
-    time (the references' shared build time, tuning and dynamic programming, is in a note), and
-    the wall time of each policy's evaluation.
-    """
+def side_by_side(results: Mapping[str, Any], env: EngineeringEnv) -> str:
+    """The run's table, the one ``rl4eng.train`` prints: the SB3 agent, every baseline and the
+    optimum, best score first, with 95% intervals and the plant's engineering metrics; then the
+    agent's training time and the policies' evaluation times."""
     algo = results["algo"]
     timing = results["timing"]
-    lines = [
+    evals = ", ".join(f"{n} {s:.1f}" for n, s in timing["eval_s"].items())
+    return (
         f"{results['env']}: {algo} (seed {results['seed']}, {results['train']['frames']:,} "
-        f"steps) beside the baselines and the optimum, {results['eval']['episodes']} paired starts",
-        "",
-        "| policy | score | return | train / build s | eval s |",
-        "|---|---|---|---|---|",
-    ]
-
-    def order(item):
-        score = item[1]["score"]
-        return -(score if score is not None else item[1]["return_mean"])
-
-    for name, entry in sorted(results["policies"].items(), key=order):
-        score = "–" if entry["score"] is None else f"{entry['score']:.3f}"
-        setup = f"{results['train']['wall_s']:.1f}" if name == algo else "–"
-        lines.append(
-            f"| `{name}` | {score} | {entry['return_mean']:.3f} | {setup} | "
-            f"{timing['eval_s'].get(name, float('nan')):.1f} |"
-        )
-    lines.append("")
-    lines.append(
-        f"train / build s: {algo}'s training (model.learn, periodic evaluations included); the "
-        f"baselines were tuned and the optimum solved in {timing['references_build_s']:.1f} s "
-        "together."
+        f"steps) beside the baselines and the optimum, {results['eval']['episodes']} paired "
+        "starts\n\n"
+        + comparison_table(plant_of(env), results["policies"])
+        + f"\n{algo} trained in {results['train']['wall_s']:.1f} s (model.learn, periodic "
+        f"evaluations included); baselines tuned and optimum solved in "
+        f"{timing['references_build_s']:.1f} s; evaluation s: {evals}.\n"
     )
-    return "\n".join(lines) + "\n"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -532,7 +520,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 plots=plots,
                 references=references,
             )
-            table = side_by_side(results)
+            table = side_by_side(results, env)
             tables.append(table)
             print()
             print(table)

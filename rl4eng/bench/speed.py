@@ -715,9 +715,11 @@ def format_table(report: dict[str, Any]) -> str:
             "| final score | command s | peak RSS MB |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
+        skipped = [
+            f"{r['env']} {r['algo']}" for r in report["training"] if r.get("status") == "skipped"
+        ]
         for row in report["training"]:
             if row.get("status") == "skipped":
-                lines.append(f"| {row['env']} | {row['algo']} | not run (see --pairs) |")
                 continue
             if row.get("status") != "ok":
                 lines.append(f"| {row['env']} | {row['algo']} | failed: {row.get('error')} |")
@@ -735,15 +737,31 @@ def format_table(report: dict[str, Any]) -> str:
                 f"| {_fmt(row['peak_rss_mb'])} |"
             )
         lines.append("")
+        if skipped:  # one line, not a row each
+            lines += [f"Not run (choose with --pairs): {', '.join(skipped)}.", ""]
     if report.get("targets"):
         lines += ["## Targets", "", "| subject | target | measured | result | note |"]
         lines.append("|---|---|---|---|---|")
-        for t in report["targets"]:
+        measured = [t for t in report["targets"] if t["result"] != "SKIP"]
+        for t in measured:
             lines.append(
                 f"| {t['subject']} | {t['target']} | {_fmt(t['measured'])} | **{t['result']}** "
                 f"| {t['note']} |"
             )
         lines.append("")
+        unmeasured = len(report["targets"]) - len(measured)
+        if unmeasured:  # one line, not thirty SKIP rows (they stay in the JSON report)
+            lines += [
+                f"{unmeasured} of {len(report['targets'])} targets not measured in this run "
+                "(SKIP in the JSON report): "
+                + (
+                    "--quick measures no batch of "
+                    f"{TARGET_BATCH} and trains only {', '.join(f'{e} {a}' for e, a in QUICK_PAIRS)}."
+                    if meta["quick"]
+                    else "their sizes or pairs were not run."
+                ),
+                "",
+            ]
     return "\n".join(lines)
 
 
