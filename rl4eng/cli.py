@@ -357,9 +357,7 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             sys.exit(130)
 
     # logged(job): what the job prints and warns also goes to its log file (train.log).
-    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(
-        logged(job)
-    )()
+    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(logged(job))()
 
 
 class SweepFailures(Callback):

@@ -170,10 +170,10 @@ def _compose(config_name: str, overrides: Sequence[str]):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from rl4eng.cli import CONF_DIR
+    from rl4eng.config import conf_dir
 
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(config_name=config_name, overrides=list(overrides), return_hydra_config=True)
         loader = GlobalHydra.instance().config_loader()
         choices = dict(cfg.hydra.runtime.choices)

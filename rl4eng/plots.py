@@ -296,15 +296,17 @@ def scores_of(
     Each point's ``"eval_score"`` where recorded, else its ``"eval_return"`` scored against
     ``references`` (mean returns on the same periodic starts).
     """
+    from rl4eng.stats import score
+
     ref, opt = references.get(reference), references.get("optimal")
     points = sorted(history, key=lambda h: float(h["frames"]))
     frames, scores = [], []
     for h in points:
         value = h.get("eval_score")
         if value is None:
-            if ref is None or opt is None or abs(opt - ref) < 1e-12:
+            value = None if None in (ref, opt) else score(float(h["eval_return"]), ref, opt)
+            if value is None:
                 return None
-            value = (float(h["eval_return"]) - ref) / (opt - ref)
         frames.append(float(h["frames"]))
         scores.append(float(value))
     return np.array(frames), np.array(scores)
@@ -312,10 +314,12 @@ def scores_of(
 
 def reference_scores(references: Mapping[str, float], reference: str) -> dict[str, float]:
     """The score of every reference return (the reference 0, the optimum 1); ``{}`` without them."""
+    from rl4eng.stats import score
+
     ref, opt = references.get(reference), references.get("optimal")
-    if ref is None or opt is None or abs(opt - ref) < 1e-12:
+    if ref is None or opt is None or score(opt, ref, opt) is None:
         return {}
-    return {n: (float(v) - ref) / (opt - ref) for n, v in references.items() if v is not None}
+    return {n: score(float(v), ref, opt) for n, v in references.items() if v is not None}
 
 
 def plot_learning_curve(
