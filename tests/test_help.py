@@ -33,7 +33,7 @@ def test_train_help_lists_groups_choices_and_documented_fields(run_main, capsys)
 def test_help_follows_the_overrides(run_main, capsys):
     out = _help(run_main, capsys, train_cli.main, "rl4eng.train", ["env=tank", "algo=ppo", "-h"])
     assert "  env             battery, gridworld, tank*" in out
-    assert "  algo.minibatch_size: int = 2048" in out  # conf/env_algo/tank_ppo.yaml
+    assert "  algo.eval_interval: int = 51200" in out  # conf/env_algo/tank_ppo.yaml
     assert "  env.setpoint: float = 5.0\n      target level in m" in out
     assert "env.capacity" not in out
 

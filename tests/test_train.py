@@ -146,7 +146,18 @@ def test_command_end_to_end_writes_every_file(tmp_path):
         assert (out / plot).read_bytes()[:4] == b"\x89PNG", plot
     logs = {p.relative_to(out / "logs" / "scalars").as_posix() for p in out.rglob("*.csv")}
     assert {"eval/return.csv", "train/td_error.csv", "final/score.csv"} <= logs
-    assert (out / "logs" / "scalars" / "eval" / "return.csv").read_text().strip()
+    rows = (out / "logs" / "scalars" / "eval" / "return.csv").read_text().splitlines()
+    assert rows[0] == "frames,value" and rows[1].startswith("0,")  # a header; frame 0 first
+    assert results["history"][0]["frames"] == 0  # the untrained agent starts the curve
+    # train.log holds what the run printed (and no TorchRL INFO line reaches the console)
+    log = (out / "train.log").read_text()
+    assert "| `qlearning` |" in log and f"run folder: {out}" in log and "trained " in log
+    assert "[torchrl][INFO]" not in proc.stdout + proc.stderr
+    # what made the numbers
+    made = results["provenance"]
+    assert made["versions"]["torch"] == torch.__version__ and made["threads"] == 1
+    assert made["command"].startswith("python -m rl4eng.train env=gridworld")
+    assert made["commit"] is None or len(made["commit"]) == 40
     assert not list(tmp_path.glob("outputs"))  # nothing written outside the run folder
     assert yaml.safe_load((out / "config.yaml").read_text())["env"]["name"] == "gridworld"
 

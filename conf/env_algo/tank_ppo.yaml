@@ -10,4 +10,9 @@ algo:
   epochs: 10
   minibatch_size: 2048
   obs_scale: [0.2, 0.4, 0.2]
-  eval_interval: 102400
+  # A periodic evaluation every 2 batches: 9 points on the learning curve (frame 0 included)
+  # instead of 4. Timed inside one run each (2-core machine, load 5): the evaluations took 7.0%
+  # of the training time (9 x 0.24 s), against 4.2% with 102400 (5 x 0.27 s).
+  eval_interval: 51200
+# Checkpoints as often as before (by default one is taken at every periodic evaluation).
+checkpoint_interval: 102400
