@@ -528,20 +528,12 @@ def plot_gap_bars(
         ax.set_yscale("log")
         ax.set_ylim(GAP_FLOOR / 2, max(2.0, float(np.nanmax(height, initial=1.0)) * 3))
         ax.set_xticks(x, names, rotation=35, ha="right", fontsize=8)
-        ax.set_title(env_name, fontsize=10)
+        # What the panel leaves out, under its title (above the bars, it would cover a label).
+        note = f"\n(not drawn: {', '.join(left_off)}, gap 0)" if left_off else ""
+        ax.set_title(env_name + note, fontsize=10 if not note else 9)
+        ax.set_axisbelow(True)  # the grid behind the bars
         ax.grid(True, axis="y", alpha=0.3)
         ax.grid(True, axis="y", which="minor", alpha=0.1)
-        if left_off:
-            ax.text(
-                0.98,
-                0.98,
-                f"not drawn: {', '.join(left_off)} (gap 0)",
-                transform=ax.transAxes,
-                ha="right",
-                va="top",
-                fontsize=7,
-                color="0.3",
-            )
         if i == 0:
             ax.set_ylabel("gap to the optimum, 1 − score (log)")
     handles, labels = axes.flat[0].get_legend_handles_labels()

@@ -71,8 +71,11 @@ def plot_battery_trajectories(
     starts = []
     for row, name in enumerate(names):
         traj = trajectories[name]
-        n = min(steps_alive(alive, name, episode, traj.batch_size[1]), hours)
-        if n == 0:
+        n = steps_alive(alive, name, episode, traj.batch_size[1])
+        # A day started later (eval.start with step_count) is drawn at its own hours.
+        first = int(traj[episode, 0]["hour"].reshape(-1)[0]) if n else 0
+        n = min(n, hours - first)
+        if n <= 0:
             continue
         ep = traj[episode, :n]
         charge = np.concatenate(
@@ -81,7 +84,7 @@ def plot_battery_trajectories(
         starts.append(float(charge[0]))
         cost = -float(ep["next", "reward"].sum())
         ax_soc.plot(
-            np.arange(n + 1),
+            first + np.arange(n + 1),
             charge,
             marker="o",
             markersize=3,
@@ -89,7 +92,7 @@ def plot_battery_trajectories(
             label=f"{name}: ${cost:.3f}/day",
             **policy_style(name),
         )
-        actions[row, :n] = to_numpy(ep["action"].reshape(n))
+        actions[row, first : first + n] = to_numpy(ep["action"].reshape(n))
     ax_soc.axhline(
         float(env.capacity), color="black", linestyle=":", linewidth=1.2, label="capacity"
     )

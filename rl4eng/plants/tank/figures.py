@@ -58,7 +58,8 @@ def plot_tank_trajectories(
         ep = traj[episode, :n]
         level = np.concatenate([to_numpy(ep["level"][:1, 0]), to_numpy(ep["next", "level"][:, 0])])
         starts.append(float(level[0]))
-        time = np.arange(n + 1) * dt
+        # An episode started later (eval.start with step_count) is drawn at its own times.
+        time = (int(ep["step_count"].reshape(-1)[0]) + np.arange(n + 1)) * dt
         t_end = max(t_end, float(time[-1]))
         if not setpoint_drawn:
             # The setpoint in force while each step is taken (it may step, see setpoint_steps):
