@@ -325,7 +325,8 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
     if any(a in ("--help", "-h") for a in args):  # groups, choices, fields and their docs
         from rl4eng.help import print_help
 
-        return print_help(config_name, args)
+        hint = "drop it, or give a valid one, before --help"
+        return print_help(config_name, args, on_error=lambda e: _error_exit(_describe(e), hint))
     informational = any(
         a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args
     )

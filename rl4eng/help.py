@@ -24,7 +24,7 @@ import json
 import re
 import textwrap
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 __all__ = ["dataclass_docs", "docstring_args", "help_text", "print_help"]
@@ -265,13 +265,17 @@ def help_text(config_name: str, overrides: Sequence[str] = ()) -> str:
     return "\n".join(out) + "\n"
 
 
-def print_help(config_name: str, args: Sequence[str]) -> None:
-    """Print :func:`help_text` for the command line ``args`` (its ``key=value`` overrides)."""
-    from rl4eng.cli import _describe, _error_exit
+def print_help(
+    config_name: str, args: Sequence[str], *, on_error: Callable[[Exception], Any]
+) -> None:
+    """Print :func:`help_text` for the command line ``args`` (its ``key=value`` overrides).
 
+    ``on_error`` gets the exception when the overrides do not compose (an unknown choice).
+    """
     overrides = [a for a in args if not a.startswith("-") and "=" in a]
     try:
         text = help_text(config_name, overrides)
-    except Exception as exc:  # an unknown choice or key among the overrides: one line
-        _error_exit(_describe(exc), "drop it, or give a valid one, before --help")
+    except Exception as exc:
+        on_error(exc)
+        return
     print(text, end="")

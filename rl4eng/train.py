@@ -121,7 +121,11 @@ def _validate_values(cfg: DictConfig) -> None:
         raise ConfigError(f"device={cfg.device!r} is invalid: choose cpu or cuda")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device=cuda was asked for but no CUDA device is visible: use device=cpu")
-    check_start(build_env(env_config_for(cfg), batch_size=1), figure_options(cfg)["start"])
+    start = figure_options(cfg)["start"]
+    if start:  # (a bad env parameter itself is the job's failure, as it always was)
+        check_start(build_env(env_config_for(cfg), batch_size=1), start)
+    else:
+        _ = env_config_for(cfg)
 
 
 # ---------------------------------------------------------------------------------------- resume

@@ -198,6 +198,7 @@ def test_memory_carried_by_rollout_and_manual_loop():
     assert torch.allclose(rolled["pid_prev_error"][:, 0], errors)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tuned", [False, True])
 def test_pid_memory_is_per_plant(tuned):
     env = TankLevelEnv(batch_size=2)
@@ -209,6 +210,7 @@ def test_pid_memory_is_per_plant(tuned):
         assert torch.allclose(together[i]["next", "level"], alone["next", "level"], atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tuned", [False, True])
 def test_partial_reset_clears_only_that_plant(tuned):
     env = TankLevelEnv(batch_size=2, seed=7)
@@ -259,6 +261,7 @@ def test_per_plant_gain_tensors():
 
 
 # ------------------------------------------------------------------ tank: the tuned PID
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["continuous", "discrete"])
 def test_tuned_pid_beats_chapter_pid_on_held_out_starts(mode):
     env = TankLevelEnv(action_mode=mode)
@@ -278,6 +281,7 @@ def test_tuned_pid_beats_chapter_pid_on_held_out_starts(mode):
     assert tuned_return > chapter_return + 5.0
 
 
+@pytest.mark.slow
 def test_tuner_simulation_equals_env_rollout():
     env = TankLevelEnv()
     policy = tuned_pid(env, tune_seed=12345)
@@ -364,6 +368,7 @@ def test_random_policy_is_reproducible_and_in_spec(name):
 
 
 # ------------------------------------------------------------------ registry and batching
+@pytest.mark.slow
 def test_make_baselines_names():
     assert {"tank", "battery", "gridworld"} <= set(PLANTS)
     assert list(make_baselines(TankLevelEnv())) == ["pid", "pid_tuned", "random"]
@@ -371,6 +376,7 @@ def test_make_baselines_names():
     assert list(make_baselines(GridWorldEnv())) == ["random"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "params"),
     [
@@ -395,6 +401,7 @@ def test_every_baseline_at_batch_sizes_1_and_64(name, params):
             assert torch.isfinite(trajectory["next", "reward"]).all(), label
 
 
+@pytest.mark.slow
 def test_tank_baselines_at_a_batch_shape():
     env = TankLevelEnv(batch_size=(2, 3))
     for policy in make_baselines(TankLevelEnv()).values():

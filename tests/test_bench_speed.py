@@ -38,6 +38,7 @@ def _positive(value) -> bool:
     return isinstance(value, int | float) and math.isfinite(value) and value > 0
 
 
+@pytest.mark.slow
 def test_quick_report_has_every_env_row(quick_report):
     report, _ = quick_report
     rows = {(r["env"], r["batch_size"]): r for r in report["env_throughput"]}
@@ -54,6 +55,7 @@ def test_quick_report_has_every_env_row(quick_report):
         assert _positive(ratios[case.label]["ratio"])
 
 
+@pytest.mark.slow
 def test_quick_report_has_every_training_row(quick_report):
     report, _ = quick_report
     rows = {(r["env"], r["algo"]): r for r in report["training"]}
@@ -70,6 +72,7 @@ def test_quick_report_has_every_training_row(quick_report):
         assert row["final_score"] is not None
 
 
+@pytest.mark.slow
 def test_quick_report_checks_every_target(quick_report):
     report, table = quick_report
     results = {t["result"] for t in report["targets"]}

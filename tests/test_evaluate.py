@@ -182,6 +182,7 @@ def assert_png(path: Path) -> None:
     assert path.is_file() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "seed"),
     [("tank", None), ("battery", 7), ("gridworld", None)],
@@ -291,6 +292,7 @@ def test_bad_input_is_a_one_line_error(tmp_path, in_process_cli, capsys, args, n
     assert not (out / "results.json").exists()
 
 
+@pytest.mark.slow
 def test_policy_view_and_a_chosen_start(tmp_path, in_process_cli, capsys):
     out = tmp_path / "run"
     args = ["env=battery", "eval.episodes=5", "eval.policy_view=true", f"hydra.run.dir={out}"]
@@ -309,6 +311,7 @@ def test_policy_view_and_a_chosen_start(tmp_path, in_process_cli, capsys):
     assert "| `optimal` |" in log and f"results written to {out}" in log
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "extra", ["env.measurement_noise_std=0.1", "env.inflow_disturbance_std=0.1"]
 )

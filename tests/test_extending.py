@@ -77,6 +77,7 @@ def trained(carriage, tmp_path_factory):
     return runs
 
 
+@pytest.mark.slow
 def test_every_algorithm_trains_on_the_new_plant(trained):
     for algo, folder in trained.items():
         results = json.loads((folder / "results.json").read_text())
@@ -92,6 +93,7 @@ def test_every_algorithm_trains_on_the_new_plant(trained):
         assert "final error (slots)" in (folder / "comparison.md").read_text()
 
 
+@pytest.mark.slow
 def test_evaluate_a_saved_agent_on_a_changed_plant(trained, tmp_path, run_main, capsys):
     out = tmp_path / "judged"
     args = [f"checkpoint={trained['dqn']}", "env.target=3", "eval.episodes=10"]
@@ -102,6 +104,7 @@ def test_evaluate_a_saved_agent_on_a_changed_plant(trained, tmp_path, run_main, 
     assert "differs from training" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_the_report_reads_the_declaration(trained, tmp_path):
     report = rep.load_report([str(p) for p in trained.values()])
     (group,) = report.groups
@@ -121,6 +124,7 @@ def test_gymnasium_makes_the_new_plant(carriage):
     assert obs.shape == (2,) and 0 <= info["slot"] < 11
 
 
+@pytest.mark.slow
 def test_a_plugin_module_registers_the_plant_in_a_new_process(tmp_path):
     env = {**os.environ, "RL4ENG_PLUGINS": "ext_plant", "PYTHONPATH": str(TESTS)}
     out = tmp_path / "baselines"

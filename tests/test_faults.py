@@ -273,6 +273,7 @@ def test_a_signal_while_the_command_imports_is_one_line(tmp_path, sig):
     assert not run.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", list(EXACT))
 def test_interrupted_run_resumes_to_the_results_of_an_uninterrupted_run(tmp_path, algo):
     sig, algo_args = EXACT[algo]
@@ -330,6 +331,7 @@ def tensorboard_scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
+@pytest.mark.slow
 def test_a_resumed_tensorboard_log_shows_each_step_once(tmp_path, monkeypatch, in_process_cli):
     """The stopped attempt's TensorBoard events after its checkpoint are hidden on resume.
 
@@ -369,6 +371,7 @@ def test_a_resumed_tensorboard_log_shows_each_step_once(tmp_path, monkeypatch, i
             assert res[tag] == points, tag
 
 
+@pytest.mark.slow
 def test_resume_applies_command_line_overrides_on_top_and_lists_them(tmp_path, in_process_cli):
     run = tmp_path / "run"
     code, out, err = in_process_cli(
@@ -506,6 +509,7 @@ def test_bad_evaluate_and_report_input_is_a_one_line_error(tmp_path, in_process_
     assert_one_line_error(capsys.readouterr().err, "no runs")
 
 
+@pytest.mark.slow
 def test_a_config_error_in_one_multirun_job_is_recorded_and_the_sweep_goes_on(
     tmp_path, in_process_cli
 ):
@@ -602,6 +606,7 @@ def test_nan_gradient_stops_training_and_keeps_the_last_good_checkpoint(
     assert not (out / "results.json").exists()
 
 
+@pytest.mark.slow
 def test_nan_from_the_command_line_is_one_line_and_recorded(tmp_path, monkeypatch, in_process_cli):
     nan_gradients_after(monkeypatch, calls=3)  # batches of 128 frames: at frame 384
     out = tmp_path / "run"
@@ -658,6 +663,7 @@ def plant_pickle(folder: Path, target: Path) -> Path:
     return folder / CHECKPOINT_NAME
 
 
+@pytest.mark.slow
 def test_a_crafted_pickle_is_refused_by_resume_and_never_runs(tmp_path):
     target = tmp_path / "created-by-the-pickle"
     plant_pickle(tmp_path / "evil", target)
@@ -690,6 +696,7 @@ def test_a_saved_config_is_data_never_evaluated(tmp_path, tiny_run):
 
 
 # ---------------------------------------------------------------------------------- 5. under load
+@pytest.mark.slow
 def test_parallel_sweep_of_20_runs_writes_20_separate_runs(tmp_path, capsys):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     sweep = tmp_path / "sweep"

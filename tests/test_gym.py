@@ -51,6 +51,7 @@ def _python(code: str) -> subprocess.CompletedProcess:
 
 
 # ------------------------------------------------------------------ without the extra
+@pytest.mark.slow
 def test_rl4eng_imports_without_gymnasium_and_the_gym_api_names_the_extra():
     # None in sys.modules makes `import gymnasium` fail, as if the extra were not installed.
     result = _python(
@@ -76,6 +77,7 @@ def test_import_rl4eng_stays_light():
     assert result.stdout.strip() == "False"
 
 
+@pytest.mark.slow
 def test_bench_sb3_without_the_extra_is_a_one_line_error():
     result = _python(
         "import sys\n"
@@ -226,6 +228,7 @@ TRAIN_CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("env_id", "params", "algo"),
     TRAIN_CASES,
@@ -320,6 +323,7 @@ def test_bench_sb3_smoke_writes_results(sb3, tmp_path, capsys):
     assert SB3Policy(model)(td)["action"].shape == (16,)
 
 
+@pytest.mark.slow
 def test_bench_sb3_both_agents_smoke(sb3, tmp_path):
     from rl4eng.bench.sb3 import main
 

@@ -66,6 +66,7 @@ def wheel_names(wheel) -> set[str]:
         return set(archive.namelist())
 
 
+@pytest.mark.slow
 def test_wheel_holds_every_config(wheel_names):
     configs = [p.relative_to(ROOT / "conf").as_posix() for p in (ROOT / "conf").rglob("*.yaml")]
     assert "config.yaml" in configs and "evaluate.yaml" in configs
@@ -73,6 +74,7 @@ def test_wheel_holds_every_config(wheel_names):
     assert not missing, f"conf/ files missing from the wheel as rl4eng/conf/...: {missing}"
 
 
+@pytest.mark.slow
 def test_wheel_holds_every_module_and_data_file(wheel_names):
     package = ROOT / "rl4eng"
     modules = [p for p in _source_files(package) if p.suffix == ".py"]
@@ -86,6 +88,7 @@ def test_wheel_holds_every_module_and_data_file(wheel_names):
     assert not missing, f"missing from the wheel (see pyproject.toml): {missing}"
 
 
+@pytest.mark.slow
 def test_wheel_holds_nothing_else(wheel, wheel_names):
     top = {name.split("/", 1)[0] for name in wheel_names}
     assert top == {"rl4eng", "rl4eng-0.1.0.dist-info"}, top
@@ -102,6 +105,7 @@ def test_wheel_holds_nothing_else(wheel, wheel_names):
     assert wheel.stat().st_size < 1_000_000 + data_bytes, wheel.stat().st_size
 
 
+@pytest.mark.slow
 def test_installed_wheel_runs_from_any_folder(wheel, tmp_path):
     """Installed from the wheel, a command run elsewhere finds the packaged configs, writes
     ``outputs/`` under the folder it runs from, and takes the user's own config folder."""
@@ -154,6 +158,7 @@ def no_conf_folder(monkeypatch, tmp_path):
     config.conf_dir.cache_clear()
 
 
+@pytest.mark.slow
 def test_missing_configs_are_one_line_naming_the_folders(no_conf_folder, run_main, capsys):
     from rl4eng import cli
     from rl4eng.evaluate import main

@@ -226,6 +226,7 @@ def test_tank_short_horizon_matches_enumeration_of_all_flow_sequences(start):
     assert policy.optimal_return(env.reset())[0].item() == pytest.approx(best, rel=1e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["continuous", "discrete"])
 def test_tank_grid_refinement_changes_the_mean_optimum_by_under_0_1_percent(mode):
     env = TankLevelEnv(action_mode=mode, batch_size=64, seed=5)

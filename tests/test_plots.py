@@ -190,6 +190,7 @@ def test_learning_curve_in_score_and_gap(tmp_path):
         plots.plot_learning_curve(history, tmp_path / "x.png", references={}, reference="pid")
 
 
+@pytest.mark.slow
 def test_gap_bars(tmp_path):
     table = {
         "tank": {"pid": (0.0, 0.0, 0.0), "ppo": (0.997, 0.996, 0.998), "optimal": (1.0, 1.0, 1.0)},
@@ -223,6 +224,7 @@ def test_agents_have_colours_no_reference_has():
         assert to_rgb(plots.policy_style(agent)["color"]) not in references, agent
 
 
+@pytest.mark.slow
 def test_tank_policy_view_matches_the_policies(tmp_path):
     env = TankLevelEnv()
     full, half = ConstantInflow(2.0), ConstantInflow(0.5)

@@ -35,6 +35,7 @@ def test_the_readme_has_python_blocks():
     assert len(BLOCKS) >= 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("line", "code"), BLOCKS, ids=[f"README.md:{n}" for n, _ in BLOCKS])
 def test_readme_block_runs_as_printed(line, code, tmp_path, monkeypatch, capsys):
     for extra in ("gymnasium", "stable_baselines3"):

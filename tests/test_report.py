@@ -362,6 +362,7 @@ def test_provenance_is_in_the_report_and_a_mix_is_named(sweep, tmp_path):
     assert "torch: 2.14.0, 2.13.0" in md and "numpy" not in md.split("different code")[1]
 
 
+@pytest.mark.slow
 def test_main_writes_markdown_csv_and_plots(sweep, capsys):
     assert rep.main([str(sweep)]) == 0
     md = (sweep / "report.md").read_text()

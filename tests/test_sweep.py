@@ -92,15 +92,18 @@ def check_sweep(out: Path) -> None:
     assert md.count("failed: ConfigError") == 4 and "4 run folder(s) skipped" in md
 
 
+@pytest.mark.slow
 def test_basic_launcher_sweep_and_report(tmp_path):
     check_sweep(sweep(tmp_path))
 
 
+@pytest.mark.slow
 def test_joblib_launcher_sweep_and_report(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     check_sweep(sweep(tmp_path, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"))
 
 
+@pytest.mark.slow
 def test_submitit_local_sweep_and_report(tmp_path):
     """The path of hydra/launcher=slurm, run locally: every job is a submitit subprocess."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
@@ -137,6 +140,7 @@ def test_slurm_launcher_config_composes():
     assert launcher.mem_gb == 4 and launcher.array_parallelism == 64
 
 
+@pytest.mark.slow
 def test_optuna_search_maximises_the_score(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
     out = tmp_path / "search"
@@ -170,6 +174,7 @@ def test_optuna_search_maximises_the_score(tmp_path):
     assert len([r for r in group.rows if r.kind == "agent"]) == 2
 
 
+@pytest.mark.slow
 def test_a_rerun_of_a_fixed_sweep_exits_zero(tmp_path):
     """Failures are counted from this sweep's run: fixed and rerun into the same folder, it is 0."""
     out = sweep(tmp_path, sweep=["algo=qlearning", "seed=0", "env.pit=[0,0]"], failures=1)
@@ -179,6 +184,7 @@ def test_a_rerun_of_a_fixed_sweep_exits_zero(tmp_path):
     assert not failed.exists() and (failed.parent / "results.json").exists()
 
 
+@pytest.mark.slow
 def test_single_run_failure_is_one_line_and_nonzero(tmp_path):
     out = tmp_path / "run"
     proc = run_cli(
@@ -218,6 +224,7 @@ runpy.run_module("rl4eng.train", run_name="__main__")
 """
 
 
+@pytest.mark.slow
 def test_missing_plugin_is_a_one_line_error_naming_the_extra(tmp_path):
     proc = run_cli(["-c", _HIDE_PLUGINS, "-m", "hydra/launcher=joblib", *TINY], tmp_path)
     assert proc.returncode == 2

@@ -90,6 +90,7 @@ def runs(tmp_path_factory):
 
 
 # ------------------------------------------------------------------ smoke: every env x algo
+@pytest.mark.slow
 @pytest.mark.parametrize(("env", "algo"), PAIRS, ids=[f"{e}-{a}" for e, a in PAIRS])
 def test_every_pair_trains_and_writes_complete_results(runs, env, algo):
     results, out = runs(env, algo)
@@ -132,6 +133,7 @@ def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.Comp
     )
 
 
+@pytest.mark.slow
 def test_command_end_to_end_writes_every_file(tmp_path):
     out = tmp_path / "run"
     args = ["env=gridworld", "algo=qlearning", *[a for a in TINY if a != "eval.plots=false"]]
@@ -175,6 +177,7 @@ def test_qlearning_reaches_the_optimum_on_the_grid_world(tmp_path):
     assert agent["score"] == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_dqn_beats_holding_on_the_battery(tmp_path):
     small = [
         "algo.total_frames=10240",
@@ -201,6 +204,7 @@ def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return torch.load(run_dir / CHECKPOINT_NAME, weights_only=True)["agent"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("env", "algo"), [("battery", "dqn"), ("battery", "ppo")])
 def test_same_seed_same_numbers_other_seed_other_numbers(runs, tmp_path, env, algo):
     first, first_dir = runs(env, algo, seed=0)
@@ -282,6 +286,7 @@ def switched(tmp_path_factory):
     return get
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["dqn", "qlearning"])
 def test_tank_with_a_discrete_algo_switches_to_the_flow_rates(runs, switched, algo):
     # The run switches to the chapter's five flow rates by itself, says so, and saves the
@@ -323,6 +328,7 @@ def in_process_cli(run_main):
         (["logger=nope"], "nope"),
         (["eval.episodes=0"], "eval.episodes"),
         (["env=tank", "algo=dqn", "env.action_mode=continuous"], "env.action_mode"),
+        (["env=tank", "algo=ppo", "eval.start={level:11}"], "level=11 is out of range"),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,
 )
@@ -335,6 +341,7 @@ def test_bad_override_is_a_one_line_error(tmp_path, in_process_cli, capsys, args
     assert not (out / "results.json").exists()
 
 
+@pytest.mark.slow
 def test_bad_value_found_in_the_job_is_one_line_on_stderr(tmp_path):
     # The whole process, with an error that passes the pre-flight composition and is caught once
     # the job builds the plant: nothing else on stderr (no warning, no traceback), status 2.
@@ -347,6 +354,7 @@ def test_bad_value_found_in_the_job_is_one_line_on_stderr(tmp_path):
 
 
 # ------------------------------------------------------------------ checkpoints
+@pytest.mark.slow
 @pytest.mark.parametrize(("env", "algo"), PAIRS, ids=[f"{e}-{a}" for e, a in PAIRS])
 def test_checkpoint_loads_with_weights_only(runs, env, algo):
     results, out = runs(env, algo)
@@ -357,6 +365,7 @@ def test_checkpoint_loads_with_weights_only(runs, env, algo):
     assert all(isinstance(v, torch.Tensor) for v in payload["agent"].values())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("env", "algo"), [("battery", "dqn"), ("tank", "ppo")])
 def test_checkpoint_evaluation_reproduces_the_training_results(runs, tmp_path, env, algo):
     results, out = runs(env, algo)
@@ -368,6 +377,7 @@ def test_checkpoint_evaluation_reproduces_the_training_results(runs, tmp_path, e
         assert again["policies"][name]["returns"] == entry["returns"], name
 
 
+@pytest.mark.slow
 def test_checkpoint_evaluation_reports_the_env_the_agent_ran_on(switched, tmp_path):
     _, run, _ = switched("dqn")
     cfg = compose_cfg([f"checkpoint={run}", "eval.episodes=5", "eval.plots=false"], "evaluate")
