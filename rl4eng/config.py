@@ -91,9 +91,9 @@ class EvalConfig:
     plots: bool = True
     #: also write policy_view.png: what the agent and the optimum do over the plant's states.
     policy_view: bool = False
-    #: the start of the trajectory figure: ``'eval.start={level:2.0}'`` (tank, m),
-    #: ``'eval.start={charge:3.0,step_count:6}'`` (battery: kWh, hour), ``'eval.start={position:
-    #: [0,2]}'`` (grid world); ``None``: the first evaluation start. The table is unchanged.
+    #: the start of the trajectory figure: ``'eval.start={level:2.0}'`` (tank, m) or
+    #: ``'eval.start={charge:3.0,step_count:6}'`` (battery: kWh, hour); ``None``: the first
+    #: evaluation start. The table is unchanged.
     start: Any = None
 
 
