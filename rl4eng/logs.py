@@ -84,7 +84,18 @@ class _LineTee(io.TextIOBase):
             self._emit(self._line)
         self._line = ""
 
-    def __getattr__(self, name: str) -> Any:  # isatty, fileno, encoding, ... of the real stream
+    # The real stream's answers (TextIOBase has its own, which would tell tqdm it has no terminal).
+    def isatty(self) -> bool:
+        return self._stream.isatty()
+
+    def fileno(self) -> int:
+        return self._stream.fileno()
+
+    @property
+    def encoding(self) -> str | None:
+        return getattr(self._stream, "encoding", None)
+
+    def __getattr__(self, name: str) -> Any:  # anything else of the real stream
         return getattr(self._stream, name)
 
 
