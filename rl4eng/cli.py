@@ -33,6 +33,7 @@ from typing import Any
 
 from rl4eng.config import conf_dir
 from rl4eng.errors import ConfigError
+from rl4eng.logs import logged
 
 __all__ = [
     "ConfigError",
@@ -378,6 +379,11 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
     imports_done()
     register_configs()
     args = sys.argv[1:]
+    if any(a in ("--help", "-h") for a in args):  # groups, choices, fields and their docs
+        from rl4eng.help import print_help
+
+        hint = "drop it, or give a valid one, before --help"
+        return print_help(config_name, args, on_error=lambda e: _error_exit(_describe(e), hint))
     informational = any(
         a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in args
     )
@@ -418,7 +424,8 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             print(f"rl4eng: error: {full}", file=sys.stderr)
             sys.exit(1)
 
-    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(job)()
+    # logged(job): what the job prints and warns also goes to its log file (train.log).
+    hydra.main(config_path=config_path, config_name=config_name, version_base="1.3")(logged(job))()
 
 
 def disk_full_message(exc: BaseException, folder: Path) -> str | None:

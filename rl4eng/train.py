@@ -64,14 +64,17 @@ from rl4eng.cli import (
 )
 from rl4eng.config import LOGGER_BACKENDS
 from rl4eng.evaluate import (
+    check_start,
     comparison_table,
     evaluate,
+    figure_options,
     reference_policies,
     write_json,
     write_outputs,
 )
 from rl4eng.io import atomic_write
 from rl4eng.launcher import WORKER_ENV
+from rl4eng.logs import CSV_HEADER, csv_logger
 from rl4eng.plants import build_env, plant_of
 from rl4eng.seeding import derive_seed
 from rl4eng.trainer import NonFiniteError, TrainingInterrupted, TrainState, train
@@ -165,7 +168,11 @@ def _validate_values(cfg: DictConfig) -> None:
         raise ConfigError(f"device={cfg.device!r} is invalid: choose cpu or cuda")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device=cuda was asked for but no CUDA device is visible: use device=cpu")
-    _ = env_config_for(cfg)
+    start = figure_options(cfg)["start"]
+    if start:  # (a bad env parameter itself is the job's failure, as it always was)
+        check_start(build_env(env_config_for(cfg), batch_size=1), start)
+    else:
+        _ = env_config_for(cfg)
 
 
 #: string settings of the algorithms and the values they accept (checked before any work).
@@ -392,7 +399,8 @@ def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
     """Drop the CSV metric rows logged after ``frames`` (and the final ones): resume appends.
 
     A run killed after its last checkpoint logged rows the resumed run logs again; without this
-    they would appear twice. Rows are ``step,value``; a half-written row is dropped too.
+    they would appear twice. Rows are ``step,value`` under the header ``CSV_HEADER``, which is
+    kept; a half-written row is dropped too.
     """
     root = out_dir / "logs" / "scalars"
     if not root.is_dir():
@@ -401,7 +409,10 @@ def _truncate_csv_logs(out_dir: Path, frames: int) -> None:
         final = path.parent.name == "final"
         lines = path.read_text().splitlines(keepends=True)
         kept = []
-        for line in lines:
+        for i, line in enumerate(lines):
+            if i == 0 and line.rstrip("\r\n") == CSV_HEADER:
+                kept.append(line)
+                continue
             step, _, value = line.partition(",")
             try:
                 keep = line.endswith("\n") and int(step) <= frames and not final
@@ -457,10 +468,8 @@ def make_logger(cfg: DictConfig, out_dir: Path, run_name: str, *, resumed_at: in
     backend = cfg.backend
     if backend == "none":
         return None
-    from torchrl.record.loggers import CSVLogger
-
     if backend == "csv":
-        return CSVLogger(exp_name="logs", log_dir=str(out_dir))
+        return csv_logger(out_dir)
     extra = {"tensorboard": "tensorboard", "wandb": "wandb"}[backend]
     try:
         __import__("tensorboard" if backend == "tensorboard" else "wandb")
@@ -697,8 +706,9 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) 
             plot_learning_curve(
                 state.history,
                 out_dir / "learning_curve.png",
-                baselines={n: v for n, v in reference_returns.items() if n != "optimal"},
-                optimum=reference_returns.get("optimal"),
+                references=reference_returns,
+                reference=plant.reference,
+                name=agent.name,
                 title=f"{agent.name} on {eval_env.name} (seed {cfg.seed}): periodic evaluation "
                 f"on {cfg.periodic_eval_episodes} starts",
             )
@@ -723,7 +733,7 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) 
         if payload is not None:
             header["resumed_from_frame"] = int(payload["train"]["frames"])
         results = write_outputs(
-            out_dir, final_env, evaluation, header, policies=policies, plots=cfg.eval.plots
+            out_dir, final_env, evaluation, header, policies=policies, **figure_options(cfg)
         )
     if logger is not None:
         final = results["policies"][agent.name]

@@ -38,6 +38,7 @@ def _positive(value) -> bool:
     return isinstance(value, int | float) and math.isfinite(value) and value > 0
 
 
+@pytest.mark.slow
 def test_quick_report_has_every_env_row(quick_report):
     report, _ = quick_report
     rows = {(r["env"], r["batch_size"]): r for r in report["env_throughput"]}
@@ -54,6 +55,7 @@ def test_quick_report_has_every_env_row(quick_report):
         assert _positive(ratios[case.label]["ratio"])
 
 
+@pytest.mark.slow
 def test_quick_report_has_every_training_row(quick_report):
     report, _ = quick_report
     rows = {(r["env"], r["algo"]): r for r in report["training"]}
@@ -70,6 +72,7 @@ def test_quick_report_has_every_training_row(quick_report):
         assert row["final_score"] is not None
 
 
+@pytest.mark.slow
 def test_quick_report_checks_every_target(quick_report):
     report, table = quick_report
     results = {t["result"] for t in report["targets"]}
@@ -84,6 +87,11 @@ def test_quick_report_checks_every_target(quick_report):
     for case in speed.ENV_CASES:
         assert f"| {case.label} |" in table
     assert "## Targets" in table and report["meta"]["load_start"] is not None
+    # What --quick does not measure is one line of the table, not a SKIP row each
+    assert "**SKIP**" not in table and "not run (see --pairs)" not in table
+    skipped = sum(t["result"] == "SKIP" for t in report["targets"])
+    assert f"{skipped} of {len(report['targets'])} targets not measured in this run" in table
+    assert "Not run (choose with --pairs): " in table
 
 
 def test_time_to_target_reads_the_first_point_at_the_target():

@@ -51,6 +51,7 @@ def _python(code: str) -> subprocess.CompletedProcess:
 
 
 # ------------------------------------------------------------------ without the extra
+@pytest.mark.slow
 def test_rl4eng_imports_without_gymnasium_and_the_gym_api_names_the_extra():
     # None in sys.modules makes `import gymnasium` fail, as if the extra were not installed.
     result = _python(
@@ -76,6 +77,7 @@ def test_import_rl4eng_stays_light():
     assert result.stdout.strip() == "False"
 
 
+@pytest.mark.slow
 def test_bench_sb3_without_the_extra_is_a_one_line_error():
     result = _python(
         "import sys\n"
@@ -226,6 +228,7 @@ TRAIN_CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("env_id", "params", "algo"),
     TRAIN_CASES,
@@ -311,6 +314,8 @@ def test_bench_sb3_smoke_writes_results(sb3, tmp_path, capsys):
     assert results["sb3"]["class"] == "DQN" and results["sb3"]["total_timesteps"] == 256
     printed = capsys.readouterr().out
     assert "| `sb3_dqn` |" in printed and "| `optimal` |" in printed
+    # the table rl4eng.train prints: intervals and the plant's metrics
+    assert "| policy | return (95% CI) | score (95% CI) | daily cost ($) |" in printed
     assert (tmp_path / "summary.md").is_file()
     # The saved model is SB3's own format and acts as the evaluated one did.
     model = sb3.DQN.load(tmp_path / "battery_sb3_dqn_seed1" / "model.zip", device="cpu")
@@ -318,6 +323,7 @@ def test_bench_sb3_smoke_writes_results(sb3, tmp_path, capsys):
     assert SB3Policy(model)(td)["action"].shape == (16,)
 
 
+@pytest.mark.slow
 def test_bench_sb3_both_agents_smoke(sb3, tmp_path):
     from rl4eng.bench.sb3 import main
 

@@ -33,6 +33,17 @@ class ConstantAction(FixedPolicy):
         return torch.full_like(tensordict["state"], self.action)
 
 
+class ConstantInflow(FixedPolicy):
+    """The same continuous inflow (m^3/s) everywhere."""
+
+    def __init__(self, inflow: float) -> None:
+        super().__init__(["level"])
+        self.inflow = inflow
+
+    def act(self, tensordict):
+        return torch.full_like(tensordict["level"], self.inflow)
+
+
 class StateModFour(FixedPolicy):
     """Action ``state % 4``: a different action per cell, to pin down the grid's orientation."""
 
@@ -155,46 +166,121 @@ def test_gridworld_policies(tmp_path):
     assert_png(plot_gridworld_policies(env, {"random": None}, tmp_path / "g2.png"), 200)
 
 
-def test_learning_curve(tmp_path):
-    history = [
-        {
-            "frames": f,
-            "eval_return": -50 + f / 100,
-            "eval_return_ci": [-55 + f / 100, -45 + f / 100],
-        }
-        for f in range(0, 5000, 500)
+def test_learning_curve_in_score_and_gap(tmp_path):
+    references = {"pid": -20.0, "pid_tuned": -10.5, "random": -200.0, "optimal": -10.0}
+    # From the untrained agent (frame 0, far below the reference) to near the optimum.
+    history = [{"frames": 0, "eval_return": -60.0}] + [
+        {"frames": f, "eval_return": -10.0 - 10.0 / f} for f in range(1000, 5001, 1000)
     ]
+    x, score = plots.scores_of(history, references, "pid")
+    assert x.tolist() == [0, 1000, 2000, 3000, 4000, 5000]
+    assert score[0] == pytest.approx(-4.0) and score[-1] == pytest.approx(0.9998)
+    # a recorded score is used as it is
+    assert plots.scores_of([{"frames": 5, "eval_score": 0.5}], {}, "pid")[1].tolist() == [0.5]
+    lines = plots.reference_scores(references, "pid")
+    assert lines == pytest.approx({"pid": 0.0, "pid_tuned": 0.95, "random": -18.0, "optimal": 1.0})
+    assert plots.gap([0.98, 0.997, 1.0, 1.2]).tolist() == pytest.approx(
+        [0.02, 0.003, plots.GAP_FLOOR, plots.GAP_FLOOR]
+    )
     path = plots.plot_learning_curve(
-        history,
-        tmp_path / "lc.png",
-        baselines={"pid": -20.0, "hold": -40.0},
-        optimum=-10.0,
-        title="tank / ppo",
+        history, tmp_path / "lc.png", references=references, reference="pid", name="ppo"
     )
     assert_png(path)
-    # no CI, no lines
-    assert_png(plots.plot_learning_curve(history[:3], tmp_path / "lc2.png"))
+    with pytest.raises(ValueError, match="'optimal'"):
+        plots.plot_learning_curve(history, tmp_path / "x.png", references={}, reference="pid")
 
 
-def test_score_bars(tmp_path):
+@pytest.mark.slow
+def test_gap_bars(tmp_path):
     table = {
-        "tank": {"pid": (0.0, 0.0, 0.0), "ppo": (0.8, 0.7, 0.9), "optimal": (1.0, 1.0, 1.0)},
-        "battery": {"hold": (0.0, 0.0, 0.0), "dqn": (1.1, float("nan"), float("nan"))},
+        "tank": {"pid": (0.0, 0.0, 0.0), "ppo": (0.997, 0.996, 0.998), "optimal": (1.0, 1.0, 1.0)},
+        "battery": {"hold": (0.0, 0.0, 0.0), "dqn": (1.0, float("nan"), float("nan"))},
     }
-    assert_png(plots.plot_score_bars(table, tmp_path / "scores.png"))
+    assert_png(plots.plot_gap_bars(table, tmp_path / "gaps.png"))
 
 
 def test_learning_curves_by_env(tmp_path):
     frames = [0, 1000, 2000, 3000]
     curve = {
         "frames": frames,
-        "mean": [-5, -3, -2, -1.5],
-        "lo": [-6, -4, -3, -2],
-        "hi": [-4, -2, -1, -1],
+        "mean": [-3, 0.5, 0.9, 0.99],
+        "lo": [-4, 0.4, 0.85, 0.985],
+        "hi": [-2, 0.6, 0.95, 0.995],
     }
     curves = {"tank": {"ppo": curve, "dqn": curve}, "gridworld": {"qlearning": curve}}
-    lines = {"tank": {"optimal": -1.0, "pid": -2.5}, "gridworld": {"random": -4.0}}
+    lines = {"tank": {"optimal": 1.0, "pid": 0.0, "random": -9.5}, "gridworld": {"random": 0.0}}
     assert_png(plots.plot_learning_curves_by_env(curves, tmp_path / "curves.png", lines=lines))
+
+
+def test_agents_have_colours_no_reference_has():
+    """An agent's line is never the colour of the tank's setpoint or of a battery action cell."""
+    from matplotlib.colors import to_rgb
+
+    from rl4eng.plants.battery.figures import BATTERY_ACTION_COLORS
+    from rl4eng.plants.tank.figures import SETPOINT_COLOR
+
+    references = {to_rgb(c) for c in (SETPOINT_COLOR, *BATTERY_ACTION_COLORS)}
+    for agent in ("dqn", "ppo", "qlearning", "sb3_ppo", "sb3_dqn"):
+        assert to_rgb(plots.policy_style(agent)["color"]) not in references, agent
+
+
+@pytest.mark.slow
+def test_tank_policy_view_matches_the_policies(tmp_path):
+    env = TankLevelEnv()
+    full, half = ConstantInflow(2.0), ConstantInflow(0.5)
+    levels = torch.tensor([1.0, 5.0, 9.0])
+    from rl4eng.plants.tank.figures import tank_inflow_map
+
+    assert tank_inflow_map(env, full, levels).tolist() == [2.0, 2.0, 2.0]
+    optimum = plant_of(env).optimum(env)
+    inflow = tank_inflow_map(env, optimum, levels)
+    assert inflow[0] == 2.0 and inflow[2] == 0.0  # fill when low, close when high
+    paths = plant_of(env).plot_policy_view(env, {"ppo": half, "optimal": optimum}, tmp_path)
+    assert paths == [tmp_path / "policy_view.png"]
+    assert_png(paths[0])
+    # a setpoint that varies: one map over level and setpoint per policy
+    stepped = TankLevelEnv(max_steps=20, setpoint_steps=[[10, 7.0]])
+    paths = plant_of(stepped).plot_policy_view(stepped, {"ppo": half, "optimal": None}, tmp_path)
+    assert_png(paths[0])
+
+
+def test_battery_policy_view_matches_the_policies(tmp_path):
+    env = BatteryEnv()
+    from rl4eng.plants.battery.figures import battery_action_map
+
+    charges = torch.tensor([0.0, 5.0, 10.0])
+    actions = battery_action_map(env, StateModFour(), charges)
+    assert actions.shape == (3, 24)
+    # the policy saw the state of each (charge, hour): hour * bins + charge bin
+    expected = (torch.arange(24) * env.n_charge_bins + torch.tensor([[0], [5], [10]])) % 4
+    assert torch.equal(actions, expected)
+    optimum = plant_of(env).optimum(env)
+    paths = plant_of(env).plot_policy_view(
+        env, {"dqn": ConstantAction(1), "optimal": optimum}, tmp_path
+    )
+    assert paths == [tmp_path / "policy_view.png"]
+    assert_png(paths[0])
+
+
+def test_gridworld_policy_view(tmp_path):
+    env = GridWorldEnv()
+    policies = {"qlearning": ConstantAction(1), "optimal": plant_of(env).optimum(env)}
+    paths = plant_of(env).plot_policy_view(env, policies, tmp_path)
+    assert paths == [tmp_path / "policy_view.png"]
+    assert_png(paths[0], min_px=200)
+
+
+def test_place_puts_plants_in_a_chosen_state():
+    env = TankLevelEnv().with_batch(2)
+    td = env.place(level=2.5)
+    assert td["level"].flatten().tolist() == [2.5, 2.5] and td["state"].tolist() == [4, 4]
+    assert td["observation"][0].tolist() == [2.5, -2.5, 5.0]
+    with pytest.raises(ValueError, match=r"level=12.0 is out of range: it must lie in \[0, 10\]"):
+        env.place(level=12.0)
+    with pytest.raises(ValueError, match="'lvl' is not a state of the tank"):
+        env.place(lvl=1.0)
+    with pytest.raises(ValueError, match="off the grid"):
+        GridWorldEnv().place(position=[4, 0])
 
 
 def test_policy_style_consistent():

@@ -36,6 +36,7 @@ from rl4eng import report as rep
 from rl4eng import train as train_cli
 from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import ConfigError
+from rl4eng.logs import CSV_HEADER
 from rl4eng.plants import build_env
 
 
@@ -568,8 +569,9 @@ def test_a_killed_worker_fails_its_job_only_and_the_sweep_resumes(tmp_path):
     results = json.loads((killed / "results.json").read_text())
     assert results["resumed_from_frame"] == 512 and results["train"]["frames"] == 2048
     assert not (killed / "failed.json").exists()
-    steps = [int(line.split(",")[0]) for line in (killed / "logs/scalars/time/fps.csv").open()]
-    assert steps == list(range(64, 2049, 64))  # each step once
+    header, *rows = (killed / "logs/scalars/time/fps.csv").read_text().splitlines()
+    assert header == CSV_HEADER
+    assert [int(r.split(",")[0]) for r in rows] == list(range(64, 2049, 64))  # each step once
     for name, p in jobs.items():  # skipped: not one byte changed
         assert [f for f in snapshot(p) if "/.hydra/" not in f[0] and "train.log" not in f[0]] == [
             f for f in finished[name] if "/.hydra/" not in f[0] and "train.log" not in f[0]

@@ -92,15 +92,18 @@ def check_sweep(out: Path) -> None:
     assert md.count("failed: ConfigError") == 4 and "4 run folder(s) skipped" in md
 
 
+@pytest.mark.slow
 def test_basic_launcher_sweep_and_report(tmp_path):
     check_sweep(sweep(tmp_path))
 
 
+@pytest.mark.slow
 def test_joblib_launcher_sweep_and_report(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     check_sweep(sweep(tmp_path, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"))
 
 
+@pytest.mark.slow
 def test_submitit_local_sweep_and_report(tmp_path):
     """The path of hydra/launcher=slurm, run locally: every job is a submitit subprocess."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
@@ -137,6 +140,7 @@ def test_slurm_launcher_config_composes():
     assert launcher.mem_gb == 4 and launcher.array_parallelism == 64
 
 
+@pytest.mark.slow
 def test_optuna_search_maximises_the_score(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
     out = tmp_path / "search"
@@ -170,6 +174,7 @@ def test_optuna_search_maximises_the_score(tmp_path):
     assert len([r for r in group.rows if r.kind == "agent"]) == 2
 
 
+@pytest.mark.slow
 def test_a_rerun_of_a_fixed_sweep_exits_zero(tmp_path):
     """A fixed sweep into the failed one's folder is refused (the two would mix): a fresh one is 0.
 
@@ -192,6 +197,7 @@ def test_a_rerun_of_a_fixed_sweep_exits_zero(tmp_path):
     assert [p.name for p in out.glob("*/results.json")] == ["results.json"]
 
 
+@pytest.mark.slow
 def test_single_run_failure_is_one_line_and_nonzero(tmp_path):
     out = tmp_path / "run"
     proc = run_cli(
@@ -240,6 +246,7 @@ runpy.run_module("rl4eng.train", run_name="__main__")
 """
 
 
+@pytest.mark.slow
 def test_missing_plugin_is_a_one_line_error_naming_the_extra(tmp_path):
     proc = run_cli(["-c", _HIDE_PLUGINS, "-m", "hydra/launcher=joblib", *TINY], tmp_path)
     assert proc.returncode == 2
@@ -288,5 +295,5 @@ def test_bench_quality_tiny(tmp_path, capsys):
     assert "launcher: " in printed and "## Targets" in printed
     assert printed.count("**PASS**") + printed.count("**FAIL**") == 12  # none MISSING
     assert "9/9 runs finished" in printed
-    for name in ("report.md", "report.csv", "targets.md", "score_bars.png"):
+    for name in ("report.md", "report.csv", "targets.md", "gap_bars.png"):
         assert (out / name).exists()

@@ -17,8 +17,10 @@ if TYPE_CHECKING:
     import torch
     from tensordict import TensorDictBase
 
-#: colours of the battery actions 0 charge, 1 hold, 2 discharge.
-BATTERY_ACTION_COLORS = ("tab:green", "#bdbdbd", "tab:red")
+#: colours of the battery actions 0 charge, 1 hold, 2 discharge: pale tints (blue, grey,
+#: orange) that no policy's line has (the agents are green, red and purple), so a cell is never
+#: read as a policy.
+BATTERY_ACTION_COLORS = ("#92c5de", "#d9d9d9", "#f4a582")
 BATTERY_ACTION_NAMES = ("charge", "hold", "discharge")
 
 
@@ -35,7 +37,7 @@ def plot_battery_trajectories(
     Top: the hourly price ($/kWh) as bars, each over the hour it applies to. Middle: the state of
     charge (kWh) of each policy at hours 0..24 (the start included), with the capacity dashed; the
     legend gives each policy's daily cost. Bottom: one row of coloured cells per policy, its
-    action in each hour (green charge, grey hold, red discharge).
+    action in each hour (blue charge, light grey hold, orange discharge).
 
     Args:
         env: the :class:`~rl4eng.plants.battery.env.BatteryEnv` the trajectories come from.
@@ -69,8 +71,11 @@ def plot_battery_trajectories(
     starts = []
     for row, name in enumerate(names):
         traj = trajectories[name]
-        n = min(steps_alive(alive, name, episode, traj.batch_size[1]), hours)
-        if n == 0:
+        n = steps_alive(alive, name, episode, traj.batch_size[1])
+        # A day started later (eval.start with step_count) is drawn at its own hours.
+        first = int(traj[episode, 0]["hour"].reshape(-1)[0]) if n else 0
+        n = min(n, hours - first)
+        if n <= 0:
             continue
         ep = traj[episode, :n]
         charge = np.concatenate(
@@ -79,7 +84,7 @@ def plot_battery_trajectories(
         starts.append(float(charge[0]))
         cost = -float(ep["next", "reward"].sum())
         ax_soc.plot(
-            np.arange(n + 1),
+            first + np.arange(n + 1),
             charge,
             marker="o",
             markersize=3,
@@ -87,7 +92,7 @@ def plot_battery_trajectories(
             label=f"{name}: ${cost:.3f}/day",
             **policy_style(name),
         )
-        actions[row, :n] = to_numpy(ep["action"].reshape(n))
+        actions[row, first : first + n] = to_numpy(ep["action"].reshape(n))
     ax_soc.axhline(
         float(env.capacity), color="black", linestyle=":", linewidth=1.2, label="capacity"
     )
@@ -143,5 +148,109 @@ def plot_battery_trajectories(
     else:
         start_text = "no steps alive"
     ax_price.set_title(f"Battery arbitrage, episode {episode}: {start_text}")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def battery_action_map(env: Any, policy: Any, charges: torch.Tensor) -> torch.Tensor:
+    """The action ``policy`` takes at every (charge, hour): int64 ``(len(charges), hours)``.
+
+    Every plant of a batched copy of ``env`` is placed at one charge (kWh) and hour, and the
+    policy acts once, deterministically.
+    """
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    hours = int(env.hours)
+    charge = charges.repeat_interleave(hours)
+    hour = torch.arange(hours).repeat(len(charges))
+    batch = env.with_batch(len(charge))
+    batch.reset()
+    td = batch.place(charge=charge, step_count=hour)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = policy(td)
+    return td.get("action").reshape(len(charges), hours).cpu()
+
+
+def _effect(env: Any, charges: torch.Tensor, actions: np.ndarray) -> np.ndarray:
+    """What each action does at each charge: the (charge after, grid energy) pair, as complex."""
+    import torch
+
+    charge = charges.unsqueeze(-1).expand(-1, actions.shape[1])
+    after, grid = env.dynamics(charge, torch.as_tensor(actions))
+    return (after + 1j * grid).numpy()
+
+
+def plot_battery_policy_view(env: Any, policies: Mapping[str, Any], path: str | Path) -> Path:
+    """The action each policy takes over hour (x) and state of charge (y), beside the optimum's.
+
+    One map per policy in the action colours of the trajectory figure. Where a policy's action
+    differs from the optimum's, its cell carries a dot. A tabular agent (Q-learning) reads its
+    charge bin: its map is its greedy Q-table, one block per bin and hour.
+
+    Args:
+        env: the :class:`~rl4eng.plants.battery.env.BatteryEnv` the policies act on.
+        policies: name -> policy (agents and ``"optimal"``).
+        path: PNG file to write.
+
+    Returns:
+        The path written.
+    """
+    import torch
+
+    hours = int(env.hours)
+    charges = torch.linspace(0.0, float(env.capacity), 41)
+    step = float(charges[1] - charges[0])
+    maps = {name: battery_action_map(env, p, charges).numpy() for name, p in policies.items()}
+    best = maps.get("optimal")
+    cmap = ListedColormap(BATTERY_ACTION_COLORS)
+    fig, axes = plt.subplots(
+        1, len(maps), figsize=(4.3 * len(maps) + 1.4, 4.4), squeeze=False, sharey=True
+    )
+    extent = (0, hours, -step / 2, float(env.capacity) + step / 2)
+    for ax, (name, actions) in zip(axes.flat, maps.items(), strict=True):
+        ax.imshow(
+            actions,
+            origin="lower",
+            aspect="auto",
+            cmap=cmap,
+            vmin=-0.5,
+            vmax=2.5,
+            interpolation="nearest",
+            extent=extent,
+        )
+        title = name
+        if best is not None and name != "optimal":
+            # Another action with the same effect (discharging an empty battery is holding) is
+            # no difference.
+            differ = _effect(env, charges, actions) != _effect(env, charges, best)
+            rows, cols = np.nonzero(differ)
+            ax.plot(
+                cols + 0.5,
+                charges.numpy()[rows],
+                linestyle="none",
+                marker=".",
+                markersize=2.5,
+                color="black",
+            )
+            title += f"\n(dots: not what the optimum does, {differ.mean():.0%} of the cells)"
+        ax.set_title(title, fontsize=9, color=policy_style(name)["color"])
+        ax.set_xlabel("hour of day (h)")
+        ax.set_xticks(range(0, hours + 1, 3 if hours >= 12 else 1))
+    axes.flat[0].set_ylabel("state of charge (kWh)")
+    handles = [
+        Patch(color=c, label=lbl)
+        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
+    ]
+    axes.flat[-1].legend(
+        handles=handles,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+        fontsize=8,
+        title="action",
+        title_fontsize=8,
+    )
+    fig.suptitle("Battery: the action each policy takes, by hour and state of charge", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
