@@ -746,6 +746,11 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) 
         logger.log_scalar("final/return", final["return_mean"], step=state.frames)
         if final["score"] is not None:
             logger.log_scalar("final/score", final["score"], step=state.frames)
+        # TensorBoard's writer queues events: the final ones are on disk when the run returns
+        # (they were written only when the writer happened to be garbage-collected).
+        flush = getattr(getattr(logger, "experiment", None), "flush", None)
+        if cfg.logger.backend == "tensorboard" and callable(flush):
+            flush()
     print(comparison_table(eval_env.name, results["policies"]))
     total = time.perf_counter() - wall_start
     print(f"run folder: {out_dir}")
