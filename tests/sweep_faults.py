@@ -14,7 +14,7 @@ from hydra.experimental.callback import Callback
 
 
 class _AfterFirstCheckpoint(Callback):
-    """Run ``fault`` in the process of job ``job`` right after its first checkpoint is written."""
+    """Run ``fault`` in job ``job``'s process right after its first checkpoint is renamed into place."""
 
     def __init__(self, job: int) -> None:
         self.job = int(job)
@@ -22,17 +22,15 @@ class _AfterFirstCheckpoint(Callback):
     def on_job_start(self, config, **kwargs) -> None:
         if config.hydra.job.num != self.job or not os.environ.get("RL4ENG_TEST_FAULT"):
             return
-        import rl4eng.checkpoint as checkpoint
+        replace = os.replace
 
-        write = checkpoint.atomic_write
+        def replace_then_fault(src, dst, *args, **kw):
+            replace(src, dst, *args, **kw)
+            if str(dst).endswith("checkpoint.pt"):  # the checkpoint is on disk: now
+                os.replace = replace  # once
+                self.fault()
 
-        def atomic_write(*args, **kw):
-            path = write(*args, **kw)
-            checkpoint.atomic_write = write  # once
-            self.fault()
-            return path
-
-        checkpoint.atomic_write = atomic_write
+        os.replace = replace_then_fault
 
     def fault(self) -> None:
         raise NotImplementedError
@@ -62,6 +60,11 @@ class InterruptAfterFirstCheckpoint(_AfterFirstCheckpoint):
             handler(signal_number, frame)
 
         signal.signal(signal.SIGINT, note)
-        os.kill(os.getppid(), signal.SIGINT)
+        # The sweep's own process: the launcher that spawned this worker, or this process when
+        # the job runs in it (never the test runner that started the sweep).
+        sweep = os.getppid()
+        if str(sweep) == os.environ["RL4ENG_TEST_FAULT"]:
+            sweep = os.getpid()
+        os.kill(sweep, signal.SIGINT)
         while not seen:
             time.sleep(0.01)  # interrupted by the signal; its handler runs, then the loop ends

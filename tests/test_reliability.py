@@ -530,7 +530,7 @@ def run_sweep(args: list[str], cwd: Path, *, fault: bool) -> subprocess.Complete
     env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), env.get("PYTHONPATH", "")])
     env.pop("RL4ENG_TEST_FAULT", None)
     if fault:
-        env["RL4ENG_TEST_FAULT"] = "1"
+        env["RL4ENG_TEST_FAULT"] = str(os.getpid())  # this process: never signalled
     return subprocess.run(
         [sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
     )
