@@ -21,6 +21,7 @@ else:
     _register_envs(
         {
             "rl4eng/TankLevel-v0": "tank",
+            "rl4eng/TankVarying-v0": "tank_varying",
             "rl4eng/Battery-v0": "battery",
             "rl4eng/GridWorld-v0": "gridworld",
         }

@@ -313,7 +313,9 @@ if GYM_AVAILABLE:
 CASES = [(name, {}) for name in PLANTS] + [("tank", {"action_mode": "discrete"})]
 CASE_IDS = [name + ("_discrete" if params else "") for name, params in CASES]
 #: the physical state each plant keeps (and the key it writes it under).
-PHYSICAL = {"tank": "level", "battery": "charge", "gridworld": "position"}
+PHYSICAL = {"tank": "level", "tank_varying": "level", "battery": "charge", "gridworld": "position"}
+#: the varying tank without its noise: a batch-1 env draws other noise than a batch's plant i.
+NOISE_FREE = {"measurement_noise_std_range": None, "inflow_disturbance_std_range": None}
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -348,13 +350,20 @@ def drive(env, actions, td=None) -> TensorDict:
     return torch.stack(steps, dim=0)
 
 
-def force_start(env, values) -> TensorDict:
-    """Reset ``env`` and put each plant at ``values`` (level in m, charge in kWh); return the td."""
+def force_start(env, values, plant: dict | None = None) -> TensorDict:
+    """Reset ``env`` and put each plant at ``values`` (level in m, charge in kWh); return the td.
+
+    ``plant``: further plant-state tensors to set (a varying tank's drawn quantities).
+    """
     td = env.reset()
     values = torch.as_tensor(values, dtype=torch.float32).reshape(env.batch_size)
+    for name, value in (plant or {}).items():
+        setattr(env, name, value.clone())
     if isinstance(env, TankLevelEnv):
         env.level = values.clone()
         env.measured_level = values.clone()
+        if env.history_length:
+            env.measurement_history = values.unsqueeze(-1).expand_as(env.inflow_history).clone()
     elif isinstance(env, BatteryEnv):
         env.charge = values.clone()
     td.update(env._observe())
@@ -454,7 +463,7 @@ def test_partial_reset_redraws_only_the_masked_plants(name, params, batch_size):
     if name == "gridworld":
         assert out[key][m].eq(torch.tensor(env.start)).all()
         assert not before[m].eq(torch.tensor(env.start)).all(-1).all()  # they had moved
-    elif name == "tank":
+    elif name in ("tank", "tank_varying"):
         assert not torch.equal(out[key][m], before[m])
         assert (
             out[key][m].ge(env.init_level_low).all() and out[key][m].le(env.init_level_high).all()
@@ -474,15 +483,20 @@ def test_partial_reset_redraws_only_the_masked_plants(name, params, batch_size):
 def test_plant_of_a_batch_follows_the_batch_one_trajectory(name, params, batch):
     # 1100 plants take the large-batch code paths (battery observation table >= 256 plants,
     # tank column copy >= 1024 entries); the batch-1 env takes the small ones.
+    if name == "tank_varying":
+        params = {**params, **NOISE_FREE}
     env = make_env(name, batch_size=batch, seed=4, **params)
     steps = env.max_steps if name != "gridworld" else 30
     actions = random_actions(env, steps, seed=9)
     td = env.reset()
     starts = td[PHYSICAL[name]].clone()
+    drawn = [k for k in getattr(env, "plant_state_keys", ()) if k.startswith("drawn_")]
+    plants = {k: getattr(env, k).clone() for k in drawn}
     big = drive(env, actions, td)
     for i in (0, batch // 2, batch - 1):
         one = make_env(name, batch_size=1, seed=999, **params)
-        td1 = force_start(one, starts[i : i + 1]) if name != "gridworld" else one.reset()
+        plant = {k: v[i : i + 1] for k, v in plants.items()}
+        td1 = force_start(one, starts[i : i + 1], plant) if name != "gridworld" else one.reset()
         small = drive(one, actions[:, i : i + 1], td1)
         for key in big.keys(True, True):
             a, b = big[key][:, i], small[key][:, 0]

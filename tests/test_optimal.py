@@ -293,17 +293,24 @@ def test_any_batch_size_and_only_physical_keys(name, params, batch_size):
     env.step(policy(td))
 
 
-@pytest.mark.parametrize(
-    "params", [{"measurement_noise_std": 0.1}, {"inflow_disturbance_std": 0.05}]
-)
-def test_stochastic_tank_is_rejected(params):
-    env = TankLevelEnv(**params)
+def test_noisy_tank_is_rejected_unless_read_as_an_oracle():
+    env = TankLevelEnv(measurement_noise_std=0.1)
     with pytest.raises(ValueError, match="deterministic tank only"):
         TankOptimal(env)
-    # The plant's declared optimum is then the noise-free tank's, and says it is not exact.
+    # The plant's declared optimum then reads the true level, and says it is an oracle.
+    plant = plant_of(env)
+    optimum = plant.optimum(env)
+    assert isinstance(optimum, TankOptimal) and optimum.oracle
+    assert not plant.optimum_is_exact(env) and "stochastic" in plant.optimum_note(env)
+    assert plant.optimum_label(env) == "optimal (oracle: reads the true level)"
+
+
+def test_disturbed_tank_is_solved_by_stochastic_dp():
+    # An inflow disturbance leaves the level observed: the stochastic DP is its optimum.
+    env = TankLevelEnv(inflow_disturbance_std=0.05)
     plant = plant_of(env)
     assert isinstance(plant.optimum(env), TankOptimal)
-    assert not plant.optimum_is_exact(env) and "stochastic" in plant.optimum_note(env)
+    assert plant.optimum_is_exact(env) and plant.optimum_note(env) is None
 
 
 def test_wrong_env_and_unknown_name_are_rejected():

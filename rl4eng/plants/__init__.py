@@ -1,10 +1,11 @@
 """The engineering plants: one folder each, with its env, baselines, optimum and figure.
 
-=============  =====================================================================
-``tank/``      level control of a tank with an outlet (the chapter's PID comparison)
-``battery/``   battery arbitrage against one day's price curve (the chapter's rules)
-``gridworld/`` the chapter's 4x4 grid world (tabular Q-learning)
-=============  =====================================================================
+=================  =====================================================================
+``tank/``          level control of a tank with an outlet (the chapter's PID comparison)
+``tank_varying/``  the tank over a range of conditions (trained on a distribution of plants)
+``battery/``       battery arbitrage against one day's price curve (the chapter's rules)
+``gridworld/``     the chapter's 4x4 grid world (tabular Q-learning)
+=================  =====================================================================
 
 Each folder's ``__init__.py`` holds the plant's :class:`~rl4eng.plants.plant.Plant` declaration
 and registers it; :mod:`rl4eng.plants.env` is the batched TorchRL env they all build on. Plants
@@ -29,6 +30,7 @@ from rl4eng.plants.registry import (
     register_plant,
 )
 from rl4eng.plants.tank import TankLevelEnv, TankPlant  # noqa: E402
+from rl4eng.plants.tank_varying import TankVaryingEnv, TankVaryingPlant  # noqa: E402
 
 load_plugins()
 
@@ -44,6 +46,8 @@ __all__ = [
     "QualityTarget",
     "TankLevelEnv",
     "TankPlant",
+    "TankVaryingEnv",
+    "TankVaryingPlant",
     "build_env",
     "get_plant",
     "load_plugins",

@@ -119,6 +119,10 @@ class Plant:
         """What ``optimal`` is when it is not exact, said beside every score (``None``: exact)."""
         return None
 
+    def optimum_label(self, env: EngineeringEnv) -> str:
+        """How tables name ``optimal`` (e.g. ``"optimal (oracle: reads the true level)"``)."""
+        return "optimal"
+
     def eval_params(self, params: dict[str, Any], stage: str) -> dict[str, Any]:
         """The env parameters an agent trained on ``params`` is judged on.
 

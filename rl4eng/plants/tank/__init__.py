@@ -5,6 +5,7 @@
 ``baselines.py``   the PID control law; the chapter's PID
 ``tuning.py``      the anti-windup PID's gains, tuned on training starts
 ``optimal.py``     the optimum by dynamic programming over a fine level grid
+``mpc.py``         offset-free model-predictive control on the nominal model (Kalman + DP)
 ``figures.py``     level and inflow of every policy from one start
 =================  ==========================================================================
 """
@@ -73,29 +74,49 @@ class TankPlant(Plant):
         }
 
     def optimum(self, env):
-        """The DP optimum; for a noisy tank, that of the noise-free tank (see ``optimum_note``)."""
-        if env.stochastic:
-            nominal = {**env.params, "measurement_noise_std": 0.0, "inflow_disturbance_std": 0.0}
-            env = TankLevelEnv(**nominal, batch_size=env.batch_size, device=env.device)
-        return TankOptimal(env)
+        """The DP optimum (stochastic DP with an inflow disturbance); with measurement noise or
+        drawn plants, the DP reading the true level (and plant): an oracle (see ``optimum_note``)."""
+        return TankOptimal(env, oracle=True)
 
     def optimum_is_exact(self, env):
-        return not env.stochastic
+        return not env.measurement_noisy and not env.varies
+
+    def optimum_label(self, env):
+        if env.varies:
+            return "optimal (oracle: reads the true level and the plant)"
+        if env.measurement_noisy:
+            return "optimal (oracle: reads the true level)"
+        return "optimal"
 
     def optimum_note(self, env):
-        if not env.stochastic:
-            return None
-        return (
-            "**The plant is stochastic**: `optimal` is the DP policy of the noise-free plant, run "
-            "on the noisy one and reading the true state: a strong controller but not a bound; "
-            "scores above 1 are possible."
-        )
+        if env.varies:
+            return (
+                "**`optimal` is an oracle** (reads the true level and the plant): the DP of each "
+                "drawn plant, knowing its outlet coefficient, area, disturbance and setpoint step, "
+                "and reading its true level through any measurement noise; a bound on what a "
+                "controller of the measurement can do, not a controller. Scores are against this "
+                "bound."
+            )
+        if env.measurement_noisy:
+            return (
+                "**The plant is stochastic (measurement noise)**: no exact optimum is computed; "
+                "`optimal` is an oracle (reads the true level): the DP of the plant"
+                + (" (the inflow disturbance by quadrature)" if env.disturbed else "")
+                + " reading its true level, a bound on what a controller of the measurement can "
+                "do. Scores are against this bound."
+            )
+        return None
 
     def plot_trajectories(self, env, trajectories, alive, out_dir, *, policies):
         return [plot_tank_trajectories(env, trajectories, alive, out_dir / "trajectories.png")]
 
     def observation_bounds(self, env):
         # [measured level, measured - setpoint, setpoint]: the env clips the (measured) level to
-        # [0, level_max] and every setpoint lies in (0, level_max].
-        top = env.level_max
-        return np.array([0.0, -top, 0.0], np.float32), np.array([top, top, top], np.float32)
+        # [0, level_max] and every setpoint lies in (0, level_max]; then the measurements and the
+        # commanded inflows of the history, in [0, level_max] and [0, max_inflow].
+        if env.oracle_observation:
+            return None  # the hidden parameters have no natural bound
+        top, h = env.level_max, env.history_length
+        low = [0.0, -top, 0.0] + [0.0] * (2 * h)
+        high = [top, top, top] + [top] * h + [env.max_inflow] * h
+        return np.array(low, np.float32), np.array(high, np.float32)

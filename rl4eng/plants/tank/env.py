@@ -20,6 +20,19 @@ Choices where the chapter is silent or disagrees with itself:
 Engineering extras (all off by default): Gaussian measurement noise on the observed level (the
 reward and dynamics use the true level), a Gaussian inflow disturbance added to the commanded
 inflow (the actual inflow is clipped at 0), and setpoint steps ``[[step, value], ...]``.
+
+**Conditions as distributions** (all off by default, see ``env=tank_varying``): each ``*_range``
+``[low, high]`` draws that quantity per plant and per episode, uniformly, from the env's own
+generator (on partial resets too, for the reset plants only): the setpoint, the outlet
+coefficient, the area, the measurement noise std and the inflow disturbance std; with
+``setpoint_step_share`` that share of the episodes has one setpoint step, at a step drawn in
+``setpoint_step_window``, to a setpoint drawn from ``setpoint_range``. A drawn quantity is a tensor
+of the batch shape (``drawn_<name>``) and part of the plant state a checkpoint saves.
+
+**What a real controller observes**: with ``history_length = H > 0`` the observation also holds
+the last H measurements and the last H commanded inflows, enough to infer the plant it is on;
+the hidden parameters (outlet coefficient, area, noise levels) are observed only with
+``oracle_observation=True``.
 """
 
 from __future__ import annotations
@@ -33,9 +46,46 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
 
-__all__ = ["DEFAULT_FLOW_RATES", "TankLevelEnv", "steady_state_inflow", "tank_dynamics"]
+__all__ = [
+    "DEFAULT_FLOW_RATES",
+    "HIDDEN_PARAMETERS",
+    "PLANT_KEYS",
+    "TankLevelEnv",
+    "steady_state_inflow",
+    "tank_dynamics",
+]
 
 DEFAULT_FLOW_RATES = (0.0, 0.5, 1.0, 1.5, 2.0)
+#: the parameters a real controller does not observe (``oracle_observation`` adds them).
+HIDDEN_PARAMETERS = (
+    "outlet_coefficient",
+    "area",
+    "measurement_noise_std",
+    "inflow_disturbance_std",
+)
+#: the oracle keys a tank with drawn quantities writes (what the optimum reads, with ``level``).
+PLANT_KEYS = (
+    "outlet_coefficient",
+    "area",
+    "inflow_disturbance_std",
+    "setpoint_step_at",
+    "setpoint_after_step",
+)
+
+
+def _check_interval(
+    name: str, value: Sequence[float] | None, low: float, high: float, low_open: bool = False
+) -> tuple[float, float] | None:
+    """``(low, high)`` of a ``*_range`` parameter (``None`` when not given), checked."""
+    if value is None:
+        return None
+    bounds = tuple(float(v) for v in value)
+    if len(bounds) != 2 or not bounds[0] <= bounds[1]:
+        raise ValueError(f"{name}={list(value)!r} is invalid: give [low, high] with low <= high")
+    for bound in bounds:
+        check_range(name, bound, low, high, low_open=low_open)
+    return bounds
+
 
 #: batch size from which the observation is written column by column (see ``_observation``).
 _COLUMNS_MIN_NUMEL = 1024
@@ -63,8 +113,14 @@ def tank_dynamics(
 class TankLevelEnv(EngineeringEnv):
     """Batched tank level control (see the module docstring for the physics and the choices).
 
-    Keys: ``observation`` = [measured level, measured level - setpoint, setpoint];
-    ``state`` = level bin; ``level`` = true level (m); ``setpoint`` (m); ``step_count``.
+    Keys: ``observation`` = [measured level, measured level - setpoint, setpoint], then (with
+    ``history_length = H``) the H previous measurements (m, newest first) and the H previous
+    commanded inflows (m^3/s, newest first), then (with ``oracle_observation``) the hidden
+    parameters [outlet coefficient, area, measurement noise std, inflow disturbance std];
+    ``state`` = level bin; ``level`` = true level (m); ``setpoint`` (m); ``step_count``. When a
+    quantity is drawn per episode, the oracle keys ``outlet_coefficient``, ``area``,
+    ``inflow_disturbance_std``, ``setpoint_step_at`` and ``setpoint_after_step`` (shape
+    ``(*batch, 1)``) say which plant each one is, for the optimum (agents read ``observation``).
 
     Args:
         setpoint: target level in m, in ``(0, level_max]``.
@@ -83,6 +139,17 @@ class TankLevelEnv(EngineeringEnv):
         measurement_noise_std: std of the Gaussian noise on the observed level (m, >= 0).
         inflow_disturbance_std: std of the Gaussian disturbance on the inflow (m^3/s, >= 0).
         setpoint_steps: ``[[step, value], ...]``: from ``step`` on, the setpoint is ``value``.
+        setpoint_range: ``[low, high]`` (m): the setpoint drawn per episode (``None``: fixed).
+        outlet_coefficient_range: ``[low, high]``: the outlet coefficient drawn per episode.
+        area_range: ``[low, high]`` (m^2): the area drawn per episode.
+        measurement_noise_std_range: ``[low, high]`` (m): the measurement noise std per episode.
+        inflow_disturbance_std_range: ``[low, high]`` (m^3/s): the disturbance std per episode.
+        setpoint_step_share: share of the episodes (in [0, 1]) with one setpoint step, to a
+            setpoint drawn from ``setpoint_range`` (which it needs).
+        setpoint_step_window: ``[first, last]``: the step at which it happens, uniform.
+        history_length: previous measurements and inflows in the observation (>= 0).
+        oracle_observation: also observe the hidden plant parameters (an oracle, not a real
+            controller: results of an agent trained so carry ``_oracle`` in its name).
         **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions`` (see ``EngineeringEnv``).
     """
 
@@ -108,6 +175,15 @@ class TankLevelEnv(EngineeringEnv):
         measurement_noise_std: float = 0.0,
         inflow_disturbance_std: float = 0.0,
         setpoint_steps: Sequence[Sequence[float]] = (),
+        setpoint_range: Sequence[float] | None = None,
+        outlet_coefficient_range: Sequence[float] | None = None,
+        area_range: Sequence[float] | None = None,
+        measurement_noise_std_range: Sequence[float] | None = None,
+        inflow_disturbance_std_range: Sequence[float] | None = None,
+        setpoint_step_share: float = 0.0,
+        setpoint_step_window: Sequence[int] = (20, 80),
+        history_length: int = 0,
+        oracle_observation: bool = False,
         **kwargs,
     ) -> None:
         params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
@@ -144,6 +220,40 @@ class TankLevelEnv(EngineeringEnv):
             check_range("setpoint_steps step", step, 0, max_steps)
             check_range("setpoint_steps value", value, 0.0, level_max, low_open=True)
             schedule[step:] = [value] * (len(schedule) - step)
+        ranges = {
+            "setpoint": _check_interval("setpoint_range", setpoint_range, 0.0, level_max, True),
+            "outlet_coefficient": _check_interval(
+                "outlet_coefficient_range", outlet_coefficient_range, 0.0, math.inf, True
+            ),
+            "area": _check_interval("area_range", area_range, 0.0, math.inf, True),
+            "measurement_noise_std": _check_interval(
+                "measurement_noise_std_range", measurement_noise_std_range, 0.0, math.inf
+            ),
+            "inflow_disturbance_std": _check_interval(
+                "inflow_disturbance_std_range", inflow_disturbance_std_range, 0.0, math.inf
+            ),
+        }
+        check_range("setpoint_step_share", setpoint_step_share, 0.0, 1.0)
+        window = tuple(int(w) for w in setpoint_step_window)
+        if len(window) != 2 or (
+            setpoint_step_share > 0 and not 1 <= window[0] <= window[1] <= max_steps
+        ):
+            raise ValueError(
+                f"setpoint_step_window={list(setpoint_step_window)!r} is invalid: give [first, "
+                f"last] steps with 1 <= first <= last <= max_steps={max_steps}"
+            )
+        if ranges["setpoint"] is not None and setpoint_steps:
+            raise ValueError(
+                "setpoint_steps and setpoint_range are both given: a drawn setpoint steps with "
+                "setpoint_step_share; drop one of them"
+            )
+        if setpoint_step_share > 0 and ranges["setpoint"] is None:
+            raise ValueError(
+                f"setpoint_step_share={setpoint_step_share!r} needs setpoint_range (the step's "
+                "new setpoint is drawn from it): give env.setpoint_range=[low,high]"
+            )
+        if int(history_length) < 0:
+            raise ValueError(f"history_length={history_length!r} is invalid: it must be >= 0")
 
         self.setpoint = float(setpoint)
         self.area = float(area)
@@ -160,6 +270,12 @@ class TankLevelEnv(EngineeringEnv):
         self.n_level_bins = int(n_level_bins)
         self.measurement_noise_std = float(measurement_noise_std)
         self.inflow_disturbance_std = float(inflow_disturbance_std)
+        #: quantity -> (low, high) of the ones drawn per episode (the training distribution).
+        self.ranges = {name: r for name, r in ranges.items() if r is not None}
+        self.setpoint_step_share = float(setpoint_step_share)
+        self.setpoint_step_window = window
+        self.history_length = int(history_length)
+        self.oracle_observation = bool(oracle_observation)
         super().__init__(params=params, **kwargs)
         #: setpoint in force at each step, shape ``(max_steps + 1,)``.
         self.setpoint_schedule = torch.tensor(schedule, device=self.device)
@@ -169,16 +285,64 @@ class TankLevelEnv(EngineeringEnv):
         self.flow_rates = torch.tensor(flow_rates, device=self.device)
         self.level = torch.zeros(self.batch_size, device=self.device)
         self.measured_level = torch.zeros(self.batch_size, device=self.device)
+        keys = ["level", "measured_level"]
+        if self.history_length:
+            shape = (*self.batch_size, self.history_length)
+            self.measurement_history = torch.zeros(shape, device=self.device)
+            self.inflow_history = torch.zeros(shape, device=self.device)
+            keys += ["measurement_history", "inflow_history"]
+        # The drawn quantities are plant state: an exact resume must restore them.
+        for name in self.ranges:
+            setattr(self, f"drawn_{name}", torch.zeros(self.batch_size, device=self.device))
+            keys.append(f"drawn_{name}")
+        if self.setpoint_step_share > 0:
+            never = torch.full(
+                self.batch_size, self.max_steps + 1, dtype=torch.int64, device=self.device
+            )
+            self.drawn_setpoint_step_at = never
+            self.drawn_setpoint_after_step = torch.zeros(self.batch_size, device=self.device)
+            keys += ["drawn_setpoint_step_at", "drawn_setpoint_after_step"]
+        #: the tensors a checkpoint saves (level, measurement, history, drawn quantities).
+        self.plant_state_keys = tuple(keys)
+
+    @property
+    def varies(self) -> bool:
+        """True when some quantity is drawn per episode (a distribution of plants)."""
+        return bool(self.ranges) or self.setpoint_step_share > 0
 
     @property
     def stochastic(self) -> bool:
         """True when noise or disturbance make the plant stochastic."""
-        return self.measurement_noise_std > 0 or self.inflow_disturbance_std > 0
+        return self.measurement_noisy or self.disturbed
+
+    @property
+    def measurement_noisy(self) -> bool:
+        """True when the measured level may differ from the true one."""
+        noise = self.ranges.get("measurement_noise_std", (0.0, self.measurement_noise_std))
+        return noise[1] > 0
+
+    @property
+    def disturbed(self) -> bool:
+        """True when the actual inflow may differ from the commanded one."""
+        noise = self.ranges.get("inflow_disturbance_std", (0.0, self.inflow_disturbance_std))
+        return noise[1] > 0
+
+    def plant_value(self, name: str) -> float | torch.Tensor:
+        """The plants' ``area``, ``outlet_coefficient``, ``measurement_noise_std`` or
+        ``inflow_disturbance_std``: the drawn tensor (shape ``batch``) or the fixed float."""
+        if name in self.ranges:
+            return getattr(self, f"drawn_{name}")
+        return getattr(self, name)
+
+    @property
+    def n_observations(self) -> int:
+        """Length of the ``observation`` vector."""
+        return 3 + 2 * self.history_length + (4 if self.oracle_observation else 0)
 
     def _make_specs(self) -> None:
         b = self.batch_size
         self.observation_spec = Composite(
-            observation=Unbounded((*b, 3), device=self.device),
+            observation=Unbounded((*b, self.n_observations), device=self.device),
             state=Categorical(self.n_level_bins, shape=b, device=self.device),
             level=Bounded(0.0, self.level_max, (*b, 1), device=self.device),
             setpoint=Unbounded((*b, 1), device=self.device),
@@ -186,6 +350,10 @@ class TankLevelEnv(EngineeringEnv):
             shape=b,
             device=self.device,
         )
+        if self.varies:
+            for key in PLANT_KEYS:
+                dtype = torch.int64 if key == "setpoint_step_at" else torch.float32
+                self.observation_spec[key] = Unbounded((*b, 1), dtype=dtype, device=self.device)
         if self.action_mode == "continuous":
             self.action_spec = Bounded(0.0, self.max_inflow, (*b, 1), device=self.device)
         else:
@@ -211,6 +379,8 @@ class TankLevelEnv(EngineeringEnv):
 
     def current_setpoint(self) -> torch.Tensor:
         """Setpoint in force for each plant now (m)."""
+        if self.varies:
+            return self._drawn_setpoint(self.step_count)
         if self._fixed_setpoint is not None:
             return torch.full(
                 self.step_count.shape,
@@ -222,13 +392,25 @@ class TankLevelEnv(EngineeringEnv):
         # index_select is the same gather as schedule[step], about 4x faster on CPU.
         return self.setpoint_schedule.index_select(0, step.reshape(-1)).reshape(step.shape)
 
+    def _drawn_setpoint(self, step: torch.Tensor) -> torch.Tensor:
+        """The setpoint of each plant at ``step`` (shape ``batch``) when some quantity is drawn."""
+        if "setpoint" in self.ranges:
+            setpoint = self.drawn_setpoint
+        else:
+            index = step.clamp(max=self.max_steps).reshape(-1)
+            setpoint = self.setpoint_schedule.index_select(0, index).reshape(step.shape)
+        if self.setpoint_step_share > 0:
+            stepped = step >= self.drawn_setpoint_step_at
+            setpoint = torch.where(stepped, self.drawn_setpoint_after_step, setpoint)
+        return setpoint
+
     def dynamics(self, level: torch.Tensor, inflow: torch.Tensor) -> torch.Tensor:
-        """:func:`tank_dynamics` with this env's parameters."""
+        """:func:`tank_dynamics` with this env's parameters (the drawn ones: shape ``batch``)."""
         return tank_dynamics(
             level,
             inflow,
-            area=self.area,
-            outlet_coefficient=self.outlet_coefficient,
+            area=self.plant_value("area"),
+            outlet_coefficient=self.plant_value("outlet_coefficient"),
             dt=self.dt,
             level_max=self.level_max,
         )
@@ -241,30 +423,72 @@ class TankLevelEnv(EngineeringEnv):
 
     def _measure(self, mask: torch.Tensor | None = None) -> None:
         measured = self.level
-        if self.measurement_noise_std > 0:
-            measured = (self.level + self._normal(self.measurement_noise_std)).clamp(
-                0.0, self.level_max
-            )
+        if self.measurement_noisy:
+            # A drawn std is a tensor: every plant draws, so the draws of step t are the same
+            # whatever the policy did (common random numbers).
+            std = self.plant_value("measurement_noise_std")
+            measured = (self.level + self._normal(std)).clamp(0.0, self.level_max)
         if mask is None:
             self.measured_level = measured.clone()
         else:
             self.measured_level = torch.where(mask, measured, self.measured_level)
 
+    def _draw(self, name: str, fresh: torch.Tensor, mask: torch.Tensor | None) -> None:
+        old = getattr(self, name)
+        setattr(self, name, fresh.to(old.dtype) if mask is None else torch.where(mask, fresh, old))
+
+    def _draw_plants(self, mask: torch.Tensor | None) -> None:
+        """Draw the per-episode quantities of the plants where ``mask`` is true (all if ``None``)."""
+        for name, (low, high) in self.ranges.items():
+            self._draw(f"drawn_{name}", self._uniform(low, high), mask)
+        if self.setpoint_step_share > 0:
+            low, high = self.ranges["setpoint"]
+            first, last = self.setpoint_step_window
+            has_step = self._uniform(0.0, 1.0) < self.setpoint_step_share
+            at = (first + self._uniform(0.0, 1.0) * (last - first + 1)).floor().clamp(max=last)
+            at = torch.where(has_step, at, torch.full_like(at, self.max_steps + 1))
+            self._draw("drawn_setpoint_step_at", at.long(), mask)
+            self._draw("drawn_setpoint_after_step", self._uniform(low, high), mask)
+
     def _init_state(self, mask: torch.Tensor | None) -> None:
+        if self.varies:
+            self._draw_plants(mask)
         fresh = self._uniform(self.init_level_low, self.init_level_high)
         self.level = fresh if mask is None else torch.where(mask, fresh, self.level)
         self._measure(mask)
+        if self.history_length:
+            # No earlier measurement: the first one repeated; no earlier inflow: 0.
+            repeated = self.measured_level.unsqueeze(-1).expand_as(self.measurement_history)
+            zero = torch.zeros_like(self.inflow_history)
+            if mask is None:
+                self.measurement_history, self.inflow_history = repeated.clone(), zero
+            else:
+                rows = mask.unsqueeze(-1)
+                self.measurement_history = torch.where(rows, repeated, self.measurement_history)
+                self.inflow_history = torch.where(rows, zero, self.inflow_history)
+
+    def _remember(self, inflow: torch.Tensor) -> None:
+        """Push the measurement before this step and the inflow commanded into the history."""
+        self.measurement_history = torch.cat(
+            [self.measured_level.unsqueeze(-1), self.measurement_history[..., :-1]], dim=-1
+        )
+        self.inflow_history = torch.cat(
+            [inflow.unsqueeze(-1), self.inflow_history[..., :-1]], dim=-1
+        )
 
     def _advance(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         inflow = self.inflow_of(action)
         actual = inflow
-        if self.inflow_disturbance_std > 0:
-            actual = (inflow + self._normal(self.inflow_disturbance_std)).clamp(min=0.0)
+        if self.disturbed:
+            std = self.plant_value("inflow_disturbance_std")
+            actual = (inflow + self._normal(std)).clamp(min=0.0)
         # A fixed setpoint enters the reward as a number: the same float32 subtraction as with a
         # tensor full of it, without making and reading one.
         setpoint = self._fixed_setpoint
-        if setpoint is None:
+        if setpoint is None or self.varies:
             setpoint = self.current_setpoint()
+        if self.history_length:
+            self._remember(inflow)
         self.level = self.dynamics(self.level, actual)
         self._measure()
         reward = self.reward_of(self.level, inflow, setpoint)
@@ -285,12 +509,49 @@ class TankLevelEnv(EngineeringEnv):
     def _observe(self) -> dict[str, torch.Tensor]:
         setpoint = self.current_setpoint()
         measured = self.measured_level
-        return {
-            "observation": self._observation(measured, setpoint),
+        observation = self._observation(measured, setpoint)
+        extra = []
+        if self.history_length:
+            extra += [self.measurement_history, self.inflow_history]
+        if self.oracle_observation:
+            extra.append(
+                torch.stack(
+                    [self._as_batch(self.plant_value(name)) for name in HIDDEN_PARAMETERS], dim=-1
+                )
+            )
+        if extra:
+            observation = torch.cat([observation, *extra], dim=-1)
+        out = {
+            "observation": observation,
             "state": self.level_bin(measured),
             "level": self.level.unsqueeze(-1).clone(),
             "setpoint": setpoint.unsqueeze(-1),
             "step_count": self.step_count.unsqueeze(-1).clone(),
+        }
+        if self.varies:
+            out.update({key: value.unsqueeze(-1) for key, value in self.plant_keys().items()})
+        return out
+
+    def _as_batch(self, value: float | torch.Tensor) -> torch.Tensor:
+        if isinstance(value, torch.Tensor):
+            return value.clone()
+        return torch.full(self.batch_size, value, device=self.device)
+
+    def plant_keys(self) -> dict[str, torch.Tensor]:
+        """The oracle keys of the plants (shape ``batch``): which plant each one is this episode."""
+        if self.setpoint_step_share > 0:
+            step_at, after = self.drawn_setpoint_step_at, self.drawn_setpoint_after_step
+        else:
+            step_at = torch.full(
+                self.batch_size, self.max_steps + 1, dtype=torch.int64, device=self.device
+            )
+            after = torch.zeros(self.batch_size, device=self.device)
+        return {
+            "outlet_coefficient": self._as_batch(self.plant_value("outlet_coefficient")),
+            "area": self._as_batch(self.plant_value("area")),
+            "inflow_disturbance_std": self._as_batch(self.plant_value("inflow_disturbance_std")),
+            "setpoint_step_at": step_at.clone(),
+            "setpoint_after_step": after.clone(),
         }
 
     def episode_metrics(self, trajectory, alive):
