@@ -3,6 +3,8 @@
 defaults:
   - evaluate_schema
   - env: tank
+  # A named set of conditions to judge on instead (conditions=tank_grid: conf/conditions/).
+  - conditions: null
   - _self_
 
 hydra:

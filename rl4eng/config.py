@@ -28,6 +28,7 @@ from rl4eng.plants import PLANTS, EngineeringEnv
 
 __all__ = [
     "EVAL_SEED",
+    "ConditionsConfig",
     "EvalConfig",
     "EvaluateConfig",
     "LoggerConfig",
@@ -90,6 +91,27 @@ class EvalConfig:
 
 
 @dataclasses.dataclass
+class ConditionsConfig:
+    """A named set of plants one saved agent is judged on (``conditions=<name>``), each its own.
+
+    A condition's env parameters are the agent's training env's, then ``base``, then its own.
+    """
+
+    #: the set's name (results carry it).
+    name: str = ""
+    #: env parameters of every condition (e.g. the training distribution switched off).
+    base: dict[str, Any] = dataclasses.field(default_factory=dict)
+    #: env parameter -> values: one condition for each combination (their product).
+    grid: dict[str, list[Any]] = dataclasses.field(default_factory=dict)
+    #: how a grid condition's name writes each parameter (``setpoint`` -> ``sp``: ``sp=3``).
+    short_names: dict[str, str] = dataclasses.field(default_factory=dict)
+    #: further conditions by name: condition -> its env parameters.
+    extra: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    #: the conditions drawn side by side in ``conditions.png`` (empty: no figure).
+    figure: list[str] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
 class EvaluateConfig:
     """``python -m rl4eng.evaluate``: baselines (and a saved agent) against the exact optimum."""
 
@@ -101,6 +123,9 @@ class EvaluateConfig:
     tune_seed: int = 12345
     #: a checkpoint of a trained agent to evaluate beside the baselines (``None``: baselines only).
     checkpoint: Optional[str] = None  # noqa: UP045
+    #: judge on a named set of conditions instead of one plant (a choice of the ``conditions``
+    #: group, e.g. ``conditions=tank_grid``; ``None``: the plant of ``env``).
+    conditions: Optional[ConditionsConfig] = None  # noqa: UP045
     #: torch device of the evaluation.
     device: str = "cpu"
     #: torch CPU threads.
@@ -170,5 +195,6 @@ def register_configs() -> None:
     for name, (_, algo_cfg) in AGENTS.items():
         cs.store(group="algo", name=f"{name}_schema", node=algo_cfg)
     cs.store(group="logger", name="logger_schema", node=LoggerConfig)
+    cs.store(group="conditions", name="conditions_schema", node=ConditionsConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
     cs.store(name="train_schema", node=TrainConfig)

@@ -14,6 +14,7 @@ Command line (Hydra)::
 
     python -m rl4eng.evaluate env=tank                    # baselines vs optimum
     python -m rl4eng.evaluate checkpoint=outputs/.../checkpoint.pt   # a trained agent beside them
+    python -m rl4eng.evaluate checkpoint=RUN conditions=tank_grid    # ... on a grid of conditions
 
 writes ``results.json``, ``comparison.md`` and the plots into the run folder.
 """
@@ -25,6 +26,7 @@ if __name__ == "__main__":  # the command: before the 3 s of imports, Ctrl-C exi
 
     exit_quietly_on_interrupt()
 
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -41,13 +43,16 @@ from rl4eng.errors import ConfigError
 from rl4eng.io import write_json
 from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
 from rl4eng.seeding import derive_seed
-from rl4eng.stats import bootstrap_ci, score
+from rl4eng.stats import bootstrap_ci, paired_win_probability, score
 
 __all__ = [
     "Evaluation",
     "PolicyResult",
     "comparison_table",
+    "condition_params",
+    "conditions_table",
     "evaluate",
+    "evaluate_conditions",
     "reference_policies",
     "rollout_episodes",
     "score_against",
@@ -190,7 +195,11 @@ def evaluate(
 
 
 def reference_policies(
-    env: EngineeringEnv, *, tune_seed: int = 12345, trained_on: EngineeringEnv | None = None
+    env: EngineeringEnv,
+    *,
+    tune_seed: int = 12345,
+    trained_on: EngineeringEnv | None = None,
+    retune: bool = True,
 ) -> dict[str, Any]:
     """Every baseline of ``env``'s plant and its optimum, by their result names.
 
@@ -200,9 +209,16 @@ def reference_policies(
         trained_on: the plant an agent was trained on, when ``env`` differs from it. Each tuned
             baseline then also appears as ``<name>_frozen``: tuned for the training plant, the
             same handicap the frozen agent has, beside the one re-tuned for ``env``.
+        retune: ``False`` (with ``trained_on``): the tuned baselines are only those tuned on
+            ``trained_on``, under their own names (a held-out condition: the controllers are
+            tuned on the training plants, like the agent).
     """
     plant = plant_of(env)
     seed = derive_seed(tune_seed, "tune") % (2**31)
+    if trained_on is not None and not retune:
+        policies = dict(plant.baselines(env, tune_seed=seed, tuned_on=trained_on))
+        policies["optimal"] = plant.optimum(env)
+        return policies
     policies = dict(plant.baselines(env, tune_seed=seed))
     if trained_on is not None:
         frozen = plant.baselines(env, tune_seed=seed, tuned_on=trained_on)
@@ -229,7 +245,7 @@ def comparison_table(plant: Plant, summary: Mapping[str, Mapping[str, Any]]) -> 
 
     for name, entry in sorted(summary.items(), key=order):
         lo, hi = entry["return_ci95"]
-        row = [f"`{name}`", f"{entry['return_mean']:.3f} [{lo:.3f}, {hi:.3f}]"]
+        row = [_policy_label(name, entry), f"{entry['return_mean']:.3f} [{lo:.3f}, {hi:.3f}]"]
         value = entry.get("score")
         if value is None:
             row.append("–")
@@ -242,6 +258,12 @@ def comparison_table(plant: Plant, summary: Mapping[str, Mapping[str, Any]]) -> 
             row.append(metric.fmt.format(value) if ok else "–")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _policy_label(name: str, entry: Mapping[str, Any]) -> str:
+    """``name`` in backticks, and what it is where its label says more (``optimal`` (oracle: ...))."""
+    label = entry.get("label") or name
+    return f"`{name}`" if label == name else f"`{name}` {label.removeprefix(name).strip()}"
 
 
 def plant_changes(trained: Mapping[str, Any], judged: Mapping[str, Any]) -> dict[str, list[Any]]:
@@ -273,6 +295,9 @@ def write_outputs(
     results["reference"] = evaluation.reference
     results["optimal_is_exact"] = plant.optimum_is_exact(env)
     results["optimal_note"] = plant.optimum_note(env)
+    results["optimal_label"] = plant.optimum_label(env)
+    if "optimal" in summary:
+        summary["optimal"]["label"] = results["optimal_label"]
     results["policies"] = summary
     table = comparison_table(plant, summary)
     title = f"# {plant.title}: paired comparison on {evaluation.episodes} evaluation starts\n\n"
@@ -308,6 +333,226 @@ def changed_plant_line(changed: Mapping[str, list[Any]]) -> str:
     )
 
 
+# ---------------------------------------------------------------------------------- condition sets
+def _show_value(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def condition_params(conditions: Any) -> dict[str, dict[str, Any]]:
+    """The conditions of a ``conditions`` config, by name: each one's own env parameters.
+
+    The ``grid`` gives one condition per combination of its values, named from them
+    (``sp=3 k=0.4 noise=0`` with ``short_names``); ``extra`` adds conditions by name.
+    """
+    from omegaconf import OmegaConf
+
+    if OmegaConf.is_config(conditions):
+        conditions = OmegaConf.to_container(conditions, resolve=True)
+    grid = dict(conditions.get("grid") or {})
+    short = dict(conditions.get("short_names") or {})
+    out: dict[str, dict[str, Any]] = {}
+    for values in itertools.product(*grid.values()):
+        params = dict(zip(grid, values, strict=True))
+        name = " ".join(f"{short.get(k, k)}={_show_value(v)}" for k, v in params.items())
+        out[name] = params
+    for name, params in (conditions.get("extra") or {}).items():
+        if name in out:
+            raise ConfigError(f"conditions.extra.{name} is also a grid condition: rename it")
+        out[str(name)] = dict(params or {})
+    if not out:
+        raise ConfigError("the conditions set is empty: give conditions.grid or conditions.extra")
+    return out
+
+
+def _condition_envs(
+    conditions: Any, base_params: Mapping[str, Any]
+) -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:
+    """name -> (the condition's own parameters, the full env config it is judged on)."""
+    from omegaconf import OmegaConf
+
+    common = conditions.get("base") or {}
+    if OmegaConf.is_config(common):
+        common = OmegaConf.to_container(common, resolve=True)
+    known = set(base_params)
+    out = {}
+    for name, own in condition_params(conditions).items():
+        unknown = sorted(set(common) - known) + sorted(set(own) - known)
+        if unknown:
+            raise ConfigError(
+                f"condition {name!r}: {', '.join(unknown)} is not a parameter of "
+                f"env={base_params.get('name')}: `python -m rl4eng.evaluate "
+                f"env={base_params.get('name')} --cfg job` lists them"
+            )
+        out[name] = (own, {**base_params, **common, **own})
+    return out
+
+
+def conditions_table(results: Mapping[str, Any]) -> str:
+    """Markdown table of a condition set: condition by policy (scores), worst condition last.
+
+    Rows are sorted by the lead policy's score (the agent, else the first tuned baseline), best
+    first; the columns are the lead and the plant's tuned baselines (``results["compared"]``; the
+    others are in ``results.json``), then the probability that the agent beats each of them on a
+    paired start, then what 1 is.
+    """
+    conditions = results["conditions"]
+    lead = results["lead"]
+    shown = list(results["compared"])
+    beaten = [n for n in shown if n != lead] if results.get("agent") else []
+    header = ["condition", *[f"`{n}`" for n in shown]]
+    header += [f"P(`{lead}` > `{b}`)" for b in beaten] + ["1 = (score against)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+    def lead_score(item) -> float:
+        value = item[1]["policies"].get(lead, {}).get("score")
+        return -math.inf if value is None else value
+
+    for name, entry in sorted(conditions.items(), key=lead_score, reverse=True):
+        policies = entry["policies"]
+        row = [name]
+        for n in shown:
+            value = policies.get(n, {}).get("score")
+            row.append("–" if value is None else f"{value:.3f}")
+        for b in beaten:
+            p = policies[lead].get("p_beats", {}).get(b)
+            row.append("–" if p is None else f"{p:.2f}")
+        row.append(f"`{entry['optimal_label']}`")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_conditions(cfg, out_dir: Path) -> dict[str, Any]:
+    """``python -m rl4eng.evaluate [checkpoint=RUN] conditions=<set>``: one agent, many plants.
+
+    Each condition is its own plant (the agent's training env, then the set's ``base``, then the
+    condition's parameters), evaluated on the same paired starts (``eval.seed``) with the plant's
+    baselines *tuned on the training env* (the agent's footing: nothing is re-tuned for a held-out
+    condition) and the condition's own optimum (exact, or an oracle bound, as labelled). Without a
+    checkpoint, the baselines alone on ``env``'s conditions.
+
+    Writes ``results.json`` (``conditions.<name>.params`` and ``.policies.<policy>.score``,
+    return, metrics, and the agent's ``p_beats`` per baseline), ``comparison.md`` and, for the
+    set's ``figure`` conditions, ``conditions.png``; prints the table.
+    """
+    from omegaconf import OmegaConf
+
+    agent = None
+    if cfg.checkpoint is not None:
+        payload = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
+        agent, trained, judged = _judged_envs(cfg, payload)
+        tune_seed, run_seed = payload["config"]["tune_seed"], int(payload["config"]["seed"])
+    else:
+        trained = judged = OmegaConf.to_container(cfg.env, resolve=True)
+        tune_seed, run_seed = cfg.tune_seed, None
+    train_env = build_env(trained, batch_size=1, device=cfg.device)
+    plant = plant_of(train_env)
+    envs = _condition_envs(cfg.conditions, judged)
+    agent_key = None
+    if agent is not None:
+        # An agent that observes the hidden parameters is an oracle too, and is named so.
+        agent_key = f"{agent.name}_oracle" if trained.get("oracle_observation") else agent.name
+    conditions: dict[str, Any] = {}
+    trajectories: dict[str, dict[str, Any]] = {}
+    cond_envs: dict[str, EngineeringEnv] = {}
+    figure = set(cfg.conditions.get("figure") or [])
+    for name, (own, params) in envs.items():
+        try:
+            env = build_env(params, batch_size=1, device=cfg.device)
+        except ConfigError as exc:
+            raise ConfigError(f"condition {name!r}: {exc}") from None
+        if agent is not None:
+            problem = plant.variant_error(train_env, env, reads=tuple(agent.eval_policy.in_keys))
+            if problem is not None:
+                raise ConfigError(
+                    f"condition {name!r}: the agent of checkpoint={cfg.checkpoint} cannot act on "
+                    f"it: {problem}; change only parameters that keep what the agent observes"
+                )
+        policies = reference_policies(env, tune_seed=tune_seed, trained_on=train_env, retune=False)
+        if agent is not None:
+            policies[agent_key] = agent.eval_policy
+        keep = bool(cfg.eval.plots) and name in figure
+        evaluation = evaluate(
+            policies, env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=keep
+        )
+        summary = evaluation.summary()
+        if agent_key is not None:
+            mine = summary[agent_key]["returns"]
+            summary[agent_key]["p_beats"] = {
+                other: paired_win_probability(mine, entry["returns"])
+                for other, entry in summary.items()
+                if other not in (agent_key, "optimal")
+            }
+        cond_plant = plant_of(env)
+        summary["optimal"]["label"] = cond_plant.optimum_label(env)
+        conditions[name] = {
+            "params": own,
+            "env_params": params,
+            "optimal_is_exact": cond_plant.optimum_is_exact(env),
+            "optimal_label": cond_plant.optimum_label(env),
+            "optimal_note": cond_plant.optimum_note(env),
+            "policies": summary,
+        }
+        if keep:
+            trajectories[name] = {
+                "trajectories": {n: r.trajectory for n, r in evaluation.results.items()},
+                "alive": {n: r.alive for n, r in evaluation.results.items()},
+            }
+            cond_envs[name] = env
+    lead = agent_key or next(iter(plant.tuned_baselines), plant.reference)
+    first = next(iter(conditions.values()))["policies"]
+    compared = [n for n in dict.fromkeys([lead, *plant.tuned_baselines]) if n in first]
+    results: dict[str, Any] = {
+        "env": train_env.name,
+        "algo": None if agent is None else agent.name,
+        "agent": agent_key,
+        "lead": lead,
+        "compared": compared,
+        "seed": run_seed,
+        "checkpoint": None if agent is None else str(resolve_checkpoint(cfg.checkpoint)),
+        "conditions_name": cfg.conditions.get("name") or None,
+        "train_env_params": trained,
+        "plant": plant.describe(),
+        "eval": {"episodes": int(cfg.eval.episodes), "seed": int(cfg.eval.seed)},
+        "reference": plant.reference,
+        "conditions": conditions,
+    }
+    scores = {n: c["policies"].get(lead, {}).get("score") for n, c in conditions.items()}
+    finite = {n: v for n, v in scores.items() if v is not None}
+    results["worst_condition"] = min(finite, key=finite.get) if finite else None
+    table = conditions_table(results)
+    who = f"`{agent_key}` (trained on env={train_env.name})" if agent_key else "the baselines"
+    title = (
+        f"# {plant.title}: {who} on {len(conditions)} conditions"
+        f"{' (' + results['conditions_name'] + ')' if results['conditions_name'] else ''}, "
+        f"{cfg.eval.episodes} paired evaluation starts each\n\n"
+    )
+    note = (
+        f"Score: 0 = `{plant.reference}`, 1 = the condition's `optimal` (last column: an exact "
+        "DP, or an oracle bound where it says so). Every baseline is tuned on the training env, "
+        "not on the condition. P(a > b): the share of starts on which a beats b.\n\n"
+    )
+    notes = sorted({c["optimal_note"] for c in conditions.values() if c["optimal_note"]})
+    note += "".join(f"{n}\n\n" for n in notes)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if trajectories:
+        order = [n for n in (cfg.conditions.get("figure") or []) if n in trajectories]
+        written = plant.plot_conditions(
+            {n: cond_envs[n] for n in order},
+            {n: trajectories[n]["trajectories"] for n in order},
+            {n: trajectories[n]["alive"] for n in order},
+            out_dir / "conditions.png",
+            lead=lead,
+        )
+        results["plots"] = [Path(p).name for p in written]
+    (out_dir / "comparison.md").write_text(title + note + table)
+    write_json(out_dir / "results.json", results)
+    print(table, end="")
+    for line in notes:
+        print(line.replace("**", ""))
+    print(f"results written to {out_dir}")
+    return results
+
+
 # ---------------------------------------------------------------------------------- the command
 def validate(cfg) -> None:
     """Raise ``ConfigError`` for evaluation settings that cannot work (before any work starts)."""
@@ -319,8 +564,18 @@ def validate(cfg) -> None:
             raise ConfigError(f"{key}={value} is invalid: it must be {rule}")
     if cfg.checkpoint is None:
         build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
+        judged = None
     else:
-        _judged_envs(cfg, load_checkpoint(cfg.checkpoint))
+        _, _, judged = _judged_envs(cfg, load_checkpoint(cfg.checkpoint))
+    if cfg.get("conditions") is not None:
+        from omegaconf import OmegaConf
+
+        base = judged if judged is not None else OmegaConf.to_container(cfg.env, resolve=True)
+        for name, (_, params) in _condition_envs(cfg.conditions, base).items():
+            try:
+                build_env(params, batch_size=1)
+            except ConfigError as exc:
+                raise ConfigError(f"condition {name!r}: {exc}") from None
 
 
 def prepare_checkpoint(args: list[str]) -> list[str]:
@@ -436,6 +691,13 @@ def _evaluate_job(cfg) -> float | None:
 
     out_dir = run_dir()
     torch.set_num_threads(cfg.threads)
+    if cfg.get("conditions") is not None:
+        results = evaluate_conditions(cfg, out_dir)
+        agent = results["agent"]
+        worst = results["worst_condition"]
+        if agent is None or worst is None:
+            return None
+        return results["conditions"][worst]["policies"][agent]["score"]
     if cfg.checkpoint is not None:
         return evaluate_checkpoint(cfg, out_dir)
     env = build_env(cfg.env, batch_size=1, device=cfg.device)

@@ -298,9 +298,14 @@ def test_tank_with_noise_is_evaluated_against_its_baselines(
     assert code == 0
     results = json.loads((out / "results.json").read_text())
     assert {"pid", "pid_tuned", "random"} <= set(results["policies"])
-    # The DP cannot be exact on a noisy plant: the results must say so.
-    assert results["optimal_is_exact"] is False
-    assert "not a bound" in (out / "comparison.md").read_text()
+    if "measurement_noise" in extra:
+        # No exact optimum of a noisy measurement: `optimal` reads the true level, and says so.
+        assert results["optimal_is_exact"] is False
+        assert results["optimal_label"] == "optimal (oracle: reads the true level)"
+        assert "`optimal` (oracle: reads the true level)" in (out / "comparison.md").read_text()
+    else:
+        # An inflow disturbance: the stochastic DP (quadrature over the disturbance) is exact.
+        assert results["optimal_is_exact"] is True and results["optimal_label"] == "optimal"
 
 
 # ------------------------------------------------------------------ rl4eng.stats

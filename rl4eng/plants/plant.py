@@ -158,6 +158,21 @@ class Plant:
         """Write the plant's trajectory figure(s) into ``out_dir``; return their paths."""
         return []
 
+    def plot_conditions(
+        self,
+        envs: Mapping[str, EngineeringEnv],
+        trajectories: Mapping[str, Mapping[str, TensorDictBase]],
+        alive: Mapping[str, Mapping[str, torch.Tensor]],
+        path: Path,
+        *,
+        lead: str,
+    ) -> list[Path]:
+        """Draw a few conditions side by side (condition -> policy -> trajectory) into ``path``.
+
+        ``lead``: the policy the figure is about (the agent). Returns the paths written.
+        """
+        return []
+
     def observation_bounds(self, env: EngineeringEnv) -> tuple[np.ndarray, np.ndarray] | None:
         """Finite bounds of the ``observation`` vector for Gymnasium (``None``: unbounded)."""
         return None

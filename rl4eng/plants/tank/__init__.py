@@ -18,7 +18,7 @@ from rl4eng.plants.plant import Metric, Plant, QualityTarget
 from rl4eng.plants.registry import register_plant
 from rl4eng.plants.tank.baselines import PIDPolicy, chapter_pid
 from rl4eng.plants.tank.env import TankLevelEnv, steady_state_inflow, tank_dynamics
-from rl4eng.plants.tank.figures import plot_tank_trajectories
+from rl4eng.plants.tank.figures import plot_tank_conditions, plot_tank_trajectories
 from rl4eng.plants.tank.optimal import TankOptimal
 from rl4eng.plants.tank.tuning import tuned_pid
 from rl4eng.random_policy import RandomPolicy
@@ -105,10 +105,21 @@ class TankPlant(Plant):
                 + " reading its true level, a bound on what a controller of the measurement can "
                 "do. Scores are against this bound."
             )
+        if len(set(env.setpoint_schedule.tolist())) > 1:
+            return (
+                "**The setpoint steps**: `optimal` knows the schedule in advance (the exact optimum "
+                "of the plant with its schedule), a preview that controllers of the current "
+                "setpoint do not have."
+            )
         return None
 
     def plot_trajectories(self, env, trajectories, alive, out_dir, *, policies):
         return [plot_tank_trajectories(env, trajectories, alive, out_dir / "trajectories.png")]
+
+    def plot_conditions(self, envs, trajectories, alive, path, *, lead):
+        """The lead policy (the agent), ``pid_tuned`` and ``mpc`` against the setpoint."""
+        drawn = list(dict.fromkeys([lead, "pid_tuned", "mpc"]))
+        return [plot_tank_conditions(envs, trajectories, alive, path, policies=drawn)]
 
     def observation_bounds(self, env):
         # [measured level, measured - setpoint, setpoint]: the env clips the (measured) level to

@@ -100,3 +100,82 @@ def plot_tank_trajectories(
         ax_flow.set_ylim(-0.05 * max_inflow, 1.08 * max_inflow)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_tank_conditions(
+    envs: Mapping[str, Any],
+    trajectories: Mapping[str, Mapping[str, TensorDictBase]],
+    alive: Mapping[str, Mapping[str, torch.Tensor]],
+    path: str | Path,
+    *,
+    policies: list[str],
+    episode: int = 0,
+) -> Path:
+    """A few conditions side by side: the level and inflow of some policies against the setpoint.
+
+    One column per condition (its name as the title), the level (m) on top with the setpoint as
+    a red dashed step line, the commanded inflow (m^3/s) below; every condition from the same
+    start (the evaluation starts are paired across conditions).
+
+    Args:
+        envs: condition name -> its tank env (for ``dt`` and the inflow of an action).
+        trajectories: condition name -> policy name -> TensorDict ``(episodes, T)``.
+        alive: condition name -> policy name -> bool ``(episodes, T)``.
+        path: PNG file to write.
+        policies: the policies drawn (those a condition lacks are skipped).
+        episode: which start to draw.
+
+    Returns:
+        The path written.
+    """
+    names = list(trajectories)
+    fig, axes = plt.subplots(
+        2,
+        len(names),
+        figsize=(3.4 * len(names) + 1.6, 5.2),
+        sharex=True,
+        sharey="row",
+        squeeze=False,
+        gridspec_kw={"height_ratios": [3, 2]},
+    )
+    for column, name in enumerate(names):
+        env, ax_level, ax_flow = envs[name], axes[0, column], axes[1, column]
+        check_episode(trajectories[name], episode)
+        dt = float(env.dt)
+        setpoint_drawn = False
+        for policy in policies:
+            traj = trajectories[name].get(policy)
+            if traj is None:
+                continue
+            n = steps_alive(alive[name], policy, episode, traj.batch_size[1])
+            ep = traj[episode, :n]
+            level = np.concatenate(
+                [to_numpy(ep["level"][:1, 0]), to_numpy(ep["next", "level"][:, 0])]
+            )
+            time = np.arange(n + 1) * dt
+            if not setpoint_drawn:
+                sp = to_numpy(ep["setpoint"][:, 0])
+                ax_level.step(
+                    time,
+                    np.append(sp, sp[-1]),
+                    where="post",
+                    color="red",
+                    linestyle="--",
+                    linewidth=1.2,
+                    label="setpoint",
+                )
+                setpoint_drawn = True
+            style = policy_style(policy)
+            ax_level.plot(time, level, label=policy, linewidth=1.6, **style)
+            inflow = to_numpy(env._inflow_history(ep))
+            ax_flow.step(time, np.append(inflow, inflow[-1]), where="post", linewidth=1.2, **style)
+        ax_level.set_title(name, fontsize=10)
+        ax_level.grid(True, alpha=0.3)
+        ax_flow.grid(True, alpha=0.3)
+        ax_flow.set_xlabel("time (s)")
+        ax_flow.set_ylim(-0.05 * env.max_inflow, 1.08 * env.max_inflow)
+    axes[0, 0].set_ylabel("level h (m)")
+    axes[1, 0].set_ylabel("inflow $F_{in}$ (m$^3$/s)")
+    legend(axes[0, -1], loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    fig.tight_layout()
+    return save_figure(fig, path)
