@@ -1,4 +1,4 @@
-"""``python -m rl4eng.bench {quality,speed,sb3} [options]``: run one benchmark."""
+"""``python -m rl4eng.bench {quality,conditions,speed,sb3} [options]``: run one benchmark."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import sys
 
 BENCHMARKS = {
     "quality": "rl4eng.bench.quality",
+    "conditions": "rl4eng.bench.conditions",
     "speed": "rl4eng.bench.speed",
     "sb3": "rl4eng.bench.sb3",
 }

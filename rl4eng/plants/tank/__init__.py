@@ -123,11 +123,12 @@ class TankPlant(Plant):
 
     def observation_bounds(self, env):
         # [measured level, measured - setpoint, setpoint]: the env clips the (measured) level to
-        # [0, level_max] and every setpoint lies in (0, level_max]; then the measurements and the
-        # commanded inflows of the history, in [0, level_max] and [0, max_inflow].
+        # [0, level_max] and every setpoint lies in (0, level_max]; then the changes of the
+        # measurement since the earlier ones, in [-level_max, level_max], and the commanded
+        # inflows, in [0, max_inflow].
         if env.oracle_observation:
             return None  # the hidden parameters have no natural bound
         top, h = env.level_max, env.history_length
-        low = [0.0, -top, 0.0] + [0.0] * (2 * h)
+        low = [0.0, -top, 0.0] + [-top] * h + [0.0] * h
         high = [top, top, top] + [top] * h + [env.max_inflow] * h
         return np.array(low, np.float32), np.array(high, np.float32)

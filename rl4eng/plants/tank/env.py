@@ -30,7 +30,8 @@ coefficient, the area, the measurement noise std and the inflow disturbance std;
 of the batch shape (``drawn_<name>``) and part of the plant state a checkpoint saves.
 
 **What a real controller observes**: with ``history_length = H > 0`` the observation also holds
-the last H measurements and the last H commanded inflows, enough to infer the plant it is on;
+the last H measurements (as the changes since each) and the last H commanded inflows, enough to
+infer the plant it is on;
 the hidden parameters (outlet coefficient, area, noise levels) are observed only with
 ``oracle_observation=True``.
 """
@@ -114,8 +115,9 @@ class TankLevelEnv(EngineeringEnv):
     """Batched tank level control (see the module docstring for the physics and the choices).
 
     Keys: ``observation`` = [measured level, measured level - setpoint, setpoint], then (with
-    ``history_length = H``) the H previous measurements (m, newest first) and the H previous
-    commanded inflows (m^3/s, newest first), then (with ``oracle_observation``) the hidden
+    ``history_length = H``) the change of the measurement since each of the H previous ones
+    (``y_t - y_{t-i}``, m, newest first) and the H previous commanded inflows (m^3/s, newest
+    first), then (with ``oracle_observation``) the hidden
     parameters [outlet coefficient, area, measurement noise std, inflow disturbance std];
     ``state`` = level bin; ``level`` = true level (m); ``setpoint`` (m); ``step_count``. When a
     quantity is drawn per episode, the oracle keys ``outlet_coefficient``, ``area``,
@@ -512,7 +514,11 @@ class TankLevelEnv(EngineeringEnv):
         observation = self._observation(measured, setpoint)
         extra = []
         if self.history_length:
-            extra += [self.measurement_history, self.inflow_history]
+            # The changes since the earlier measurements, not the levels themselves: the same
+            # information, but the small differences that reveal the plant are not buried in a
+            # large common level (which a network's first layer would have to cancel exactly).
+            change = measured.unsqueeze(-1) - self.measurement_history
+            extra += [change, self.inflow_history]
         if self.oracle_observation:
             extra.append(
                 torch.stack(

@@ -1,0 +1,334 @@
+"""``python -m rl4eng.bench conditions``: train for a distribution of tanks, judge on a held-out grid.
+
+Trains ``env=tank_varying`` with every algorithm of ``--algos`` (default ppo and dqn, each with
+its defaults from ``conf/env_algo/tank_varying_<algo>.yaml``) on ``--seeds`` seeds in one Hydra
+multirun, then judges every saved agent on the condition grid (``python -m rl4eng.evaluate
+checkpoint=RUN conditions=tank_grid``, ``--jobs`` at a time), and writes ``conditions.md``: per
+algorithm, the condition-by-policy table of the mean score over seeds (worst condition at the
+bottom) and the targets of the issue with PASS/FAIL::
+
+    python -m rl4eng.bench conditions                       # 10 runs, then 10 grid evaluations
+    python -m rl4eng.bench conditions --algos ppo --seeds 3 --out outputs/bench/conditions/x
+    python -m rl4eng.bench conditions --tiny --seeds 2      # smoke test of the whole path
+
+Nothing is chosen here: the defaults were chosen on the training distribution (periodic
+evaluation), never on this grid. The targets (PPO, mean over seeds):
+
+* noise-free conditions inside the training ranges: mean score >= 0.98, worst >= 0.95, and
+  P(ppo > pid_tuned) > 0.5 on each;
+* outlet coefficient 0.4 or 0.6 (the plant differs from the MPC's nominal model): P(ppo > mpc)
+  > 0.5 on each;
+* measurement noise: P(ppo > pid_tuned) > 0.5 and P(ppo > mpc) > 0.5 on each;
+* outside the training ranges (area 2): reported.
+
+Exit status: 0 when every target passes (always with ``--tiny``), 1 when one fails, 2 when the
+runs could not be made.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rl4eng.bench.quality import _cores, _joblib_installed, _quote
+
+__all__ = ["TargetResult", "aggregate", "check_targets", "main"]
+
+#: the overrides of ``--tiny``: budgets that finish in seconds per run.
+TINY_TRAIN = (
+    "algo.total_frames=4096",
+    "algo.eval_interval=2048",
+    "eval.episodes=20",
+    "periodic_eval_episodes=10",
+    "eval.plots=false",
+)
+TINY_EVAL = ("eval.episodes=20", "eval.plots=false")
+
+
+# ---------------------------------------------------------------------------------- aggregating
+def aggregate(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One algorithm's grid results over seeds: per condition, the mean of each policy's score.
+
+    Args:
+        runs: the ``results.json`` of ``rl4eng.evaluate ... conditions=...`` for each seed.
+
+    Returns:
+        ``{"agent", "seeds", "compared", "conditions": {name: {"params", "env_params",
+        "optimal_label", "scores": {policy: mean}, "p_beats": {baseline: mean}, "seed_scores":
+        [...]}}}``.
+    """
+    first = runs[0]
+    agent = first["agent"]
+    out: dict[str, Any] = {"agent": agent, "seeds": [r["seed"] for r in runs]}
+    out["compared"] = list(first["compared"])
+    out["train_env_params"] = first["train_env_params"]
+    conditions: dict[str, Any] = {}
+    for name, entry in first["conditions"].items():
+        per_seed = [r["conditions"][name]["policies"] for r in runs]
+        scores = {
+            policy: float(np.mean([p[policy]["score"] for p in per_seed]))
+            for policy in entry["policies"]
+            if all(p.get(policy, {}).get("score") is not None for p in per_seed)
+        }
+        p_beats = {
+            other: float(np.mean([p[agent]["p_beats"][other] for p in per_seed]))
+            for other in entry["policies"][agent]["p_beats"]
+        }
+        conditions[name] = {
+            "params": entry["params"],
+            "env_params": entry["env_params"],
+            "optimal_label": entry["optimal_label"],
+            "scores": scores,
+            "p_beats": p_beats,
+            "seed_scores": [p[agent]["score"] for p in per_seed],
+        }
+    out["conditions"] = conditions
+    return out
+
+
+def table(summary: dict[str, Any]) -> str:
+    """Markdown: condition by policy (mean score over seeds), worst condition of the agent last."""
+    agent, compared = summary["agent"], summary["compared"]
+    others = [c for c in compared if c != agent]
+    n = len(summary["seeds"])
+    header = ["condition", f"`{agent}` ({n} seeds)", *[f"`{c}`" for c in others]]
+    header += [f"P(`{agent}` > `{c}`)" for c in others] + ["1 = (score against)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    rows = sorted(
+        summary["conditions"].items(), key=lambda item: item[1]["scores"][agent], reverse=True
+    )
+    for name, entry in rows:
+        row = [name] + [f"{entry['scores'].get(c, math.nan):.3f}" for c in compared]
+        row += [f"{entry['p_beats'].get(c, math.nan):.2f}" for c in others]
+        row.append(f"`{entry['optimal_label']}`")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------- the targets
+def _inside_training_ranges(env_params: dict[str, Any], train: dict[str, Any]) -> bool:
+    for key, bounds in train.items():
+        if key.endswith("_range") and bounds is not None:
+            value = env_params.get(key.removesuffix("_range"))
+            if value is not None and not bounds[0] <= value <= bounds[1]:
+                return False
+    return True
+
+
+def _noise_free(env_params: dict[str, Any]) -> bool:
+    return not env_params.get("measurement_noise_std") and not env_params.get(
+        "inflow_disturbance_std"
+    )
+
+
+class TargetResult(dict):
+    """One target: ``target``, ``measured`` (text), ``passed`` (``None``: reported only)."""
+
+
+def check_targets(summary: dict[str, Any]) -> list[TargetResult]:
+    """The issue's targets of one algorithm's grid summary (see the module docstring)."""
+    agent, conditions = summary["agent"], summary["conditions"]
+    train = summary["train_env_params"]
+    results: list[TargetResult] = []
+
+    def row(target: str, measured: str, passed: bool | None) -> None:
+        results.append(TargetResult(target=target, measured=measured, passed=passed))
+
+    clean = {
+        n: c
+        for n, c in conditions.items()
+        if _noise_free(c["env_params"]) and _inside_training_ranges(c["env_params"], train)
+    }
+    if clean:
+        scores = {n: c["scores"][agent] for n, c in clean.items()}
+        mean, worst = float(np.mean(list(scores.values()))), min(scores, key=scores.get)
+        row(
+            f"noise-free, inside the training ranges ({len(clean)}): mean score >= 0.98",
+            f"{mean:.3f}",
+            mean >= 0.98,
+        )
+        row("... worst condition >= 0.95", f"{scores[worst]:.3f} ({worst})", scores[worst] >= 0.95)
+        lost = {n: c["p_beats"].get("pid_tuned", math.nan) for n, c in clean.items()}
+        bad = [f"{n}: {p:.2f}" for n, p in lost.items() if not p > 0.5]
+        row(
+            "... P(> `pid_tuned`) > 0.5 on each",
+            "all" if not bad else f"{len(lost) - len(bad)}/{len(lost)}; not: " + ", ".join(bad),
+            not bad,
+        )
+    wrong_model = {
+        n: c
+        for n, c in conditions.items()
+        if c["env_params"].get("outlet_coefficient") not in (None, 0.5)
+    }
+    if wrong_model:
+        beats = {n: c["p_beats"].get("mpc", math.nan) for n, c in wrong_model.items()}
+        bad = [f"{n}: {p:.2f}" for n, p in beats.items() if not p > 0.5]
+        row(
+            f"outlet 0.4 or 0.6 ({len(beats)}): P(> `mpc`) > 0.5 on each",
+            "all" if not bad else f"{len(beats) - len(bad)}/{len(beats)}; not: " + ", ".join(bad),
+            not bad,
+        )
+    noisy = {n: c for n, c in conditions.items() if c["env_params"].get("measurement_noise_std")}
+    for baseline in ("pid_tuned", "mpc"):
+        if not noisy:
+            break
+        beats = {n: c["p_beats"].get(baseline, math.nan) for n, c in noisy.items()}
+        bad = [f"{n}: {p:.2f}" for n, p in beats.items() if not p > 0.5]
+        row(
+            f"measurement noise ({len(beats)}): P(> `{baseline}`) > 0.5 on each",
+            "all" if not bad else f"{len(beats) - len(bad)}/{len(beats)}; not: " + ", ".join(bad),
+            not bad,
+        )
+    outside = {
+        n: c for n, c in conditions.items() if not _inside_training_ranges(c["env_params"], train)
+    }
+    for name, c in outside.items():
+        scores = c["scores"]
+        text = ", ".join(f"{p} {scores[p]:.3f}" for p in summary["compared"] if p in scores)
+        row(f"outside the training ranges: {name} (reported)", text, None)
+    return results
+
+
+def targets_table(algo: str, results: Sequence[TargetResult]) -> str:
+    lines = ["| algo | target | measured (mean over seeds) | result |", "|---|---|---|---|"]
+    for r in results:
+        verdict = "reported" if r["passed"] is None else ("**PASS**" if r["passed"] else "**FAIL**")
+        lines.append(f"| {algo} | {r['target']} | {r['measured']} | {verdict} |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------- the command
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m rl4eng.bench conditions",
+        description="Train env=tank_varying over seeds, judge every agent on a condition grid, "
+        "and check the targets.",
+    )
+    parser.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 (default 5)")
+    parser.add_argument("--algos", nargs="+", default=["ppo", "dqn"], help="default: ppo dqn")
+    parser.add_argument("--conditions", default="tank_grid", help="the conditions set")
+    parser.add_argument("--out", type=Path, help="default outputs/bench/conditions/<date>_<time>")
+    parser.add_argument("--jobs", type=int, help="parallel runs (default: every core)")
+    parser.add_argument("--tiny", action="store_true", help="tiny budgets: a smoke test")
+    parser.add_argument(
+        "--skip-training",
+        action="store_true",
+        help="judge the agents already trained under --out/train (no new training)",
+    )
+    return parser
+
+
+def _train(out: Path, args, jobs: int) -> int:
+    cmd = [
+        sys.executable,
+        "-m",
+        "rl4eng.train",
+        "-m",
+        "env=tank_varying",
+        f"algo={','.join(args.algos)}",
+        f"seed={','.join(str(s) for s in range(args.seeds))}",
+        "progress=false",
+        "threads=1",
+        f"hydra.sweep.dir={_quote(str((out / 'train').resolve()))}",
+    ]
+    if _joblib_installed():
+        cmd += ["hydra/launcher=joblib", f"hydra.launcher.n_jobs={jobs}"]
+    if args.tiny:
+        cmd += list(TINY_TRAIN)
+    print("$ python " + " ".join(cmd[1:]), flush=True)
+    with (out / "train.log").open("w") as log:
+        return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
+
+
+def _judge(run: Path, args) -> tuple[Path, int, float]:
+    dest = run / args.conditions
+    cmd = [
+        sys.executable,
+        "-m",
+        "rl4eng.evaluate",
+        f"checkpoint={_quote(str(run.resolve()))}",
+        f"conditions={args.conditions}",
+        "threads=1",
+        f"hydra.run.dir={_quote(str(dest.resolve()))}",
+    ]
+    if args.tiny:
+        cmd += list(TINY_EVAL)
+    began = time.perf_counter()
+    with (run / f"{args.conditions}.log").open("w") as log:
+        code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
+    return dest, code, time.perf_counter() - began
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m rl4eng.bench conditions``; returns the exit status."""
+    parser = _parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.seeds < 1:
+        parser.error(f"--seeds={args.seeds} is invalid: it must be >= 1")
+    jobs = args.jobs or _cores()
+    out = args.out or Path("outputs/bench/conditions") / datetime.now().strftime(
+        "%Y-%m-%d_%H-%M-%S"
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, RL_WARNINGS="False")
+    os.environ.update(env)
+    began = time.perf_counter()
+    if not args.skip_training:
+        code = _train(out, args, jobs)
+        print(f"training: {time.perf_counter() - began:.1f} s, exit status {code}")
+    runs = sorted(p.parent for p in (out / "train").glob("*/results.json"))
+    if not runs:
+        print(
+            f"rl4eng: error: no finished run under {out / 'train'} (see {out / 'train.log'})",
+            file=sys.stderr,
+        )
+        return 2
+    began = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        judged = list(pool.map(lambda run: _judge(run, args), runs))
+    print(f"grid evaluations: {len(judged)} in {time.perf_counter() - began:.1f} s")
+    by_algo: dict[str, list[dict[str, Any]]] = {}
+    wall: dict[str, list[float]] = {}
+    for (dest, code, _), run in zip(judged, runs, strict=True):
+        if code != 0 or not (dest / "results.json").is_file():
+            print(
+                f"skipped {run.name}: the grid evaluation failed (see {run}/{args.conditions}.log)"
+            )
+            continue
+        results = json.loads((dest / "results.json").read_text())
+        trained = json.loads((run / "results.json").read_text())
+        by_algo.setdefault(results["algo"], []).append(results)
+        wall.setdefault(results["algo"], []).append(trained["train"]["wall_s"])
+    text = [f"# {args.conditions}: agents trained on env=tank_varying, judged on held-out plants\n"]
+    all_pass = True
+    for algo, results in by_algo.items():
+        results.sort(key=lambda r: r["seed"])
+        summary = aggregate(results)
+        checks = check_targets(summary)
+        all_pass &= all(c["passed"] is not False for c in checks) or algo != "ppo"
+        text.append(
+            f"\n## {algo}: mean score over seeds {summary['seeds']} "
+            f"(training {np.mean(wall[algo]):.1f} s per run on average)\n\n"
+        )
+        text.append(table(summary))
+        text.append("\n" + targets_table(algo, checks))
+        (out / f"{algo}_summary.json").write_text(json.dumps(summary, indent=1))
+    report = "".join(text)
+    (out / "conditions.md").write_text(report)
+    print(report)
+    print(f"wrote {out / 'conditions.md'}")
+    if args.tiny:
+        return 0
+    return 0 if all_pass else 1

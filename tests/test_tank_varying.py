@@ -1,0 +1,282 @@
+"""Tests of the tank over a range of conditions: the drawn plants, the observation, the tuner, the
+per-plant optimum and the config of ``env=tank_varying``."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
+
+from rl4eng.plants import TankLevelEnv, TankVaryingEnv, make_env, plant_of
+from rl4eng.plants.tank.optimal import TankOptimal
+from rl4eng.plants.tank.tuning import pid_returns, training_draws, tuned_pid
+from rl4eng.plants.tank_varying import TRAINING_DISTRIBUTION
+
+#: the training distribution without its noise (the trajectories are then comparable).
+NOISE_FREE = {"measurement_noise_std_range": None, "inflow_disturbance_std_range": None}
+#: every range switched off: the chapter's tank, under the varying tank's name.
+FIXED = {
+    "setpoint_range": None,
+    "outlet_coefficient_range": None,
+    "area_range": None,
+    **NOISE_FREE,
+    "setpoint_step_share": 0.0,
+}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def drive(env, steps: int, seed: int = 3):
+    """``steps`` random inflows from a reset; the stacked transitions and the actions."""
+    gen = torch.Generator().manual_seed(seed)
+    actions = env.max_inflow * torch.rand((steps, *env.batch_size, 1), generator=gen)
+    td, out = env.reset(), []
+    for action in actions:
+        td["action"] = action
+        td = env.step(td)
+        out.append(td.clone())
+        td = step_mdp(td)
+    return torch.stack(out, dim=0), actions
+
+
+# ------------------------------------------------------------------ the drawn plants
+def test_each_plant_draws_its_quantities_within_the_ranges():
+    env = TankVaryingEnv(batch_size=512, seed=0)
+    td = env.reset()
+    for name, (low, high) in env.ranges.items():
+        drawn = getattr(env, f"drawn_{name}")
+        assert drawn.min() >= low and drawn.max() <= high, name
+        assert drawn.std() > 0.2 * (high - low) / 3.5, name  # spread over the range
+    assert torch.equal(td["setpoint"][..., 0], env.drawn_setpoint)
+    assert torch.equal(td["outlet_coefficient"][..., 0], env.drawn_outlet_coefficient)
+    stepped = env.drawn_setpoint_step_at <= env.max_steps
+    share = stepped.float().mean().item()
+    assert abs(share - TRAINING_DISTRIBUTION["setpoint_step_share"]) < 0.07
+    first, last = TRAINING_DISTRIBUTION["setpoint_step_window"]
+    at = env.drawn_setpoint_step_at[stepped]
+    assert at.min() >= first and at.max() <= last
+
+
+def test_the_dynamics_use_each_plants_own_parameters():
+    env = TankVaryingEnv(batch_size=64, seed=1, **NOISE_FREE)
+    td = env.reset()
+    level = td["level"][..., 0].clone()
+    td["action"] = torch.full((64, 1), 1.0)
+    after = env.step(td)["next", "level"][..., 0]
+    expected = level + (1.0 - env.drawn_outlet_coefficient * level.sqrt()) / env.drawn_area * 0.5
+    torch.testing.assert_close(after, expected.clamp(0.0, 10.0))
+
+
+def test_a_partial_reset_redraws_only_the_reset_plants():
+    env = TankVaryingEnv(batch_size=8, seed=2)
+    td = env.reset()
+    before = {k: getattr(env, k).clone() for k in env.plant_state_keys if k.startswith("drawn_")}
+    mask = torch.zeros(8, 1, dtype=torch.bool)
+    mask[::2] = True
+    td["_reset"] = mask
+    env.reset(td)
+    m = mask[:, 0]
+    for name, old in before.items():
+        new = getattr(env, name)
+        assert torch.equal(new[~m], old[~m]), name
+        if name != "drawn_setpoint_step_at":  # most plants have no step: "never" twice
+            assert not torch.equal(new[m], old[m]), name
+
+
+def test_the_same_seed_draws_the_same_plants_and_the_plant_state_resumes_exactly():
+    a, _ = drive(TankVaryingEnv(batch_size=6, seed=5), 30)
+    b, _ = drive(TankVaryingEnv(batch_size=6, seed=5), 30)
+    assert torch.equal(a["next", "observation"], b["next", "observation"])
+    # A checkpoint mid-episode (the drawn plants, the history, the generator) goes on exactly,
+    # through the next episode's draws too.
+    env = TankVaryingEnv(batch_size=6, seed=9)
+    drive(env, 10)
+    state = env.get_plant_state()
+    assert {"drawn_area", "drawn_setpoint_step_at", "measurement_history"} <= set(state)
+    other = TankVaryingEnv(batch_size=6, seed=123)
+    other.reset()
+    other.set_plant_state(state)
+
+    def go_on(e):
+        td, out = TensorDict(e._observe(), batch_size=e.batch_size), []
+        for t in range(100):
+            td["action"] = torch.full((6, 1), 0.5 + 0.01 * t)
+            td = e.step(td)
+            out.append(td["next"].exclude("done", "terminated", "truncated", "reward").clone())
+            td = step_mdp(td)
+        e.reset()  # new plants: the generator's state was restored too
+        out.append(TensorDict(e._observe(), batch_size=e.batch_size))
+        return torch.stack(out)
+
+    first, second = go_on(env), go_on(other)
+    for key in first.keys(True, True):
+        assert torch.equal(first[key], second[key]), key
+
+
+def test_with_every_range_off_it_is_the_chapters_tank_step_by_step():
+    fixed, actions = drive(TankVaryingEnv(batch_size=16, seed=4, history_length=0, **FIXED), 100)
+    gen_actions = actions
+    chapter = TankLevelEnv(batch_size=16, seed=4)
+    td, out = chapter.reset(), []
+    for action in gen_actions:
+        td["action"] = action
+        td = chapter.step(td)
+        out.append(td.clone())
+        td = step_mdp(td)
+    chapter_run = torch.stack(out, dim=0)
+    assert set(fixed.keys(True, True)) == set(chapter_run.keys(True, True))
+    for key in chapter_run.keys(True, True):
+        assert torch.equal(fixed[key], chapter_run[key]), key
+
+
+# ------------------------------------------------------------------ the observation
+def test_the_observation_holds_the_measurement_changes_and_inflows_but_no_hidden_parameter():
+    env = TankVaryingEnv(batch_size=4, seed=6, history_length=3)
+    assert env.observation_spec["observation"].shape[-1] == 3 + 2 * 3
+    traj, actions = drive(env, 5)
+    obs = traj["next", "observation"]  # (steps, batch, 9)
+    measured = obs[..., 0]
+    # changes since the measurements 1, 2, 3 steps back (the first one repeated at the start)
+    torch.testing.assert_close(obs[4, :, 3], measured[4] - measured[3])
+    torch.testing.assert_close(obs[4, :, 5], measured[4] - measured[1])
+    # the inflows commanded, newest first
+    torch.testing.assert_close(obs[4, :, 6:9], actions[[4, 3, 2], :, 0].T)
+    torch.testing.assert_close(obs[1, :, 8], torch.zeros(4))  # no inflow before the start
+    # nothing of the hidden plant: the outlet coefficient is not a column
+    k = env.drawn_outlet_coefficient
+    assert not any(torch.allclose(obs[-1, :, i], k) for i in range(obs.shape[-1]))
+
+
+def test_the_oracle_observation_adds_the_hidden_parameters():
+    env = TankVaryingEnv(batch_size=4, seed=6, oracle_observation=True)
+    obs = env.reset()["observation"]
+    assert obs.shape[-1] == 3 + 2 * env.history_length + 4
+    torch.testing.assert_close(obs[:, -4], env.drawn_outlet_coefficient)
+    torch.testing.assert_close(obs[:, -3], env.drawn_area)
+    assert plant_of(env).observation_bounds(env) is None
+
+
+def test_a_setpoint_step_happens_at_its_drawn_step():
+    env = TankVaryingEnv(batch_size=32, seed=8, setpoint_step_share=1.0, **NOISE_FREE)
+    traj, _ = drive(env, 100)
+    setpoints = traj["setpoint"][..., 0]  # the setpoint in force while step t is taken
+    t = torch.arange(100).unsqueeze(-1)
+    expected = torch.where(t >= env.drawn_setpoint_step_at, env.drawn_setpoint_after_step, 0.0)
+    expected = torch.where(t >= env.drawn_setpoint_step_at, expected, env.drawn_setpoint)
+    assert torch.equal(setpoints, expected)
+
+
+@pytest.mark.parametrize(
+    ("params", "named"),
+    [
+        ({"setpoint_range": [8.0, 2.0]}, "setpoint_range"),
+        ({"area_range": [0.0, 1.0]}, "area_range"),
+        ({"measurement_noise_std_range": [-0.1, 0.1]}, "measurement_noise_std_range"),
+        ({"setpoint_step_share": 1.5}, "setpoint_step_share"),
+        ({"setpoint_step_window": [0, 50]}, "setpoint_step_window"),
+        ({"history_length": -1}, "history_length"),
+        ({"setpoint_steps": [[50, 6.0]]}, "setpoint_steps"),
+        ({"setpoint_range": None}, "setpoint_step_share"),
+    ],
+)
+def test_bad_distribution_parameters_raise_naming_them(params, named):
+    with pytest.raises(ValueError, match=named):
+        TankVaryingEnv(**params)
+
+
+def test_env_tank_varying_composes_with_overridable_bounds():
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from rl4eng.cli import CONF_DIR
+    from rl4eng.config import register_configs
+    from rl4eng.plants import build_env
+
+    register_configs()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose(
+                "evaluate", ["env=tank_varying", "env.setpoint_range=[3,7]", "env.area_range=null"]
+            )
+    finally:
+        GlobalHydra.instance().clear()
+    env = build_env(cfg.env, batch_size=4)
+    assert env.name == "tank_varying" and env.ranges["setpoint"] == (3.0, 7.0)
+    assert "area" not in env.ranges
+    assert cfg.env.outlet_coefficient_range == [0.35, 0.65]  # the training distribution
+
+
+# ------------------------------------------------------------------ baselines and optimum
+def test_the_tuner_simulates_the_drawn_plants_as_the_env_does():
+    env = TankVaryingEnv(**NOISE_FREE)
+    policy = tuned_pid(env, tune_seed=77)
+    draws = training_draws(env, 16, 77)
+    rolled = env.with_batch(16, seed=77).rollout(100, policy)
+    torch.testing.assert_close(rolled["level"][:, 0, 0], draws.starts)
+    env_returns = rolled["next", "reward"].sum((-2, -1)).double()
+    gains = [torch.tensor([g]) for g in (policy.kp, policy.ki, policy.kd)]
+    simulated = pid_returns(env, draws.starts, *gains, draws=draws)[0]
+    torch.testing.assert_close(simulated, env_returns, atol=1e-3, rtol=0)
+
+
+def test_noise_aware_tuning_beats_gains_tuned_without_the_noise():
+    noisy = TankLevelEnv(measurement_noise_std=0.1)
+    aware = tuned_pid(noisy, tune_seed=5)
+    unaware = tuned_pid(noisy, tune_seed=5, tuned_on=TankLevelEnv())
+    draws = training_draws(noisy, 64, 999)  # other plants and noise than the tuning's
+    gains = {p: [torch.tensor([g]) for g in (p.kp, p.ki, p.kd)] for p in (aware, unaware)}
+    mean = {p: pid_returns(noisy, draws.starts, *g, draws=draws).mean() for p, g in gains.items()}
+    assert mean[aware] > mean[unaware] + 0.5
+
+
+def _rollout_return(env, policy, td) -> torch.Tensor:
+    total = torch.zeros(env.batch_size, dtype=torch.float64)
+    for _ in range(env.max_steps):
+        td = env.step(policy(td))
+        total += td["next", "reward"][..., 0].double()
+        td = step_mdp(td, keep_other=True)
+    return total
+
+
+def test_the_optimum_of_drawn_plants_is_each_plants_own_dp():
+    env = TankVaryingEnv(batch_size=3, seed=11, **NOISE_FREE, setpoint_step_share=0.0)
+    optimum = plant_of(env).optimum(env)
+    td = env.reset()
+    starts = td["level"][..., 0].clone()
+    plants = [
+        {
+            "setpoint": float(env.drawn_setpoint[i]),
+            "outlet_coefficient": float(env.drawn_outlet_coefficient[i]),
+            "area": float(env.drawn_area[i]),
+        }
+        for i in range(3)
+    ]
+    returns = _rollout_return(env, optimum, td)
+    assert optimum.per_plant and optimum.solves == 1  # once for the 3 plants, then reused
+    for i, params in enumerate(plants):
+        one = TankLevelEnv(**params)
+        one.reset()
+        one.level = starts[i : i + 1].clone()
+        one.measured_level = one.level.clone()
+        td1 = TensorDict(one._observe(), batch_size=[1])
+        exact = _rollout_return(one, TankOptimal(one), td1)
+        # coarser grids for drawn plants (201 levels, 21 inflows): the same return to 5e-4
+        assert returns[i].item() == pytest.approx(exact.item(), rel=5e-4)
+
+
+def test_the_distributions_optimum_is_labelled_an_oracle():
+    env = make_env("tank_varying")
+    plant = plant_of(env)
+    assert not plant.optimum_is_exact(env)
+    assert plant.optimum_label(env).startswith("optimal (oracle")
+    assert "oracle" in plant.optimum_note(env)
+    fixed = make_env("tank_varying", **FIXED)
+    assert plant.optimum_is_exact(fixed) and plant.optimum_label(fixed) == "optimal"
