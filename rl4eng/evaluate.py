@@ -261,7 +261,7 @@ def comparison_table(plant: Plant, summary: Mapping[str, Mapping[str, Any]]) -> 
 
 
 def _policy_label(name: str, entry: Mapping[str, Any]) -> str:
-    """``name`` in backticks, and what it is where its label says more (``optimal`` (oracle: ...))."""
+    """``name`` in backticks, and what it is where its label says more (``optimal (oracle)``)."""
     label = entry.get("label") or name
     return f"`{name}`" if label == name else f"`{name}` {label.removeprefix(name).strip()}"
 

@@ -514,10 +514,17 @@ def _build_group(label: str, runs: list[RunRecord]) -> GroupReport:
                 f"the `{name}` of its own run."
             )
         score = entry.get("score")
+        kind = "optimum" if name == "optimal" else "baseline"
+        if name == "optimal" and first.results.get("optimal_is_exact") is False:
+            # Not the optimum of the plant but a bound: the kind says which ("oracle: reads ...").
+            label = str(first.results.get("optimal_label") or "optimal (oracle)")
+            kind = label.removeprefix("optimal").strip(" ()") or "oracle"
+            if first.results.get("optimal_note"):
+                notes.append(str(first.results["optimal_note"]))
         rows.append(
             Row(
                 policy=name,
-                kind="optimum" if name == "optimal" else "baseline",
+                kind=kind,
                 seeds=None,
                 score=score,
                 score_ci=None,

@@ -44,6 +44,7 @@ TINY = [
 ]
 BASELINES = {
     "tank": ["pid", "pid_tuned", "random", "optimal"],
+    "tank_varying": ["pid", "pid_tuned", "mpc", "mpc_nominal", "random", "optimal"],
     "battery": ["hold", "rule", "rule_tuned", "random", "optimal"],
     "gridworld": ["random", "optimal"],
 }
@@ -114,7 +115,7 @@ def test_every_pair_trains_and_writes_complete_results(runs, env, algo):
         assert (out / name).is_file(), name
     assert f"`{algo}`" in (out / "comparison.md").read_text()
     assert cfg["algo"]["name"] == algo and cfg["env"]["name"] == env and cfg["seed"] == 0
-    if env == "tank":
+    if env in ("tank", "tank_varying"):
         # DQN and Q-learning need discrete actions: the chapter's five flow rates
         mode = "continuous" if algo == "ppo" else "discrete"
         assert cfg["env"]["action_mode"] == on_disk["env_params"]["action_mode"] == mode
@@ -232,7 +233,7 @@ def test_every_group_choice_composes(group, choice):
 
 @pytest.mark.parametrize("pair", _yamls("env_algo"))
 def test_every_env_algo_file_composes_and_applies(pair):
-    env, algo = pair.split("_", 1)
+    env, algo = pair.rsplit("_", 1)  # the env's name may hold "_" (tank_varying)
     assert env in PLANTS and algo in AGENTS
     cfg = compose_cfg([f"env={env}", f"algo={algo}"])
     train_cli.validate(cfg)

@@ -1,4 +1,4 @@
-"""``python -m rl4eng.bench conditions``: train for a distribution of tanks, judge on a held-out grid.
+"""``python -m rl4eng.bench conditions``: train on a distribution of tanks, judge on held-out ones.
 
 Trains ``env=tank_varying`` with every algorithm of ``--algos`` (default ppo and dqn, each with
 its defaults from ``conf/env_algo/tank_varying_<algo>.yaml``) on ``--seeds`` seeds in one Hydra

@@ -75,7 +75,8 @@ class TankPlant(Plant):
 
     def optimum(self, env):
         """The DP optimum (stochastic DP with an inflow disturbance); with measurement noise or
-        drawn plants, the DP reading the true level (and plant): an oracle (see ``optimum_note``)."""
+        drawn plants, the DP reading the true level (and the plant): an oracle (``optimum_note``).
+        """
         return TankOptimal(env, oracle=True)
 
     def optimum_is_exact(self, env):
@@ -107,9 +108,9 @@ class TankPlant(Plant):
             )
         if len(set(env.setpoint_schedule.tolist())) > 1:
             return (
-                "**The setpoint steps**: `optimal` knows the schedule in advance (the exact optimum "
-                "of the plant with its schedule), a preview that controllers of the current "
-                "setpoint do not have."
+                "**The setpoint steps**: `optimal` knows the schedule in advance (the exact "
+                "optimum of the plant with its schedule), a preview that controllers of the "
+                "current setpoint do not have."
             )
         return None
 

@@ -440,7 +440,7 @@ class TankLevelEnv(EngineeringEnv):
         setattr(self, name, fresh.to(old.dtype) if mask is None else torch.where(mask, fresh, old))
 
     def _draw_plants(self, mask: torch.Tensor | None) -> None:
-        """Draw the per-episode quantities of the plants where ``mask`` is true (all if ``None``)."""
+        """Draw the per-episode quantities of the plants where ``mask`` is true (``None``: all)."""
         for name, (low, high) in self.ranges.items():
             self._draw(f"drawn_{name}", self._uniform(low, high), mask)
         if self.setpoint_step_share > 0:

@@ -280,7 +280,7 @@ class TankMPC(FixedPolicy):
 
     # ------------------------------------------------------------------ the planner
     def plan(self, level: torch.Tensor, disturbance: torch.Tensor, setpoint: torch.Tensor):
-        """The first inflow of the horizon's plan (m^3/s) and its index in the inflow grid, ``(b,)``."""
+        """The first inflow of the horizon's plan (m^3/s) and its index in the inflow grid (b,)."""
         m = self.model
         # W(.; d, s) of each plant: bilinear in (d, s) on the table's grid, then linear in h'.
         dj, dj1, dw = _bracket(disturbance, *m.disturbance_grid)
