@@ -180,3 +180,4 @@ def test_the_bench_aggregates_seeds_and_checks_the_targets():
     assert next(c for t, c in checks.items() if t.startswith("outlet"))["passed"] is False
     reported = next(c for t, c in checks.items() if t.startswith("outside"))
     assert reported["passed"] is None and "area_2" in reported["target"]
+    assert not any(t.startswith("a setpoint step") for t in checks)  # none in this set

@@ -19,7 +19,9 @@ evaluation), never on this grid. The targets (PPO, mean over seeds):
 * outlet coefficient 0.4 or 0.6 (the plant differs from the MPC's nominal model): P(ppo > mpc)
   > 0.5 on each;
 * measurement noise: P(ppo > pid_tuned) > 0.5 and P(ppo > mpc) > 0.5 on each;
-* outside the training ranges (area 2): reported.
+* outside the training ranges (area 2), the setpoint step (whose optimum knows the step in
+  advance, so that no controller of the current setpoint comes near 1) and the inflow
+  disturbance: reported.
 
 Exit status: 0 when every target passes (always with ``--tiny``), 1 when one fails, 2 when the
 runs could not be made.
@@ -133,6 +135,10 @@ def _noise_free(env_params: dict[str, Any]) -> bool:
     )
 
 
+def _steps(env_params: dict[str, Any]) -> bool:
+    return bool(env_params.get("setpoint_steps"))
+
+
 class TargetResult(dict):
     """One target: ``target``, ``measured`` (text), ``passed`` (``None``: reported only)."""
 
@@ -146,10 +152,15 @@ def check_targets(summary: dict[str, Any]) -> list[TargetResult]:
     def row(target: str, measured: str, passed: bool | None) -> None:
         results.append(TargetResult(target=target, measured=measured, passed=passed))
 
+    # The noise-free plants of constant setpoint: on a setpoint step the optimum knows the
+    # schedule in advance (a preview no controller of the current setpoint has: the MPC scores
+    # about 0.66 there), so the step is reported on its own below.
     clean = {
         n: c
         for n, c in conditions.items()
-        if _noise_free(c["env_params"]) and _inside_training_ranges(c["env_params"], train)
+        if _noise_free(c["env_params"])
+        and not _steps(c["env_params"])
+        and _inside_training_ranges(c["env_params"], train)
     }
     if clean:
         scores = {n: c["scores"][agent] for n, c in clean.items()}
@@ -191,13 +202,34 @@ def check_targets(summary: dict[str, Any]) -> list[TargetResult]:
             "all" if not bad else f"{len(beats) - len(bad)}/{len(beats)}; not: " + ", ".join(bad),
             not bad,
         )
-    outside = {
-        n: c for n, c in conditions.items() if not _inside_training_ranges(c["env_params"], train)
-    }
-    for name, c in outside.items():
-        scores = c["scores"]
-        text = ", ".join(f"{p} {scores[p]:.3f}" for p in summary["compared"] if p in scores)
-        row(f"outside the training ranges: {name} (reported)", text, None)
+
+    def report(what: str, selected: dict[str, Any]) -> None:
+        for name, c in selected.items():
+            scores = c["scores"]
+            text = ", ".join(f"{p} {scores[p]:.3f}" for p in summary["compared"] if p in scores)
+            row(f"{what}: {name} (reported)", text, None)
+
+    report(
+        "outside the training ranges",
+        {
+            n: c
+            for n, c in conditions.items()
+            if not _inside_training_ranges(c["env_params"], train)
+        },
+    )
+    report(
+        "a setpoint step (the optimum previews it)",
+        {n: c for n, c in conditions.items() if _steps(c["env_params"])},
+    )
+    report(
+        "an inflow disturbance",
+        {
+            n: c
+            for n, c in conditions.items()
+            if c["env_params"].get("inflow_disturbance_std")
+            and not c["env_params"].get("measurement_noise_std")
+        },
+    )
     return results
 
 
@@ -225,7 +257,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--skip-training",
         action="store_true",
-        help="judge the agents already trained under --out/train (no new training)",
+        help="judge the agents already trained under --out/train (no new training; agents "
+        "judged already keep their results)",
     )
     return parser
 
@@ -254,11 +287,14 @@ def _train(out: Path, args, jobs: int) -> int:
 
 def _judge(run: Path, args) -> tuple[Path, int, float]:
     dest = run / args.conditions
+    if args.skip_training and (dest / "results.json").is_file():
+        return dest, 0, 0.0  # judged already
     cmd = [
         sys.executable,
         "-m",
         "rl4eng.evaluate",
-        f"checkpoint={_quote(str(run.resolve()))}",
+        # checkpoint= is read before Hydra parses the command line: a plain path, not quoted.
+        f"checkpoint={run.resolve()}",
         f"conditions={args.conditions}",
         "threads=1",
         f"hydra.run.dir={_quote(str(dest.resolve()))}",
