@@ -1,4 +1,4 @@
-"""``python -m rl4eng.bench {quality,speed,sb3} [options]``: run one benchmark."""
+"""``python -m rl4eng.bench {quality,conditions,speed,sb3} [options]``: run one benchmark."""
 
 from __future__ import annotations
 
@@ -7,6 +7,10 @@ import sys
 
 BENCHMARKS = {
     "quality": ("rl4eng.bench.quality", "every env x algo, 5 seeds, against the quality targets"),
+    "conditions": (
+        "rl4eng.bench.conditions",
+        "a saved agent per algorithm on a condition set (the varying tank), 5 seeds",
+    ),
     "speed": ("rl4eng.bench.speed", "plant-steps/s, training frames/s, time to target, memory"),
     "sb3": ("rl4eng.bench.sb3", "Stable-Baselines3's PPO and DQN in the same paired comparison"),
 }

@@ -119,6 +119,10 @@ class Plant:
         """What ``optimal`` is when it is not exact, said beside every score (``None``: exact)."""
         return None
 
+    def optimum_label(self, env: EngineeringEnv) -> str:
+        """How tables name ``optimal`` (e.g. ``"optimal (oracle: reads the true level)"``)."""
+        return "optimal"
+
     def eval_params(self, params: dict[str, Any], stage: str) -> dict[str, Any]:
         """The env parameters an agent trained on ``params`` is judged on.
 
@@ -169,6 +173,21 @@ class Plant:
 
         Returns:
             The paths written (default: none, the plant has no policy view).
+        """
+        return []
+
+    def plot_conditions(
+        self,
+        envs: Mapping[str, EngineeringEnv],
+        trajectories: Mapping[str, Mapping[str, TensorDictBase]],
+        alive: Mapping[str, Mapping[str, torch.Tensor]],
+        path: Path,
+        *,
+        lead: str,
+    ) -> list[Path]:
+        """Draw a few conditions side by side (condition -> policy -> trajectory) into ``path``.
+
+        ``lead``: the policy the figure is about (the agent). Returns the paths written.
         """
         return []
 
