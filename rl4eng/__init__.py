@@ -21,6 +21,7 @@ else:
     for _id, _plant in (
         ("rl4eng/TankLevel-v0", "tank"),
         ("rl4eng/Battery-v0", "battery"),
+        ("rl4eng/BatteryMarket-v0", "battery_market"),
         ("rl4eng/GridWorld-v0", "gridworld"),
     ):
         _register_gym_id(_id, _plant)

@@ -3,6 +3,7 @@
 =============  =====================================================================
 ``tank/``      level control of a tank with an outlet (the chapter's PID comparison)
 ``battery/``   battery arbitrage against one day's price curve (the chapter's rules)
+``battery_market/`` the same battery on real day-ahead prices, judged on an unseen year
 ``gridworld/`` the chapter's 4x4 grid world (tabular Q-learning)
 =============  =====================================================================
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 # The built-in plants register themselves when imported.
 from rl4eng.plants.battery import BatteryEnv, BatteryPlant  # noqa: E402
+from rl4eng.plants.battery_market import BatteryMarketEnv, BatteryMarketPlant  # noqa: E402
 from rl4eng.plants.env import EngineeringEnv
 from rl4eng.plants.gridworld import GridWorldEnv, GridWorldPlant  # noqa: E402
 from rl4eng.plants.plant import Metric, Plant, QualityTarget
@@ -35,6 +37,8 @@ load_plugins()
 __all__ = [
     "PLANTS",
     "BatteryEnv",
+    "BatteryMarketEnv",
+    "BatteryMarketPlant",
     "BatteryPlant",
     "EngineeringEnv",
     "GridWorldEnv",

@@ -52,11 +52,14 @@ def battery_dynamics(
     charge_rate: float,
     efficiency: float,
     base_load: float,
+    export: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One hour of the battery: ``(charge after, grid energy bought)`` in kWh.
 
     ``action`` holds 0 (charge), 1 (hold) or 2 (discharge). The only copy of the physics: the env,
-    the rule tuner and the dynamic programme all call it.
+    the rule tuner and the dynamic programme all call it. With ``export`` a discharge that
+    delivers more than the base load sells the surplus to the grid (the grid energy goes
+    negative); without it (the chapter) the surplus is lost and the grid energy is never below 0.
     """
     charging = action == CHARGE
     discharging = action == DISCHARGE
@@ -68,14 +71,11 @@ def battery_dynamics(
     )
     # The constant branches as Python scalars: torch.where broadcasts them in the kernel (same
     # dtype, same numbers as full_like tensors) without allocating and filling two per step.
+    delivered = base_load - released * efficiency
     grid = torch.where(
         charging,
         base_load + charge_rate,
-        torch.where(
-            discharging,
-            (base_load - released * efficiency).clamp(min=0.0),
-            base_load,
-        ),
+        torch.where(discharging, delivered if export else delivered.clamp(min=0.0), base_load),
     )
     return charge_after, grid
 

@@ -1,0 +1,8 @@
+# The battery on real day-ahead prices (rl4eng/plants/battery_market/). Every parameter and its
+# default come from the env class; `python -m rl4eng.evaluate env=battery_market --cfg job` prints
+# them all. E.g. env.region=ES, env.price_info=day_ahead, env.prices_csv=my_prices.csv.
+# Training runs on env.split (train: 2020-2022), periodic evaluations on the validation split
+# (2023), the final table on the test split (2024).
+defaults:
+  - battery_market_schema
+  - _self_

@@ -1,0 +1,510 @@
+"""The chapter's battery trading on real hourly day-ahead prices, one week at a time.
+
+The physics and the energy accounting are the chapter's battery's (:func:`battery_dynamics`, the
+one copy): 10 kWh, 2 kWh per hour, efficiency 0.9, a base load of 1 kWh every hour; actions 0
+charge, 1 hold, 2 discharge. What changes is the price: each hour's price (in $/kWh) comes from a
+real market (:mod:`rl4eng.plants.battery_market.prices`), and an episode is ``days`` consecutive
+local days (default 7: 168 hourly steps) starting at local midnight of a random day of the chosen
+split, from a uniform initial charge in ``[0.2, 0.8]`` of the capacity. The reward is
+``-price * grid_energy - wear_cost * |charge change|`` ($); the end of the episode is terminal
+(the objective is the episode's cost, and energy left at the end is worth nothing).
+
+Options, each keeping the optimum exact: ``export`` (a discharge beyond the base load sells the
+surplus at the price) and ``wear_cost`` ($ per kWh moved in or out of the battery). Negative
+prices are kept: charging then earns money (the chapter's accounting buys the full charge rate
+even into a full battery, so at a negative price "charge" pays whatever the charge).
+
+**Splits** are by local date (inclusive): ``train`` 2020-2022, ``validation`` 2023, ``test``
+2024 by default (``train_dates``, ``validation_dates``, ``test_dates``). An episode's start day is
+in the split and every price the plant shows in it, up to 24 hours after its last step, lies in
+the split too; the ``price_history`` hours before its start may come from earlier data (they
+are the past, known at the start).
+
+**What the policy sees** (``price_info``):
+
+* ``past``: the price now, the last ``price_history`` hours of prices, the calendar (local hour,
+  weekday, month), the state of charge, and the hours left in the episode;
+* ``day_ahead``: in addition the next 24 hours of prices, as a day-ahead market publishes them.
+
+``observation`` (float32), in this order, with ``m`` and ``s`` the mean and standard deviation
+(at least 0.001 $/kWh) of the last ``price_history`` prices up to now:
+
+====================================  ==================================================
+``(price_now - m) / s``               1
+``(price[t-k] - m) / s``              ``price_history`` (k = 1, 2, ...: most recent first)
+``(price[t+k] - m) / s``              24, ``day_ahead`` only (k = 1 .. 24)
+``m / 0.1``, ``s / 0.1``              2 (the price level, in units of 0.1 $/kWh = 100 $/MWh)
+calendar                              6: sin, cos of the hour, weekday and month angles
+                                      (``calendar=onehot``: 24 + 7 + 12 indicators)
+``charge / capacity``                 1
+``hours left / episode hours``        1
+====================================  ==================================================
+
+The relative prices are clipped to ``[-10, 10]``. Prices relative to the recent level make the
+features comparable between 2020 (30 $/MWh) and 2022 (250 $/MWh); without wear cost the optimal
+schedule does not change when every price is scaled by the same factor.
+
+``state`` (for tabular agents): ``((last_day * 24 + local hour) * n_price_bins + price_bin) *
+n_charge_bins + charge_bin``, where ``last_day`` is 1 in the episode's last 24 hours, the charge
+bin is the chapter's ``int(charge / capacity * (n_charge_bins - 1))``, and the price bin is the
+rank of the price now among 24 prices, in ``n_price_bins`` equal parts: the last 24 hours (now
+included) in ``past`` mode, the next 24 (now included) in ``day_ahead`` mode. So the table can
+learn "charge in the cheapest quarter of the day, discharge in the dearest" per hour and charge.
+
+Physical keys: ``charge`` (kWh), ``price`` ($/kWh now), ``price_history`` ($/kWh, most recent
+first), ``price_ahead`` ($/kWh, ``day_ahead`` only), ``hour_of_day`` (local), ``step_count``,
+``episode_start`` (the index of the episode's first hour in the split's price series: what the
+perfect-foresight optimum and the figures read, never an agent).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import functools
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import torch
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+
+from rl4eng.errors import ConfigError
+from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD, battery_dynamics
+from rl4eng.plants.battery_market.prices import (
+    REGIONS,
+    PriceSeries,
+    load_prices_csv,
+    load_region,
+)
+from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
+
+__all__ = [
+    "CHARGE",
+    "DAY_AHEAD_HOURS",
+    "DISCHARGE",
+    "HOLD",
+    "PRICE_SCALE",
+    "SPLITS",
+    "BatteryMarketEnv",
+]
+
+#: hours of prices a day-ahead market publishes ahead (and that every episode keeps in its split).
+DAY_AHEAD_HOURS = 24
+#: the price unit of the level features ($/kWh): 0.1 $/kWh = 100 $/MWh.
+PRICE_SCALE = 0.1
+#: the smallest price spread the relative prices are divided by ($/kWh).
+MIN_SPREAD = 1e-3
+#: relative prices are clipped to this magnitude.
+RELATIVE_CLIP = 10.0
+SPLITS = ("train", "validation", "test")
+_CALENDAR_WIDTH = {"sincos": 6, "onehot": 24 + 7 + 12}
+
+
+def _dates(name: str, value: Sequence[str]) -> tuple[np.datetime64, np.datetime64]:
+    if isinstance(value, str) or len(value) != 2:
+        raise ValueError(
+            f"{name}={value!r} is invalid: give [first, last] local dates, e.g. ['2024-01-01', '2024-12-31']"
+        )
+    try:
+        first, last = (np.datetime64(dt.date.fromisoformat(str(v)), "D") for v in value)
+    except ValueError:
+        raise ValueError(
+            f"{name}={list(value)!r} is invalid: write the dates as YYYY-MM-DD"
+        ) from None
+    if first > last:
+        raise ValueError(f"{name}={list(value)!r} is invalid: the first date is after the last")
+    return first, last
+
+
+@functools.lru_cache(maxsize=32)
+def _market_tables(series: PriceSeries, device: str) -> dict[str, torch.Tensor]:
+    """The series as tensors on ``device``, shared by every env of the same data (read-only)."""
+    hour, weekday, month = series.local_hour, series.weekday, series.month
+    angles = [2 * np.pi * hour / 24, 2 * np.pi * weekday / 7, 2 * np.pi * (month - 1) / 12]
+    sincos = np.stack([f(a) for a in angles for f in (np.sin, np.cos)], axis=-1)
+    onehot = np.concatenate([np.eye(24)[hour], np.eye(7)[weekday], np.eye(12)[month - 1]], axis=-1)
+    return {
+        "prices": torch.tensor(series.prices, dtype=torch.float32, device=device),
+        "prices64": torch.tensor(series.prices, dtype=torch.float64, device=device),
+        "hour": torch.tensor(hour, dtype=torch.int64, device=device),
+        "sincos": torch.tensor(sincos, dtype=torch.float32, device=device),
+        "onehot": torch.tensor(onehot, dtype=torch.float32, device=device),
+    }
+
+
+class BatteryMarketEnv(EngineeringEnv):
+    """Batched battery arbitrage on real day-ahead prices (see the module docstring).
+
+    Args:
+        region: a shipped market: ``DE-LU`` (Germany-Luxembourg), ``ES`` (Spain),
+            ``US-CAL-CISO`` (California).
+        prices_csv: a CSV file of your own hourly prices instead (see
+            :mod:`~rl4eng.plants.battery_market.prices` for the formats and rules).
+        split: which dates the episodes start in: ``train``, ``validation`` or ``test``.
+        days: local days per episode (24 hourly steps each).
+        price_info: ``past`` (what a real-time operator knows) or ``day_ahead`` (also the next
+            24 hours of prices).
+        price_history: hours of past prices observed (>= 24).
+        calendar: calendar features as ``sincos`` angles or ``onehot`` indicators.
+        capacity: battery capacity (kWh).
+        charge_rate: energy moved per hour (kWh).
+        efficiency: charge and discharge efficiency in (0, 1].
+        base_load: house demand per hour (kWh).
+        export: sell a discharge's surplus beyond the base load at the price.
+        wear_cost: battery wear, $ per kWh of throughput (charge moved in or out).
+        init_soc_low: lower end of the uniform initial state of charge (fraction of capacity).
+        init_soc_high: upper end of it.
+        n_charge_bins: charge bins of the tabular ``state`` (>= 2).
+        n_price_bins: price-rank bins of the tabular ``state`` (1 to 24).
+        mpc_horizon: hours the ``mpc`` baselines plan over at every step (>= 1).
+        train_dates: ``[first, last]`` local dates of the training split.
+        validation_dates: those of the validation split (where settings are chosen).
+        test_dates: those of the test split (the final tables; never used to choose anything).
+        **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions``.
+    """
+
+    name = "battery_market"
+    plant_state_keys = ("charge", "start")
+
+    def __init__(
+        self,
+        *,
+        region: str = "DE-LU",
+        prices_csv: str | None = None,
+        split: Literal["train", "validation", "test"] = "train",
+        days: int = 7,
+        price_info: Literal["past", "day_ahead"] = "past",
+        price_history: int = 48,
+        calendar: Literal["sincos", "onehot"] = "sincos",
+        capacity: float = 10.0,
+        charge_rate: float = 2.0,
+        efficiency: float = 0.9,
+        base_load: float = 1.0,
+        export: bool = False,
+        wear_cost: float = 0.0,
+        reward: Literal["cost", "savings"] = "cost",
+        init_soc_low: float = 0.2,
+        init_soc_high: float = 0.8,
+        n_charge_bins: int = 11,
+        n_price_bins: int = 4,
+        mpc_horizon: int = 24,
+        train_dates: Sequence[str] = ("2020-01-01", "2022-12-31"),
+        validation_dates: Sequence[str] = ("2023-01-01", "2023-12-31"),
+        test_dates: Sequence[str] = ("2024-01-01", "2024-12-31"),
+        **kwargs,
+    ) -> None:
+        params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
+        params["train_dates"] = list(train_dates)
+        params["validation_dates"] = list(validation_dates)
+        params["test_dates"] = list(test_dates)
+        check_positive("capacity", capacity)
+        check_positive("charge_rate", charge_rate)
+        check_range("efficiency", efficiency, 0.0, 1.0, low_open=True)
+        check_positive("base_load", base_load, allow_zero=True)
+        check_positive("wear_cost", wear_cost, allow_zero=True)
+        check_range("init_soc_low", init_soc_low, 0.0, 1.0)
+        check_range("init_soc_high", init_soc_high, init_soc_low, 1.0)
+        for key, value, low, high in (
+            ("days", days, 1, 366),
+            ("price_history", price_history, 24, 24 * 14),
+            ("n_charge_bins", n_charge_bins, 2, 1001),
+            ("n_price_bins", n_price_bins, 1, 24),
+            ("mpc_horizon", mpc_horizon, 1, 24 * 14),
+        ):
+            if int(value) != value or not low <= int(value) <= high:
+                raise ValueError(
+                    f"{key}={value!r} is invalid: it must be an integer in [{low}, {high}]"
+                )
+        for key, value, choices in (
+            ("split", split, SPLITS),
+            ("price_info", price_info, ("past", "day_ahead")),
+            ("calendar", calendar, tuple(_CALENDAR_WIDTH)),
+            ("reward", reward, ("cost", "savings")),
+        ):
+            if value not in choices:
+                raise ValueError(f"{key}={value!r} is invalid: choose one of {', '.join(choices)}")
+        windows = {
+            "train": _dates("train_dates", train_dates),
+            "validation": _dates("validation_dates", validation_dates),
+            "test": _dates("test_dates", test_dates),
+        }
+        names = list(windows)
+        for i, a in enumerate(names):
+            for b in names[i + 1 :]:
+                (a0, a1), (b0, b1) = windows[a], windows[b]
+                if a0 <= b1 and b0 <= a1:
+                    raise ValueError(
+                        f"{a}_dates and {b}_dates overlap ({a0}..{a1}, {b0}..{b1}): held-out "
+                        "splits must not share days; give disjoint date ranges"
+                    )
+        self.region = region
+        self.prices_csv = prices_csv
+        self.split = split
+        self.days = int(days)
+        self.hours = 24 * self.days
+        self.max_steps = self.hours
+        self.price_info = price_info
+        self.price_history = int(price_history)
+        self.calendar = calendar
+        self.capacity = float(capacity)
+        self.charge_rate = float(charge_rate)
+        self.efficiency = float(efficiency)
+        self.base_load = float(base_load)
+        self.export = bool(export)
+        self.wear_cost = float(wear_cost)
+        self.reward = reward
+        self.init_soc_low = float(init_soc_low)
+        self.init_soc_high = float(init_soc_high)
+        self.n_charge_bins = int(n_charge_bins)
+        self.n_price_bins = int(n_price_bins)
+        self.mpc_horizon = int(mpc_horizon)
+        self.split_dates = windows
+        if prices_csv:
+            try:
+                self.series = load_prices_csv(prices_csv)
+            except ConfigError as exc:
+                raise ConfigError(f"prices_csv: {exc}") from None
+        else:
+            if region not in REGIONS:
+                raise ValueError(
+                    f"region={region!r} is not shipped: choose one of {', '.join(REGIONS)}, or "
+                    "give your own file with prices_csv=PATH"
+                )
+            self.series = load_region(region)
+        #: where the prices come from, for tables and figures.
+        self.market = self.prices_csv or self.region
+        super().__init__(params=params, **kwargs)
+        tables = _market_tables(self.series, str(self.device))
+        self.series_prices = tables["prices"]
+        self.series_prices64 = tables["prices64"]
+        self.series_hour = tables["hour"]
+        self.series_calendar = tables[self.calendar]
+        #: indices into the series of every hour an episode of the split may start at.
+        self.starts = torch.as_tensor(self._valid_starts(split), device=self.device)
+        self.charge = torch.zeros(self.batch_size, device=self.device)
+        self.start = torch.zeros(self.batch_size, dtype=torch.int64, device=self.device)
+        past = torch.arange(0, -self.price_history - 1, -1, device=self.device)
+        ahead = torch.arange(1, DAY_AHEAD_HOURS + 1, device=self.device)
+        #: offsets from the current hour of the prices the observation reads: now, then the
+        #: history (most recent first), then (day_ahead) the next 24 hours.
+        self._offsets = torch.cat([past, ahead]) if self.day_ahead else past
+
+    # ------------------------------------------------------------------ data and splits
+    @property
+    def day_ahead(self) -> bool:
+        """True when the policy sees the next 24 hours of prices."""
+        return self.price_info == "day_ahead"
+
+    def split_window(self, split: str) -> tuple[int, int]:
+        """The first and last series index of ``split``'s dates (``(0, -1)``: none)."""
+        first, last = self.split_dates[split]
+        dates = self.series.local_dates
+        inside = np.flatnonzero((dates >= first) & (dates <= last))
+        if inside.size == 0:
+            return (0, -1)
+        return int(inside[0]), int(inside[-1])
+
+    def _valid_starts(self, split: str) -> np.ndarray:
+        """Series indices of the local midnights an episode of ``split`` may start at."""
+        dates = self.series.local_dates
+        n = len(dates)
+        first, last = self.split_dates[split]
+        new_day = np.ones(n, dtype=bool)
+        new_day[1:] = dates[1:] != dates[:-1]
+        index = np.arange(n)
+        end = index + self.hours + DAY_AHEAD_HOURS  # the last hour the episode shows
+        ok = new_day & (index >= self.price_history) & (end < n)
+        ok &= (dates >= first) & (dates <= last)
+        ok[ok] &= dates[end[ok]] <= last
+        starts = np.flatnonzero(ok)
+        if starts.size == 0:
+            covered = f"{dates[0]}..{dates[-1]}" if n else "no dates"
+            raise ValueError(
+                f"split={split!r} has no {self.days}-day episode in {self.series.source}: its "
+                f"dates {first}..{last} need {self.days} days plus 1 day of prices after them and "
+                f"{self.price_history} h before (the data covers {covered}): give {split}_dates "
+                "inside the data, fewer days, or a longer file"
+            )
+        return starts
+
+    def split_copy(self, split: str, *, batch_size: int = 1, seed: int = 0) -> BatteryMarketEnv:
+        """The same plant on another split (the tuned baselines tune on ``train``)."""
+        return type(self)(
+            **{**self.params, "split": split},
+            batch_size=batch_size,
+            device=self.device,
+            seed=seed,
+            check_actions=self.check_actions,
+        )
+
+    # ------------------------------------------------------------------ specs
+    @property
+    def n_observations(self) -> int:
+        """Length of the ``observation`` vector."""
+        prices = 1 + self.price_history + (DAY_AHEAD_HOURS if self.day_ahead else 0)
+        return prices + 2 + _CALENDAR_WIDTH[self.calendar] + 2
+
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        n_states = 2 * 24 * self.n_price_bins * self.n_charge_bins
+        spec = {
+            "observation": Unbounded((*b, self.n_observations), device=self.device),
+            "state": Categorical(n_states, shape=b, device=self.device),
+            "charge": Bounded(0.0, self.capacity, (*b, 1), device=self.device),
+            "price": Unbounded((*b, 1), device=self.device),
+            "price_history": Unbounded((*b, self.price_history), device=self.device),
+            "hour_of_day": Unbounded((*b, 1), dtype=torch.int64, device=self.device),
+            "step_count": Unbounded((*b, 1), dtype=torch.int64, device=self.device),
+            "episode_start": Unbounded((*b, 1), dtype=torch.int64, device=self.device),
+        }
+        if self.day_ahead:
+            spec["price_ahead"] = Unbounded((*b, DAY_AHEAD_HOURS), device=self.device)
+        self.observation_spec = Composite(**spec, shape=b, device=self.device)
+        self.action_spec = Categorical(3, shape=b, device=self.device)
+        self.reward_spec = Unbounded((*b, 1), device=self.device)
+
+    # ------------------------------------------------------------------ physics
+    def dynamics(self, charge: torch.Tensor, action: torch.Tensor):
+        """:func:`battery_dynamics` with this env's parameters: ``(charge after, grid kWh)``."""
+        return battery_dynamics(
+            charge,
+            action,
+            capacity=self.capacity,
+            charge_rate=self.charge_rate,
+            efficiency=self.efficiency,
+            base_load=self.base_load,
+            export=self.export,
+        )
+
+    def charge_bin(self, charge: torch.Tensor) -> torch.Tensor:
+        """The chapter's bin of a charge: ``int(charge / capacity * (n - 1))``, clipped."""
+        frac = charge / self.capacity
+        return (frac * (self.n_charge_bins - 1)).long().clamp(0, self.n_charge_bins - 1)
+
+    def _init_state(self, mask: torch.Tensor | None) -> None:
+        charge = self._uniform(self.init_soc_low, self.init_soc_high) * self.capacity
+        pick = torch.randint(
+            self.starts.numel(), self.batch_size, generator=self.rng, device=self.device
+        )
+        start = self.starts[pick]
+        if mask is None:
+            self.charge, self.start = charge, start
+        else:
+            self.charge = torch.where(mask, charge, self.charge)
+            self.start = torch.where(mask, start, self.start)
+
+    def _advance(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        action = self._check_discrete_action(action.reshape(self.batch_size), 3)
+        price = self.series_prices[self.start + self.step_count]
+        charge, grid = self.dynamics(self.charge, action)
+        # "savings": the same minus the base load's cost, which no action changes.
+        reward = -price * (grid - self.base_load) if self.reward == "savings" else -price * grid
+        if self.wear_cost:
+            reward = reward - self.wear_cost * (charge - self.charge).abs()
+        self.charge = charge
+        # The episode is the whole problem (its cost), so its end is terminal.
+        return reward, self.step_count >= self.hours - 1
+
+    # ------------------------------------------------------------------ what the policy sees
+    def price_window(self, index: torch.Tensor) -> torch.Tensor:
+        """Prices ($/kWh) at ``index + offsets``: now, the history, then (day_ahead) the next 24 h."""
+        return self.series_prices[index.unsqueeze(-1) + self._offsets]
+
+    def features(self, index: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+        """The price and calendar part of the observation for series hours ``index``.
+
+        Args:
+            index: series indices of the current hours, any shape.
+            window: :meth:`price_window` of them.
+
+        Returns:
+            ``(*index.shape, n_observations - 2)``: all but the charge and the hours left.
+        """
+        recent = window[..., : self.price_history]  # now and the history up to price_history
+        level = recent.mean(-1, keepdim=True)
+        spread = recent.std(-1, keepdim=True).clamp(min=MIN_SPREAD)
+        relative = ((window - level) / spread).clamp(-RELATIVE_CLIP, RELATIVE_CLIP)
+        return torch.cat(
+            [
+                relative,
+                level / PRICE_SCALE,
+                spread / PRICE_SCALE,
+                self.series_calendar[index],
+            ],
+            dim=-1,
+        )
+
+    def price_bin(self, window: torch.Tensor) -> torch.Tensor:
+        """Rank of the price now among 24 prices (past 24 h or next 24 h), in ``n_price_bins``."""
+        now = window[..., :1]
+        if self.day_ahead:
+            others = window[..., self.price_history + 1 : self.price_history + DAY_AHEAD_HOURS]
+        else:
+            others = window[..., 1:DAY_AHEAD_HOURS]
+        rank = (others < now).sum(-1)  # 0..23 of the 24 prices (now included)
+        return rank * self.n_price_bins // DAY_AHEAD_HOURS
+
+    def _observe(self) -> dict[str, torch.Tensor]:
+        step = self.step_count
+        index = self.start + step
+        window = self.price_window(index)
+        soc = (self.charge / self.capacity).unsqueeze(-1)
+        left = ((self.hours - step).to(soc.dtype) / self.hours).unsqueeze(-1)
+        observation = torch.cat([self.features(index, window), soc, left], dim=-1)
+        hour = self.series_hour[index]
+        last_day = (step >= self.hours - 24).long()
+        state = ((last_day * 24 + hour) * self.n_price_bins + self.price_bin(window)) * (
+            self.n_charge_bins
+        ) + self.charge_bin(self.charge)
+        out = {
+            "observation": observation,
+            "state": state,
+            "charge": self.charge.unsqueeze(-1).clone(),
+            "price": window[..., :1].clone(),
+            "price_history": window[..., 1 : self.price_history + 1].clone(),
+            "hour_of_day": hour.unsqueeze(-1),
+            "step_count": step.unsqueeze(-1).clone(),
+            "episode_start": self.start.unsqueeze(-1).clone(),
+        }
+        if self.day_ahead:
+            out["price_ahead"] = window[..., self.price_history + 1 :].clone()
+        return out
+
+    # ------------------------------------------------------------------ metrics
+    def episode_metrics(self, trajectory, alive):
+        """Per episode, per week: cost ($), throughput (kWh), full cycles; and the final charge.
+
+        Weekly figures scale the episode's by ``7 / days``. A policy that writes its price
+        forecast (``price_forecast``: the next hours, $/kWh) also gets ``forecast_mae``, its mean
+        absolute error in $/MWh over the episode's hours.
+        """
+        per_week = 7.0 / self.days
+        reward = trajectory["next", "reward"][..., 0] * alive
+        cost = -reward.sum(-1)
+        if self.reward == "savings":  # add back the base load's cost
+            cost = cost + self.base_load * (trajectory["price"][..., 0] * alive).sum(-1)
+        charge = torch.cat(
+            [trajectory["charge"][..., :1, 0], trajectory["next", "charge"][..., 0]], dim=-1
+        )
+        moved = (charge[..., 1:] - charge[..., :-1]).abs() * alive
+        throughput = moved.sum(-1)
+        metrics = {
+            "weekly_cost": cost * per_week,
+            "energy_throughput": throughput * per_week,
+            "full_cycles": throughput * per_week / (2 * self.capacity),
+            "final_charge": charge[..., -1],
+        }
+        if "price_forecast" in trajectory:
+            forecast = trajectory["price_forecast"].to(torch.float64)
+            horizon = forecast.shape[-1]
+            index = trajectory["episode_start"] + trajectory["step_count"]  # (..., T, 1)
+            ahead = index + torch.arange(1, horizon + 1, device=index.device)
+            actual = self.series_prices64[ahead.clamp(max=self.series_prices64.numel() - 1)]
+            error = (forecast - actual).abs().mean(-1) * 1000.0  # $/MWh
+            metrics["forecast_mae"] = (error * alive).sum(-1) / alive.sum(-1).clamp(min=1)
+        return metrics
+
+    def describe_split(self) -> str:
+        """The split as a phrase: ``test split (2024-01-01..2024-12-31) of DE-LU``."""
+        first, last = self.split_dates[self.split]
+        return f"{self.split} split ({first}..{last}) of {self.market}"

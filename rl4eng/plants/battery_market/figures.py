@@ -1,0 +1,141 @@
+"""The market battery's figure: one week of real prices, and what the agent, MPC and the optimum did."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.colors import ListedColormap
+from matplotlib.patches import Patch
+
+from rl4eng.plants.battery.figures import BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES
+from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
+
+if TYPE_CHECKING:
+    import torch
+    from tensordict import TensorDictBase
+
+
+def plot_market_week(
+    env: Any,
+    trajectories: Mapping[str, TensorDictBase],
+    alive: Mapping[str, torch.Tensor],
+    path: str | Path,
+    *,
+    names: Sequence[str] | None = None,
+    episode: int = 0,
+) -> Path:
+    """Prices, state of charge and actions over one episode (a week) of the market battery.
+
+    Top: the hourly price ($/MWh) as a step line, 0 dotted. Middle: the state of charge (kWh) of
+    each policy in ``names`` (the start included), the capacity dotted; the legend gives each
+    policy's cost of the week. Bottom: one row of cells per policy, its action in each hour
+    (green charge, grey hold, red discharge). Vertical lines mark local midnights.
+
+    Args:
+        env: the :class:`~rl4eng.plants.battery_market.env.BatteryMarketEnv` they ran on.
+        trajectories: policy name -> TensorDict of batch shape ``(episodes, T)``.
+        alive: policy name -> bool ``(episodes, T)`` mask of the steps of the first episode.
+        path: PNG file to write.
+        names: the policies to draw, in order (default: all).
+        episode: which episode (the same week and start for every policy).
+
+    Returns:
+        The path written.
+    """
+    check_episode(trajectories, episode)
+    names = [n for n in (names or list(trajectories)) if n in trajectories]
+    hours = int(env.hours)
+    first = trajectories[names[0]][episode]
+    prices = to_numpy(first["price"][:, 0]) * 1000.0
+    hour_of_day = to_numpy(first["hour_of_day"][:, 0])
+    midnights = np.flatnonzero(hour_of_day == 0)
+    start_index = int(first["episode_start"][0, 0])
+    week_start = env.series.local_dates[start_index]
+    fig, (ax_price, ax_soc, ax_act) = plt.subplots(
+        3,
+        1,
+        figsize=(12.0, 6.6 + 0.22 * len(names)),
+        sharex=True,
+        gridspec_kw={"height_ratios": [1.5, 2.5, 0.22 * len(names) + 0.3]},
+    )
+    ax_price.step(
+        np.arange(hours + 1), np.append(prices, prices[-1]), where="post", color="tab:olive"
+    )
+    ax_price.axhline(0.0, color="black", linewidth=0.6, linestyle=":")
+    ax_price.set_ylabel("price ($/MWh)")
+    ax_price.grid(True, axis="y", alpha=0.3)
+
+    actions = np.full((len(names), hours), np.nan)
+    for row, name in enumerate(names):
+        traj = trajectories[name]
+        n = min(steps_alive(alive, name, episode, traj.batch_size[1]), hours)
+        if n == 0:
+            continue
+        ep = traj[episode, :n]
+        charge = np.concatenate(
+            [to_numpy(ep["charge"][:1, 0]), to_numpy(ep["next", "charge"][:, 0])]
+        )
+        cost = -float(ep["next", "reward"].sum())
+        ax_soc.plot(
+            np.arange(n + 1),
+            charge,
+            linewidth=1.5,
+            label=f"{name}: ${cost:.2f}",
+            **policy_style(name),
+        )
+        actions[row, :n] = to_numpy(ep["action"].reshape(n))
+    ax_soc.axhline(float(env.capacity), color="black", linestyle=":", linewidth=1.0)
+    ax_soc.set_ylim(-0.04 * env.capacity, 1.1 * env.capacity)
+    ax_soc.set_ylabel("state of charge (kWh)")
+    ax_soc.grid(True, alpha=0.3)
+    legend(
+        ax_soc,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        borderaxespad=0.0,
+        title="cost of the week",
+        title_fontsize=8,
+    )
+    cmap = ListedColormap(BATTERY_ACTION_COLORS).with_extremes(bad="white")
+    ax_act.imshow(
+        np.ma.masked_invalid(actions),
+        cmap=cmap,
+        vmin=-0.5,
+        vmax=2.5,
+        aspect="auto",
+        interpolation="nearest",
+        extent=(0, hours, len(names) - 0.5, -0.5),
+    )
+    for r in range(1, len(names)):
+        ax_act.axhline(r - 0.5, color="white", linewidth=2.0)
+    for ax in (ax_price, ax_soc, ax_act):
+        for m in midnights:
+            ax.axvline(m, color="black", linewidth=0.5, alpha=0.35)
+    ax_act.set_yticks(range(len(names)), names, fontsize=8)
+    ax_act.set_xlabel(f"hour of the episode (h; lines at local midnight, from {week_start})")
+    ax_act.set_xlim(0, hours)
+    ax_act.set_xticks(range(0, hours + 1, 24))
+    handles = [
+        Patch(color=c, label=lbl)
+        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
+    ]
+    ax_act.legend(
+        handles=handles,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        borderaxespad=0.0,
+        fontsize=8,
+        title="action",
+        title_fontsize=8,
+    )
+    charge0 = float(first["charge"][0, 0])
+    ax_price.set_title(
+        f"{env.market}, {env.split} split, week from {week_start} (episode {episode}); start "
+        f"charge {charge0:.2f} kWh"
+    )
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -1,0 +1,359 @@
+"""The market battery: splits, what the policy may see, the exact optimum, the baselines."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import step_mdp
+
+from rl4eng.evaluate import evaluate, reference_policies
+from rl4eng.plants import get_plant
+from rl4eng.plants.battery.env import battery_dynamics
+from rl4eng.plants.battery_market import (
+    BatteryMarketEnv,
+    ChargeLattice,
+    MarketOptimal,
+    backward_induction,
+)
+from rl4eng.plants.battery_market.baselines import MPCPolicy, naive_forecast, published_forecast
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def drive(env, actions, td=None):
+    """Step ``env`` through ``actions`` ``(steps, *batch)``; the stacked transitions."""
+    td = env.reset() if td is None else td
+    steps = []
+    for action in actions:
+        td["action"] = action
+        td = env.step(td)
+        steps.append(td.clone())
+        td = step_mdp(td)
+    return torch.stack(steps, dim=0)
+
+
+def random_actions(env, steps, seed):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 3, (steps, *env.batch_size), generator=g)
+
+
+# ------------------------------------------------------------------ physics
+def test_battery_dynamics_without_export_is_the_chapters_formula():
+    charge = torch.linspace(0.0, 10.0, 101).repeat_interleave(3)
+    action = torch.arange(3).repeat(101)
+    after, grid = battery_dynamics(
+        charge, action, capacity=10.0, charge_rate=2.0, efficiency=0.9, base_load=1.0
+    )
+    released = torch.minimum(charge, torch.full_like(charge, 2.0))
+    chapter = torch.where(
+        action == 0,
+        torch.full_like(charge, 3.0),
+        torch.where(action == 2, (1.0 - released * 0.9).clamp(min=0.0), torch.ones_like(charge)),
+    )
+    assert torch.equal(grid, chapter)
+    _, exported = battery_dynamics(
+        charge, action, capacity=10.0, charge_rate=2.0, efficiency=0.9, base_load=1.0, export=True
+    )
+    full = (action == 2) & (charge >= 2.0)
+    torch.testing.assert_close(exported[full], torch.full_like(exported[full], 1.0 - 1.8))
+    assert torch.equal(exported[~full & (action != 2)], grid[~full & (action != 2)])
+
+
+# ------------------------------------------------------------------ splits and episodes
+def test_splits_are_disjoint_and_every_shown_price_lies_in_the_split():
+    for split, (first, last) in (
+        ("train", ("2020-01-01", "2022-12-31")),
+        ("validation", ("2023-01-01", "2023-12-31")),
+        ("test", ("2024-01-01", "2024-12-31")),
+    ):
+        env = BatteryMarketEnv(split=split)
+        starts = env.starts.numpy()
+        dates = env.series.local_dates
+        assert (dates[starts] >= np.datetime64(first)).all()
+        assert (dates[starts + env.hours + 24] <= np.datetime64(last)).all()
+        assert (env.series.local_hour[starts] == 0).all()  # local midnight
+    with pytest.raises(ValueError, match="overlap"):
+        BatteryMarketEnv(validation_dates=["2022-12-01", "2023-12-31"])
+
+
+def test_each_plant_of_a_batch_has_its_own_week_and_the_batch_one_plant_agrees():
+    env = BatteryMarketEnv(batch_size=64, seed=3, split="validation")
+    td = env.reset()
+    assert env.start.unique().numel() > 40  # 64 draws among 357 days
+    actions = random_actions(env, env.max_steps, seed=1)
+    big = drive(env, actions, td)
+    for i in (0, 17, 63):
+        one = BatteryMarketEnv(batch_size=1, split="validation")
+        td1 = one.reset()
+        one.start, one.charge = env_start(big, i), big["charge"][0, i].reshape(1).clone()
+        td1.update(one._observe())
+        small = drive(one, actions[:, i : i + 1], td1)
+        for key in big.keys(True, True):
+            assert torch.equal(big[key][:, i], small[key][:, 0]), key
+
+
+def env_start(trajectory, i):
+    return trajectory["episode_start"][0, i].reshape(1).clone()
+
+
+def test_plant_state_round_trip_continues_exactly():
+    env = BatteryMarketEnv(batch_size=8, seed=5)
+    actions = random_actions(env, 30, seed=2)
+    drive(env, actions[:10])
+    state = env.get_plant_state()
+    assert set(state) == {"charge", "start", "step_count", "rng"}
+    first = drive(env, actions[10:], _td(env))
+    other = BatteryMarketEnv(batch_size=8, seed=99)
+    other.reset()
+    other.set_plant_state(state)
+    second = drive(other, actions[10:], _td(other))
+    for key in first.keys(True, True):
+        assert torch.equal(first[key], second[key]), key
+
+
+def _td(env):
+    from tensordict import TensorDict
+
+    out = env._observe()
+    false = torch.zeros((*env.batch_size, 1), dtype=torch.bool)
+    out.update(done=false, terminated=false.clone(), truncated=false.clone())
+    return TensorDict(out, batch_size=env.batch_size)
+
+
+# ------------------------------------------------------------------ what the policy may see
+OBSERVED = ("observation", "state", "price", "price_history", "price_ahead", "hour_of_day")
+
+
+@pytest.mark.parametrize(("price_info", "horizon"), [("past", 0), ("day_ahead", 24)])
+def test_observation_never_depends_on_prices_beyond_the_allowed_horizon(price_info, horizon):
+    steps = 30
+    a = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info)
+    b = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info)
+    actions = random_actions(a, steps, seed=3)
+    td_a = a.reset()
+    b.reset()
+    # b's market: every price after hour t + horizon of each plant's week replaced by noise.
+    t = steps
+    cut = int(a.start.min()) + t + horizon + 1
+    changed = b.series_prices.clone()
+    changed[cut:] = torch.rand(changed.numel() - cut) - 0.2
+    b.series_prices = changed
+    traj_a, traj_b = drive(a, actions, td_a), drive(b, actions, _td(b))
+    # every plant whose hour t + horizon is before the cut sees the same at hours 0..t
+    same = (a.start + t + horizon) < cut
+    assert same.any()
+    for key in OBSERVED:
+        if key not in traj_a:
+            continue
+        assert torch.equal(traj_a["next", key][:, same], traj_b["next", key][:, same]), key
+    # ...and a change inside the horizon does change it (so this test can fail)
+    c = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info)
+    c.reset()
+    inside = c.series_prices.clone()
+    index = c.start + t + horizon
+    inside[index] += 0.5
+    c.series_prices = inside
+    traj_c = drive(c, actions, _td(c))
+    assert not torch.equal(traj_a["next", "observation"][-1], traj_c["next", "observation"][-1])
+
+
+def test_observation_layout_and_scaling():
+    env = BatteryMarketEnv(batch_size=4, price_info="day_ahead", calendar="onehot")
+    td = env.reset()
+    obs = td["observation"]
+    assert obs.shape[-1] == env.n_observations == 1 + 48 + 24 + 2 + 43 + 2
+    assert obs[..., : 1 + 48 + 24].abs().max() <= 10.0
+    torch.testing.assert_close(obs[..., -2], td["charge"][..., 0] / env.capacity)
+    assert torch.equal(obs[..., -1], torch.ones(4))  # the whole episode ahead
+    onehot = obs[..., 75:118]
+    assert torch.equal(onehot.sum(-1), torch.full((4,), 3.0))
+    assert int(td["state"].max()) < env.n_states
+    low, high = get_plant("battery_market").observation_bounds(env)
+    assert low.shape == high.shape == (env.n_observations,)
+
+
+# ------------------------------------------------------------------ the exact optimum
+@pytest.mark.parametrize(
+    ("export", "wear_cost"), [(False, 0.0), (True, 0.0), (False, 0.03), (True, 0.02)]
+)
+def test_backward_induction_matches_exhaustive_search(export, wear_cost):
+    horizon = 7
+    g = torch.Generator().manual_seed(int(export) * 10 + int(wear_cost * 100))
+    prices = (torch.rand(5, horizon, generator=g, dtype=torch.float64) - 0.2) * 0.4
+    starts = torch.tensor([0.0, 1.3, 4.0, 7.77, 10.0], dtype=torch.float64)
+
+    def dynamics(charge, action):
+        return battery_dynamics(
+            charge,
+            action,
+            capacity=10.0,
+            charge_rate=2.0,
+            efficiency=0.9,
+            base_load=1.0,
+            export=export,
+        )
+
+    lattice = ChargeLattice(starts, dynamics, capacity=10.0, charge_rate=2.0)
+    assert int(lattice.valid.sum(-1).max()) <= 102
+    values, first = backward_induction(lattice, prices, wear_cost=wear_cost)
+    index, found = lattice.match(starts)
+    assert found.all()
+    sequences = torch.tensor(list(itertools.product(range(3), repeat=horizon)))
+    for p in range(len(starts)):
+        charge = starts[p].expand(len(sequences)).clone()
+        total = torch.zeros(len(sequences), dtype=torch.float64)
+        for k in range(horizon):
+            after, grid = dynamics(charge, sequences[:, k])
+            total -= prices[p, k] * grid + wear_cost * (after - charge).abs()
+            charge = after
+        best = total.max()
+        assert float(values[p, index[p]]) == pytest.approx(float(best), abs=1e-12)
+        # the first action is one of the optimal sequences' first actions
+        assert total[sequences[:, 0] == int(first[p, index[p]])].max() >= best - 1e-12
+
+
+def test_lattice_of_incommensurate_parameters_is_refused():
+    def dynamics(charge, action):
+        return battery_dynamics(
+            charge, action, capacity=10.0, charge_rate=2.0, efficiency=0.91371, base_load=1.0
+        )
+
+    with pytest.raises(ValueError, match="common step"):
+        ChargeLattice(
+            torch.tensor([3.0], dtype=torch.float64),
+            dynamics,
+            capacity=10.0,
+            charge_rate=2.0,
+            max_states=500,
+        )
+
+
+@pytest.fixture(scope="module")
+def past_evaluation():
+    env = BatteryMarketEnv(split="validation")
+    policies = reference_policies(env)
+    return env, policies, evaluate(policies, env, episodes=24, seed=1000, keep_trajectories=True)
+
+
+def test_optimum_is_the_best_on_every_week_and_its_value_is_its_return(past_evaluation):
+    env, policies, evaluation = past_evaluation
+    best = evaluation.results["optimal"].returns.double()
+    for name, result in evaluation.results.items():
+        assert (result.returns.double() <= best + 1e-4).all(), name
+    optimum = MarketOptimal(env.with_batch(24))
+    probe = env.with_batch(24)
+    from rl4eng.seeding import derive_seed
+
+    probe.set_seed(derive_seed(1000, "eval"))
+    values = optimum.optimal_return(probe.reset())
+    torch.testing.assert_close(values, best, rtol=0, atol=1e-3)
+
+
+def test_baselines_are_ordered_as_measured_and_write_their_forecasts(past_evaluation):
+    _, _, evaluation = past_evaluation
+    summary = evaluation.summary()
+    assert summary["hold"]["score"] == 0.0 and summary["optimal"]["score"] == 1.0
+    assert set(summary) == {
+        "hold", "rule", "rule_tuned", "mpc", "mpc_forecast", "random", "optimal"
+    }  # fmt: skip
+    for name in ("mpc", "mpc_forecast"):
+        assert 0.0 < summary[name]["score"] < 1.0
+        assert summary[name]["metrics"]["forecast_mae"] > 0.0
+    assert "forecast_mae" not in summary["rule_tuned"]["metrics"]
+    # the ridge forecast is better than yesterday's prices (on these weeks of 2023)
+    mae = {n: summary[n]["metrics"]["forecast_mae"] for n in ("mpc", "mpc_forecast")}
+    assert mae["mpc_forecast"] < mae["mpc"]
+
+
+def test_mpc_that_knows_the_whole_episode_is_the_optimum():
+    # One-day episodes in day_ahead mode: the MPC knows every price of the episode.
+    env = BatteryMarketEnv(split="validation", days=1, price_info="day_ahead", mpc_horizon=24)
+    mpc = MPCPolicy(
+        env, published_forecast, horizon=24, in_keys=["price", "price_history", "price_ahead"]
+    )
+    result = evaluate({"mpc": mpc, "optimal": MarketOptimal(env)}, env, episodes=32)
+    torch.testing.assert_close(result.results["mpc"].returns, result.results["optimal"].returns)
+
+
+def test_naive_forecast_is_yesterdays_prices():
+    env = BatteryMarketEnv(batch_size=3, seed=1)
+    td = env.reset()
+    forecast = naive_forecast(td, 30)
+    index = env.start + env.step_count
+    series = env.series_prices
+    assert torch.equal(forecast[:, 0], series[index])
+    for k in (1, 5, 23, 24, 29):
+        back = k - 24 * -(-k // 24)
+        assert torch.equal(forecast[:, k], series[index + back]), k
+
+
+# ------------------------------------------------------------------ baselines tuned on train only
+def test_baselines_are_tuned_on_the_train_split_whatever_split_is_judged():
+    plant = get_plant("battery_market")
+    on_test = plant.baselines(BatteryMarketEnv(split="test"), tune_seed=7)
+    on_val = plant.baselines(BatteryMarketEnv(split="validation"), tune_seed=7)
+    assert on_test["rule_tuned"].tuning.params == on_val["rule_tuned"].tuning.params
+    assert torch.equal(
+        on_test["mpc_forecast"].forecast.weights, on_val["mpc_forecast"].forecast.weights
+    )
+    spain = plant.baselines(BatteryMarketEnv(region="ES", split="test"), tune_seed=7)
+    frozen = plant.baselines(
+        BatteryMarketEnv(region="ES", split="test"),
+        tune_seed=7,
+        tuned_on=BatteryMarketEnv(split="test"),
+    )
+    assert frozen["rule_tuned"].tuning.params == on_test["rule_tuned"].tuning.params
+    assert spain["rule_tuned"].tuning.params != on_test["rule_tuned"].tuning.params
+
+
+def test_day_ahead_baselines_include_the_ranking_rule():
+    env = BatteryMarketEnv(split="validation", price_info="day_ahead")
+    names = set(get_plant("battery_market").baselines(env, tune_seed=1))
+    assert names == {"hold", "rule", "rule_tuned", "ranking", "mpc", "random"}
+
+
+def test_eval_params_judge_on_validation_then_test():
+    plant = get_plant("battery_market")
+    params = {"name": "battery_market", "split": "train", "region": "ES"}
+    assert plant.eval_params(params, "periodic") == {**params, "split": "validation"}
+    assert plant.eval_params(params, "final") == {**params, "split": "test"}
+
+
+def test_savings_reward_shifts_returns_and_keeps_every_metric():
+    cost = BatteryMarketEnv(split="validation")
+    savings = BatteryMarketEnv(split="validation", reward="savings")
+    policies = {"rule": get_plant("battery_market").baselines(cost, tune_seed=1)["rule"]}
+    a = evaluate(policies, cost, episodes=8).results["rule"]
+    b = evaluate(policies, savings, episodes=8).results["rule"]
+    for key in a.metrics:
+        torch.testing.assert_close(a.metrics[key], b.metrics[key], rtol=1e-5, atol=1e-4)
+    assert not torch.allclose(a.returns, b.returns)
+
+
+def test_trajectory_figure_is_written(past_evaluation, tmp_path):
+    env, policies, evaluation = past_evaluation
+    trajectories = {n: r.trajectory for n, r in evaluation.results.items()}
+    alive = {n: r.alive for n, r in evaluation.results.items()}
+    paths = get_plant("battery_market").plot_trajectories(
+        env.with_batch(1), trajectories, alive, tmp_path, policies=policies
+    )
+    assert [p.name for p in paths] == ["trajectories.png"] and paths[0].stat().st_size > 10_000
+
+
+def test_gymnasium_env_passes_check_env():
+    gymnasium = pytest.importorskip("gymnasium")
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make("rl4eng/BatteryMarket-v0", price_info="day_ahead")
+    check_env(env.unwrapped, skip_render_check=True)
+    observation, _ = env.reset(seed=0)
+    assert env.observation_space.contains(observation)
