@@ -16,7 +16,14 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from rl4eng.plants import PLANTS, BatteryEnv, GridWorldEnv, TankLevelEnv, make_env
+from rl4eng.plants import (
+    PLANTS,
+    BatteryEnv,
+    BatteryMarketEnv,
+    GridWorldEnv,
+    TankLevelEnv,
+    make_env,
+)
 from rl4eng.plants.battery.env import chapter_prices
 
 try:  # the chapter's Gymnasium tank is defined only where gymnasium is installed (as there)
@@ -313,7 +320,12 @@ if GYM_AVAILABLE:
 CASES = [(name, {}) for name in PLANTS] + [("tank", {"action_mode": "discrete"})]
 CASE_IDS = [name + ("_discrete" if params else "") for name, params in CASES]
 #: the physical state each plant keeps (and the key it writes it under).
-PHYSICAL = {"tank": "level", "battery": "charge", "gridworld": "position"}
+PHYSICAL = {
+    "tank": "level",
+    "battery": "charge",
+    "battery_market": "charge",
+    "gridworld": "position",
+}
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -348,15 +360,20 @@ def drive(env, actions, td=None) -> TensorDict:
     return torch.stack(steps, dim=0)
 
 
-def force_start(env, values) -> TensorDict:
-    """Reset ``env`` and put each plant at ``values`` (level in m, charge in kWh); return the td."""
+def force_start(env, values, episode_start=None) -> TensorDict:
+    """Reset ``env`` and put each plant at ``values`` (level in m, charge in kWh); return the td.
+
+    ``episode_start``: the market battery's week (its first hour's index in the price series).
+    """
     td = env.reset()
     values = torch.as_tensor(values, dtype=torch.float32).reshape(env.batch_size)
     if isinstance(env, TankLevelEnv):
         env.level = values.clone()
         env.measured_level = values.clone()
-    elif isinstance(env, BatteryEnv):
+    elif isinstance(env, (BatteryEnv, BatteryMarketEnv)):
         env.charge = values.clone()
+    if episode_start is not None:
+        env.start = torch.as_tensor(episode_start).reshape(env.batch_size).clone()
     td.update(env._observe())
     return td
 
@@ -463,7 +480,8 @@ def test_partial_reset_redraws_only_the_masked_plants(name, params, batch_size):
         assert not torch.equal(out[key][m], before[m])
         soc = out[key][m] / env.capacity
         assert soc.ge(env.init_soc_low).all() and soc.le(env.init_soc_high).all()
-        assert out["hour"][m].eq(0).all() and out["hour"][~m].eq(3).all()
+        hour = out["hour" if name == "battery" else "step_count"]
+        assert hour[m].eq(0).all() and hour[~m].eq(3).all()
     # the env's internal state is what it reported
     assert torch.equal(env._observe()[key], out[key])
 
@@ -482,7 +500,8 @@ def test_plant_of_a_batch_follows_the_batch_one_trajectory(name, params, batch):
     big = drive(env, actions, td)
     for i in (0, batch // 2, batch - 1):
         one = make_env(name, batch_size=1, seed=999, **params)
-        td1 = force_start(one, starts[i : i + 1]) if name != "gridworld" else one.reset()
+        week = td["episode_start"][i : i + 1] if "episode_start" in td else None
+        td1 = force_start(one, starts[i : i + 1], week) if name != "gridworld" else one.reset()
         small = drive(one, actions[:, i : i + 1], td1)
         for key in big.keys(True, True):
             a, b = big[key][:, i], small[key][:, 0]

@@ -45,6 +45,7 @@ TINY = [
 BASELINES = {
     "tank": ["pid", "pid_tuned", "random", "optimal"],
     "battery": ["hold", "rule", "rule_tuned", "random", "optimal"],
+    "battery_market": ["hold", "rule", "rule_tuned", "mpc", "mpc_forecast", "random", "optimal"],
     "gridworld": ["random", "optimal"],
 }
 PAIRS = [(env, algo) for env in PLANTS for algo in AGENTS]
@@ -232,7 +233,7 @@ def test_every_group_choice_composes(group, choice):
 
 @pytest.mark.parametrize("pair", _yamls("env_algo"))
 def test_every_env_algo_file_composes_and_applies(pair):
-    env, algo = pair.split("_", 1)
+    env, algo = pair.rsplit("_", 1)  # env names may hold "_", algo names do not
     assert env in PLANTS and algo in AGENTS
     cfg = compose_cfg([f"env={env}", f"algo={algo}"])
     train_cli.validate(cfg)
