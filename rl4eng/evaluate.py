@@ -210,7 +210,9 @@ def reference_policies(
     policies = dict(plant.baselines(env, tune_seed=seed))
     if trained_on is not None:
         frozen = plant.baselines(env, tune_seed=seed, tuned_on=trained_on)
-        policies.update({f"{name}_frozen": frozen[name] for name in plant.tuned_baselines})
+        policies.update(
+            {f"{name}_frozen": frozen[name] for name in plant.tuned_baselines if name in frozen}
+        )
     policies["optimal"] = plant.optimum(env)
     return policies
 
@@ -364,7 +366,9 @@ def _judged_envs(cfg, payload: Mapping[str, Any]) -> tuple[Any, dict, dict]:
     from rl4eng.cli import task_overrides
 
     trained = dict(payload["env_config"])
-    judged = dict(trained)
+    # The plant the run's own final table judged (a plant with data splits: its test split),
+    # with the command line's env.* overrides on top.
+    judged = get_plant(trained["name"]).eval_params(dict(trained), "final")
     for override in task_overrides():
         key = override.split("=", 1)[0].lstrip("+~")
         if key.startswith("env."):
@@ -396,7 +400,7 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
     payload = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
     agent, trained, judged = _judged_envs(cfg, payload)
     run_cfg = payload["config"]
-    changed = plant_changes(trained, judged)
+    changed = plant_changes(get_plant(trained["name"]).eval_params(dict(trained), "final"), judged)
     eval_env = build_env(judged, batch_size=1, device=cfg.device)
     trained_env = build_env(trained, batch_size=1, device=cfg.device) if changed else None
     policies = reference_policies(eval_env, tune_seed=run_cfg["tune_seed"], trained_on=trained_env)
@@ -418,6 +422,8 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
         out_dir, eval_env, evaluation, header, policies=policies, plots=cfg.eval.plots
     )
     print(comparison_table(plant_of(eval_env), results["policies"]))
+    if results["optimal_note"]:
+        print(results["optimal_note"].replace("**", ""))
     if changed:
         print(changed_plant_line(changed).replace("**", ""))
     print(f"results written to {out_dir}")

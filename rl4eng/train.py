@@ -523,6 +523,8 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         if final["score"] is not None:
             logger.log_scalar("final/score", final["score"], step=state.frames)
     print(comparison_table(plant, results["policies"]))
+    if results["optimal_note"]:
+        print(results["optimal_note"].replace("**", ""))
     total = time.perf_counter() - wall_start
     print(f"run folder: {out_dir}")
     print(f"trained {state.frames:,} frames in {state.wall_s:.1f} s; whole run {total:.1f} s")

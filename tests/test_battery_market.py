@@ -357,3 +357,67 @@ def test_gymnasium_env_passes_check_env():
     check_env(env.unwrapped, skip_render_check=True)
     observation, _ = env.reset(seed=0)
     assert env.observation_space.contains(observation)
+
+
+# ------------------------------------------------------------------ the commands
+TINY = [
+    "algo.total_frames=2000",
+    "algo.eval_interval=1024",
+    "eval.episodes=8",
+    "periodic_eval_episodes=4",
+    "eval.plots=false",
+    "progress=false",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A tiny DQN run on DE-LU through ``python -m rl4eng.train`` (in-process): its folder."""
+    import json
+    import sys
+
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+
+    from rl4eng import train as train_cli
+
+    out = tmp_path_factory.mktemp("market_dqn")
+    argv = sys.argv
+    sys.argv = ["rl4eng.train", "env=battery_market", "algo=dqn", *TINY, f"hydra.run.dir={out}"]
+    try:
+        train_cli.main()
+    except SystemExit as exc:
+        assert not exc.code, exc.code
+    finally:
+        sys.argv = argv
+        HydraConfig.instance().cfg = None
+        GlobalHydra.instance().clear()
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_final_table_of_a_run_is_on_the_test_split_and_says_so(tiny_run):
+    out, results = tiny_run
+    assert results["env_params"]["split"] == "train"
+    assert results["eval_env_params"]["split"] == "test"
+    assert "test split (2024-01-01..2024-12-31) of DE-LU" in results["optimal_note"]
+    assert "test split" in (out / "comparison.md").read_text()
+
+
+def test_checkpoint_judged_out_of_region_on_its_test_year(tiny_run, tmp_path, run_main):
+    import json
+
+    from rl4eng import evaluate as ev_cli
+
+    out, results = tiny_run
+    args = [f"checkpoint={out}", "eval.episodes=8", "eval.plots=false"]
+    assert run_main(ev_cli.main, "rl4eng.evaluate", [*args, f"hydra.run.dir={tmp_path / 'a'}"]) == 0
+    same = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert same["env_params"]["split"] == "test" and same["env_changed"] == {}
+    assert same["policies"]["dqn"]["returns"] == results["policies"]["dqn"]["returns"]
+    spain = [*args, "env.region=ES", f"hydra.run.dir={tmp_path / 'b'}"]
+    assert run_main(ev_cli.main, "rl4eng.evaluate", spain) == 0
+    judged = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert judged["env_params"]["region"] == "ES" and judged["env_params"]["split"] == "test"
+    assert judged["env_changed"] == {"region": ["DE-LU", "ES"]}
+    assert {"rule_tuned_frozen", "mpc_forecast_frozen"} <= set(judged["policies"])
+    assert "ranking_frozen" not in judged["policies"]  # a day_ahead baseline: not in past mode
