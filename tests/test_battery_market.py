@@ -328,15 +328,36 @@ def test_eval_params_judge_on_validation_then_test():
     assert plant.eval_params(params, "final") == {**params, "split": "test"}
 
 
-def test_savings_reward_shifts_returns_and_keeps_every_metric():
-    cost = BatteryMarketEnv(split="validation")
-    savings = BatteryMarketEnv(split="validation", reward="savings")
-    policies = {"rule": get_plant("battery_market").baselines(cost, tune_seed=1)["rule"]}
-    a = evaluate(policies, cost, episodes=8).results["rule"]
-    b = evaluate(policies, savings, episodes=8).results["rule"]
-    for key in a.metrics:
-        torch.testing.assert_close(a.metrics[key], b.metrics[key], rtol=1e-5, atol=1e-4)
-    assert not torch.allclose(a.returns, b.returns)
+def test_savings_and_scaled_rewards_keep_every_metric_and_the_optimal_schedule():
+    envs = {
+        r: BatteryMarketEnv(split="validation", reward=r) for r in ("cost", "savings", "scaled")
+    }
+    rule = get_plant("battery_market").baselines(envs["cost"], tune_seed=1)["rule"]
+    results = {}
+    for reward, env in envs.items():
+        results[reward] = evaluate({"rule": rule, "optimal": MarketOptimal(env)}, env, episodes=8)
+    cost, savings, scaled = (results[r] for r in ("cost", "savings", "scaled"))
+    for name in ("rule", "optimal"):
+        for key in cost.results[name].metrics:
+            a, b, c = (x.results[name].metrics[key] for x in (cost, savings, scaled))
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-4)
+            torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-4)
+    # savings = -cost + the base load's cost; scaled = savings / the episode's price level
+    probe = envs["scaled"].with_batch(8)
+    from rl4eng.seeding import derive_seed
+
+    probe.set_seed(derive_seed(1000, "eval"))
+    probe.reset()
+    scale = probe.episode_scale().double()
+    torch.testing.assert_close(
+        scaled.results["optimal"].returns.double() * scale,
+        savings.results["optimal"].returns.double(),
+        rtol=1e-5,
+        atol=1e-5,
+    )
+    assert not torch.allclose(cost.results["rule"].returns, savings.results["rule"].returns)
+    plant = get_plant("battery_market")
+    assert plant.eval_params({"reward": "scaled"}, "final")["reward"] == "savings"
 
 
 def test_trajectory_figure_is_written(past_evaluation, tmp_path):

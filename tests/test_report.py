@@ -398,13 +398,13 @@ def test_targets_pass_and_fail_from_the_measured_means(tmp_path):
     assert "**MISSING**" in lines[2]
     assert not ok
     assert check_targets(report, targets[:1])[1]
-    assert len(TARGETS) == 12
+    assert len(TARGETS) == 13
 
 
 def test_bench_command_runs_every_pair_through_multirun(tmp_path):
     cmd = sweep_command(tmp_path, seeds=5, jobs=3, tiny=True, joblib=True, overrides=["device=cpu"])
     assert cmd[1:4] == ["-m", "rl4eng.train", "-m"]
-    assert "env=tank,battery,gridworld" in cmd and "algo=ppo,dqn,qlearning" in cmd
+    assert "env=tank,battery,gridworld,battery_market" in cmd and "algo=ppo,dqn,qlearning" in cmd
     assert "seed=0,1,2,3,4" in cmd and "progress=false" in cmd
     assert "hydra/launcher=joblib" in cmd and "hydra.launcher.n_jobs=3" in cmd
     assert any(c.startswith("algo.total_frames=") for c in cmd) and cmd[-1] == "device=cpu"

@@ -87,15 +87,17 @@ class BatteryMarketPlant(Plant):
     )
     tuned_baselines = ("rule_tuned", "ranking", "mpc_forecast")
     gym_id = "rl4eng/BatteryMarket-v0"
-    # The reference is hold, so a score is the share of the perfect-foresight savings.
-    quality_targets: tuple[QualityTarget, ...] = ()
+    # The reference is hold, so a score is the share of the perfect-foresight savings. The
+    # issue's target for the best of dqn and ppo in past mode (dqn is the better of the two);
+    # the paired one (P(dqn > mpc_forecast) > 0.5) and the day_ahead ones are in the README.
+    quality_targets = (QualityTarget("dqn", "optimal_savings_share", 0.80),)
     report_note = (
         "- **battery_market**: agents train on the train split (2020-2022), choose nothing on "
         "the test split, and are judged on it (2024); every baseline is tuned, and the ridge "
         "forecast fitted, on the train split. `optimal` has perfect foresight of the week's "
         "prices: with `price_info=past` no policy can reach it."
     )
-    order = 2
+    order = 3
 
     # ------------------------------------------------------------------ baselines and optimum
     def baselines(self, env, *, tune_seed, tuned_on=None):
@@ -151,8 +153,15 @@ class BatteryMarketPlant(Plant):
         return f"{judged}. {reach} Baselines are tuned on the train split."
 
     def eval_params(self, params, stage):
-        """Periodic evaluations on the validation split, the final table on the test split."""
-        return {**params, "split": "validation" if stage == "periodic" else "test"}
+        """Periodic evaluations on the validation split, the final table on the test split.
+
+        An agent trained on ``reward=scaled`` is judged in dollars (``savings``: the same
+        schedules are optimal).
+        """
+        judged = {**params, "split": "validation" if stage == "periodic" else "test"}
+        if judged.get("reward") == "scaled":
+            judged["reward"] = "savings"
+        return judged
 
     # ------------------------------------------------------------------ metrics
     def derive_metrics(self, summary):

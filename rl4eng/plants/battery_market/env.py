@@ -6,8 +6,14 @@ charge, 1 hold, 2 discharge. What changes is the price: each hour's price (in $/
 real market (:mod:`rl4eng.plants.battery_market.prices`), and an episode is ``days`` consecutive
 local days (default 7: 168 hourly steps) starting at local midnight of a random day of the chosen
 split, from a uniform initial charge in ``[0.2, 0.8]`` of the capacity. The reward is
-``-price * grid_energy - wear_cost * |charge change|`` ($); the end of the episode is terminal
-(the objective is the episode's cost, and energy left at the end is worth nothing).
+``-price * grid_energy - wear_cost * |charge change|`` ($, ``reward=cost``, the chapter's); the
+end of the episode is terminal (the objective is the episode's cost, and energy left at the end
+is worth nothing). Two rewards with the same optimal schedules, for learning: ``savings`` adds
+the base load's cost, ``price * base_load``, which no action changes (so the return is the $
+saved against ``hold``), and ``scaled`` divides the savings by one price level per episode
+(:meth:`BatteryMarketEnv.episode_scale`), so that 2022's prices do not outweigh 2020's. The
+plant judged counts dollars: :meth:`BatteryMarketPlant.eval_params` judges a ``scaled`` agent
+on ``savings``.
 
 Options, each keeping the optimum exact: ``export`` (a discharge beyond the base load sells the
 surplus at the price) and ``wear_cost`` ($ per kWh moved in or out of the battery). Negative
@@ -94,6 +100,8 @@ DAY_AHEAD_HOURS = 24
 PRICE_SCALE = 0.1
 #: the smallest price spread the relative prices are divided by ($/kWh).
 MIN_SPREAD = 1e-3
+#: the smallest price level ``reward=scaled`` divides by ($/kWh).
+MIN_LEVEL = 0.01
 #: relative prices are clipped to this magnitude.
 RELATIVE_CLIP = 10.0
 SPLITS = ("train", "validation", "test")
@@ -152,6 +160,8 @@ class BatteryMarketEnv(EngineeringEnv):
         base_load: house demand per hour (kWh).
         export: sell a discharge's surplus beyond the base load at the price.
         wear_cost: battery wear, $ per kWh of throughput (charge moved in or out).
+        reward: ``cost`` (minus the cost, the chapter's), ``savings`` (the $ saved against
+            ``hold``) or ``scaled`` (the savings over the episode's price level).
         init_soc_low: lower end of the uniform initial state of charge (fraction of capacity).
         init_soc_high: upper end of it.
         n_charge_bins: charge bins of the tabular ``state`` (>= 2).
@@ -182,7 +192,7 @@ class BatteryMarketEnv(EngineeringEnv):
         base_load: float = 1.0,
         export: bool = False,
         wear_cost: float = 0.0,
-        reward: Literal["cost", "savings"] = "cost",
+        reward: Literal["cost", "savings", "scaled"] = "cost",
         init_soc_low: float = 0.2,
         init_soc_high: float = 0.8,
         n_charge_bins: int = 11,
@@ -219,7 +229,7 @@ class BatteryMarketEnv(EngineeringEnv):
             ("split", split, SPLITS),
             ("price_info", price_info, ("past", "day_ahead")),
             ("calendar", calendar, tuple(_CALENDAR_WIDTH)),
-            ("reward", reward, ("cost", "savings")),
+            ("reward", reward, ("cost", "savings", "scaled")),
         ):
             if value not in choices:
                 raise ValueError(f"{key}={value!r} is invalid: choose one of {', '.join(choices)}")
@@ -281,6 +291,13 @@ class BatteryMarketEnv(EngineeringEnv):
         self.series_calendar = tables[self.calendar]
         #: indices into the series of every hour an episode of the split may start at.
         self.starts = torch.as_tensor(self._valid_starts(split), device=self.device)
+        past_mean = torch.nn.functional.avg_pool1d(
+            self.series_prices.abs().view(1, 1, -1), self.price_history, stride=1
+        ).view(-1)
+        #: per series hour: the mean |price| of the price_history hours before it (see
+        #: episode_scale); 1 where there is no such history (no episode starts there).
+        self._episode_scales = torch.ones_like(self.series_prices)
+        self._episode_scales[self.price_history :] = past_mean[:-1].clamp(min=MIN_LEVEL)
         self.charge = torch.zeros(self.batch_size, device=self.device)
         self.start = torch.zeros(self.batch_size, dtype=torch.int64, device=self.device)
         past = torch.arange(0, -self.price_history - 1, -1, device=self.device)
@@ -397,13 +414,26 @@ class BatteryMarketEnv(EngineeringEnv):
         action = self._check_discrete_action(action.reshape(self.batch_size), 3)
         price = self.series_prices[self.start + self.step_count]
         charge, grid = self.dynamics(self.charge, action)
-        # "savings": the same minus the base load's cost, which no action changes.
-        reward = -price * (grid - self.base_load) if self.reward == "savings" else -price * grid
+        # savings and scaled: minus the base load's cost too, which no action changes
+        bought = grid if self.reward == "cost" else grid - self.base_load
+        reward = -price * bought
         if self.wear_cost:
             reward = reward - self.wear_cost * (charge - self.charge).abs()
+        if self.reward == "scaled":  # one factor per episode: its optimal schedule is unchanged
+            reward = reward / self.episode_scale()
         self.charge = charge
         # The episode is the whole problem (its cost), so its end is terminal.
         return reward, self.step_count >= self.hours - 1
+
+    def episode_scale(self, start: torch.Tensor | None = None) -> torch.Tensor:
+        """The price level ($/kWh) ``reward=scaled`` divides each episode's rewards by.
+
+        The mean absolute price of the ``price_history`` hours before the episode's start (known
+        when it starts), at least ``MIN_LEVEL``; one factor per episode, so the episode's optimal
+        schedule does not change, while cheap and dear years weigh alike in training.
+        """
+        start = self.start if start is None else start
+        return self._episode_scales[start]
 
     # ------------------------------------------------------------------ what the policy sees
     def price_window(self, index: torch.Tensor) -> torch.Tensor:
@@ -479,13 +509,12 @@ class BatteryMarketEnv(EngineeringEnv):
         absolute error in $/MWh over the episode's hours.
         """
         per_week = 7.0 / self.days
-        reward = trajectory["next", "reward"][..., 0] * alive
-        cost = -reward.sum(-1)
-        if self.reward == "savings":  # add back the base load's cost
-            cost = cost + self.base_load * (trajectory["price"][..., 0] * alive).sum(-1)
-        charge = torch.cat(
-            [trajectory["charge"][..., :1, 0], trajectory["next", "charge"][..., 0]], dim=-1
-        )
+        before, after = trajectory["charge"][..., 0], trajectory["next", "charge"][..., 0]
+        # The cost from the physics, whatever the reward counts: grid energy at the price.
+        _, grid = self.dynamics(before, trajectory["action"].reshape(before.shape))
+        hourly = trajectory["price"][..., 0] * grid + self.wear_cost * (after - before).abs()
+        cost = (hourly * alive).sum(-1)
+        charge = torch.cat([before[..., :1], after], dim=-1)
         moved = (charge[..., 1:] - charge[..., :-1]).abs() * alive
         throughput = moved.sum(-1)
         metrics = {

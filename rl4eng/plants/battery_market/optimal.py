@@ -254,7 +254,8 @@ class MarketOptimal(FixedPolicy):
         super().__init__(in_keys=["charge", "step_count", "episode_start"])
         self.hours = int(env.hours)
         self.wear_cost = float(env.wear_cost)
-        self.grid_offset = float(env.base_load) if env.reward == "savings" else 0.0
+        self.grid_offset = float(env.base_load) if env.reward != "cost" else 0.0
+        self._scales = env._episode_scales if env.reward == "scaled" else None
         self.capacity, self.charge_rate = float(env.capacity), float(env.charge_rate)
         # Bound method and tensors, not the env (an nn.Module must not become a submodule).
         self._dynamics = env.dynamics
@@ -336,4 +337,7 @@ class MarketOptimal(FixedPolicy):
             live=live,
         )
         rows = torch.arange(n, device=step.device)
-        return values[rows, index].reshape(tensordict.batch_size)
+        value = values[rows, index]
+        if self._scales is not None:  # reward=scaled: the env's rewards in its episode's units
+            value = value / self._scales[solved["start"]].to(value.dtype)
+        return value.reshape(tensordict.batch_size)
