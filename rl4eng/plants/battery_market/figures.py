@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import matplotlib.pyplot as plt
 import numpy as np
+import torch
 from matplotlib.colors import ListedColormap
 from matplotlib.patches import Patch
 
@@ -15,7 +16,6 @@ from rl4eng.plants.battery.figures import BATTERY_ACTION_COLORS, BATTERY_ACTION_
 from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
 
 if TYPE_CHECKING:
-    import torch
     from tensordict import TensorDictBase
 
 
@@ -32,7 +32,7 @@ def plot_market_week(
 
     Top: the hourly price ($/MWh) as a step line, 0 dotted. Middle: the state of charge (kWh) of
     each policy in ``names`` (the start included), the capacity dotted; the legend gives each
-    policy's cost of the week. Bottom: one row of cells per policy, its action in each hour
+    policy's cost ($ per week). Bottom: one row of cells per policy, its action in each hour
     (green charge, grey hold, red discharge). Vertical lines mark local midnights.
 
     Args:
@@ -79,7 +79,9 @@ def plot_market_week(
         charge = np.concatenate(
             [to_numpy(ep["charge"][:1, 0]), to_numpy(ep["next", "charge"][:, 0])]
         )
-        cost = -float(ep["next", "reward"].sum())
+        # The week's cost from the physics (the reward may count savings instead).
+        whole = torch.ones((1, n), dtype=torch.bool)
+        cost = float(env.episode_metrics(ep.unsqueeze(0), whole)["weekly_cost"][0])
         ax_soc.plot(
             np.arange(n + 1),
             charge,
@@ -97,7 +99,7 @@ def plot_market_week(
         loc="upper left",
         bbox_to_anchor=(1.01, 1.0),
         borderaxespad=0.0,
-        title="cost of the week",
+        title="cost ($ per week)",
         title_fontsize=8,
     )
     cmap = ListedColormap(BATTERY_ACTION_COLORS).with_extremes(bad="white")
