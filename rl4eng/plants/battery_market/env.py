@@ -3,9 +3,10 @@
 The physics and the energy accounting are the chapter's battery's (:func:`battery_dynamics`, the
 one copy): 10 kWh, 2 kWh per hour, efficiency 0.9, a base load of 1 kWh every hour; actions 0
 charge, 1 hold, 2 discharge. What changes is the price: each hour's price (in $/kWh) comes from a
-real market (:mod:`rl4eng.plants.battery_market.prices`), and an episode is ``days`` consecutive
-local days (default 7: 168 hourly steps) starting at local midnight of a random day of the chosen
-split, from a uniform initial charge in ``[0.2, 0.8]`` of the capacity. The reward is
+real market (:mod:`rl4eng.plants.battery_market.prices`), and an episode is ``24 * days`` hourly
+steps (default 7 days: 168 steps) starting at local midnight of a random day of the chosen split
+(a week with a daylight-saving change ends an hour early or late on the local clock), from a
+uniform initial charge in ``[0.2, 0.8]`` of the capacity. The reward is
 ``-price * grid_energy - wear_cost * |charge change|`` ($, ``reward=cost``, the chapter's); the
 end of the episode is terminal (the objective is the episode's cost, and energy left at the end
 is worth nothing). Two rewards with the same optimal schedules, for learning: ``savings`` adds
@@ -149,7 +150,7 @@ class BatteryMarketEnv(EngineeringEnv):
         prices_csv: a CSV file of your own hourly prices instead (see
             :mod:`~rl4eng.plants.battery_market.prices` for the formats and rules).
         split: which dates the episodes start in: ``train``, ``validation`` or ``test``.
-        days: local days per episode (24 hourly steps each).
+        days: days per episode (24 hourly steps each, from local midnight).
         price_info: ``past`` (what a real-time operator knows) or ``day_ahead`` (also the next
             24 hours of prices).
         price_history: hours of past prices observed (>= 24).
