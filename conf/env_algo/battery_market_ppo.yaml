@@ -1,10 +1,6 @@
 # @package _global_
-# PPO on the battery with real day-ahead prices. Chosen on the validation split (2023, 100
-# periodic episodes; seed 0), never on the test split: scaled rewards, gamma 0.995 and
-# lambda 0.9, validation score 0.47 (still rising at the end). Tried: gamma 0.99, lambda 0.95
-# 0.42; lr 3e-4 without entropy 0.29; lr 2e-3 0.46; minibatches of 2048 0.51 but 1.8x the time,
-# over the 60 s a default run may take. 430,080 frames (7 batches of evaluations; 0.42 there in
-# the same run) keep the whole command near 60 s on this shared machine.
+# PPO on the battery with real day-ahead prices: chosen on the validation split (2023), never on
+# the test split (why each value and what else was tried: docs/tuning.md, battery_market).
 env:
   reward: scaled
 algo:

@@ -1,9 +1,6 @@
 # @package _global_
-# Tabular Q-learning on the battery with real day-ahead prices: the state is the hour, the last
-# day, the rank of the price now among 24 prices (8 bins) and the charge (11 bins), 4224 states
-# (see rl4eng/plants/battery_market/env.py). Chosen on the validation split (2023, 100 periodic
-# episodes; seed 0): 0.27. Tried: 4 price bins and 3M frames 0.25; 21 charge and 6 price bins
-# 0.27 (6M frames).
+# Tabular Q-learning on the battery with real day-ahead prices: chosen on the validation split
+# (2023), never on the test split (why each value: docs/tuning.md, battery_market).
 env:
   reward: scaled
   n_price_bins: 8
