@@ -190,18 +190,26 @@ class MPCPolicy(FixedPolicy):
         self._dynamics = env.dynamics
         self._lattice: ChargeLattice | None = None
         self._built_at: torch.Tensor | None = None
+        self._built_from: torch.Tensor | None = None
 
     def _states(self, charge: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
         lattice = self._lattice
-        if lattice is not None and lattice.n_plants == charge.numel():
+        # A plant at hour 0 starts a new episode: the lattice is built again (unless it was built
+        # from these very plants), so no new start is matched to an old episode's lattice.
+        fresh = not bool((step == 0).any()) or (
+            lattice is not None
+            and torch.equal(step, self._built_at)
+            and torch.equal(charge, self._built_from)
+        )
+        if fresh and lattice is not None and lattice.n_plants == charge.numel():
             index, found = lattice.match(charge, (step - self._built_at).clamp(min=0))
             if bool(found.all()):
                 return index
-        # A new episode (or batch): the set reachable from where every plant is now.
+        # The set reachable from where every plant is now (a superset of what it can still reach).
         self._lattice = ChargeLattice(
             charge, self._dynamics, capacity=self.capacity, charge_rate=self.charge_rate
         )
-        self._built_at = step.clone()
+        self._built_at, self._built_from = step.clone(), charge.clone()
         index, _ = self._lattice.match(charge, 0)
         return index
 

@@ -280,6 +280,7 @@ class MarketOptimal(FixedPolicy):
         self._solved = {
             "start": start.clone(),
             "base": step.clone(),
+            "charge": charge.clone(),
             "lattice": lattice,
             "actions": actions,
             "prices": prices,
@@ -296,6 +297,10 @@ class MarketOptimal(FixedPolicy):
         ok = solved is not None and solved["start"].shape == start.shape
         if ok:
             ok = bool((solved["start"] == start).all()) and bool((step >= solved["base"]).all())
+        if ok and bool((step == 0).any()):
+            # A plant at hour 0 starts an episode: solved again unless solved from these very
+            # plants (a repeated day with another start charge is another episode).
+            ok = torch.equal(step, solved["base"]) and torch.equal(charge, solved["charge"])
         if ok:
             index, found = solved["lattice"].match(charge, step - solved["base"])
             ok = bool(found.all())
