@@ -22,6 +22,7 @@ else:
         ("rl4eng/TankLevel-v0", "tank"),
         ("rl4eng/TankVarying-v0", "tank_varying"),
         ("rl4eng/Battery-v0", "battery"),
+        ("rl4eng/BatteryMarket-v0", "battery_market"),
         ("rl4eng/GridWorld-v0", "gridworld"),
     ):
         _register_gym_id(_id, _plant)

@@ -746,6 +746,8 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) 
         if cfg.logger.backend == "tensorboard" and callable(flush):
             flush()
     print(comparison_table(plant, results["policies"]))
+    if results["optimal_note"]:
+        print(results["optimal_note"].replace("**", ""))
     total = time.perf_counter() - wall_start
     print(f"run folder: {out_dir}")
     print(f"trained {state.frames:,} frames in {state.wall_s:.1f} s; whole run {total:.1f} s")

@@ -41,7 +41,7 @@ from rl4eng import report as rep
 from rl4eng import train as train_cli
 from rl4eng.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from rl4eng.cli import CONF_DIR, ConfigError
-from rl4eng.config import register_configs
+from rl4eng.config import conf_dir, register_configs
 from rl4eng.logs import CSV_HEADER
 from rl4eng.trainer import NonFiniteError, _check_finite
 
@@ -101,6 +101,9 @@ EXACT = {
         ],
     ),
 }
+
+#: the env choices an unknown one is answered with: every conf/env/*.yaml, sorted.
+ENV_CHOICES = ", ".join(sorted(p.stem for p in (conf_dir() / "env").glob("*.yaml")))
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -426,7 +429,7 @@ def bad_files(tmp_path, tiny_run) -> dict[str, Path]:
 
 
 TRAIN_BAD_INPUT = [
-    (["env=nope"], ["env/nope", "battery, gridworld, tank"]),
+    (["env=nope"], ["env/nope", ENV_CHOICES]),
     (["algo=nope"], ["algo/nope", "dqn, ppo, qlearning"]),
     (["logger=nope"], ["logger/nope"]),
     (["hydra/launcher=nope"], ["hydra/launcher/nope", "basic", "joblib"]),

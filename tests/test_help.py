@@ -7,7 +7,11 @@ from conftest import assert_one_line_error
 
 from rl4eng import evaluate as ev_cli
 from rl4eng import train as train_cli
+from rl4eng.config import conf_dir
 from rl4eng.help import dataclass_docs, docstring_args
+
+#: the env choices an unknown one is answered with: every conf/env/*.yaml, sorted.
+ENV_CHOICES = ", ".join(sorted(p.stem for p in (conf_dir() / "env").glob("*.yaml")))
 
 
 def _help(run_main, capsys, main, prog, args) -> str:
@@ -18,7 +22,8 @@ def _help(run_main, capsys, main, prog, args) -> str:
 def test_train_help_lists_groups_choices_and_documented_fields(run_main, capsys):
     out = _help(run_main, capsys, train_cli.main, "rl4eng.train", ["--help"])
     assert "_schema" not in out  # the typed configs are no choices
-    assert "  env             battery*, gridworld, tank" in out
+    choices = ENV_CHOICES.replace("battery,", "battery*,", 1)  # the default marked
+    assert f"  env             {choices}" in out
     assert "  algo            dqn*, ppo, qlearning" in out
     assert "hydra/launcher  basic*, joblib, slurm, submitit_local, submitit_slurm" in out
     assert "+search" in out and "conf/env_algo/battery_dqn.yaml" in out
@@ -32,7 +37,7 @@ def test_train_help_lists_groups_choices_and_documented_fields(run_main, capsys)
 
 def test_help_follows_the_overrides(run_main, capsys):
     out = _help(run_main, capsys, train_cli.main, "rl4eng.train", ["env=tank", "algo=ppo", "-h"])
-    assert "  env             battery, gridworld, tank*" in out
+    assert "  env             " + ENV_CHOICES.replace("tank,", "tank*,") in out
     assert "  algo.eval_interval: int = 51200" in out  # conf/env_algo/tank_ppo.yaml
     assert "  env.setpoint: float = 5.0\n      target level in m" in out
     assert "env.capacity" not in out
@@ -40,7 +45,7 @@ def test_help_follows_the_overrides(run_main, capsys):
 
 def test_evaluate_help_lists_only_what_evaluate_composes(run_main, capsys):
     out = _help(run_main, capsys, ev_cli.main, "rl4eng.evaluate", ["--help"])
-    assert "  env             battery, gridworld, tank*" in out
+    assert "  env             " + ENV_CHOICES.replace("tank,", "tank*,") in out
     assert "algo" not in out.split("Fields")[0] and "logger" not in out
     assert "  checkpoint: str | None = null\n      a checkpoint of a trained agent" in out
 
@@ -48,7 +53,7 @@ def test_evaluate_help_lists_only_what_evaluate_composes(run_main, capsys):
 def test_help_with_a_bad_choice_is_one_line(run_main, capsys):
     assert run_main(train_cli.main, "rl4eng.train", ["env=nope", "--help"]) == 2
     err = capsys.readouterr().err
-    assert_one_line_error(err, "nope", "battery, gridworld, tank")
+    assert_one_line_error(err, "nope", ENV_CHOICES)
 
 
 def test_docs_are_read_from_comments_and_docstrings():

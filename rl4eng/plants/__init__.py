@@ -1,11 +1,12 @@
 """The engineering plants: one folder each, with its env, baselines, optimum and figure.
 
-=================  =====================================================================
-``tank/``          level control of a tank with an outlet (the chapter's PID comparison)
-``tank_varying/``  the tank over a range of conditions (trained on a distribution of plants)
-``battery/``       battery arbitrage against one day's price curve (the chapter's rules)
-``gridworld/``     the chapter's 4x4 grid world (tabular Q-learning)
-=================  =====================================================================
+==================  =====================================================================
+``tank/``           level control of a tank with an outlet (the chapter's PID comparison)
+``tank_varying/``   the tank over a range of conditions (trained on a distribution of plants)
+``battery/``        battery arbitrage against one day's price curve (the chapter's rules)
+``battery_market/`` the same battery on real day-ahead prices, judged on an unseen year
+``gridworld/``      the chapter's 4x4 grid world (tabular Q-learning)
+==================  =====================================================================
 
 Each folder's ``__init__.py`` holds the plant's :class:`~rl4eng.plants.plant.Plant` declaration
 and registers it; :mod:`rl4eng.plants.env` is the batched TorchRL env they all build on. Plants
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 # The built-in plants register themselves when imported.
 from rl4eng.plants.battery import BatteryEnv, BatteryPlant  # noqa: E402
+from rl4eng.plants.battery_market import BatteryMarketEnv, BatteryMarketPlant  # noqa: E402
 from rl4eng.plants.env import EngineeringEnv
 from rl4eng.plants.gridworld import GridWorldEnv, GridWorldPlant  # noqa: E402
 from rl4eng.plants.plant import Metric, Plant, QualityTarget
@@ -37,6 +39,8 @@ load_plugins()
 __all__ = [
     "PLANTS",
     "BatteryEnv",
+    "BatteryMarketEnv",
+    "BatteryMarketPlant",
     "BatteryPlant",
     "EngineeringEnv",
     "GridWorldEnv",
