@@ -338,6 +338,12 @@ def _show_value(value: Any) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
+def agent_result_name(algo: str, trained: Mapping[str, Any]) -> str:
+    """The name of an agent in the results: ``<algo>``, or ``<algo>_oracle`` for an agent that
+    observed the plant's hidden parameters (``env.oracle_observation``), an oracle too."""
+    return f"{algo}_oracle" if trained.get("oracle_observation") else algo
+
+
 def condition_params(conditions: Any) -> dict[str, dict[str, Any]]:
     """The conditions of a ``conditions`` config, by name: each one's own env parameters.
 
@@ -447,10 +453,7 @@ def evaluate_conditions(cfg, out_dir: Path) -> dict[str, Any]:
     train_env = build_env(trained, batch_size=1, device=cfg.device)
     plant = plant_of(train_env)
     envs = _condition_envs(cfg.conditions, judged)
-    agent_key = None
-    if agent is not None:
-        # An agent that observes the hidden parameters is an oracle too, and is named so.
-        agent_key = f"{agent.name}_oracle" if trained.get("oracle_observation") else agent.name
+    agent_key = None if agent is None else agent_result_name(agent.name, trained)
     conditions: dict[str, Any] = {}
     trajectories: dict[str, dict[str, Any]] = {}
     cond_envs: dict[str, EngineeringEnv] = {}
@@ -651,7 +654,8 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
     eval_env = build_env(judged, batch_size=1, device=cfg.device)
     trained_env = build_env(trained, batch_size=1, device=cfg.device) if changed else None
     policies = reference_policies(eval_env, tune_seed=run_cfg["tune_seed"], trained_on=trained_env)
-    policies[agent.name] = agent.eval_policy
+    name = agent_result_name(agent.name, trained)
+    policies[name] = agent.eval_policy
     evaluation = evaluate(
         policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
     )
@@ -672,7 +676,7 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
     if changed:
         print(changed_plant_line(changed).replace("**", ""))
     print(f"results written to {out_dir}")
-    return results["policies"][agent.name]["score"]
+    return results["policies"][name]["score"]
 
 
 def main() -> None:

@@ -3,7 +3,8 @@
 # distribution only (final evaluation on 200 drawn plants with a validation seed, eval.seed=7;
 # never on the condition grid or the evaluation seed 1000). Whole episodes per batch (100 steps x
 # 256 plants), the chapter tank's settings otherwise. The observation is [measured level, error,
-# setpoint, 4 measurement changes, 4 inflows], scaled to about [-1, 1].
+# setpoint, 4 measurement changes, 4 inflows], scaled to about [-1, 1]; env.history_length or
+# env.oracle_observation=true change its length: give algo.obs_scale of that length too.
 # Tried (score on the validation draws, one seed; mpc 0.866, pid_tuned 0.804 there):
 #   the history as raw levels 0.793; as changes (this) 0.839; 8 steps of history 0.794;
 #   an error-integral input 0.829; hidden [128, 128] 0.829; 614,400 frames 0.811.
