@@ -286,14 +286,16 @@ def test_every_plugin_choice_is_checked(monkeypatch, capsys, override, message):
 
 @pytest.mark.slow
 def test_bench_quality_tiny(tmp_path, capsys):
-    """The whole bench path on 9 tiny runs: sweep, report, target table (all FAIL but gridworld)."""
-    from rl4eng.bench.quality import main
+    """The whole bench path on tiny runs: sweep, report, target table (all FAIL but gridworld)."""
+    from rl4eng.bench.quality import ALGOS, ENVS, TARGETS, main
 
     out = tmp_path / "bench"
     assert main(["--tiny", "--seeds", "1", "--jobs", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "launcher: " in printed and "## Targets" in printed
-    assert printed.count("**PASS**") + printed.count("**FAIL**") == 12  # none MISSING
-    assert "9/9 runs finished" in printed
+    # one row per target every plant declares, none MISSING
+    assert printed.count("**PASS**") + printed.count("**FAIL**") == len(TARGETS)
+    runs = len(ENVS) * len(ALGOS)
+    assert f"{runs}/{runs} runs finished" in printed
     for name in ("report.md", "report.csv", "targets.md", "gap_bars.png"):
         assert (out / name).exists()
