@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +22,44 @@ if TYPE_CHECKING:
 #: read as a policy.
 BATTERY_ACTION_COLORS = ("#92c5de", "#d9d9d9", "#f4a582")
 BATTERY_ACTION_NAMES = ("charge", "hold", "discharge")
+
+
+def draw_action_cells(ax, actions: np.ndarray, names: Sequence[str], *, hour_lines=()) -> None:
+    """One row of coloured cells per policy, its action in each hour, with the action legend.
+
+    ``actions`` is ``(policies, hours)`` (NaN where a policy's episode had ended); white lines
+    separate the rows and, at ``hour_lines``, the hours. Shared by the battery plants' figures.
+    """
+    hours = actions.shape[1]
+    cmap = ListedColormap(BATTERY_ACTION_COLORS).with_extremes(bad="white")
+    ax.imshow(
+        np.ma.masked_invalid(actions),
+        cmap=cmap,
+        vmin=-0.5,
+        vmax=2.5,
+        aspect="auto",
+        interpolation="nearest",
+        extent=(0, hours, len(names) - 0.5, -0.5),
+    )
+    for h in hour_lines:
+        ax.axvline(h, color="white", linewidth=0.6)
+    for r in range(1, len(names)):
+        ax.axhline(r - 0.5, color="white", linewidth=2.0)
+    ax.set_yticks(range(len(names)), names, fontsize=8)
+    ax.set_xlim(0, hours)
+    handles = [
+        Patch(color=c, label=lbl)
+        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
+    ]
+    ax.legend(
+        handles=handles,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        borderaxespad=0.0,
+        fontsize=8,
+        title="action",
+        title_fontsize=8,
+    )
 
 
 def plot_battery_trajectories(
@@ -108,38 +146,10 @@ def plot_battery_trajectories(
         title_fontsize=8,
     )
 
-    cmap = ListedColormap(BATTERY_ACTION_COLORS).with_extremes(bad="white")
-    ax_act.imshow(
-        np.ma.masked_invalid(actions),
-        cmap=cmap,
-        vmin=-0.5,
-        vmax=2.5,
-        aspect="auto",
-        interpolation="nearest",
-        extent=(0, hours, len(names) - 0.5, -0.5),
-    )
     # White separators between the cells, so consecutive equal actions still read as hours.
-    for h in range(1, hours):
-        ax_act.axvline(h, color="white", linewidth=0.6)
-    for r in range(1, len(names)):
-        ax_act.axhline(r - 0.5, color="white", linewidth=2.0)
-    ax_act.set_yticks(range(len(names)), names, fontsize=8)
+    draw_action_cells(ax_act, actions, names, hour_lines=range(1, hours))
     ax_act.set_xlabel("hour of day (h)")
-    ax_act.set_xlim(0, hours)
     ax_act.set_xticks(range(0, hours + 1, 3 if hours >= 12 else 1))
-    handles = [
-        Patch(color=c, label=lbl)
-        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
-    ]
-    ax_act.legend(
-        handles=handles,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        borderaxespad=0.0,
-        fontsize=8,
-        title="action",
-        title_fontsize=8,
-    )
     if starts:
         same = max(starts) - min(starts) < 1e-6
         start_text = f"start charge {starts[0]:.2f} kWh ({starts[0] / env.capacity:.0%})" + (

@@ -9,10 +9,8 @@ from typing import TYPE_CHECKING, Any
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from matplotlib.colors import ListedColormap
-from matplotlib.patches import Patch
 
-from rl4eng.plants.battery.figures import BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES
+from rl4eng.plants.battery.figures import draw_action_cells
 from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
 
 if TYPE_CHECKING:
@@ -102,38 +100,12 @@ def plot_market_week(
         title="cost ($ per week)",
         title_fontsize=8,
     )
-    cmap = ListedColormap(BATTERY_ACTION_COLORS).with_extremes(bad="white")
-    ax_act.imshow(
-        np.ma.masked_invalid(actions),
-        cmap=cmap,
-        vmin=-0.5,
-        vmax=2.5,
-        aspect="auto",
-        interpolation="nearest",
-        extent=(0, hours, len(names) - 0.5, -0.5),
-    )
-    for r in range(1, len(names)):
-        ax_act.axhline(r - 0.5, color="white", linewidth=2.0)
+    draw_action_cells(ax_act, actions, names)
     for ax in (ax_price, ax_soc, ax_act):
         for m in midnights:
             ax.axvline(m, color="black", linewidth=0.5, alpha=0.35)
-    ax_act.set_yticks(range(len(names)), names, fontsize=8)
     ax_act.set_xlabel(f"hour of the episode (h; lines at local midnight, from {week_start})")
-    ax_act.set_xlim(0, hours)
     ax_act.set_xticks(range(0, hours + 1, 24))
-    handles = [
-        Patch(color=c, label=lbl)
-        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
-    ]
-    ax_act.legend(
-        handles=handles,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        borderaxespad=0.0,
-        fontsize=8,
-        title="action",
-        title_fontsize=8,
-    )
     charge0 = float(first["charge"][0, 0])
     ax_price.set_title(
         f"{env.market}, {env.split} split, week from {week_start} (episode {episode}); start "
