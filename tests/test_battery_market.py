@@ -244,6 +244,7 @@ def past_evaluation():
     return env, policies, evaluate(policies, env, episodes=24, seed=1000, keep_trajectories=True)
 
 
+@pytest.mark.slow
 def test_optimum_is_the_best_on_every_week_and_its_value_is_its_return(past_evaluation):
     env, policies, evaluation = past_evaluation
     best = evaluation.results["optimal"].returns.double()
@@ -297,6 +298,7 @@ def test_naive_forecast_is_yesterdays_prices():
 
 
 # ------------------------------------------------------------------ baselines tuned on train only
+@pytest.mark.slow
 def test_baselines_are_tuned_on_the_train_split_whatever_split_is_judged():
     plant = get_plant("battery_market")
     on_test = plant.baselines(BatteryMarketEnv(split="test"), tune_seed=7)
@@ -416,6 +418,7 @@ def tiny_run(tmp_path_factory):
     return out, json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.slow
 def test_final_table_of_a_run_is_on_the_test_split_and_says_so(tiny_run):
     out, results = tiny_run
     assert results["env_params"]["split"] == "train"
@@ -424,6 +427,7 @@ def test_final_table_of_a_run_is_on_the_test_split_and_says_so(tiny_run):
     assert "test split" in (out / "comparison.md").read_text()
 
 
+@pytest.mark.slow
 def test_checkpoint_judged_out_of_region_on_its_test_year(tiny_run, tmp_path, run_main):
     import json
 

@@ -74,6 +74,7 @@ def test_the_tank_grid_is_setpoint_x_outlet_x_noise_and_three_extras():
     assert conditions["setpoint_step"]["setpoint_steps"] == [[50, 7.0]]
 
 
+@pytest.mark.slow
 def test_the_baselines_alone_on_a_condition_set(tmp_path, in_process_cli, capsys):
     out = tmp_path / "run"
     args = ["env=tank_varying", *SMALL, f"hydra.run.dir={out}"]
@@ -94,6 +95,7 @@ def test_the_baselines_alone_on_a_condition_set(tmp_path, in_process_cli, capsys
     assert (out / "conditions.png").is_file()
 
 
+@pytest.mark.slow
 def test_an_agent_on_a_condition_set_worst_last_with_p_beats(
     tmp_path, tiny_agent, in_process_cli, capsys
 ):

@@ -90,6 +90,7 @@ def test_a_symlink_planted_at_a_temporary_name_redirects_no_write(tmp_path, cli)
 
 
 # ------------------------------------------------------------------------ 10. file modes
+@pytest.mark.slow
 def test_results_and_failure_records_get_the_umasks_mode(tmp_path, umask_022, monkeypatch, cli):
     ev_cli.write_json(tmp_path / "x.json", {"a": 1})
     assert mode(tmp_path / "x.json") == umask_022
@@ -538,6 +539,7 @@ def run_sweep(args: list[str], cwd: Path, *, fault: bool) -> subprocess.Complete
     )
 
 
+@pytest.mark.slow
 def test_a_killed_worker_fails_its_job_only_and_the_sweep_resumes(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     sweep = tmp_path / "sw"
@@ -578,6 +580,7 @@ def test_a_killed_worker_fails_its_job_only_and_the_sweep_resumes(tmp_path):
         ]
 
 
+@pytest.mark.slow
 def test_ctrl_c_to_a_parallel_sweep_checkpoints_its_jobs_and_prints_the_resume_command(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     sweep = tmp_path / "sw"
