@@ -49,3 +49,20 @@ def run_main(monkeypatch):
         root.removeHandler(handler)
         handler.close()
     root.setLevel(level)
+
+
+@pytest.fixture
+def in_process_cli(run_main, capsys):
+    """``python -m rl4eng.<module> ARGS`` as ``main()`` here: ``(status, stdout, stderr)``."""
+    from rl4eng import evaluate as ev_cli
+    from rl4eng import train as train_cli
+
+    mains = {"train": train_cli.main, "evaluate": ev_cli.main}
+
+    def run(module: str, args: list[str]) -> tuple[int, str, str]:
+        capsys.readouterr()
+        code = run_main(mains[module], f"rl4eng.{module}", args)
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run

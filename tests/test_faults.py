@@ -36,7 +36,6 @@ from conftest import assert_one_line_error
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
 from rl4eng import train as train_cli
 from rl4eng.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
@@ -129,20 +128,6 @@ def compose_cfg(overrides: list[str], config_name: str = "config"):
             return compose(config_name=config_name, overrides=overrides)
     finally:
         GlobalHydra.instance().clear()
-
-
-@pytest.fixture
-def in_process_cli(run_main, capsys):
-    """``python -m rl4eng.<module> ARGS`` as ``main()`` here: ``(status, stdout, stderr)``."""
-    mains = {"train": train_cli.main, "evaluate": ev_cli.main}
-
-    def run(module: str, args: list[str]) -> tuple[int, str, str]:
-        capsys.readouterr()
-        code = run_main(mains[module], f"rl4eng.{module}", args)
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    return run
 
 
 def train_in_process(overrides: list[str], out: Path) -> dict:

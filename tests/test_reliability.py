@@ -41,17 +41,9 @@ from rl4eng.plants import build_env
 
 
 @pytest.fixture
-def cli(run_main, capsys):
-    """``python -m rl4eng.<module> ARGS`` as ``main()`` here: ``(status, stdout, stderr)``."""
-    mains = {"train": train_cli.main, "evaluate": ev_cli.main}
-
-    def run(module: str, args: list[str]) -> tuple[int, str, str]:
-        capsys.readouterr()
-        code = run_main(mains[module], f"rl4eng.{module}", args)
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    return run
+def cli(in_process_cli):
+    """``python -m rl4eng.<module> ARGS`` in this process (conftest.in_process_cli)."""
+    return in_process_cli
 
 
 @pytest.fixture
