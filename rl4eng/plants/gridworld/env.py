@@ -27,7 +27,9 @@ MOVES = ((0, 1), (1, 0), (0, -1), (-1, 0))
 
 def gridworld_dynamics(position: torch.Tensor, action: torch.Tensor, size: int) -> torch.Tensor:
     """Position ``(..., 2)`` after ``action`` (0 up, 1 right, 2 down, 3 left) on a ``size`` grid."""
-    return (position + _moves(position.dtype, position.device)[action]).clamp(0, size - 1)
+    # index_select, not ``moves[action]``: the same rows, about 8x faster at 65536 plants.
+    moves = _moves(position.dtype, position.device).index_select(0, action.reshape(-1))
+    return (position + moves.reshape(position.shape)).clamp(0, size - 1)
 
 
 _MOVES_CACHE: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
@@ -100,8 +102,8 @@ class GridWorldEnv(EngineeringEnv):
         super().__init__(params=params, **kwargs)
         self.position = torch.zeros((*self.batch_size, 2), dtype=torch.int64, device=self.device)
         self._start = torch.tensor(self.start, device=self.device)
-        self._goal = torch.tensor(self.goal, device=self.device)
-        self._pit = torch.tensor(self.pit, device=self.device)
+        self._goal_cell = self.goal[1] * self.size + self.goal[0]
+        self._pit_cell = self.pit[1] * self.size + self.pit[0]
         self._eye = torch.eye(self.size * self.size, device=self.device)
 
     def _make_specs(self) -> None:
@@ -124,8 +126,8 @@ class GridWorldEnv(EngineeringEnv):
 
     def outcome(self, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(reward, terminated)`` of arriving at ``position``."""
-        at_goal = (position == self._goal).all(-1)
-        at_pit = (position == self._pit).all(-1)
+        cell = self.cell_index(position)
+        at_goal, at_pit = cell == self._goal_cell, cell == self._pit_cell
         reward = torch.full(position.shape[:-1], self.step_reward, device=self.device)
         reward = torch.where(
             at_goal, self.goal_reward, torch.where(at_pit, self.pit_reward, reward)
@@ -154,7 +156,7 @@ class GridWorldEnv(EngineeringEnv):
     def _observe(self) -> dict[str, torch.Tensor]:
         cell = self.cell_index(self.position)
         return {
-            "observation": self._eye[cell],
+            "observation": self._eye.index_select(0, cell.reshape(-1)).reshape(*cell.shape, -1),
             "state": cell,
             "position": self.position.clone(),
             "step_count": self.step_count.unsqueeze(-1).clone(),
