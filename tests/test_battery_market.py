@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from torchrl.envs.utils import step_mdp
+from rollouts import drive
 
 from rl4eng.evaluate import evaluate, reference_policies
 from rl4eng.plants import get_plant
@@ -27,18 +27,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-def drive(env, actions, td=None):
-    """Step ``env`` through ``actions`` ``(steps, *batch)``; the stacked transitions."""
-    td = env.reset() if td is None else td
-    steps = []
-    for action in actions:
-        td["action"] = action
-        td = env.step(td)
-        steps.append(td.clone())
-        td = step_mdp(td)
-    return torch.stack(steps, dim=0)
 
 
 def random_actions(env, steps, seed):

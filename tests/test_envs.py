@@ -13,6 +13,7 @@ import re
 import numpy as np
 import pytest
 import torch
+from rollouts import drive
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
@@ -346,21 +347,6 @@ def random_actions(env, steps: int, seed: int) -> torch.Tensor:
     if env.discrete_actions:
         return torch.randint(0, env.n_actions, (steps, *env.batch_size), generator=g)
     return env.max_inflow * torch.rand((steps, *env.batch_size, 1), generator=g)
-
-
-def drive(env, actions, td=None) -> TensorDict:
-    """Step ``env`` through ``actions`` (no auto-reset) from ``td`` (a fresh reset if ``None``).
-
-    Returns the stacked transitions, batch shape ``(steps, *env.batch_size)``.
-    """
-    td = env.reset() if td is None else td
-    steps = []
-    for action in actions:
-        td["action"] = action
-        td = env.step(td)
-        steps.append(td.clone())
-        td = step_mdp(td)
-    return torch.stack(steps, dim=0)
 
 
 def force_start(env, values, plant: dict | None = None, episode_start=None) -> TensorDict:
