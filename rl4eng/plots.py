@@ -26,7 +26,7 @@ import matplotlib
 matplotlib.use("Agg")
 
 import textwrap  # noqa: E402
-from collections.abc import Mapping, Sequence  # noqa: E402
+from collections.abc import Callable, Mapping, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import TYPE_CHECKING, Any  # noqa: E402
 
@@ -125,6 +125,22 @@ def save_figure(fig: plt.Figure, path: str | Path) -> Path:
 
 def to_numpy(x: torch.Tensor) -> np.ndarray:
     return x.detach().cpu().double().numpy()
+
+
+def state_series(ep: TensorDictBase, key: str) -> np.ndarray:
+    """The plant state ``key`` of one episode at every step boundary: the start, then after each step.
+
+    ``ep`` holds ``n`` transitions (batch shape ``(n,)``); the result has ``n + 1`` values.
+    """
+    return np.concatenate([to_numpy(ep[key][:1, 0]), to_numpy(ep["next", key][:, 0])])
+
+
+def start_note(starts: list[float], describe: Callable[[float], str]) -> str:
+    """The title's note on the common start: ``describe(start)``, flagged if the starts differ."""
+    if not starts:
+        return "no steps alive"
+    same = max(starts) - min(starts) < 1e-6
+    return describe(starts[0]) + ("" if same else " (starts differ!)")
 
 
 def steps_alive(alive: Mapping[str, torch.Tensor] | None, name: str, episode: int, t: int) -> int:

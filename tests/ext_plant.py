@@ -19,7 +19,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 
 from rl4eng.plants import EngineeringEnv, Metric, Plant, register_plant
 from rl4eng.plants.env import check_positive
-from rl4eng.plots import policy_style, save_figure, steps_alive, to_numpy
+from rl4eng.plots import policy_style, save_figure, state_series, steps_alive
 from rl4eng.policy import FixedPolicy
 from rl4eng.random_policy import RandomPolicy
 
@@ -135,9 +135,7 @@ def plot_carriage(env, trajectories, alive, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name, traj in trajectories.items():
         n = steps_alive(alive, name, 0, traj.batch_size[1])
-        slots = np.concatenate(
-            [to_numpy(traj["slot"][0, :1, 0]), to_numpy(traj["next", "slot"][0, :n, 0])]
-        )
+        slots = state_series(traj[0, :n], "slot")
         ax.step(np.arange(len(slots)), slots, where="post", label=name, **policy_style(name))
     ax.axhline(env.target, color="grey", linestyle=":", label="target")
     ax.set_xlabel("step")

@@ -11,7 +11,16 @@ import numpy as np
 from matplotlib.colors import ListedColormap
 from matplotlib.patches import Patch
 
-from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
+from rl4eng.plots import (
+    check_episode,
+    legend,
+    policy_style,
+    save_figure,
+    start_note,
+    state_series,
+    steps_alive,
+    to_numpy,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -116,9 +125,7 @@ def plot_battery_trajectories(
         if n <= 0:
             continue
         ep = traj[episode, :n]
-        charge = np.concatenate(
-            [to_numpy(ep["charge"][:1, 0]), to_numpy(ep["next", "charge"][:, 0])]
-        )
+        charge = state_series(ep, "charge")
         starts.append(float(charge[0]))
         cost = -float(ep["next", "reward"].sum())
         ax_soc.plot(
@@ -150,13 +157,9 @@ def plot_battery_trajectories(
     draw_action_cells(ax_act, actions, names, hour_lines=range(1, hours))
     ax_act.set_xlabel("hour of day (h)")
     ax_act.set_xticks(range(0, hours + 1, 3 if hours >= 12 else 1))
-    if starts:
-        same = max(starts) - min(starts) < 1e-6
-        start_text = f"start charge {starts[0]:.2f} kWh ({starts[0] / env.capacity:.0%})" + (
-            "" if same else " (starts differ!)"
-        )
-    else:
-        start_text = "no steps alive"
+    start_text = start_note(
+        starts, lambda c0: f"start charge {c0:.2f} kWh ({c0 / env.capacity:.0%})"
+    )
     ax_price.set_title(f"Battery arbitrage, episode {episode}: {start_text}")
     fig.tight_layout()
     return save_figure(fig, path)

@@ -11,7 +11,15 @@ import numpy as np
 import torch
 
 from rl4eng.plants.battery.figures import draw_action_cells
-from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
+from rl4eng.plots import (
+    check_episode,
+    legend,
+    policy_style,
+    save_figure,
+    state_series,
+    steps_alive,
+    to_numpy,
+)
 
 if TYPE_CHECKING:
     from tensordict import TensorDictBase
@@ -74,9 +82,7 @@ def plot_market_week(
         if n == 0:
             continue
         ep = traj[episode, :n]
-        charge = np.concatenate(
-            [to_numpy(ep["charge"][:1, 0]), to_numpy(ep["next", "charge"][:, 0])]
-        )
+        charge = state_series(ep, "charge")
         # The week's cost from the physics (the reward may count savings instead).
         whole = torch.ones((1, n), dtype=torch.bool)
         cost = float(env.episode_metrics(ep.unsqueeze(0), whole)["weekly_cost"][0])

@@ -9,7 +9,16 @@ from typing import TYPE_CHECKING, Any
 import matplotlib.pyplot as plt
 import numpy as np
 
-from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
+from rl4eng.plots import (
+    check_episode,
+    legend,
+    policy_style,
+    save_figure,
+    start_note,
+    state_series,
+    steps_alive,
+    to_numpy,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -17,6 +26,52 @@ if TYPE_CHECKING:
 
 #: the setpoint's colour: a pale grey that no policy has (see ``rl4eng.plots.POLICY_COLORS``).
 SETPOINT_COLOR = "#d0d0d0"
+
+
+def draw_setpoint(ax: plt.Axes, time: np.ndarray, ep: TensorDictBase) -> None:
+    """The setpoint in force while each step of ``ep`` is taken, as a wide pale band.
+
+    A step plot with the last value carried to the end of the horizon (the setpoint may step,
+    see ``setpoint_steps``); drawn under the curves, in the colour no policy has.
+    """
+    sp = to_numpy(ep["setpoint"][:, 0])
+    ax.step(
+        time,
+        np.append(sp, sp[-1]),
+        where="post",
+        color=SETPOINT_COLOR,
+        linestyle="-",
+        linewidth=4.0,
+        solid_capstyle="butt",
+        label="setpoint",
+        zorder=1,
+    )
+
+
+def draw_policy(
+    ax_level: plt.Axes,
+    ax_flow: plt.Axes,
+    env: Any,
+    time: np.ndarray,
+    ep: TensorDictBase,
+    name: str,
+    *,
+    linewidth: float,
+    flow_width: float,
+    label: bool = True,
+) -> None:
+    """One policy's level (line, m) and commanded inflow (step plot, m^3/s) over ``ep``."""
+    style = policy_style(name)
+    ax_level.plot(time, state_series(ep, "level"), label=name, linewidth=linewidth, **style)
+    inflow = to_numpy(env._inflow_history(ep))
+    ax_flow.step(
+        time,
+        np.append(inflow, inflow[-1]),
+        where="post",
+        label=name if label else None,
+        linewidth=flow_width,
+        **style,
+    )
 
 
 def plot_tank_trajectories(
@@ -50,47 +105,19 @@ def plot_tank_trajectories(
     )
     starts = []
     t_end = 0.0
-    setpoint_drawn = False
     for name, traj in trajectories.items():
         n = steps_alive(alive, name, episode, traj.batch_size[1])
         if n == 0:
             continue
         ep = traj[episode, :n]
-        level = np.concatenate([to_numpy(ep["level"][:1, 0]), to_numpy(ep["next", "level"][:, 0])])
-        starts.append(float(level[0]))
+        starts.append(float(ep["level"][0, 0]))
         # An episode started later (eval.start with step_count) is drawn at its own times.
         time = (int(ep["step_count"].reshape(-1)[0]) + np.arange(n + 1)) * dt
         t_end = max(t_end, float(time[-1]))
-        if not setpoint_drawn:
-            # The setpoint in force while each step is taken (it may step, see setpoint_steps):
-            # a step plot with the last value carried to the end of the horizon.
-            sp = to_numpy(ep["setpoint"][:, 0])
-            # A wide pale band under the curves: no policy's colour is the setpoint's.
-            ax_level.step(
-                time,
-                np.append(sp, sp[-1]),
-                where="post",
-                color=SETPOINT_COLOR,
-                linestyle="-",
-                linewidth=4.0,
-                solid_capstyle="butt",
-                label="setpoint",
-                zorder=1,
-            )
-            setpoint_drawn = True
-        style = policy_style(name)
-        ax_level.plot(time, level, label=name, linewidth=1.8, **style)
-        inflow = to_numpy(env._inflow_history(ep))
-        ax_flow.step(
-            time, np.append(inflow, inflow[-1]), where="post", label=name, linewidth=1.5, **style
-        )
-    if starts:
-        same = max(starts) - min(starts) < 1e-6
-        start_text = f"start level $h_0$ = {starts[0]:.2f} m" + (
-            "" if same else " (starts differ!)"
-        )
-    else:
-        start_text = "no steps alive"
+        if len(starts) == 1:
+            draw_setpoint(ax_level, time, ep)
+        draw_policy(ax_level, ax_flow, env, time, ep, name, linewidth=1.8, flow_width=1.5)
+    start_text = start_note(starts, lambda h0: f"start level $h_0$ = {h0:.2f} m")
     ax_level.set_title(f"Tank level control, episode {episode}: {start_text}")
     ax_level.set_ylabel("level h (m)")
     ax_level.grid(True, alpha=0.3)
@@ -272,33 +299,20 @@ def plot_tank_conditions(
         env, ax_level, ax_flow = envs[name], axes[0, column], axes[1, column]
         check_episode(trajectories[name], episode)
         dt = float(env.dt)
-        setpoint_drawn = False
+        drawn = 0
         for policy in policies:
             traj = trajectories[name].get(policy)
             if traj is None:
                 continue
             n = steps_alive(alive[name], policy, episode, traj.batch_size[1])
             ep = traj[episode, :n]
-            level = np.concatenate(
-                [to_numpy(ep["level"][:1, 0]), to_numpy(ep["next", "level"][:, 0])]
-            )
             time = np.arange(n + 1) * dt
-            if not setpoint_drawn:
-                sp = to_numpy(ep["setpoint"][:, 0])
-                ax_level.step(
-                    time,
-                    np.append(sp, sp[-1]),
-                    where="post",
-                    color=SETPOINT_COLOR,
-                    linewidth=4.0,
-                    zorder=1,
-                    label="setpoint",
-                )
-                setpoint_drawn = True
-            style = policy_style(policy)
-            ax_level.plot(time, level, label=policy, linewidth=1.6, **style)
-            inflow = to_numpy(env._inflow_history(ep))
-            ax_flow.step(time, np.append(inflow, inflow[-1]), where="post", linewidth=1.2, **style)
+            if drawn == 0:
+                draw_setpoint(ax_level, time, ep)
+            draw_policy(
+                ax_level, ax_flow, env, time, ep, policy, linewidth=1.6, flow_width=1.2, label=False
+            )
+            drawn += 1
         ax_level.set_title(name, fontsize=10)
         ax_level.grid(True, alpha=0.3)
         ax_flow.grid(True, alpha=0.3)
