@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
+from rl4eng.chapter import ChapterPIDController
 from rl4eng.plants import PLANTS, BatteryEnv, GridWorldEnv, TankLevelEnv, make_env, plant_of
 from rl4eng.plants.battery.baselines import CHAPTER_THRESHOLDS, HoldPolicy, RulePolicy, rule_action
 from rl4eng.plants.battery.tuning import rule_returns, tune_rule, tuned_rule
@@ -27,35 +28,7 @@ def make_baselines(env):
 EVAL_SEED = 1000
 
 
-# ------------------------------------------------------------------ the chapter's code (oracles)
-class ChapterPIDController:
-    """Simple PID controller."""
-
-    def __init__(self, Kp, Ki, Kd, setpoint, dt):
-        self.Kp = Kp
-        self.Ki = Ki
-        self.Kd = Kd
-        self.setpoint = setpoint
-        self.dt = dt
-        self.integral = 0
-        self.prev_error = 0
-
-    def compute(self, measurement):
-        error = self.setpoint - measurement
-
-        # PID terms
-        P = self.Kp * error
-        self.integral += error * self.dt
-        I = self.Ki * self.integral  # noqa: E741
-        D = self.Kd * (error - self.prev_error) / self.dt
-
-        self.prev_error = error
-
-        # Output (clipped to valid flow rates)
-        output = P + I + D
-        return np.clip(output, 0, 2.0)
-
-
+# ------------------------------------------------------------------ the chapter's code (rl4eng.chapter)
 def chapter_run_pid_control(initial_level, setpoint, n_steps, dt, flow_rates=None):
     """The chapter's ``run_pid_control``; with ``flow_rates``, the output goes to the nearest rate."""
     A = 1.0

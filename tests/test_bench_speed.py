@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from rl4eng import chapter
 from rl4eng.bench import speed
 from rl4eng.plants import make_env
 
@@ -175,12 +176,21 @@ def _run_env(env, actions):
     return rewards
 
 
+@pytest.mark.skipif(
+    not chapter.GYM_AVAILABLE, reason="the chapter's Gymnasium tank needs gymnasium"
+)
 def test_plain_python_references_simulate_the_same_plants():
-    """Same start, same actions: the chapter-style classes and the envs earn the same rewards."""
+    """Same start, same actions: the bench's plain-Python rows and its envs earn the same rewards."""
+    assert [case.reference for case in speed.ENV_CASES] == [
+        chapter.TankLevelGymEnv,
+        chapter.ChapterTankLevelEnv,
+        chapter.ChapterBatteryEnv,
+        chapter.SimpleGridWorld,
+    ]
     tank = make_env("tank", batch_size=1, seed=0)
     start = float(tank.reset()["level"])
-    gym_tank = speed.ChapterTankLevelGymEnv()
-    gym_tank.reset()
+    gym_tank = chapter.TankLevelGymEnv()
+    gym_tank.reset(seed=0)
     gym_tank.level = start
     inflows = [0.0, 2.0, 1.0, 0.3, 1.7] * 4
     tank = make_env("tank", batch_size=1, seed=0)
@@ -190,7 +200,7 @@ def test_plain_python_references_simulate_the_same_plants():
 
     tank = make_env("tank", batch_size=1, seed=0, action_mode="discrete")
     start = float(tank.reset()["level"])
-    chapter_tank = speed.ChapterTankLevelEnv()
+    chapter_tank = chapter.ChapterTankLevelEnv()
     chapter_tank.level = start
     tank = make_env("tank", batch_size=1, seed=0, action_mode="discrete")
     indices = [4, 0, 2, 3, 1] * 4
@@ -203,7 +213,7 @@ def test_plain_python_references_simulate_the_same_plants():
 
     battery = make_env("battery", batch_size=1, seed=0)
     start = float(battery.reset()["charge"])
-    chapter_battery = speed.ChapterBatteryEnv()
+    chapter_battery = chapter.ChapterBatteryEnv()
     chapter_battery.battery = start
     battery = make_env("battery", batch_size=1, seed=0)
     moves = [0, 0, 1, 2, 2, 2, 0, 1] * 3
@@ -217,5 +227,5 @@ def test_plain_python_references_simulate_the_same_plants():
     grid = make_env("gridworld", batch_size=1, seed=0)
     walk = [1, 1, 0, 0, 3, 0, 1, 1]  # ends in the goal
     assert _run_env(grid, [torch.tensor([a]) for a in walk]) == pytest.approx(
-        _run_reference(speed.ChapterSimpleGridWorld(), walk)
+        _run_reference(chapter.SimpleGridWorld(), walk)
     )

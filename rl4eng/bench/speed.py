@@ -48,6 +48,7 @@ import sys
 import tempfile
 import threading
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -56,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from rl4eng import chapter
 from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
 
 __all__ = [
@@ -105,195 +107,27 @@ class EnvCase:
         env: registry name of the env.
         params: env parameters (e.g. ``{"action_mode": "discrete"}``).
         action: the fixed action every plant takes at every step.
-        reference: builds the chapter-style plain-Python single plant.
+        reference: builds the chapter's plain-Python single plant (``None``: not available).
     """
 
     label: str
     env: str
     params: dict[str, Any]
     action: float | int
-    reference: Callable[[], Any]
+    reference: Callable[[], Any] | None
 
 
 # ---------------------------------------------------------------------------- the plain loop
-# The chapter's classes, copied with their step logic (numpy scalars and all), as the reference
-# a plain-Python simulation of one plant reaches. Used by this benchmark only.
-
-
-class ChapterTankLevelEnv:
-    """The chapter's tabular tank (``TankLevelEnv``): 5 discrete flow rates, binned level."""
-
-    def __init__(self, setpoint=5.0, dt=0.5, max_steps=100):
-        self.A = 1.0
-        self.k = 0.5
-        self.setpoint = setpoint
-        self.dt = dt
-        self.max_steps = max_steps
-        self.n_states = 20
-        self.level_min = 0.0
-        self.level_max = 10.0
-        self.flow_rates = [0.0, 0.5, 1.0, 1.5, 2.0]
-        self.reset()
-
-    def reset(self):
-        """Reset to a random initial level."""
-        self.level = np.random.uniform(1.0, 9.0)  # noqa: NPY002 (the chapter's code)
-        self.steps = 0
-        return self._discretize_state(self.level)
-
-    def _discretize_state(self, level):
-        level = np.clip(level, self.level_min, self.level_max)
-        bin_idx = int(
-            (level - self.level_min) / (self.level_max - self.level_min) * (self.n_states - 1)
-        )
-        return min(bin_idx, self.n_states - 1)
-
-    def step(self, action):
-        """Apply flow rate index ``action``; return ``(state, reward, done)``."""
-        F_in = self.flow_rates[action]
-        F_out = self.k * np.sqrt(max(self.level, 0))
-        dh_dt = (F_in - F_out) / self.A
-        self.level = max(0, self.level + dh_dt * self.dt)
-        error = self.level - self.setpoint
-        reward = -(error**2)
-        reward -= 0.01 * F_in**2
-        self.steps += 1
-        done = self.steps >= self.max_steps
-        return self._discretize_state(self.level), reward, done
-
-
-class ChapterTankLevelGymEnv:
-    """The chapter's continuous tank (``TankLevelGymEnv``) without the Gymnasium base class."""
-
-    def __init__(self, setpoint=5.0, dt=0.5, max_steps=100):
-        self.A = 1.0
-        self.k = 0.5
-        self.setpoint = setpoint
-        self.dt = dt
-        self.max_steps = max_steps
-        self.np_random = np.random.default_rng(0)
-        self.level = 5.0
-        self.steps = 0
-
-    def reset(self):
-        """Reset to a random initial level; return ``(observation, info)``."""
-        self.level = self.np_random.uniform(1.0, 9.0)
-        self.steps = 0
-        return self._get_obs(), {}
-
-    def _get_obs(self):
-        error = self.level - self.setpoint
-        return np.array([self.level, error, self.setpoint], dtype=np.float32)
-
-    def step(self, action):
-        """Apply inflow ``action[0]``; return ``(obs, reward, terminated, truncated, info)``."""
-        F_in = float(action[0])
-        F_in = np.clip(F_in, 0.0, 2.0)
-        F_out = self.k * np.sqrt(max(self.level, 0))
-        dh_dt = (F_in - F_out) / self.A
-        self.level = max(0, min(10, self.level + dh_dt * self.dt))
-        error = self.level - self.setpoint
-        reward = -(error**2) - 0.01 * F_in**2
-        self.steps += 1
-        terminated = False
-        truncated = self.steps >= self.max_steps
-        return self._get_obs(), reward, terminated, truncated, {}
-
-
-class ChapterBatteryEnv:
-    """The chapter's battery arbitrage (``BatteryEnv``): 24 hours, charge/hold/discharge."""
-
-    def __init__(self, capacity=10.0, charge_rate=2.0, efficiency=0.9):
-        self.capacity = capacity
-        self.charge_rate = charge_rate
-        self.efficiency = efficiency
-        self.n_battery_states = 11
-        self.n_hours = 24
-        self.prices = self._generate_price_profile()
-        self.base_load = 1.0
-        self.reset()
-
-    def _generate_price_profile(self):
-        hours = np.arange(24)
-        return 0.05 + 0.10 * np.exp(-((hours - 16) ** 2) / 20) + 0.03 * np.sin(hours * np.pi / 12)
-
-    def reset(self):
-        """Reset to the start of the day with a random charge."""
-        self.hour = 0
-        self.battery = np.random.uniform(0.2, 0.8) * self.capacity  # noqa: NPY002 (chapter)
-        return self._get_state()
-
-    def _get_state(self):
-        battery_bin = int(self.battery / self.capacity * (self.n_battery_states - 1))
-        battery_bin = np.clip(battery_bin, 0, self.n_battery_states - 1)
-        return (self.hour, battery_bin)
-
-    def step(self, action):
-        """Take action 0 charge, 1 hold, 2 discharge; return ``(state, reward, done)``."""
-        price = self.prices[self.hour]
-        if action == 0:
-            energy_bought = self.charge_rate
-            energy_stored = energy_bought * self.efficiency
-            self.battery = min(self.capacity, self.battery + energy_stored)
-            grid_energy = self.base_load + energy_bought
-        elif action == 1:
-            grid_energy = self.base_load
-        else:
-            energy_available = min(self.battery, self.charge_rate)
-            self.battery -= energy_available
-            grid_energy = max(0, self.base_load - energy_available * self.efficiency)
-        cost = price * grid_energy
-        reward = -cost
-        self.hour += 1
-        done = self.hour >= self.n_hours
-        return self._get_state(), reward, done
-
-
-class ChapterSimpleGridWorld:
-    """The chapter's 4x4 ``SimpleGridWorld``, plus our env's step cap (100 steps)."""
-
-    def __init__(self, max_steps=100):
-        self.size = 4
-        self.goal = (3, 3)
-        self.pit = (1, 1)
-        # Not in the chapter: the step cap of GridWorldEnv, so a fixed action also ends episodes.
-        self.max_steps = max_steps
-        self.reset()
-
-    def reset(self):
-        """Reset to the start cell."""
-        self.position = (0, 0)
-        self.steps = 0
-        return self.position
-
-    def step(self, action):
-        """Move 0 up, 1 right, 2 down, 3 left; return ``(position, reward, done)``."""
-        x, y = self.position
-        if action == 0:
-            y = min(y + 1, self.size - 1)
-        elif action == 1:
-            x = min(x + 1, self.size - 1)
-        elif action == 2:
-            y = max(y - 1, 0)
-        elif action == 3:
-            x = max(x - 1, 0)
-        self.position = (x, y)
-        self.steps += 1
-        capped = self.steps >= self.max_steps
-        if self.position == self.goal:
-            return self.position, 10.0, True
-        elif self.position == self.pit:
-            return self.position, -10.0, True
-        else:
-            return self.position, -0.1, capped
+# The plain-Python reference: the chapter's own classes (rl4eng.chapter, verbatim), one plant
+# stepped in a Python loop. The continuous tank is the chapter's Gymnasium class (needs gymnasium).
 
 
 #: the env throughput rows: each env (the tank in both action modes) with a fixed action.
 ENV_CASES: tuple[EnvCase, ...] = (
-    EnvCase("tank continuous", "tank", {}, 1.0, ChapterTankLevelGymEnv),
-    EnvCase("tank discrete", "tank", {"action_mode": "discrete"}, 2, ChapterTankLevelEnv),
-    EnvCase("battery", "battery", {}, 2, ChapterBatteryEnv),
-    EnvCase("gridworld", "gridworld", {}, 1, ChapterSimpleGridWorld),
+    EnvCase("tank continuous", "tank", {}, 1.0, chapter.TankLevelGymEnv),
+    EnvCase("tank discrete", "tank", {"action_mode": "discrete"}, 2, chapter.ChapterTankLevelEnv),
+    EnvCase("battery", "battery", {}, 2, chapter.ChapterBatteryEnv),
+    EnvCase("gridworld", "gridworld", {}, 1, chapter.SimpleGridWorld),
 )
 
 
@@ -377,24 +211,42 @@ def env_throughput(
     return {"env": case.label, "batch_size": batch_size, **result}
 
 
-def plain_throughput(case: EnvCase, *, repeats: int = 7, seconds: float = 0.3) -> dict[str, Any]:
-    """Plant-steps/s of the chapter-style plain-Python class of ``case``, one plant in a loop.
+def plain_throughput(
+    case: EnvCase, *, repeats: int = 7, seconds: float = 0.3
+) -> dict[str, Any] | None:
+    """Plant-steps/s of the chapter's plain-Python class of ``case``, one plant in a loop.
 
-    The loop steps with ``case.action`` and resets the plant when its episode ends, like
-    :func:`env_throughput` does for the batched env.
+    The loop steps with ``case.action`` and resets the plant when its episode ends or after our
+    env's step cap (``max_steps``: the chapter's grid world has none, so a fixed walk into a wall
+    would never end), like :func:`env_throughput` does for the batched env. ``None`` where the
+    chapter's class is not available (its Gymnasium tank without gymnasium).
     """
+    if case.reference is None:
+        return None
+    from rl4eng.plants import make_env
+
+    cap = make_env(case.env, batch_size=1, **case.params).max_steps
     np.random.seed(0)  # noqa: NPY002 (the chapter's classes draw from the global generator)
-    plant = case.reference()
-    plant.reset()
-    continuous = isinstance(plant, ChapterTankLevelGymEnv)
+    with warnings.catch_warnings():  # the chapter's float64 Box bounds: gymnasium warns, as there
+        warnings.simplefilter("ignore", UserWarning)
+        plant = case.reference()
+    continuous = chapter.GYM_AVAILABLE and isinstance(plant, chapter.TankLevelGymEnv)
+    if continuous:
+        plant.reset(seed=0)
+    else:
+        plant.reset()
     action = np.array([case.action], dtype=np.float32) if continuous else int(case.action)
+    steps = 0
 
     def chunk(n: int) -> None:
+        nonlocal steps
         step, reset = plant.step, plant.reset
         for _ in range(n):
             out = step(action)
-            if out[2] or (continuous and out[3]):
+            steps += 1
+            if out[2] or (continuous and out[3]) or steps >= cap:
                 reset()
+                steps = 0
 
     result = _median_rate(chunk, 1, repeats=repeats, seconds=seconds)
     return {"env": case.label, "batch_size": 1, "implementation": "plain python", **result}
@@ -860,9 +712,12 @@ def _measure_envs(settings: _Settings, report: dict[str, Any]) -> None:
     try:
         for case in ENV_CASES:
             plain = plain_throughput(case, repeats=settings.repeats, seconds=settings.seconds)
-            report["plain_python"].append(plain)
-            rate = _fmt(plain["plant_steps_per_s"])
-            print(f"{case.label:16s} plain Python    {rate:>9s} steps/s", flush=True)
+            if plain is None:
+                print(f"{case.label:16s} plain Python    n/a (the chapter's class needs gymnasium)")
+            else:
+                report["plain_python"].append(plain)
+                rate = _fmt(plain["plant_steps_per_s"])
+                print(f"{case.label:16s} plain Python    {rate:>9s} steps/s", flush=True)
             for batch_size in settings.batch_sizes:
                 row = env_throughput(
                     case, batch_size, repeats=settings.repeats, seconds=settings.seconds
