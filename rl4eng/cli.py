@@ -39,6 +39,7 @@ __all__ = [
     "ConfigError",
     "conf_dir",
     "disk_full_message",
+    "override_key",
     "register_preparer",
     "register_validator",
     "run_dir",
@@ -91,6 +92,11 @@ def _error_exit(message: str, hint: str = "") -> None:
         line = f"{line} ({hint})"
     print(f"rl4eng: error: {line}", file=sys.stderr)
     sys.exit(2)
+
+
+def override_key(override: str) -> str:
+    """The key of a command-line override (``+a.b=1`` -> ``a.b``)."""
+    return override.split("=", 1)[0].lstrip("+~")
 
 
 def _user_overrides(args: list[str]) -> list[str]:
@@ -320,12 +326,24 @@ def _preflight(config_name: str, args: list[str]) -> None:
 
 _COMMANDS = {"config": "train", "evaluate": "evaluate"}
 _VALIDATORS: dict[str, Callable[[Any], None]] = {}
+#: the configs whose task checks its own config in the job (the validator runs in the pre-flight).
+_CHECKED_BY_TASK: set[str] = set()
 _PREPARERS: dict[str, Callable[[list[str]], list[str]]] = {}
 
 
-def register_validator(config_name: str, validate: Callable[[Any], None]) -> None:
-    """Register a function that raises :class:`ConfigError` for impossible values of a config."""
+def register_validator(
+    config_name: str, validate: Callable[[Any], None], *, in_job: bool = True
+) -> None:
+    """Register a function that raises :class:`ConfigError` for impossible values of a config.
+
+    It runs in the pre-flight (each config a sweep expands to) and, with ``in_job``, once more
+    before a single run's task; ``in_job=False`` where the task checks its config itself.
+    """
     _VALIDATORS[config_name] = validate
+    if in_job:
+        _CHECKED_BY_TASK.discard(config_name)
+    else:
+        _CHECKED_BY_TASK.add(config_name)
 
 
 def register_preparer(config_name: str, prepare: Callable[[list[str]], list[str]]) -> None:
@@ -334,19 +352,6 @@ def register_preparer(config_name: str, prepare: Callable[[list[str]], list[str]
     It returns the arguments Hydra will run with, or raises :class:`ConfigError`.
     """
     _PREPARERS[config_name] = prepare
-
-
-def check_device(device: str) -> None:
-    """Raise :class:`ConfigError` unless ``device`` is cpu or a CUDA device that is visible."""
-    if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
-        raise ConfigError(f"device={device!r} is invalid: choose cpu or cuda")
-    if str(device).startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise ConfigError(
-                f"device={device} was asked for but no CUDA device is visible: use device=cpu"
-            )
 
 
 def _validate(config_name: str, cfg) -> None:
@@ -409,7 +414,8 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
         try:
             # Under multirun a job's config error is that job's failure (the task records it and
             # the launcher goes on with the other jobs): only a single run stops here.
-            if HydraConfig.get().mode != RunMode.MULTIRUN:
+            single = HydraConfig.get().mode != RunMode.MULTIRUN
+            if single and config_name not in _CHECKED_BY_TASK:
                 _validate(config_name, cfg)
             return task(cfg)
         except ConfigError as exc:

@@ -24,8 +24,9 @@ from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
 
+from rl4eng.errors import ConfigError
 from rl4eng.plants import PLANTS, EngineeringEnv
 
 __all__ = [
@@ -35,8 +36,11 @@ __all__ = [
     "EvaluateConfig",
     "LoggerConfig",
     "TrainConfig",
+    "check_device",
+    "check_range",
     "env_schema",
     "register_configs",
+    "validate_config",
 ]
 
 #: the seed of the standard evaluation set (initial states of the 200 evaluation episodes).
@@ -62,6 +66,25 @@ def _omegaconf_type(annotation: Any) -> Any:
             return list[Any]  # OmegaConf 2.3 refuses an int in a list[list[float]]: checked later
         return list[_omegaconf_type(args[0])] if args else list[Any]
     return annotation
+
+
+def check_range(ok: bool, key: str, value: Any, rule: str) -> None:
+    """Raise the one-line :class:`ConfigError` of a setting out of its range unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{key}={value} is invalid: it must be {rule}")
+
+
+def check_device(device: str) -> None:
+    """Raise :class:`ConfigError` unless ``device`` is cpu or a CUDA device that is visible."""
+    if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
+        raise ConfigError(f"device={device!r} is invalid: choose cpu or cuda")
+    if str(device).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"device={device} was asked for but no CUDA device is visible: use device=cpu"
+            )
 
 
 def env_schema(env_cls: type[EngineeringEnv]) -> type:
@@ -98,6 +121,10 @@ class EvalConfig:
     #: ``'eval.start={charge:3.0,step_count:6}'`` (battery: kWh, hour); ``None``: the first
     #: evaluation start. The table is unchanged.
     start: Any = None
+
+    def __post_init__(self) -> None:
+        check_range(self.episodes > 0, "eval.episodes", self.episodes, "> 0")
+        check_range(self.seed >= 0, "eval.seed", self.seed, ">= 0")
 
 
 @dataclasses.dataclass
@@ -141,6 +168,15 @@ class EvaluateConfig:
     #: torch CPU threads.
     threads: int = 1
 
+    def __post_init__(self) -> None:
+        check_range(self.threads > 0, "threads", self.threads, "> 0")
+        check_range(self.tune_seed >= 0, "tune_seed", self.tune_seed, ">= 0")
+        check_device(self.device)
+
+
+#: the ``logger.backend`` choices.
+LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none")
+
 
 @dataclasses.dataclass
 class LoggerConfig:
@@ -153,8 +189,12 @@ class LoggerConfig:
     #: W&B mode: ``offline`` (no network needed; sync later with ``wandb sync``) or ``online``.
     wandb_mode: str = "offline"
 
-
-LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none")
+    def __post_init__(self) -> None:
+        if self.backend not in LOGGER_BACKENDS:
+            raise ConfigError(
+                f"logger.backend={self.backend!r} is invalid: choose one of "
+                f"{', '.join(LOGGER_BACKENDS)}"
+            )
 
 
 @dataclasses.dataclass
@@ -188,6 +228,36 @@ class TrainConfig:
     #: The run goes on with the checkpoint's config (overrides given with ``resume=`` apply on
     #: top) in the checkpoint's folder, to the results of a run that was never stopped.
     resume: Optional[str] = None  # noqa: UP045
+
+    def __post_init__(self) -> None:
+        episodes = self.periodic_eval_episodes
+        check_range(episodes > 0, "periodic_eval_episodes", episodes, "> 0")
+        interval = self.checkpoint_interval
+        check_range(interval >= 0, "checkpoint_interval", interval, ">= 0")
+        check_range(self.threads > 0, "threads", self.threads, "> 0")
+        check_range(self.seed >= 0, "seed", self.seed, ">= 0")
+        check_range(self.tune_seed >= 0, "tune_seed", self.tune_seed, ">= 0")
+        check_device(self.device)
+
+
+def validate_config(cfg: Any, schema: type = TrainConfig) -> None:
+    """Raise :class:`ConfigError` for a value of ``cfg`` that cannot work, in one line naming it.
+
+    ``cfg`` (composed by Hydra, or a checkpoint's saved config: plain data) is built as
+    ``schema``, with its algorithm's dataclass as ``algo``: each dataclass checks its own fields
+    in ``__post_init__`` (:class:`rl4eng.agents.AlgoConfig` checks the algorithm's). Keys the
+    schema does not have are left alone.
+    """
+    from rl4eng.agents import AGENTS
+
+    names = [field.name for field in dataclasses.fields(schema)]
+    node = OmegaConf.merge(
+        OmegaConf.structured(schema), OmegaConf.masked_copy(cfg, [n for n in names if n in cfg])
+    )
+    if "algo" in names:
+        algo_schema = OmegaConf.structured(AGENTS[cfg.algo.name][1])
+        node.algo = OmegaConf.merge(algo_schema, cfg.algo)
+    OmegaConf.to_object(node)
 
 
 @functools.cache

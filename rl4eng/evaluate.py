@@ -661,18 +661,9 @@ def check_start(env: EngineeringEnv, start: Mapping[str, Any] | None) -> None:
 
 def validate(cfg) -> None:
     """Raise ``ConfigError`` for evaluation settings that cannot work (before any work starts)."""
-    for ok, key, value, rule in (
-        (cfg.eval.episodes > 0, "eval.episodes", cfg.eval.episodes, "> 0"),
-        (cfg.threads > 0, "threads", cfg.threads, "> 0"),
-    ):
-        if not ok:
-            raise ConfigError(f"{key}={value} is invalid: it must be {rule}")
-    from rl4eng.cli import check_device
+    from rl4eng.config import EvaluateConfig, validate_config
 
-    for key, value in (("eval.seed", cfg.eval.seed), ("tune_seed", cfg.tune_seed)):
-        if value < 0:
-            raise ConfigError(f"{key}={value} is invalid: it must be >= 0")
-    check_device(cfg.device)
+    validate_config(cfg, EvaluateConfig)
     if cfg.checkpoint is None:
         env = build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
     else:

@@ -1,11 +1,12 @@
-"""What a run writes besides its results: its log file (``train.log``) and its CSV metrics.
+"""What a run writes besides its results: its log file (``train.log``) and its metrics.
 
 * :func:`run_log`: while a Hydra job runs, everything it prints (stdout, and stderr but for the
   progress bar's redraws) and every warning also goes, line by line with a time stamp, to Hydra's
   job log in the run folder (``train.log`` / ``evaluate.log``). The console output is unchanged.
 * :func:`quiet_torchrl`: TorchRL's INFO lines (``Initialized LazyTensorStorage ...``, in colour)
   would land inside the progress bar and the log; only its warnings and errors are kept.
-* :func:`csv_logger`: TorchRL's CSV logger with a header row in every file.
+* :func:`make_logger`: the run's metrics logger (TorchRL's CSV, TensorBoard or W&B logger) in
+  the run folder; :func:`csv_logger`: TorchRL's CSV logger with a header row in every file.
 """
 
 from __future__ import annotations
@@ -17,9 +18,21 @@ import logging
 import os
 import sys
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
-__all__ = ["CSV_HEADER", "csv_logger", "logged", "quiet_torchrl", "run_log"]
+from rl4eng.errors import ConfigError
+from rl4eng.io import atomic_write
+
+__all__ = [
+    "CSV_HEADER",
+    "csv_logger",
+    "logged",
+    "make_logger",
+    "quiet_torchrl",
+    "run_log",
+    "truncate_csv_logs",
+]
 
 #: the first row of every CSV metric file: the step is the frame count (plant-steps so far).
 CSV_HEADER = "frames,value"
@@ -162,3 +175,85 @@ def csv_logger(out_dir: str | os.PathLike, exp_name: str = "logs"):
             )
 
     return HeaderCSVLogger(exp_name=exp_name, log_dir=str(out_dir))
+
+
+def truncate_csv_logs(out_dir: Path, frames: int) -> None:
+    """Drop the CSV metric rows logged after ``frames`` (and the final ones): resume appends.
+
+    A run killed after its last checkpoint logged rows the resumed run logs again; without this
+    they would appear twice. Rows are ``step,value`` under the header ``CSV_HEADER``, which is
+    kept; a half-written row is dropped too.
+    """
+    root = out_dir / "logs" / "scalars"
+    if not root.is_dir():
+        return
+    for path in sorted(root.rglob("*.csv")):
+        final = path.parent.name == "final"
+        lines = path.read_text().splitlines(keepends=True)
+        kept = []
+        for i, line in enumerate(lines):
+            if i == 0 and line.rstrip("\r\n") == CSV_HEADER:
+                kept.append(line)
+                continue
+            step, _, value = line.partition(",")
+            try:
+                keep = line.endswith("\n") and int(step) <= frames and not final
+                float(value)
+            except ValueError:
+                keep = False
+            if keep:
+                kept.append(line)
+        if len(kept) != len(lines):
+            atomic_write(path, "".join(kept))
+
+
+def make_logger(cfg: Any, out_dir: Path, run_name: str, *, resumed_at: int | None = None):
+    """The metrics logger of a run, writing into its folder (``None`` for ``backend=none``).
+
+    Args:
+        cfg: the ``logger`` config (:class:`rl4eng.config.LoggerConfig`).
+        out_dir: the run folder: ``logs/`` (CSV), ``tensorboard/`` or ``wandb/`` go there.
+        run_name: the W&B run name.
+        resumed_at: the checkpoint frame a resumed run continues from. TensorBoard is told to hide
+            the stopped attempt's events after it (``purge_step``); the CSV rows after it are
+            dropped before the run starts (:func:`truncate_csv_logs`).
+
+    Raises:
+        ConfigError: the backend's package is not installed (the message names the extra).
+    """
+    from torchrl.record.loggers import get_logger
+
+    backend = cfg.backend
+    if backend == "none":
+        return None
+    if backend == "csv":
+        return csv_logger(out_dir)  # get_logger's CSVLogger writes no header row
+    try:
+        __import__(backend)
+    except ImportError:
+        raise ConfigError(
+            f"logger={backend} needs the {backend} package: pip install -e '.[{backend}]'"
+        ) from None
+    if backend == "tensorboard":
+        return _resumable_tensorboard_logger(out_dir, resumed_at)  # get_logger's: no purge_step
+    wandb = {"project": cfg.project, "offline": cfg.wandb_mode != "online"}
+    return get_logger("wandb", str(out_dir), run_name, wandb_kwargs=wandb)
+
+
+def _resumable_tensorboard_logger(out_dir: Path, resumed_at: int | None):
+    from torchrl.record.loggers import TensorboardLogger
+
+    class ResumableTensorboardLogger(TensorboardLogger):
+        # Workaround: TorchRL 0.15's TensorboardLogger builds its SummaryWriter without
+        # purge_step. With purge_step = checkpoint frame + 1, TensorBoard hides every event
+        # at a later step written by the attempt that stopped (a SIGKILL, a node failure),
+        # so a resumed run's curves have each step once.
+        def _create_experiment(self):
+            from torch.utils.tensorboard import SummaryWriter
+
+            purge = None if resumed_at is None else resumed_at + 1
+            return SummaryWriter(
+                log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge
+            )
+
+    return ResumableTensorboardLogger(exp_name="tensorboard", log_dir=str(out_dir))

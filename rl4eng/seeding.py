@@ -7,11 +7,12 @@ training starts, even when a user passes the same number as ``seed`` and ``eval.
 
 from __future__ import annotations
 
+import random
 import zlib
 
 import numpy as np
 
-__all__ = ["derive_seed"]
+__all__ = ["derive_seed", "seed_everything"]
 
 
 def derive_seed(seed: int, purpose: str) -> int:
@@ -19,3 +20,13 @@ def derive_seed(seed: int, purpose: str) -> int:
     key = zlib.crc32(purpose.encode())
     state = np.random.SeedSequence(int(seed), spawn_key=(key,)).generate_state(2, dtype=np.uint32)
     return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed the global generators the TorchRL modules draw from (exploration, buffer sampling)."""
+    import torch
+
+    stream = derive_seed(seed, "global")
+    torch.manual_seed(stream)
+    np.random.seed(stream % (2**32))  # noqa: NPY002 (third-party code may draw from it)
+    random.seed(stream)

@@ -35,14 +35,14 @@ def test_the_tee_writes_everything_and_logs_each_line_once():
 
 
 def test_csv_logs_have_a_header_and_resume_keeps_it(tmp_path):
-    from rl4eng.train import _truncate_csv_logs
+    from rl4eng.logs import truncate_csv_logs
 
     logger = csv_logger(tmp_path)
     for frames in (0, 100, 200):
         logger.log_scalar("eval/score", frames / 200, step=frames)
     path = tmp_path / "logs" / "scalars" / "eval" / "score.csv"
     assert path.read_text().splitlines() == [CSV_HEADER, "0,0.0", "100,0.5", "200,1.0"]
-    _truncate_csv_logs(tmp_path, 100)  # resumed from a checkpoint at frame 100
+    truncate_csv_logs(tmp_path, 100)  # resumed from a checkpoint at frame 100
     assert path.read_text().splitlines() == [CSV_HEADER, "0,0.0", "100,0.5"]
     again = csv_logger(tmp_path)  # the resumed run appends, without a second header
     again.log_scalar("eval/score", 0.75, step=150)

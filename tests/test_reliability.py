@@ -30,13 +30,14 @@ import torch
 from conftest import assert_one_line_error
 from test_faults import TINY, compose_cfg, nan_gradients_after, train_in_process
 
+from rl4eng import checkpoint as checkpoint_module
 from rl4eng import cli as cli_module
 from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
 from rl4eng import train as train_cli
 from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import ConfigError
-from rl4eng.logs import CSV_HEADER
+from rl4eng.logs import CSV_HEADER, truncate_csv_logs
 from rl4eng.plants import build_env
 
 
@@ -76,7 +77,7 @@ def test_a_symlink_planted_at_a_temporary_name_redirects_no_write(tmp_path, cli)
     log = run / "logs" / "scalars" / "train" / "reward.csv"
     log.write_text("64,1.0\n128,2.0\n")
     (log.parent / ".reward.csv.tmp").symlink_to(victim)
-    train_cli._truncate_csv_logs(run, 64)
+    truncate_csv_logs(run, 64)
     assert victim.read_text() == "precious\n"
     assert not log.is_symlink() and log.read_text() == "64,1.0\n"
 
@@ -187,6 +188,33 @@ def test_the_seed_cannot_change_on_resume(tmp_path, finished, cli):
     assert json.loads((run / "results.json").read_text())["seed"] == 3
 
 
+def test_each_command_reads_its_checkpoint_once(tmp_path, finished, cli, monkeypatch):
+    # resume=: the preparer, the pre-flight and the run share one read (load_checkpoint's memo);
+    # checkpoint=: the preparer, the pre-flight and the evaluation likewise.
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    checkpoint = (run / CHECKPOINT_NAME).resolve()
+    reads = []
+    load = torch.load
+
+    def counting_load(f, *args, **kwargs):
+        if isinstance(f, (str, Path)) and Path(f).resolve() == checkpoint:
+            reads.append(f)
+        return load(f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", counting_load)
+    monkeypatch.setattr(checkpoint_module, "_last_read", None)  # nothing read before the command
+    code, _, err = cli("train", [f"resume={run}"])
+    assert code == 0, err
+    assert len(reads) == 1
+    reads.clear()
+    monkeypatch.setattr(checkpoint_module, "_last_read", None)
+    evaluated = ["eval.episodes=5", "eval.plots=false", f"hydra.run.dir={tmp_path / 'e'}"]
+    code, _, err = cli("evaluate", [f"checkpoint={run}", *evaluated])
+    assert code == 0, err
+    assert len(reads) == 1
+
+
 def test_the_report_counts_each_run_once_and_says_what_it_dropped(tmp_path, finished, capsys):
     copies = [tmp_path / name for name in ("A", "B", "C")]
     for copy in copies:
@@ -274,7 +302,7 @@ def test_a_new_run_refuses_a_folder_holding_another_run(tmp_path, finished, cli)
     assert snapshot(run) == before
 
 
-LOCK_NAME = ".rl4eng.lock"  # rl4eng.train.LOCK_NAME
+LOCK_NAME = ".rl4eng.lock"  # rl4eng.folders.LOCK_NAME
 
 
 def test_two_processes_never_write_one_run_folder(tmp_path, finished, cli):
