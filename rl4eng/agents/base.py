@@ -46,6 +46,28 @@ class IncompatibleEnv(ValueError):
     """The algorithm cannot handle this env (its action space or its state)."""
 
 
+_RANGE_TESTS = {
+    "> 0": lambda value: value > 0,
+    ">= 0": lambda value: value >= 0,
+    "in [0, 1]": lambda value: 0.0 <= value <= 1.0,
+}
+#: the range of every algorithm setting of that name, in any algorithm's config (checked when the
+#: config is built, before any work).
+SETTING_RANGES = {
+    **dict.fromkeys(("total_frames", "num_envs", "steps_per_batch"), "> 0"),
+    **dict.fromkeys(("eval_interval", "max_grad_norm"), ">= 0"),
+    **dict.fromkeys(("gamma", "epsilon", "epsilon_end", "gae_lambda", "tau"), "in [0, 1]"),
+    **dict.fromkeys(("clip_epsilon", "target_update_interval", "lr", "lr_end"), "> 0"),
+    **dict.fromkeys(("alpha", "alpha_end", "batch_size", "buffer_size"), "> 0"),
+    **dict.fromkeys(("minibatch_size", "epochs", "updates_per_batch"), "> 0"),
+    **dict.fromkeys(
+        ("entropy_coeff", "critic_coeff", "learning_starts", "epsilon_decay_frames"), ">= 0"
+    ),
+}
+#: string settings and the values they accept.
+SETTING_CHOICES = {"loss_function": ("l2", "l1", "smooth_l1"), "target_update": ("soft", "hard")}
+
+
 @dataclasses.dataclass
 class AlgoConfig:
     """Training budget and loop sizes, shared by every algorithm (fields below each algo's own)."""
@@ -69,11 +91,11 @@ class AlgoConfig:
         """Refuse a setting out of its range (:data:`SETTING_RANGES`, :data:`SETTING_CHOICES`)."""
         for setting in dataclasses.fields(self):
             key, value = setting.name, getattr(self, setting.name)
-            if setting.name in SETTING_RANGES:
-                rule = SETTING_RANGES[setting.name]
+            if key in SETTING_RANGES:
+                rule = SETTING_RANGES[key]
                 if not _RANGE_TESTS[rule](value):
                     raise ConfigError(f"algo.{key}={value} is invalid: it must be {rule}")
-            elif setting.name in SETTING_CHOICES and value not in SETTING_CHOICES[key]:
+            elif key in SETTING_CHOICES and value not in SETTING_CHOICES[key]:
                 raise ConfigError(
                     f"algo.{key}={value!r} is invalid: it must be one of "
                     f"{', '.join(SETTING_CHOICES[key])}"
@@ -87,28 +109,6 @@ class AlgoConfig:
     def frames_per_batch(self) -> int:
         """Frames in one collected batch."""
         return self.num_envs * self.steps_per_batch
-
-
-_RANGE_TESTS = {
-    "> 0": lambda value: value > 0,
-    ">= 0": lambda value: value >= 0,
-    "in [0, 1]": lambda value: 0.0 <= value <= 1.0,
-}
-#: the range of every algorithm setting of that name, in any algorithm's config (checked when the
-#: config is built, before any work).
-SETTING_RANGES = {
-    **dict.fromkeys(("total_frames", "num_envs", "steps_per_batch"), "> 0"),
-    **dict.fromkeys(("eval_interval", "max_grad_norm"), ">= 0"),
-    **dict.fromkeys(("gamma", "epsilon", "epsilon_end", "gae_lambda", "tau"), "in [0, 1]"),
-    **dict.fromkeys(("clip_epsilon", "target_update_interval", "lr", "lr_end"), "> 0"),
-    **dict.fromkeys(("alpha", "alpha_end", "batch_size", "buffer_size"), "> 0"),
-    **dict.fromkeys(("minibatch_size", "epochs", "updates_per_batch"), "> 0"),
-    **dict.fromkeys(
-        ("entropy_coeff", "critic_coeff", "learning_starts", "epsilon_decay_frames"), ">= 0"
-    ),
-}
-#: string settings and the values they accept.
-SETTING_CHOICES = {"loss_function": ("l2", "l1", "smooth_l1"), "target_update": ("soft", "hard")}
 
 
 def linear_schedule(start: float, end: float, duration: int, frames: int) -> float:
