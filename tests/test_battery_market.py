@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from rollouts import drive
+from helpers import drive
 
 from rl4eng.evaluate import evaluate, reference_policies
 from rl4eng.plants import get_plant

@@ -12,7 +12,7 @@ import re
 import numpy as np
 import pytest
 import torch
-from rollouts import drive
+from helpers import drive
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 

@@ -12,15 +12,13 @@ is one line on stderr and nothing else is tests/test_train.py's: both commands s
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from conftest import assert_one_line_error
+from helpers import run_cli
 
 from rl4eng import evaluate as ev_cli
 from rl4eng.evaluate import evaluate, reference_policies
@@ -166,18 +164,6 @@ def test_score_is_0_for_the_reference_and_1_for_the_optimum(evaluations, case):
 
 
 # ------------------------------------------------------------------ the command line
-def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-    return subprocess.run(
-        [sys.executable, "-m", "rl4eng.evaluate", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
 def assert_png(path: Path) -> None:
     assert path.is_file() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
 
@@ -193,7 +179,7 @@ def test_command_writes_the_documented_results(tmp_path, name, seed):
     args = [f"env={name}", f"hydra.run.dir={out}", "eval.episodes=20"]
     if seed is not None:
         args.append(f"eval.seed={seed}")
-    proc = run_cli(args, tmp_path)
+    proc = run_cli(["-m", "rl4eng.evaluate", *args], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import re
 import signal
@@ -33,6 +32,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import assert_one_line_error
+from helpers import run_cli, subprocess_env
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
@@ -106,21 +106,6 @@ ENV_CHOICES = ", ".join(sorted(p.stem for p in (conf_dir() / "env").glob("*.yaml
 
 
 # ---------------------------------------------------------------------------------------- helpers
-def subprocess_env() -> dict[str, str]:
-    return dict(os.environ, RL_WARNINGS="False", HYDRA_FULL_ERROR="0", PYTHONUNBUFFERED="1")
-
-
-def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, *args],
-        cwd=cwd,
-        env=subprocess_env(),
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
 def compose_cfg(overrides: list[str], config_name: str = "config"):
     register_configs()
     try:

@@ -11,12 +11,10 @@ of the ``sweep`` extra are skipped without it (CI installs it).
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import run_cli
 
 from rl4eng import report as rep
 
@@ -30,18 +28,6 @@ TINY = [
 ]
 # 8 jobs: 4 that finish and 4 whose plant cannot be built (pit on the start cell).
 SWEEP = ["algo=qlearning,dqn", "seed=0,1", "env.pit=[1,1],[0,0]"]
-
-
-def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = dict(os.environ, RL_WARNINGS="False", HYDRA_FULL_ERROR="0")
-    return subprocess.run(
-        [sys.executable, *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
 
 
 def sweep(tmp_path: Path, *launcher: str, sweep: list[str] = SWEEP, failures: int = 4) -> Path:

@@ -12,15 +12,13 @@ import contextlib
 import io
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
 from conftest import assert_one_line_error
+from helpers import run_cli
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
@@ -123,23 +121,11 @@ def test_every_pair_trains_and_writes_complete_results(runs, env, algo):
         assert cfg["env"]["action_mode"] == on_disk["env_params"]["action_mode"] == mode
 
 
-def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-    return subprocess.run(
-        [sys.executable, "-m", "rl4eng.train", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
 @pytest.mark.slow
 def test_command_end_to_end_writes_every_file(tmp_path):
     out = tmp_path / "run"
     args = ["env=gridworld", "algo=qlearning", *[a for a in TINY if a != "eval.plots=false"]]
-    proc = run_cli([*args, f"hydra.run.dir={out}"], tmp_path)
+    proc = run_cli(["-m", "rl4eng.train", *args, f"hydra.run.dir={out}"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
     assert results["algo"] == "qlearning" and results["env"] == "gridworld"
@@ -348,7 +334,10 @@ def test_bad_value_found_in_the_job_is_one_line_on_stderr(tmp_path):
     # The whole process, with an error that passes the pre-flight composition and is caught once
     # the job builds the plant: nothing else on stderr (no warning, no traceback), status 2.
     out = tmp_path / "run"
-    proc = run_cli(["env=battery", "env.capacity=-1", *TINY, f"hydra.run.dir={out}"], tmp_path)
+    proc = run_cli(
+        ["-m", "rl4eng.train", "env=battery", "env.capacity=-1", *TINY, f"hydra.run.dir={out}"],
+        tmp_path,
+    )
     assert proc.returncode == 2
     assert_one_line_error(proc.stderr)
     assert "env.capacity" in proc.stderr
