@@ -19,6 +19,7 @@ from rl4eng.plants.battery_market import (
     backward_induction,
 )
 from rl4eng.plants.battery_market.baselines import MPCPolicy, naive_forecast, published_forecast
+from rl4eng.plants.battery_market.tuning import fit_ridge_forecaster
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -133,11 +134,22 @@ def _td(env):
 OBSERVED = ("observation", "state", "price", "price_history", "price_ahead", "hour_of_day")
 
 
-@pytest.mark.parametrize(("price_info", "horizon"), [("past", 0), ("day_ahead", 24)])
-def test_observation_never_depends_on_prices_beyond_the_allowed_horizon(price_info, horizon):
+@pytest.mark.parametrize(
+    ("price_info", "horizon", "options"),
+    [
+        ("past", 0, {}),
+        ("day_ahead", 24, {}),
+        # the forecast and the window statistics are functions of what may be seen too
+        ("past", 0, {"forecast_features": True, "window_features": True}),
+        ("day_ahead", 24, {"window_features": True}),
+    ],
+)
+def test_observation_never_depends_on_prices_beyond_the_allowed_horizon(
+    price_info, horizon, options
+):
     steps = 30
-    a = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info)
-    b = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info)
+    a = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info, **options)
+    b = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info, **options)
     actions = random_actions(a, steps, seed=3)
     td_a = a.reset()
     b.reset()
@@ -156,7 +168,7 @@ def test_observation_never_depends_on_prices_beyond_the_allowed_horizon(price_in
             continue
         assert torch.equal(traj_a["next", key][:, same], traj_b["next", key][:, same]), key
     # ...and a change inside the horizon does change it (so this test can fail)
-    c = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info)
+    c = BatteryMarketEnv(batch_size=16, seed=4, price_info=price_info, **options)
     c.reset()
     inside = c.series_prices.clone()
     index = c.start + t + horizon
@@ -179,6 +191,81 @@ def test_observation_layout_and_scaling():
     assert int(td["state"].max()) < env.n_states
     low, high = get_plant("battery_market").observation_bounds(env)
     assert low.shape == high.shape == (env.n_observations,)
+
+
+@pytest.mark.parametrize(
+    ("price_info", "options", "extra"),
+    [
+        ("past", {"window_features": True}, 4),
+        ("past", {"forecast_features": True}, 23),
+        ("past", {"forecast_features": True, "window_features": True}, 23 + 8),
+        ("day_ahead", {"window_features": True}, 8),
+    ],
+)
+def test_optional_features_follow_the_base_observation_within_their_bounds(
+    price_info, options, extra
+):
+    plain = BatteryMarketEnv(batch_size=64, seed=2, price_info=price_info)
+    env = BatteryMarketEnv(batch_size=64, seed=2, price_info=price_info, **options)
+    actions = random_actions(env, 40, seed=1)
+    obs = drive(env, actions)["next", "observation"]
+    base = drive(plain, actions)["next", "observation"]
+    assert env.n_observations == plain.n_observations + extra == obs.shape[-1]
+    # the base layout is unchanged, the optional features come after it
+    assert torch.equal(obs[..., : plain.n_observations], base)
+    low, high = get_plant("battery_market").observation_bounds(env)
+    assert low.shape == high.shape == (env.n_observations,)
+    flat = obs.reshape(-1, obs.shape[-1]).numpy()
+    assert (flat >= low).all() and (flat <= high).all()
+    if options.get("window_features"):
+        rank = obs[..., plain.n_observations + (23 if "forecast_features" in options else 0)]
+        # the rank of the price now among the last 23 hours, as a fraction
+        relative = obs[..., : 1 + plain.price_history]
+        expected = (relative[..., 1:24] < relative[..., :1]).float().mean(-1)
+        torch.testing.assert_close(rank, expected)
+
+
+def test_forecast_features_are_the_mpc_forecasters_forecast():
+    env = BatteryMarketEnv(batch_size=8, seed=3, split="validation", forecast_features=True)
+    td = env.reset()
+    forecaster = fit_ridge_forecaster(env)
+    assert forecaster is env.forecaster  # one fit, on the train split, shared
+    hours = forecaster(td, 24)[..., 1:24]  # $/kWh, hours t+1 .. t+23
+    recent = torch.cat([td["price"], td["price_history"]], -1)[..., : env.price_history]
+    level = recent.mean(-1, keepdim=True)
+    spread = recent.std(-1, keepdim=True).clamp(min=1e-3)
+    shown = td["observation"][..., env.n_base_features + 2 :]
+    expected = ((hours - level) / spread).clamp(-10, 10).float()
+    torch.testing.assert_close(shown, expected, atol=1e-4, rtol=1e-4)
+
+
+def test_forecast_features_are_refused_in_day_ahead_mode():
+    with pytest.raises(ValueError, match="forecast_features=true is for price_info=past"):
+        BatteryMarketEnv(price_info="day_ahead", forecast_features=True)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"price_info": "day_ahead", "window_features": True, "wear_cost": 0.02, "export": True}],
+)
+def test_afterstate_network_adds_the_envs_own_reward_to_a_learnt_afterstate_value(options):
+    env = BatteryMarketEnv(batch_size=32, seed=5, reward="savings", **options)
+    net = env.afterstate_q_network([16])
+    td = env.reset()
+    reward, soc_after = net.rewards(td["observation"])
+    for action in range(3):
+        again = BatteryMarketEnv(batch_size=32, seed=5, reward="savings", **options)
+        step = again.reset()
+        step["action"] = torch.full((32,), action)
+        step = again.step(step)
+        torch.testing.assert_close(reward[:, action], step["next", "reward"][:, 0])
+        torch.testing.assert_close(soc_after[:, action], step["next", "charge"][:, 0] / 10.0)
+    # Q = r + W(afterstate): with W zeroed the values are the rewards
+    for p in net.value.parameters():
+        torch.nn.init.zeros_(p)
+    torch.testing.assert_close(net(td["observation"]), reward)
+    with pytest.raises(ValueError, match="env.reward=savings"):
+        BatteryMarketEnv(reward="scaled").afterstate_q_network([16])
 
 
 # ------------------------------------------------------------------ the exact optimum

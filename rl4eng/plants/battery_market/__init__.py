@@ -6,6 +6,7 @@
                    of real prices per episode, splits by date, what the policy may see
 ``optimal.py``     the exact DP on each plant's charge lattice; perfect foresight
 ``baselines.py``   the ranking rule; MPC on the naive, the published and the ridge forecast
+``forecast.py``    the ridge forecast of the next 23 h (``mpc_forecast``, ``forecast_features``)
 ``tuning.py``      thresholds, rankings and the ridge forecaster, fitted on the train split
 ``figures.py``     one week: prices, the charge and the actions of the agent, MPC, optimum
 =================  ==========================================================================
@@ -24,7 +25,6 @@ from rl4eng.plants.battery.baselines import CHAPTER_THRESHOLDS
 from rl4eng.plants.battery_market.baselines import (
     MPCPolicy,
     RankingRule,
-    RidgeForecaster,
     naive_forecast,
     published_forecast,
 )
@@ -32,9 +32,11 @@ from rl4eng.plants.battery_market.env import (
     MIN_SPREAD,
     PRICE_SCALE,
     RELATIVE_CLIP,
+    WINDOW_STATS,
     BatteryMarketEnv,
 )
 from rl4eng.plants.battery_market.figures import plot_market_week
+from rl4eng.plants.battery_market.forecast import FORECAST_HOURS, RidgeForecaster
 from rl4eng.plants.battery_market.optimal import ChargeLattice, MarketOptimal, backward_induction
 from rl4eng.plants.battery_market.prices import (
     REGIONS,
@@ -185,16 +187,24 @@ class BatteryMarketPlant(Plant):
     def observation_bounds(self, env):
         prices = env.series.prices
         spread = float(prices.max() - prices.min())
-        n_calendar = env.n_observations - 2 - 2 - (1 + env.price_history)
+        n_calendar = env.n_base_features - 2 - (1 + env.price_history)
         n_calendar -= 24 if env.day_ahead else 0
-        relative = env.n_observations - 4 - n_calendar
+        relative = env.n_base_features - 2 - n_calendar
         calendar_low = -1.0 if env.calendar == "sincos" else 0.0
+        # the optional features: the relative forecast, then per window rank in [0, 1] and
+        # min, max, mean minus the price now (differences of two clipped relative prices)
+        n_forecast = FORECAST_HOURS if env.forecast_features else 0
+        n_windows = (env.n_extra_features - n_forecast) // WINDOW_STATS
+        window_low = [0.0, *[-2 * RELATIVE_CLIP] * 3] * n_windows
+        window_high = [1.0, *[2 * RELATIVE_CLIP] * 3] * n_windows
         low = np.concatenate(
             [
                 np.full(relative, -RELATIVE_CLIP),
                 [float(prices.min()) / PRICE_SCALE, MIN_SPREAD / PRICE_SCALE],
                 np.full(n_calendar, calendar_low),
                 [0.0, 0.0],
+                np.full(n_forecast, -RELATIVE_CLIP),
+                window_low,
             ]
         ).astype(np.float32)
         high = np.concatenate(
@@ -203,6 +213,8 @@ class BatteryMarketPlant(Plant):
                 [float(prices.max()) / PRICE_SCALE, max(spread, MIN_SPREAD) / PRICE_SCALE],
                 np.full(n_calendar, 1.0),
                 [1.0, 1.0],
+                np.full(n_forecast, RELATIVE_CLIP),
+                window_high,
             ]
         ).astype(np.float32)
         return low, high

@@ -13,7 +13,8 @@
     same hour of the last day, ``t + k - 24``;
   - :func:`published_forecast` (``day_ahead``): the published prices of the next 24 hours
     (beyond them, the last known day repeated);
-  - :class:`RidgeForecaster` (``mpc_forecast``): a ridge regression of the next 23 hours on
+  - :class:`~rl4eng.plants.battery_market.forecast.RidgeForecaster` (``mpc_forecast``): a
+    ridge regression of the next 23 hours on
     exactly what the agent observes (the price and calendar part of its observation), fitted on
     the train split (:func:`~rl4eng.plants.battery_market.tuning.fit_ridge_forecaster`).
 
@@ -29,7 +30,7 @@ import torch
 from tensordict import TensorDictBase
 
 from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD
-from rl4eng.plants.battery_market.env import MIN_SPREAD
+from rl4eng.plants.battery_market.forecast import FORECAST_HOURS, RidgeForecaster
 from rl4eng.plants.battery_market.optimal import ChargeLattice, backward_induction
 from rl4eng.policy import FixedPolicy
 
@@ -43,9 +44,6 @@ __all__ = [
     "published_forecast",
     "ranking_action",
 ]
-
-#: hours of forecast a policy writes as ``price_forecast`` (hours t+1 .. t+23).
-FORECAST_HOURS = 23
 
 
 def extend_daily(known: torch.Tensor, n_known: int, horizon: int) -> torch.Tensor:
@@ -96,65 +94,6 @@ def published_forecast(tensordict: TensorDictBase, horizon: int) -> torch.Tensor
     return extend_daily(known.reshape(-1, known.shape[-1]), n_known, horizon).reshape(
         *known.shape[:-1], horizon
     )
-
-
-class RidgeForecaster:
-    """A linear forecast of the next 23 hours from the agent's observation (fitted by ridge).
-
-    The targets are the next hours' prices relative to the recent level, ``(price[t+k] - m) /
-    s`` (``m``, ``s`` the mean and spread of the last ``price_history`` hours, as in the
-    observation), so that one model serves cheap and dear years alike; the forecast is ``m + s
-    * (features @ weights + bias)``.
-
-    Args:
-        weights: ``(features, 23)`` on standardised features.
-        bias: ``(23,)``.
-        mean, scale: the standardisation of the features, ``(features,)``.
-        price_history: the env's ``price_history``.
-        alpha: the ridge penalty chosen.
-        holdout_mae: its mean absolute error on the held-out end of the train split ($/MWh).
-    """
-
-    def __init__(
-        self,
-        weights: torch.Tensor,
-        bias: torch.Tensor,
-        mean: torch.Tensor,
-        scale: torch.Tensor,
-        *,
-        price_history: int,
-        alpha: float,
-        holdout_mae: float,
-    ) -> None:
-        self.weights, self.bias, self.mean, self.scale = weights, bias, mean, scale
-        self.price_history = int(price_history)
-        self.alpha = float(alpha)
-        self.holdout_mae = float(holdout_mae)
-
-    def predict(self, features: torch.Tensor, recent: torch.Tensor) -> torch.Tensor:
-        """Forecast ($/kWh, ``(N, 23)``) from the observation's price and calendar part.
-
-        Args:
-            features: ``(N, F)`` the observation without its last two entries (charge, hours
-                left).
-            recent: ``(N, price_history)`` the prices ($/kWh) of the last hours, now included.
-        """
-        level = recent.mean(-1, keepdim=True).to(torch.float64)
-        spread = recent.std(-1, keepdim=True).to(torch.float64).clamp(min=MIN_SPREAD)
-        z = (features.to(torch.float64) - self.mean) / self.scale
-        return level + spread * (z @ self.weights + self.bias)
-
-    def __call__(self, tensordict: TensorDictBase, horizon: int) -> torch.Tensor:
-        """The price now, the ridge forecast of the next 23 hours, then that day repeated."""
-        observation = tensordict.get("observation")
-        batch = observation.shape[:-1]
-        features = observation.reshape(-1, observation.shape[-1])[:, :-2]
-        known, _ = _known_prices(tensordict, ahead=False)
-        known = known.reshape(-1, known.shape[-1]).to(torch.float64)
-        recent = known[:, -self.price_history :]
-        predicted = self.predict(features, recent)
-        series = torch.cat([known[:, -1:], predicted], dim=-1)  # hours t .. t + 23
-        return extend_daily(series, series.shape[-1] - 1, horizon).reshape(*batch, horizon)
 
 
 class MPCPolicy(FixedPolicy):

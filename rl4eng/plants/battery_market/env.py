@@ -77,6 +77,13 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.errors import ConfigError
 from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD, battery_dynamics
+from rl4eng.plants.battery_market.afterstate import AfterstateQNet
+from rl4eng.plants.battery_market.forecast import (
+    FORECAST_HOURS,
+    MIN_SPREAD,
+    RidgeForecaster,
+    fit_ridge,
+)
 from rl4eng.plants.battery_market.prices import (
     REGIONS,
     PriceSeries,
@@ -90,8 +97,10 @@ __all__ = [
     "DAY_AHEAD_HOURS",
     "DISCHARGE",
     "HOLD",
+    "MIN_SPREAD",
     "PRICE_SCALE",
     "SPLITS",
+    "WINDOW_STATS",
     "BatteryMarketEnv",
 ]
 
@@ -99,14 +108,16 @@ __all__ = [
 DAY_AHEAD_HOURS = 24
 #: the price unit of the level features ($/kWh): 0.1 $/kWh = 100 $/MWh.
 PRICE_SCALE = 0.1
-#: the smallest price spread the relative prices are divided by ($/kWh).
-MIN_SPREAD = 1e-3
 #: the smallest price level ``reward=scaled`` divides by ($/kWh).
 MIN_LEVEL = 0.01
 #: relative prices are clipped to this magnitude.
 RELATIVE_CLIP = 10.0
 SPLITS = ("train", "validation", "test")
 _CALENDAR_WIDTH = {"sincos": 6, "onehot": 24 + 7 + 12}
+#: the fitted forecasters, per market and observation layout (BatteryMarketEnv.train_forecaster).
+_FORECASTERS: dict[tuple, RidgeForecaster] = {}
+#: features of one price window in ``window_features``: rank of now, min, max, mean.
+WINDOW_STATS = 4
 
 
 def _dates(name: str, value: Sequence[str]) -> tuple[np.datetime64, np.datetime64]:
@@ -168,6 +179,11 @@ class BatteryMarketEnv(EngineeringEnv):
         n_charge_bins: charge bins of the tabular ``state`` (>= 2).
         n_price_bins: price-rank bins of the tabular ``state`` (1 to 24).
         mpc_horizon: hours the ``mpc`` baselines plan over at every step (>= 1).
+        forecast_features: ``past`` only: also observe the ridge forecast of the next 23 hours
+            (``mpc_forecast``'s forecaster, fitted on the train split from the observation).
+        window_features: also observe, for the last 24 hours and for the next ones (published
+            in ``day_ahead``, forecast with ``forecast_features``), the rank of the price now
+            and the window's min, max and mean relative to it.
         train_dates: ``[first, last]`` local dates of the training split.
         validation_dates: those of the validation split (where settings are chosen).
         test_dates: those of the test split (the final tables; never used to choose anything).
@@ -199,6 +215,8 @@ class BatteryMarketEnv(EngineeringEnv):
         n_charge_bins: int = 11,
         n_price_bins: int = 4,
         mpc_horizon: int = 24,
+        forecast_features: bool = False,
+        window_features: bool = False,
         train_dates: Sequence[str] = ("2020-01-01", "2022-12-31"),
         validation_dates: Sequence[str] = ("2023-01-01", "2023-12-31"),
         test_dates: Sequence[str] = ("2024-01-01", "2024-12-31"),
@@ -269,6 +287,13 @@ class BatteryMarketEnv(EngineeringEnv):
         self.n_charge_bins = int(n_charge_bins)
         self.n_price_bins = int(n_price_bins)
         self.mpc_horizon = int(mpc_horizon)
+        self.forecast_features = bool(forecast_features)
+        self.window_features = bool(window_features)
+        if self.forecast_features and price_info != "past":
+            raise ValueError(
+                "forecast_features=true is for price_info=past: with day_ahead the next 24 hours "
+                "are known; drop forecast_features"
+            )
         self.split_dates = windows
         if prices_csv:
             try:
@@ -306,6 +331,8 @@ class BatteryMarketEnv(EngineeringEnv):
         #: offsets from the current hour of the prices the observation reads: now, then the
         #: history (most recent first), then (day_ahead) the next 24 hours.
         self._offsets = torch.cat([past, ahead]) if self.day_ahead else past
+        #: the ridge forecast the observation shows (forecast_features), fitted on train.
+        self.forecaster = self.train_forecaster() if self.forecast_features else None
 
     # ------------------------------------------------------------------ data and splits
     @property
@@ -345,22 +372,88 @@ class BatteryMarketEnv(EngineeringEnv):
             )
         return starts
 
-    def split_copy(self, split: str, *, batch_size: int = 1, seed: int = 0) -> BatteryMarketEnv:
-        """The same plant on another split (the tuned baselines tune on ``train``)."""
+    def split_copy(
+        self, split: str, *, batch_size: int = 1, seed: int = 0, **changes
+    ) -> BatteryMarketEnv:
+        """The same plant on another split (the tuned baselines tune on ``train``).
+
+        ``changes``: other parameters to change (e.g. ``forecast_features=False``).
+        """
         return type(self)(
-            **{**self.params, "split": split},
+            **{**self.params, "split": split, **changes},
             batch_size=batch_size,
             device=self.device,
             seed=seed,
             check_actions=self.check_actions,
         )
 
+    def train_forecaster(self) -> RidgeForecaster:
+        """The ridge forecast of the next 23 hours fitted on this market's train split.
+
+        What ``mpc_forecast`` plans on and ``forecast_features`` shows: fitted once per market,
+        price history, calendar and train dates, on the ``past`` observation's price and
+        calendar part.
+        """
+        key = (
+            self.series,
+            self.price_history,
+            self.calendar,
+            tuple(self.params["train_dates"]),
+            str(self.device),
+        )
+        if key not in _FORECASTERS:
+            train = self.split_copy(
+                "train", price_info="past", forecast_features=False, window_features=False
+            )
+            if len(_FORECASTERS) >= 16:
+                _FORECASTERS.pop(next(iter(_FORECASTERS)))
+            _FORECASTERS[key] = fit_ridge(train)
+        return _FORECASTERS[key]
+
+    def afterstate_q_network(self, hidden: list[int], *, device=None) -> AfterstateQNet:
+        """DQN's ``algo.afterstate=true`` network on this observation (``reward=savings`` only:
+        the hour's reward must follow from what the observation shows)."""
+        if self.reward != "savings":
+            raise ValueError(
+                f"algo.afterstate=true computes the hour's savings from the observation, but "
+                f"env.reward={self.reward}: use env.reward=savings"
+            )
+        level = 1 + self.price_history + (DAY_AHEAD_HOURS if self.day_ahead else 0)
+        return AfterstateQNet(
+            self.n_observations,
+            hidden,
+            price_index=0,
+            level_index=level,
+            charge_index=self.n_base_features,
+            price_scale=PRICE_SCALE,
+            capacity=self.capacity,
+            charge_rate=self.charge_rate,
+            efficiency=self.efficiency,
+            base_load=self.base_load,
+            export=self.export,
+            wear_cost=self.wear_cost,
+            device=device,
+        )
+
     # ------------------------------------------------------------------ specs
+    @property
+    def n_base_features(self) -> int:
+        """Length of the observation's price and calendar part (what the forecaster reads)."""
+        prices = 1 + self.price_history + (DAY_AHEAD_HOURS if self.day_ahead else 0)
+        return prices + 2 + _CALENDAR_WIDTH[self.calendar]
+
+    @property
+    def n_extra_features(self) -> int:
+        """Length of the optional features after the charge and the hours left."""
+        n = FORECAST_HOURS if self.forecast_features else 0
+        if self.window_features:
+            n += WINDOW_STATS * (2 if self.day_ahead or self.forecast_features else 1)
+        return n
+
     @property
     def n_observations(self) -> int:
         """Length of the ``observation`` vector."""
-        prices = 1 + self.price_history + (DAY_AHEAD_HOURS if self.day_ahead else 0)
-        return prices + 2 + _CALENDAR_WIDTH[self.calendar] + 2
+        return self.n_base_features + 2 + self.n_extra_features
 
     def _make_specs(self) -> None:
         b = self.batch_size
@@ -465,6 +558,41 @@ class BatteryMarketEnv(EngineeringEnv):
             dim=-1,
         )
 
+    def extra_features(
+        self, index: torch.Tensor, window: torch.Tensor, base: torch.Tensor
+    ) -> torch.Tensor:
+        """The optional features (``forecast_features``, ``window_features``), ``(..., n)``.
+
+        Args:
+            index: series indices of the current hours.
+            window: :meth:`price_window` of them.
+            base: :meth:`features` of them.
+        """
+        del index  # everything here is a function of what the observation already shows
+        parts = []
+        relative = base[..., : window.shape[-1]]
+        now = relative[..., :1]
+        windows = [relative[..., :DAY_AHEAD_HOURS]]  # now and the last 23 hours
+        if self.day_ahead:
+            windows.append(torch.cat([now, relative[..., self.price_history + 1 :]], dim=-1))
+        if self.forecast_features:
+            flat = base.reshape(-1, base.shape[-1])
+            forecast = self.forecaster.relative(flat).to(base.dtype)
+            forecast = forecast.reshape(*base.shape[:-1], FORECAST_HOURS)
+            forecast = forecast.clamp(-RELATIVE_CLIP, RELATIVE_CLIP)
+            parts.append(forecast)
+            windows.append(torch.cat([now, forecast], dim=-1))
+        if self.window_features:
+            for prices in windows:
+                rank = (prices[..., 1:] < now).to(base.dtype).mean(-1, keepdim=True)
+                parts += [
+                    rank,
+                    prices.min(-1, keepdim=True).values - now,
+                    prices.max(-1, keepdim=True).values - now,
+                    prices.mean(-1, keepdim=True) - now,
+                ]
+        return torch.cat(parts, dim=-1)
+
     def price_bin(self, window: torch.Tensor) -> torch.Tensor:
         """Rank of the price now among 24 prices (past 24 h or next 24 h), in ``n_price_bins``."""
         now = window[..., :1]
@@ -481,7 +609,11 @@ class BatteryMarketEnv(EngineeringEnv):
         window = self.price_window(index)
         soc = (self.charge / self.capacity).unsqueeze(-1)
         left = ((self.hours - step).to(soc.dtype) / self.hours).unsqueeze(-1)
-        observation = torch.cat([self.features(index, window), soc, left], dim=-1)
+        base = self.features(index, window)
+        parts = [base, soc, left]
+        if self.n_extra_features:
+            parts.append(self.extra_features(index, window, base))
+        observation = torch.cat(parts, dim=-1)
         hour = self.series_hour[index]
         last_day = (step >= self.hours - 24).long()
         state = ((last_day * 24 + hour) * self.n_price_bins + self.price_bin(window)) * (

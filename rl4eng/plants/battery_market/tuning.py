@@ -24,13 +24,9 @@ from dataclasses import dataclass
 import torch
 
 from rl4eng.plants.battery.baselines import CHAPTER_THRESHOLDS, RulePolicy, rule_action
-from rl4eng.plants.battery_market.baselines import (
-    FORECAST_HOURS,
-    RankingRule,
-    RidgeForecaster,
-    ranking_action,
-)
-from rl4eng.plants.battery_market.env import DAY_AHEAD_HOURS, MIN_SPREAD, BatteryMarketEnv
+from rl4eng.plants.battery_market.baselines import RankingRule, ranking_action
+from rl4eng.plants.battery_market.env import DAY_AHEAD_HOURS, BatteryMarketEnv
+from rl4eng.plants.battery_market.forecast import RidgeForecaster
 
 __all__ = [
     "Tuning",
@@ -42,9 +38,6 @@ __all__ = [
     "tuned_ranking",
     "tuned_rule",
 ]
-
-#: ridge penalties tried (on standardised features).
-ALPHAS = (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
 
 
 @dataclass(frozen=True)
@@ -192,51 +185,13 @@ def tuned_ranking(
     return policy
 
 
-def _ridge(z: torch.Tensor, y: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
-    y_mean = y.mean(0)
-    gram = z.T @ z + alpha * torch.eye(z.shape[1], dtype=z.dtype, device=z.device)
-    weights = torch.linalg.solve(gram, z.T @ (y - y_mean))
-    return weights, y_mean
-
-
 def fit_ridge_forecaster(env: BatteryMarketEnv) -> RidgeForecaster:
     """The ridge forecast of the next 23 hours, fitted on every hour of ``env``'s train split.
 
-    The features are what the agent observes at that hour (the observation without the charge
-    and the hours left), so the forecaster sees exactly what the agent sees.
+    The features are what the agent observes at that hour (the observation's price and calendar
+    part), so the forecaster sees exactly what the agent sees; one fit per market and
+    observation layout (:meth:`BatteryMarketEnv.train_forecaster`).
     """
-    train = env.split_copy("train")
-    if train.day_ahead:
+    if env.day_ahead:
         raise ValueError("the ridge forecaster is for price_info=past (day_ahead knows 24 h)")
-    first, last = train.split_window("train")
-    index = torch.arange(
-        max(first, train.price_history), last - FORECAST_HOURS + 1, device=train.device
-    )
-    window = train.price_window(index)
-    features = train.features(index, window).to(torch.float64)
-    recent = window[:, : train.price_history].to(torch.float64)
-    level = recent.mean(-1, keepdim=True)
-    spread = recent.std(-1, keepdim=True).clamp(min=MIN_SPREAD)
-    ahead = train.series_prices64[index.unsqueeze(-1) + torch.arange(1, FORECAST_HOURS + 1)]
-    target = (ahead - level) / spread
-    mean, scale = features.mean(0), features.std(0).clamp(min=1e-6)
-    z = (features - mean) / scale
-
-    # The penalty: fitted on the first two thirds of the hours, judged on the last third.
-    cut = (2 * index.numel()) // 3
-    errors = []
-    for alpha in ALPHAS:
-        weights, bias = _ridge(z[:cut], target[:cut], alpha)
-        predicted = level[cut:] + spread[cut:] * (z[cut:] @ weights + bias)
-        errors.append(float((predicted - ahead[cut:]).abs().mean()) * 1000.0)
-    best = min(range(len(ALPHAS)), key=errors.__getitem__)
-    weights, bias = _ridge(z, target, ALPHAS[best])
-    return RidgeForecaster(
-        weights,
-        bias,
-        mean,
-        scale,
-        price_history=train.price_history,
-        alpha=ALPHAS[best],
-        holdout_mae=errors[best],
-    )
+    return env.train_forecaster()
