@@ -5,6 +5,12 @@ explores with TorchRL's annealed ``EGreedyModule``; transitions go to a
 ``TensorDictReplayBuffer`` over a ``LazyTensorStorage``; ``DQNLoss`` (double DQN optional) makes
 the TD loss against a target network that ``SoftUpdate`` (Polyak averaging) or ``HardUpdate``
 (periodic copy) keeps behind the online one.
+
+Opt-in, off by default (the chapter plants' settings do not use them): ``dueling`` (TorchRL's
+``DuelingMlpDQNet``: a shared trunk, then a state value and per-action advantages) and
+``afterstate`` (a network the plant builds, e.g. the market battery's reward-plus-afterstate
+value) and ``n_steps`` (TorchRL's ``MultiStep`` on each collected batch: n-step returns, bootstrapped with
+``gamma ** n``; transitions near the end of a batch look ahead fewer steps).
 """
 
 from __future__ import annotations
@@ -15,12 +21,15 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.postprocs import MultiStep
 from torchrl.modules import MLP
+from torchrl.modules.models.models import DuelingMlpDQNet
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from rl4eng.agents.base import (
     Agent,
     AlgoConfig,
+    IncompatibleEnv,
     anneal_epsilon,
     epsilon_greedy_policies,
     make_adam,
@@ -66,6 +75,13 @@ class DQNConfig(AlgoConfig):
     epsilon_end: float = 0.05
     #: frames over which epsilon decays linearly.
     epsilon_decay_frames: int = 20_000
+    #: a dueling network (value + advantages on a shared trunk of ``hidden``) instead of an MLP.
+    dueling: bool = False
+    #: TD targets over this many steps (1: the one-step target).
+    n_steps: int = 1
+    #: the plant's physics-aware network instead (``env.afterstate_q_network``): the hour's
+    #: reward computed from the observation plus a learnt value of the state after the action.
+    afterstate: bool = False
 
 
 class DQNAgent(Agent):
@@ -79,13 +95,37 @@ class DQNAgent(Agent):
         super().__init__(env, cfg, device=device)
         spec = env.action_spec_unbatched.to(self.device)
         n_obs = env.observation_spec["observation"].shape[-1]
-        network = MLP(
-            in_features=n_obs,
-            out_features=env.n_actions,
-            num_cells=list(cfg.hidden),
-            activation_class=torch.nn.ReLU,
-            device=self.device,
-        )
+        if cfg.n_steps < 1:
+            raise ValueError(f"algo.n_steps={cfg.n_steps} is invalid: give an integer >= 1")
+        if cfg.afterstate:
+            build = getattr(env, "afterstate_q_network", None)
+            if build is None:
+                raise IncompatibleEnv(
+                    f"algo.afterstate=true needs a plant that builds an afterstate network "
+                    f"(battery_market does); env {env.name!r} does not: drop algo.afterstate"
+                )
+            network = build(list(cfg.hidden), device=self.device)
+        elif cfg.dueling:
+            hidden = list(cfg.hidden)
+            network = DuelingMlpDQNet(
+                env.n_actions,
+                mlp_kwargs_feature={
+                    "in_features": n_obs,
+                    "num_cells": hidden[:-1],
+                    "out_features": hidden[-1],
+                    "activation_class": torch.nn.ReLU,
+                },
+                mlp_kwargs_output={"in_features": hidden[-1], "depth": 0},
+                device=self.device,
+            )
+        else:
+            network = MLP(
+                in_features=n_obs,
+                out_features=env.n_actions,
+                num_cells=list(cfg.hidden),
+                activation_class=torch.nn.ReLU,
+                device=self.device,
+            )
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )
@@ -97,6 +137,11 @@ class DQNAgent(Agent):
             action_space="categorical",
         )
         self.loss.make_value_estimator(gamma=cfg.gamma)
+        #: n-step returns of each collected batch (None: one-step targets).
+        self.multi_step = MultiStep(cfg.gamma, cfg.n_steps) if cfg.n_steps > 1 else None
+        self._stored_keys = list(self.loss.in_keys)
+        if self.multi_step is not None:  # the bootstrap discount is gamma ** steps
+            self._stored_keys.append("steps_to_next_obs")
         if cfg.target_update == "soft":
             self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
         elif cfg.target_update == "hard":
@@ -121,7 +166,9 @@ class DQNAgent(Agent):
         6 of the collector's 26 entries on the battery: the buffer is 4x smaller and a draw of
         4096 transitions gathers 4x less (1.4 s of 15.6 s training with every entry stored).
         """
-        self.replay_buffer.extend(batch.reshape(-1).select(*self.loss.in_keys))
+        if self.multi_step is not None:
+            batch = self.multi_step(batch.clone(False))
+        self.replay_buffer.extend(batch.reshape(-1).select(*self._stored_keys))
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         anneal_epsilon(self.exploration, self.cfg, frames)
