@@ -1,10 +1,15 @@
 # @package _global_
 # DQN on the battery with real day-ahead prices: chosen on the validation split (2023), never on
 # the test split (why each value and what else was tried: docs/tuning.md, battery_market).
+# The afterstate network (rl4eng/plants/battery_market/afterstate.py) computes the hour's
+# savings from the observation, so the reward is the savings in $ (reward=savings).
 env:
-  reward: scaled
+  reward: savings
+# the replay buffer is most of a checkpoint (150 MB): one at the end, not one per evaluation
+checkpoint_interval: 153600
 algo:
-  total_frames: 500000
+  afterstate: true
+  total_frames: 153600
   num_envs: 256
   steps_per_batch: 4
   gamma: 0.99
@@ -12,10 +17,10 @@ algo:
   lr: 1.0e-3
   lr_end: 1.0e-4
   batch_size: 512
-  buffer_size: 500000
-  updates_per_batch: 8
+  buffer_size: 153600
+  updates_per_batch: 16
   learning_starts: 5000
   epsilon: 1.0
   epsilon_end: 0.02
-  epsilon_decay_frames: 200000
-  eval_interval: 50000
+  epsilon_decay_frames: 60000
+  eval_interval: 51200
