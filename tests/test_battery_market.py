@@ -264,6 +264,10 @@ def test_afterstate_network_adds_the_envs_own_reward_to_a_learnt_afterstate_valu
     for p in net.value.parameters():
         torch.nn.init.zeros_(p)
     torch.testing.assert_close(net(td["observation"]), reward)
+    # W = m * A + s * B: with A = 1, B = 0 (the last bias) it is the price level m
+    net.value[-1].bias.data = torch.tensor([1.0, 0.0])
+    level = td["observation"][:, net.level_index] * 0.1
+    torch.testing.assert_close(net(td["observation"]), reward + level.unsqueeze(-1))
     with pytest.raises(ValueError, match="env.reward=savings"):
         BatteryMarketEnv(reward="scaled").afterstate_q_network([16])
 

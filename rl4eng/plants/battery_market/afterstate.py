@@ -5,8 +5,10 @@ actions, so the value of an action is ``Q(s, a) = r(s, a) + W(s after a)``: the 
 hour, which the observation fixes (the price now and the charge), plus the value of the
 *afterstate*, the observation with the charge after the action (the post-decision state of
 approximate dynamic programming for storage). :class:`AfterstateQNet` computes ``r`` exactly and
-learns only ``W``, one MLP applied to the three afterstates; the network then has to learn how
-much a kWh left in the battery is worth given the prices it sees, not the price term itself.
+learns only ``W``, one MLP applied to the three afterstates, whose two outputs are scaled by the
+recent price level and spread (``W = m * A + s * B``: prices twice as high, values twice as
+high); the network then has to learn how much a kWh left in the battery is worth given the
+prices it sees, in units of the prices, not the price term itself.
 DQN uses it with ``algo.afterstate=true`` (the plant builds it:
 ``BatteryMarketEnv.afterstate_q_network``); everything else is TorchRL's DQN.
 """
@@ -68,7 +70,7 @@ class AfterstateQNet(nn.Module):
         self.wear_cost = float(wear_cost)
         self.value = MLP(
             in_features=n_observations,
-            out_features=1,
+            out_features=2,
             num_cells=list(hidden),
             activation_class=nn.ReLU,
             device=device,
@@ -92,8 +94,18 @@ class AfterstateQNet(nn.Module):
             reward = reward - self.wear_cost * (after - charge).abs()
         return reward, after / capacity
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        reward, soc_after = self.rewards(observation)
+    def afterstate_value(self, observation: torch.Tensor, soc_after: torch.Tensor) -> torch.Tensor:
+        """``W`` ($) of the three afterstates: ``m * A + s * B``, ``(..., 3)``.
+
+        ``A`` and ``B`` are the MLP's two outputs on the observation with the charge after the
+        action; the price level ``m`` and spread ``s`` ($/kWh) scale them, so a week of prices
+        twice as high is worth twice as much without the network learning the product.
+        """
         afterstates = observation.unsqueeze(-2).expand(*observation.shape[:-1], 3, -1).clone()
         afterstates[..., self.charge_index] = soc_after
-        return reward + self.value(afterstates).squeeze(-1)
+        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
+        return (self.value(afterstates) * level.unsqueeze(-2)).sum(-1)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        reward, soc_after = self.rewards(observation)
+        return reward + self.afterstate_value(observation, soc_after)
