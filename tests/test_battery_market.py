@@ -272,6 +272,34 @@ def test_afterstate_network_adds_the_envs_own_reward_to_a_learnt_afterstate_valu
         BatteryMarketEnv(reward="scaled").afterstate_q_network([16])
 
 
+def test_segment_afterstate_value_is_piecewise_linear_in_the_charge_after():
+    env = BatteryMarketEnv(batch_size=8, seed=0, reward="savings", price_info="day_ahead")
+    net = env.afterstate_q_network([16], segments=10)
+    td = env.reset()
+    reward, soc_after = net.rewards(td["observation"])
+    for p in net.value.parameters():
+        torch.nn.init.zeros_(p)
+    # every segment worth the price level m: W = m * (charge after in kWh), plus a constant s
+    bias = torch.zeros(22)
+    bias[1:11] = 1.0  # A: the segments' values in units of m
+    bias[11] = 1.0  # B: the constant in units of s
+    net.value[-1].bias.data = bias
+    obs = td["observation"]
+    level, spread = obs[:, net.level_index] * 0.1, obs[:, net.level_index + 1] * 0.1
+    expected = reward + level[:, None] * soc_after * 10.0 + spread[:, None]
+    torch.testing.assert_close(net(obs), expected)
+    # the charge now enters only through the charge after the action (the basis)
+    torch.manual_seed(0)
+    fresh = env.afterstate_q_network([16], segments=10)
+    moved = obs.clone()
+    moved[:, net.charge_index] = 0.3
+    assert torch.equal(
+        fresh.afterstate_value(obs, soc_after), fresh.afterstate_value(moved, soc_after)
+    )
+    with pytest.raises(ValueError, match="segments=-1 is invalid"):
+        env.afterstate_q_network([16], segments=-1)
+
+
 # ------------------------------------------------------------------ the exact optimum
 @pytest.mark.parametrize(
     ("export", "wear_cost"), [(False, 0.0), (True, 0.0), (False, 0.03), (True, 0.02)]

@@ -82,6 +82,9 @@ class DQNConfig(AlgoConfig):
     #: the plant's physics-aware network instead (``env.afterstate_q_network``): the hour's
     #: reward computed from the observation plus a learnt value of the state after the action.
     afterstate: bool = False
+    #: with ``afterstate``: 0, the value of the state after the action is an MLP of it; K > 0,
+    #: it is piecewise linear in the charge over K segments (the plant's network decides how).
+    afterstate_segments: int = 0
 
 
 class DQNAgent(Agent):
@@ -104,7 +107,7 @@ class DQNAgent(Agent):
                     f"algo.afterstate=true needs a plant that builds an afterstate network "
                     f"(battery_market does); env {env.name!r} does not: drop algo.afterstate"
                 )
-            network = build(list(cfg.hidden), device=self.device)
+            network = build(list(cfg.hidden), segments=cfg.afterstate_segments, device=self.device)
         elif cfg.dueling:
             hidden = list(cfg.hidden)
             network = DuelingMlpDQNet(

@@ -36,6 +36,11 @@ class AfterstateQNet(nn.Module):
         price_scale: the unit of the level features ($/kWh).
         capacity, charge_rate, efficiency, base_load, export: the battery (kWh, kWh per hour).
         wear_cost: $ per kWh of throughput.
+        segments: 0: ``W`` is the MLP on the afterstate. ``K > 0``: ``W`` is piecewise linear
+            in the charge after the action, over ``K`` equal segments of the capacity: the MLP,
+            on the observation without the charge, gives a constant and the value of a full
+            segment for each (in units of ``m`` and ``s``: a marginal value of stored energy
+            per segment), so one forward pass serves the three actions.
         device: where the network lives.
     """
 
@@ -54,6 +59,7 @@ class AfterstateQNet(nn.Module):
         base_load: float,
         export: bool,
         wear_cost: float,
+        segments: int = 0,
         device=None,
     ) -> None:
         super().__init__()
@@ -68,9 +74,12 @@ class AfterstateQNet(nn.Module):
             "export": bool(export),
         }
         self.wear_cost = float(wear_cost)
+        if int(segments) != segments or segments < 0:
+            raise ValueError(f"segments={segments!r} is invalid: give an integer >= 0")
+        self.segments = int(segments)
         self.value = MLP(
             in_features=n_observations,
-            out_features=2,
+            out_features=2 * (self.segments + 1) if self.segments else 2,
             num_cells=list(hidden),
             activation_class=nn.ReLU,
             device=device,
@@ -101,9 +110,18 @@ class AfterstateQNet(nn.Module):
         action; the price level ``m`` and spread ``s`` ($/kWh) scale them, so a week of prices
         twice as high is worth twice as much without the network learning the product.
         """
+        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
+        if self.segments:
+            rest = observation.clone()
+            rest[..., self.charge_index] = 0.0
+            out = self.value(rest).unflatten(-1, (2, self.segments + 1))
+            weights = (out * level.unsqueeze(-1)).sum(-2)  # (..., K + 1) $: constant, segments
+            # how much of each segment the charge after each action fills, in [0, 1]
+            edges = torch.arange(self.segments, device=observation.device)
+            filled = (soc_after.unsqueeze(-1) * self.segments - edges).clamp(0.0, 1.0)
+            return weights[..., :1] + (filled * weights[..., None, 1:]).sum(-1)
         afterstates = observation.unsqueeze(-2).expand(*observation.shape[:-1], 3, -1).clone()
         afterstates[..., self.charge_index] = soc_after
-        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
         return (self.value(afterstates) * level.unsqueeze(-2)).sum(-1)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:

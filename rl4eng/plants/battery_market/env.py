@@ -47,6 +47,20 @@ calendar                              6: sin, cos of the hour, weekday and month
 ``hours left / episode hours``        1
 ====================================  ==================================================
 
+Optional features follow, in this order (both off by default):
+
+====================================  ==================================================
+``forecast_features`` (``past``)      23: the ridge forecast of hours t+1 .. t+23 relative
+                                      to ``m``, ``s`` (``mpc_forecast``'s forecaster,
+                                      fitted on the train split from the price and
+                                      calendar part above: :mod:`.forecast`)
+``window_features``                   4 per window: the share of the window's other hours
+                                      cheaper than now, then its min, max and mean minus
+                                      the relative price now; windows: now and the last
+                                      23 hours, then now and the next 24 (``day_ahead``)
+                                      or the 23 forecast hours (``forecast_features``)
+====================================  ==================================================
+
 The relative prices are clipped to ``[-10, 10]``. Prices relative to the recent level make the
 features comparable between 2020 (30 $/MWh) and 2022 (250 $/MWh); without wear cost the optimal
 schedule does not change when every price is scaled by the same factor.
@@ -410,7 +424,9 @@ class BatteryMarketEnv(EngineeringEnv):
             _FORECASTERS[key] = fit_ridge(train)
         return _FORECASTERS[key]
 
-    def afterstate_q_network(self, hidden: list[int], *, device=None) -> AfterstateQNet:
+    def afterstate_q_network(
+        self, hidden: list[int], *, segments: int = 0, device=None
+    ) -> AfterstateQNet:
         """DQN's ``algo.afterstate=true`` network on this observation (``reward=savings`` only:
         the hour's reward must follow from what the observation shows)."""
         if self.reward != "savings":
@@ -432,6 +448,7 @@ class BatteryMarketEnv(EngineeringEnv):
             base_load=self.base_load,
             export=self.export,
             wear_cost=self.wear_cost,
+            segments=segments,
             device=device,
         )
 
