@@ -7,10 +7,11 @@ the TD loss against a target network that ``SoftUpdate`` (Polyak averaging) or `
 (periodic copy) keeps behind the online one.
 
 Opt-in, off by default (the chapter plants' settings do not use them): ``dueling`` (TorchRL's
-``DuelingMlpDQNet``: a shared trunk, then a state value and per-action advantages) and
-``afterstate`` (a network the plant builds, e.g. the market battery's reward-plus-afterstate
-value) and ``n_steps`` (TorchRL's ``MultiStep`` on each collected batch: n-step returns, bootstrapped with
-``gamma ** n``; transitions near the end of a batch look ahead fewer steps).
+``DuelingMlpDQNet``: a shared trunk, then a state value and per-action advantages),
+``afterstate`` (a network the plant builds, e.g. the market battery's hour's reward plus a
+learnt afterstate value) and ``n_steps`` (TorchRL's ``MultiStep`` on each collected batch:
+n-step returns, bootstrapped with ``gamma ** n``; transitions near the end of a batch look ahead
+fewer steps).
 """
 
 from __future__ import annotations
