@@ -288,6 +288,90 @@ def test_segment_afterstate_value_is_piecewise_linear_in_the_charge_after():
         env.afterstate_q_network([16], segments=-1)
 
 
+def _plan_case(options, hours_left):
+    """A day-ahead plant's observation with the charge on the lattice and ``hours_left`` left."""
+    env = BatteryMarketEnv(
+        batch_size=6, seed=3, reward="savings", price_info="day_ahead", **options
+    )
+    td = env.reset()
+    obs = td["observation"].clone()
+    charges = torch.tensor([0.0, 1.8, 4.0, 6.2, 9.0, 10.0])
+    obs[:, env.n_base_features] = charges / env.capacity
+    obs[:, env.n_base_features + 1] = hours_left / env.hours
+    return env, obs, charges
+
+
+@pytest.mark.parametrize("options", [{}, {"wear_cost": 0.02, "export": True}])
+def test_plan_network_is_the_exact_dp_where_the_episode_ends_inside_its_horizon(options):
+    # 10 hours left: this one and 9 of the 24 published; the energy left then is worth nothing
+    env, obs, charges = _plan_case(options, hours_left=10)
+    net = env.afterstate_q_network([16], plan=True)
+    reward, _ = net.rewards(obs)
+    level, spread = obs[:, net.level_index] * 0.1, obs[:, net.level_index + 1] * 0.1
+    ahead = level[:, None] + spread[:, None] * obs[:, net.ahead_index : net.ahead_index + 24]
+    prices = torch.cat([net.price(obs)[:, None], ahead], dim=-1).double()
+    lattice = ChargeLattice(charges, env.dynamics, capacity=10.0, charge_rate=2.0)
+    index, found = lattice.match(charges)
+    assert bool(found.all())
+    rows = torch.arange(6)
+    kw = {"wear_cost": env.wear_cost, "grid_offset": 1.0, "live": torch.full((6,), 10)}
+    best, _ = backward_induction(lattice, prices, **kw)
+    q = net(obs)
+    torch.testing.assert_close(q.amax(-1).double(), best[rows, index], atol=1e-4, rtol=1e-6)
+    # each action: its reward plus the plan's value of the charge after it, from the next hour
+    kw["live"] = kw["live"] - 1
+    later, _ = backward_induction(lattice, prices[:, 1:], **kw)
+    after = lattice.successor[rows, index]  # (6, 3)
+    torch.testing.assert_close(
+        q.double(), reward.double() + later.gather(1, after), atol=1e-4, rtol=1e-6
+    )
+
+
+def test_plan_network_learns_the_terminal_value_of_the_charge_left_after_its_horizon():
+    env, obs, charges = _plan_case({}, hours_left=100)
+    net = env.afterstate_q_network([16], plan=True, segments=10, discount=0.9)
+    for p in net.value.parameters():
+        torch.nn.init.zeros_(p)
+    net.value[-1].bias.data[1:11] = 1.0  # every 1 kWh segment is worth the price level m
+    reward, _ = net.rewards(obs)
+    level, spread = obs[:, net.level_index] * 0.1, obs[:, net.level_index + 1] * 0.1
+    ahead = (
+        level[:, None] + spread[:, None] * obs[:, net.ahead_index : net.ahead_index + 24]
+    ).double()
+    lattice = ChargeLattice(charges, env.dynamics, capacity=10.0, charge_rate=2.0)
+    index, _ = lattice.match(charges)
+    terminal = level[:, None].double() * lattice.charges.clamp(max=10.0)
+    later, _ = backward_induction(lattice, ahead, grid_offset=1.0, terminal=terminal, discount=0.9)
+    after = lattice.successor[torch.arange(6), index]
+    q = net(obs)
+    torch.testing.assert_close(
+        q.double(), reward.double() + 0.9 * later.gather(1, after), atol=1e-4, rtol=1e-6
+    )
+    # the terminal value is learnt: the gradient reaches it through the DP's max
+    q.sum().backward()
+    assert net.value[-1].bias.grad[1:11].abs().sum() > 0
+    # an episode that ends exactly at the horizon's end (25 hours left) leaves energy worthless
+    _, obs, _ = _plan_case({}, hours_left=25)
+    zero = env.afterstate_q_network([16], plan=True, segments=10, discount=0.9)
+    for p in zero.value.parameters():
+        torch.nn.init.zeros_(p)
+    torch.testing.assert_close(net(obs), zero(obs))
+    _, obs, _ = _plan_case({}, hours_left=26)
+    gain = net(obs) - zero(obs)  # 26 hours left: the charge after the 24 h is worth m per kWh
+    assert bool((gain >= -1e-6).all()) and bool((gain > 1e-2).any())
+
+
+def test_plan_network_in_past_mode_plans_on_the_ridge_forecast_with_or_without_its_features():
+    shown = BatteryMarketEnv(reward="savings", forecast_features=True, batch_size=4, seed=2)
+    hidden = BatteryMarketEnv(reward="savings", batch_size=4, seed=2)
+    a = shown.afterstate_q_network([16], plan=True)
+    b = hidden.afterstate_q_network([16], plan=True)
+    assert a.ahead_hours == 23 and b.ahead_hours == 23
+    obs_a, obs_b = shown.reset()["observation"], hidden.reset()["observation"]
+    torch.testing.assert_close(a.plan_value(obs_a), b.plan_value(obs_b))
+    assert a(obs_a).shape == (4, 3)
+
+
 # ------------------------------------------------------------------ the exact optimum
 @pytest.mark.parametrize(
     ("export", "wear_cost"), [(False, 0.0), (True, 0.0), (False, 0.03), (True, 0.02)]

@@ -86,6 +86,9 @@ class DQNConfig(AlgoConfig):
     #: with ``afterstate``: 0, the value of the state after the action is an MLP of it; K > 0,
     #: it is piecewise linear in the charge over K segments (the plant's network decides how).
     afterstate_segments: int = 0
+    #: with ``afterstate``: the value after the action is the exact DP over the next hours'
+    #: prices the observation holds plus a learnt terminal value (the plant's network).
+    afterstate_plan: bool = False
 
 
 class DQNAgent(Agent):
@@ -101,6 +104,8 @@ class DQNAgent(Agent):
         n_obs = env.observation_spec["observation"].shape[-1]
         if cfg.n_steps < 1:
             raise ValueError(f"algo.n_steps={cfg.n_steps} is invalid: give an integer >= 1")
+        if cfg.afterstate_plan and not cfg.afterstate:
+            raise ValueError("algo.afterstate_plan=true needs algo.afterstate=true: add it")
         if cfg.afterstate:
             build = getattr(env, "afterstate_q_network", None)
             if build is None:
@@ -108,7 +113,12 @@ class DQNAgent(Agent):
                     f"algo.afterstate=true needs a plant that builds an afterstate network "
                     f"(battery_market does); env {env.name!r} does not: drop algo.afterstate"
                 )
-            network = build(list(cfg.hidden), segments=cfg.afterstate_segments, device=self.device)
+            network = build(
+                list(cfg.hidden),
+                segments=cfg.afterstate_segments,
+                device=self.device,
+                **({"plan": True, "discount": cfg.gamma} if cfg.afterstate_plan else {}),
+            )
         elif cfg.dueling:
             hidden = list(cfg.hidden)
             network = DuelingMlpDQNet(

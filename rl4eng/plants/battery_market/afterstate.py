@@ -11,6 +11,17 @@ high); the network then has to learn how much a kWh left in the battery is worth
 prices it sees, in units of the prices, not the price term itself.
 DQN uses it with ``algo.afterstate=true`` (the plant builds it:
 ``BatteryMarketEnv.afterstate_q_network``); everything else is TorchRL's DQN.
+
+:class:`PlanAfterstateQNet` (``algo.afterstate_plan=true``) is **DQN learning the terminal value
+of a 24 h plan**: an MPC with a learnt terminal value, trained by TD. ``W`` is the exact DP value
+(:func:`~rl4eng.plants.battery_market.optimal.backward_induction`, batched over the samples, on
+the plant's charge lattice) over the prices the observation holds for the hours after this one
+(``day_ahead``: the published next 24 h; ``past``: the ridge forecast of the next 23 h that
+``mpc_forecast`` plans on, ``env.forecast_features=true``), cut at the episode's end, plus a
+learnt value of the charge left at the end of that horizon (piecewise linear in the charge, from
+an MLP of the observation, in units of the recent price level and spread). The DP and the MPC
+are the same; what RL adds is the worth of the energy left when the horizon ends, which the MPC
+counts as nothing.
 """
 
 from __future__ import annotations
@@ -20,8 +31,9 @@ from torch import nn
 from torchrl.modules import MLP
 
 from rl4eng.plants.battery.env import battery_dynamics
+from rl4eng.plants.battery_market.optimal import ChargeLattice, backward_induction
 
-__all__ = ["AfterstateQNet"]
+__all__ = ["AfterstateQNet", "PlanAfterstateQNet"]
 
 
 class AfterstateQNet(nn.Module):
@@ -127,3 +139,162 @@ class AfterstateQNet(nn.Module):
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         reward, soc_after = self.rewards(observation)
         return reward + self.afterstate_value(observation, soc_after)
+
+
+class _Rows:
+    """One lattice shared by ``n`` rows, in :func:`backward_induction`'s layout (views)."""
+
+    def __init__(self, lattice: PlanAfterstateQNet, n: int) -> None:
+        width = lattice.lattice_charges.numel()
+        self.charges = lattice.lattice_charges.expand(n, width)
+        self.successor = lattice.lattice_successor.expand(n, width, 3)
+        self.grid = lattice.lattice_grid.expand(n, width, 3)
+        self.moved = lattice.lattice_moved.expand(n, width, 3)
+
+
+class PlanAfterstateQNet(AfterstateQNet):
+    """DQN learning the terminal value of a 24 h plan: ``Q = r(a) + DP(prices ahead, W_end)``.
+
+    ``W`` of the afterstate is the exact DP value (:func:`backward_induction`, discounted by
+    ``discount`` per hour like DQN's targets) over the next ``ahead_hours`` hours of prices the
+    observation holds (``m + s * relative``), or fewer where the episode ends first (then the
+    energy left is worth nothing); where the episode goes on past the horizon, the DP's terminal
+    value is learnt: piecewise linear in the charge over ``segments`` equal parts of the capacity,
+    the MLP (on the observation without the charge) giving a constant and each segment's value
+    in units of the recent price level ``m`` and spread ``s``. Autograd reaches it through the
+    DP's max. The DP runs on the charge lattice reachable from an empty battery
+    (:class:`ChargeLattice`; 0.2 kWh apart with the chapter's numbers), where it is exact; an
+    afterstate between two lattice charges gets the linear interpolation of their values.
+
+    Args:
+        n_observations, hidden, price_index, level_index, charge_index, price_scale, capacity,
+            charge_rate, efficiency, base_load, export, wear_cost, device: as
+            :class:`AfterstateQNet`.
+        ahead_index: where the relative prices of hours ``t + 1 ..`` sit in the observation.
+        ahead_hours: how many there are (24 published, or 23 forecast).
+        forecaster: instead of reading them, forecast them from the observation's first
+            ``forecaster.n_features`` entries with this ridge forecast
+            (:class:`~rl4eng.plants.battery_market.forecast.RidgeForecaster`, what
+            ``mpc_forecast`` plans on and ``forecast_features`` shows), clipped like the
+            observation's relative prices.
+        left_index: where ``hours left / episode_hours`` sits.
+        episode_hours: hours per episode.
+        segments: segments of the learnt terminal value (> 0).
+        discount: DQN's gamma.
+    """
+
+    def __init__(
+        self,
+        n_observations: int,
+        hidden: list[int],
+        *,
+        ahead_index: int,
+        ahead_hours: int,
+        left_index: int,
+        episode_hours: int,
+        segments: int = 10,
+        discount: float = 1.0,
+        forecaster=None,
+        device=None,
+        **kwargs,
+    ) -> None:
+        if int(segments) != segments or segments < 1:
+            raise ValueError(
+                f"segments={segments!r} is invalid for the planning network: give an integer >= 1"
+            )
+        super().__init__(n_observations, hidden, segments=segments, device=device, **kwargs)
+        self.ahead_index, self.ahead_hours = int(ahead_index), int(ahead_hours)
+        self.left_index, self.episode_hours = int(left_index), int(episode_hours)
+        self.discount = float(discount)
+        self.forecasts = forecaster is not None
+        if self.forecasts:
+            for name in ("weights", "bias", "mean", "scale"):
+                tensor = torch.as_tensor(getattr(forecaster, name), dtype=torch.float64)
+                self.register_buffer(f"forecast_{name}", tensor.to(device))
+        physics = self.physics
+
+        def dynamics(charge, action):
+            return battery_dynamics(charge, action, **physics)
+
+        lattice = ChargeLattice(
+            torch.zeros(1, dtype=torch.float64),
+            dynamics,
+            capacity=physics["capacity"],
+            charge_rate=physics["charge_rate"],
+        )
+        for name in ("charges", "successor", "grid", "moved"):
+            self.register_buffer(f"lattice_{name}", getattr(lattice, name)[0].to(device))
+        # The untrained network is the MPC over the horizon (energy left at its end worth 0).
+        nn.init.zeros_(self.value[-1].weight)
+        nn.init.zeros_(self.value[-1].bias)
+
+    def terminal_value(self, observation: torch.Tensor) -> torch.Tensor:
+        """The learnt value ($) of each lattice charge at the horizon's end, ``(..., S)``."""
+        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
+        rest = observation.clone()
+        rest[..., self.charge_index] = 0.0
+        out = self.value(rest).unflatten(-1, (2, self.segments + 1))
+        weights = (out * level.unsqueeze(-1)).sum(-2)  # (..., K + 1) $: constant, segments
+        soc = (self.lattice_charges / self.physics["capacity"]).to(observation.dtype)
+        edges = torch.arange(self.segments, device=observation.device)
+        filled = (soc.unsqueeze(-1) * self.segments - edges).clamp(0.0, 1.0)  # (S, K)
+        return weights[..., :1] + weights[..., 1:] @ filled.T
+
+    def plan_value(self, observation: torch.Tensor) -> torch.Tensor:
+        """The DP value ($, float64) of each lattice charge after this hour, ``(..., S)``."""
+        batch = observation.shape[:-1]
+        flat = observation.reshape(-1, observation.shape[-1])
+        n = flat.shape[0]
+        level = flat[:, self.level_index] * self.price_scale
+        spread = flat[:, self.level_index + 1] * self.price_scale
+        if self.forecasts:  # the ridge forecast of the next hours (RidgeForecaster.relative)
+            features = flat[:, : self.forecast_weights.shape[0]].to(torch.float64)
+            z = (features - self.forecast_mean) / self.forecast_scale
+            ahead = (z @ self.forecast_weights + self.forecast_bias).clamp(-10.0, 10.0)
+            ahead = ahead.to(flat.dtype)
+        else:
+            ahead = flat[:, self.ahead_index : self.ahead_index + self.ahead_hours]
+        prices = level.unsqueeze(-1) + spread.unsqueeze(-1) * ahead
+        # hours after this one left in the episode (the observation counts this one)
+        after = torch.round(flat[:, self.left_index] * self.episode_hours).long() - 1
+        live = after.clamp(min=0, max=self.ahead_hours)
+        terminal = self.terminal_value(flat)
+        terminal = terminal * (after > self.ahead_hours).unsqueeze(-1).to(terminal.dtype)
+        grad = torch.is_grad_enabled() and terminal.requires_grad
+        with torch.no_grad():
+            value, actions = backward_induction(
+                _Rows(self, n),
+                prices,
+                wear_cost=self.wear_cost,
+                grid_offset=self.physics["base_load"],
+                live=live,
+                terminal=terminal,
+                discount=self.discount,
+                keep_actions=grad,
+            )
+        if grad:
+            # The DP's value is the rewards along the optimal path plus the discounted terminal
+            # value where the path ends: its gradient in the terminal values is that one entry
+            # (what autograd through the max gives, without keeping the DP's graph).
+            end = torch.arange(value.shape[-1], device=value.device).expand(n, -1)
+            for k in range(self.ahead_hours):
+                action = actions[k].long().gather(1, end)
+                end = self.lattice_successor[end, action]
+            picked = terminal.gather(1, end)
+            value = value + self.discount**self.ahead_hours * (picked - picked.detach())
+        return value.reshape(*batch, -1)
+
+    def afterstate_value(self, observation: torch.Tensor, soc_after: torch.Tensor) -> torch.Tensor:
+        """``W`` ($) of the three afterstates: the plan's value, interpolated on the lattice."""
+        value = self.plan_value(observation).to(observation.dtype)
+        charges = self.lattice_charges.to(observation.dtype)
+        after = (soc_after * self.physics["capacity"]).contiguous()
+        width = charges.numel()
+        right = torch.searchsorted(charges, after.clamp(charges[0], charges[-1])).clamp(
+            1, width - 1
+        )
+        left = right - 1
+        c0, c1 = charges[left], charges[right]
+        share = ((after - c0) / (c1 - c0)).clamp(0.0, 1.0)
+        v0, v1 = value.gather(-1, left), value.gather(-1, right)
+        return self.discount * torch.lerp(v0, v1, share)

@@ -91,7 +91,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.errors import ConfigError
 from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD, battery_dynamics
-from rl4eng.plants.battery_market.afterstate import AfterstateQNet
+from rl4eng.plants.battery_market.afterstate import AfterstateQNet, PlanAfterstateQNet
 from rl4eng.plants.battery_market.forecast import (
     FORECAST_HOURS,
     MIN_SPREAD,
@@ -425,31 +425,63 @@ class BatteryMarketEnv(EngineeringEnv):
         return _FORECASTERS[key]
 
     def afterstate_q_network(
-        self, hidden: list[int], *, segments: int = 0, device=None
+        self,
+        hidden: list[int],
+        *,
+        segments: int = 0,
+        plan: bool = False,
+        discount: float = 1.0,
+        device=None,
     ) -> AfterstateQNet:
         """DQN's ``algo.afterstate=true`` network on this observation (``reward=savings`` only:
-        the hour's reward must follow from what the observation shows)."""
+        the hour's reward must follow from what the observation shows).
+
+        ``plan`` (``algo.afterstate_plan=true``): :class:`PlanAfterstateQNet`, the exact DP over
+        the prices the observation holds for the next hours (``day_ahead``: the published 24 h;
+        ``past``: the ridge forecast of 23 h that ``mpc_forecast`` plans on, read from the
+        observation with ``forecast_features=true``, else computed from it) plus a
+        learnt terminal value over ``segments`` (0: 10) parts of the capacity, discounted by
+        ``discount`` (DQN's gamma) per hour.
+        """
         if self.reward != "savings":
             raise ValueError(
                 f"algo.afterstate=true computes the hour's savings from the observation, but "
                 f"env.reward={self.reward}: use env.reward=savings"
             )
         level = 1 + self.price_history + (DAY_AHEAD_HOURS if self.day_ahead else 0)
-        return AfterstateQNet(
+        physics = {
+            "price_index": 0,
+            "level_index": level,
+            "charge_index": self.n_base_features,
+            "price_scale": PRICE_SCALE,
+            "capacity": self.capacity,
+            "charge_rate": self.charge_rate,
+            "efficiency": self.efficiency,
+            "base_load": self.base_load,
+            "export": self.export,
+            "wear_cost": self.wear_cost,
+            "device": device,
+        }
+        if not plan:
+            return AfterstateQNet(self.n_observations, hidden, segments=segments, **physics)
+        forecaster = None
+        if self.day_ahead:
+            ahead_index, ahead_hours = 1 + self.price_history, DAY_AHEAD_HOURS
+        elif self.forecast_features:
+            ahead_index, ahead_hours = self.n_base_features + 2, FORECAST_HOURS
+        else:  # the same forecast, computed from the observation by the network
+            ahead_index, ahead_hours, forecaster = 0, FORECAST_HOURS, self.train_forecaster()
+        return PlanAfterstateQNet(
             self.n_observations,
             hidden,
-            price_index=0,
-            level_index=level,
-            charge_index=self.n_base_features,
-            price_scale=PRICE_SCALE,
-            capacity=self.capacity,
-            charge_rate=self.charge_rate,
-            efficiency=self.efficiency,
-            base_load=self.base_load,
-            export=self.export,
-            wear_cost=self.wear_cost,
-            segments=segments,
-            device=device,
+            ahead_index=ahead_index,
+            ahead_hours=ahead_hours,
+            left_index=self.n_base_features + 1,
+            episode_hours=self.hours,
+            segments=segments or 10,
+            discount=discount,
+            forecaster=forecaster,
+            **physics,
         )
 
     # ------------------------------------------------------------------ specs

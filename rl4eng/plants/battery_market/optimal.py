@@ -186,6 +186,8 @@ def backward_induction(
     grid_offset: float = 0.0,
     live: torch.Tensor | None = None,
     keep_actions: bool = False,
+    terminal: torch.Tensor | None = None,
+    discount: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Finite-horizon DP over known prices on each plant's lattice (see the module docstring).
 
@@ -199,6 +201,10 @@ def backward_induction(
             later hours cost and earn nothing). ``None``: all ``h``.
         keep_actions: return the optimal action of every hour (``(h, P, S)``), not only of the
             first.
+        terminal: ``(P, S)`` value ($) of each state after the ``h``-th hour (``None``: 0, the
+            episode's end). Plants whose episode ends inside the horizon (``live < h``) ignore
+            it. Gradients flow into it through the max (the DP is differentiable in it).
+        discount: each hour's successor value is multiplied by it (1: undiscounted).
 
     Returns:
         ``(values, actions)``: the optimal value ($, a return: minus the cost) of each state at
@@ -210,6 +216,8 @@ def backward_induction(
     prices = prices.to(torch.float64)
     successor = lattice.successor.reshape(n, width * 3)
     value = torch.zeros((n, width), dtype=torch.float64, device=prices.device)
+    if terminal is not None:
+        value = terminal.to(torch.float64).expand(n, width)
     grid = lattice.grid - grid_offset if grid_offset else lattice.grid
     wear = lattice.moved * wear_cost if wear_cost else None
     # Masking the hours after an episode's end only where some plant has fewer live hours.
@@ -218,6 +226,8 @@ def backward_induction(
     best = None
     for k in range(horizon - 1, -1, -1):
         q = value.gather(1, successor).view(n, width, 3)
+        if discount != 1.0:
+            q = q * discount
         q = torch.addcmul(q, prices[:, k, None, None], grid, value=-1.0)
         if wear is not None:
             q = q - wear
