@@ -82,6 +82,11 @@ def test_afterstate_network_is_refused_where_the_plant_has_none():
         DQNAgent(BatteryEnv(batch_size=1), DQNConfig(afterstate=True), device="cpu")
 
 
+def test_afterstate_plan_without_the_afterstate_network_is_refused():
+    with pytest.raises(ValueError, match="algo.afterstate_plan=true needs algo.afterstate=true"):
+        DQNAgent(BatteryEnv(batch_size=1), DQNConfig(afterstate_plan=True), device="cpu")
+
+
 def test_n_steps_below_one_is_refused():
     with pytest.raises(ValueError, match="algo.n_steps=0 is invalid"):
         DQNAgent(BatteryEnv(batch_size=1), DQNConfig(n_steps=0), device="cpu")

@@ -210,7 +210,8 @@ class PlanAfterstateQNet(AfterstateQNet):
         if self.forecasts:
             for name in ("weights", "bias", "mean", "scale"):
                 tensor = torch.as_tensor(getattr(forecaster, name), dtype=torch.float64)
-                self.register_buffer(f"forecast_{name}", tensor.to(device))
+                # not saved: the plant judged supplies them, as it does the observation's
+                self.register_buffer(f"forecast_{name}", tensor.to(device), persistent=False)
         physics = self.physics
 
         def dynamics(charge, action):
@@ -223,7 +224,8 @@ class PlanAfterstateQNet(AfterstateQNet):
             charge_rate=physics["charge_rate"],
         )
         for name in ("charges", "successor", "grid", "moved"):
-            self.register_buffer(f"lattice_{name}", getattr(lattice, name)[0].to(device))
+            tensor = getattr(lattice, name)[0].to(device)
+            self.register_buffer(f"lattice_{name}", tensor, persistent=False)  # from the physics
         # The untrained network is the MPC over the horizon (energy left at its end worth 0).
         nn.init.zeros_(self.value[-1].weight)
         nn.init.zeros_(self.value[-1].bias)
