@@ -295,7 +295,7 @@ def _plan_case(options, hours_left):
     )
     td = env.reset()
     obs = td["observation"].clone()
-    charges = torch.tensor([0.0, 1.8, 4.0, 6.2, 9.0, 10.0])
+    charges = torch.tensor([0.0, 1.0, 4.0, 7.0, 9.0, 10.0])  # on the lattice in float32
     obs[:, env.n_base_features] = charges / env.capacity
     obs[:, env.n_base_features + 1] = hours_left / env.hours
     return env, obs, charges
@@ -347,9 +347,15 @@ def test_plan_network_learns_the_terminal_value_of_the_charge_left_after_its_hor
     torch.testing.assert_close(
         q.double(), reward.double() + 0.9 * later.gather(1, after), atol=1e-4, rtol=1e-6
     )
-    # the terminal value is learnt: the gradient reaches it through the DP's max
+    # the terminal value is learnt: its gradient is autograd's through the DP's max
     q.sum().backward()
-    assert net.value[-1].bias.grad[1:11].abs().sum() > 0
+    shortcut = net.value[-1].bias.grad.clone()
+    assert shortcut[1:11].abs().sum() > 0
+    net.zero_grad()
+    term = net.terminal_value(obs).double()  # the same 51 lattice charges as every row's
+    later, _ = backward_induction(lattice, ahead, grid_offset=1.0, terminal=term, discount=0.9)
+    (reward.double() + 0.9 * later.gather(1, after)).sum().backward()
+    torch.testing.assert_close(shortcut, net.value[-1].bias.grad)
     # an episode that ends exactly at the horizon's end (25 hours left) leaves energy worthless
     _, obs, _ = _plan_case({}, hours_left=25)
     zero = env.afterstate_q_network([16], plan=True, segments=10, discount=0.9)

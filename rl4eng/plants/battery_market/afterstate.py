@@ -161,8 +161,9 @@ class PlanAfterstateQNet(AfterstateQNet):
     energy left is worth nothing); where the episode goes on past the horizon, the DP's terminal
     value is learnt: piecewise linear in the charge over ``segments`` equal parts of the capacity,
     the MLP (on the observation without the charge) giving a constant and each segment's value
-    in units of the recent price level ``m`` and spread ``s``. Autograd reaches it through the
-    DP's max. The DP runs on the charge lattice reachable from an empty battery
+    in units of the recent price level ``m`` and spread ``s``. Its gradient is autograd's through
+    the DP's max, taken directly: the terminal value at the end of each optimal path (the DP itself
+    runs without a graph). The DP runs on the charge lattice reachable from an empty battery
     (:class:`ChargeLattice`; 0.2 kWh apart with the chapter's numbers), where it is exact; an
     afterstate between two lattice charges gets the linear interpolation of their values.
 
