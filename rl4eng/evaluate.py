@@ -781,7 +781,7 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
     )
     header = {
         "env": eval_env.name,
-        "algo": agent.name,
+        "algo": name,
         "seed": int(run_cfg["seed"]),
         "checkpoint": str(resolve_checkpoint(cfg.checkpoint)),
         "train": {"frames": int(payload["train"]["frames"])},

@@ -64,6 +64,7 @@ from rl4eng.cli import (
 )
 from rl4eng.config import LOGGER_BACKENDS
 from rl4eng.evaluate import (
+    agent_result_name,
     check_start,
     comparison_table,
     evaluate,
@@ -696,7 +697,9 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) 
         # Final comparison on the standard evaluation set
         if final_params != plant.eval_params(train_params, "periodic"):
             references = reference_policies(final_env, tune_seed=cfg.tune_seed)
-        policies = {**references, agent.name: agent.eval_policy}
+        # Named as evaluate names it: `ppo_oracle` where it observed the hidden parameters.
+        name = agent_result_name(agent.name, train_params)
+        policies = {**references, name: agent.eval_policy}
         evaluation = evaluate(
             policies, final_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
         )
@@ -714,7 +717,7 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) 
             )
         header = {
             "env": eval_env.name,
-            "algo": agent.name,
+            "algo": name,
             "seed": int(cfg.seed),
             "env_params": resolved["env"],
             "eval_env_params": final_params,
@@ -736,7 +739,7 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: _Claim) 
             out_dir, final_env, evaluation, header, policies=policies, **figure_options(cfg)
         )
     if logger is not None:
-        final = results["policies"][agent.name]
+        final = results["policies"][name]
         logger.log_scalar("final/return", final["return_mean"], step=state.frames)
         if final["score"] is not None:
             logger.log_scalar("final/score", final["score"], step=state.frames)

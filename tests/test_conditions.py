@@ -96,6 +96,37 @@ def test_the_baselines_alone_on_a_condition_set(tmp_path, in_process_cli, capsys
 
 
 @pytest.mark.slow
+def test_an_oracle_observing_agent_carries_the_oracle_name_in_train_and_evaluate(
+    tmp_path, in_process_cli
+):
+    from test_train import compose_cfg
+
+    from rl4eng import train as train_cli
+
+    overrides = [
+        "env=tank_varying",
+        "env.oracle_observation=true",
+        "algo=ppo",
+        "algo.obs_scale=[]",
+        "algo.total_frames=400",
+        "algo.num_envs=4",
+        "eval.episodes=2",
+        "periodic_eval_episodes=2",
+        "eval.plots=false",
+        "progress=false",
+    ]
+    trained = train_cli.run(compose_cfg(overrides), tmp_path / "run")
+    # The training run's table names it as the grid does: never plain `ppo`.
+    assert trained["algo"] == "ppo_oracle"
+    assert "ppo_oracle" in trained["policies"] and "ppo" not in trained["policies"]
+    out = tmp_path / "judged"
+    args = [f"checkpoint={tmp_path / 'run'}", "eval.episodes=2", "eval.plots=false"]
+    assert in_process_cli([*args, f"hydra.run.dir={out}"]) == 0
+    judged = json.loads((out / "results.json").read_text())
+    assert judged["algo"] == "ppo_oracle" and "ppo_oracle" in judged["policies"]
+
+
+@pytest.mark.slow
 def test_an_agent_on_a_condition_set_worst_last_with_p_beats(
     tmp_path, tiny_agent, in_process_cli, capsys
 ):

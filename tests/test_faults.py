@@ -434,6 +434,11 @@ TRAIN_BAD_INPUT = [
     (["env=gridworld", "env.size=1"], ["env.size=1"]),
     (["env=tank", "algo=dqn", "env.action_mode=continuous"], ["needs discrete actions"]),
     (["env=tank", "algo=qlearning", "env.action_mode=continuous"], ["needs discrete actions"]),
+    (
+        ["env=gridworld", "algo=ppo", "algo.obs_scale=[1,2,3]"],
+        ["algo.obs_scale has 3 entries", "env=gridworld observes 16", "give 16"],
+    ),
+    (["env=tank", "algo=dqn", "algo.obs_scale=[1,2]"], ["algo.obs_scale has 2", "observes 3"]),
     (["resume={tmp}/nowhere"], ["nowhere", "does not exist"]),
     (["resume={truncated}"], ["truncated.pt", "corrupt"]),
     (["resume={random}"], ["random.pt", "corrupt"]),

@@ -206,16 +206,16 @@ def test_single_run_failure_is_one_line_and_nonzero(tmp_path):
             "rl4eng.train",
             *TINY,
             "algo=ppo",
-            # The scale of a 16-feature observation with 7 entries: fails once the network runs
-            # (algo.target_update=bogus, used here before, is now refused before any work).
-            "algo.obs_scale=[1,2,3,4,5,6,7]",
+            # A NaN scale of the 16-feature observation: fails once the network runs (a scale of
+            # the wrong length, used here before, is now refused as a config error).
+            "algo.obs_scale=[" + ",".join(["nan"] * 16) + "]",
             f"hydra.run.dir={out}",
         ],
         tmp_path,
     )
     assert proc.returncode == 1
     err = proc.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("rl4eng: error: RuntimeError: The size of tensor")
+    assert len(err) == 1 and err[0].startswith("rl4eng: error: RuntimeError: ")
     assert (out / "failed.json").exists() and not (out / "results.json").exists()
     # A config error keeps its exit status 2 (in a fresh folder: the one above holds a run).
     proc = run_cli(

@@ -9,6 +9,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from rl4eng.plants import TankLevelEnv, TankVaryingEnv, make_env, plant_of
+from rl4eng.plants.tank.estimator import OBSERVER_COVARIANCES
+from rl4eng.plants.tank.mpc import TankMPC
 from rl4eng.plants.tank.optimal import TankOptimal
 from rl4eng.plants.tank.tuning import pid_returns, training_draws, tuned_pid
 from rl4eng.plants.tank_varying import TRAINING_DISTRIBUTION
@@ -163,6 +165,58 @@ def test_the_oracle_observation_adds_the_hidden_parameters():
     assert plant_of(env).observation_bounds(env) is None
 
 
+def test_the_observer_is_the_mpcs_filter_run_on_the_measurements_and_commanded_inflows():
+    # env.observer adds the offset-free MPC's estimate; it must be computable by a controller:
+    # replayed from the measured level (column 0) and the commanded inflows alone, with the
+    # MPC's own estimator, it gives the same three columns at every step.
+    env = TankVaryingEnv(batch_size=8, seed=11, observer=True)
+    assert env.n_observations == 3 + 2 * env.history_length + 3
+    assert {"observer_state", "observer_covariance"} <= set(env.plant_state_keys)
+    traj, actions = drive(env, 40)
+    first = traj["observation"][0]  # the reset's observation
+    measured = torch.cat([first[None, :, 0], traj["next", "observation"][..., 0]])  # (41, 8)
+    setpoint = torch.cat([first[None, :, 2], traj["next", "observation"][..., 2]])
+    mpc = TankMPC(env, **OBSERVER_COVARIANCES)
+    start = torch.zeros(8, dtype=torch.bool)
+    state, covariance = mpc.estimate(measured[0].double(), start | True, None, None, None)
+    for t in range(41):
+        if t:
+            inflow = actions[t - 1, :, 0].double()
+            state, covariance = mpc.estimate(measured[t].double(), start, state, covariance, inflow)
+        obs = first if t == 0 else traj["next", "observation"][t - 1]
+        level, disturbance = state[:, 0].float(), state[:, 1].float()
+        torch.testing.assert_close(obs[:, -3], level - setpoint[t], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(obs[:, -2], disturbance, atol=1e-4, rtol=1e-4)
+        steady = 0.5 * setpoint[t].sqrt() - disturbance
+        torch.testing.assert_close(obs[:, -1], steady, atol=1e-4, rtol=1e-4)
+    # It estimates the model error: the extra inflow the nominal model (k = 0.5) misses, about
+    # (0.5 - k) * sqrt(h) once settled, with the sign of the true outlet's error.
+    assert (
+        traj["next", "observation"][-1, :, -2].sign() == (0.5 - env.drawn_outlet_coefficient).sign()
+    ).float().mean() >= 0.75
+
+
+def test_the_observer_is_causal_and_restarts_with_each_episode():
+    # What it shows at step t depends on nothing after t: other later actions change nothing
+    # before them.
+    env_a, env_b = (TankVaryingEnv(batch_size=4, seed=12, observer=True) for _ in range(2))
+    td_a, td_b = env_a.reset(), env_b.reset()
+    for t in range(30):
+        td_a["action"] = torch.full((4, 1), 1.0)
+        td_b["action"] = torch.full((4, 1), 1.0 if t < 20 else 0.2)
+        td_a, td_b = env_a.step(td_a), env_b.step(td_b)
+        same = torch.equal(td_a["next", "observation"], td_b["next", "observation"])
+        assert same == (t < 20), t
+        td_a, td_b = step_mdp(td_a), step_mdp(td_b)
+    # A partial reset restarts the estimate of the reset plants only (no disturbance yet).
+    before = env_a.observer_state.clone()
+    mask = torch.tensor([True, False, True, False])
+    reset = env_a.reset(TensorDict({"_reset": mask.unsqueeze(-1)}, batch_size=[4]))
+    torch.testing.assert_close(env_a.observer_state[~mask], before[~mask])
+    assert torch.equal(env_a.observer_state[mask, 1], torch.zeros(2))
+    torch.testing.assert_close(reset["observation"][mask, -2], torch.zeros(2))
+
+
 def test_a_setpoint_step_happens_at_its_drawn_step():
     env = TankVaryingEnv(batch_size=32, seed=8, setpoint_step_share=1.0, **NOISE_FREE)
     traj, _ = drive(env, 100)
@@ -280,3 +334,37 @@ def test_the_distributions_optimum_is_labelled_an_oracle():
     assert "oracle" in plant.optimum_note(env)
     fixed = make_env("tank_varying", **FIXED)
     assert plant.optimum_is_exact(fixed) and plant.optimum_label(fixed) == "optimal"
+
+
+# ------------------------------------------------------------------ the agents' observation scale
+def test_dqn_scales_its_observation_only_when_asked():
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.dqn import DQNConfig
+
+    env = TankVaryingEnv(batch_size=4, seed=13, action_mode="discrete")
+    # Off by default: no scaling layer, the chapter plants' networks (and checkpoints) unchanged.
+    plain = make_agent("dqn", env, DQNConfig())
+    assert not any("scale" in key for key in plain.state_dict())
+    n = env.n_observations
+    scale = [0.5 + 0.1 * i for i in range(n)]
+    scaled = make_agent("dqn", env, DQNConfig(obs_scale=scale))
+    td = env.reset()
+    with torch.no_grad():
+        values = scaled.eval_policy(td.clone())["action_value"]
+        network = scaled.eval_policy.module[0].module[1]  # the MLP after the scale
+        expected = network(td["observation"] * torch.tensor(scale))
+    torch.testing.assert_close(values, expected)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "dqn"])
+def test_an_observation_scale_of_the_wrong_length_is_a_config_error(algo):
+    from rl4eng.agents import AGENTS, make_agent
+    from rl4eng.errors import ConfigError
+
+    env = TankVaryingEnv(batch_size=2, seed=0, observer=True, action_mode="discrete")
+    n = env.n_observations
+    with pytest.raises(
+        ConfigError,
+        match=f"algo.obs_scale has 3 entries but env=tank_varying observes {n}: give {n} factors",
+    ):
+        make_agent(algo, env, AGENTS[algo][1](obs_scale=[1.0, 2.0, 3.0]))

@@ -21,6 +21,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 from rl4eng.agents.base import (
     Agent,
     AlgoConfig,
+    ObservationScale,
     anneal_epsilon,
     epsilon_greedy_policies,
     make_adam,
@@ -66,6 +67,9 @@ class DQNConfig(AlgoConfig):
     epsilon_end: float = 0.05
     #: frames over which epsilon decays linearly.
     epsilon_decay_frames: int = 20_000
+    #: scale applied to the observation before the network (per feature; empty: none, and no
+    #: scaling layer, as the chapter plants' DQN has).
+    obs_scale: list[float] = dataclasses.field(default_factory=list)
 
 
 class DQNAgent(Agent):
@@ -86,6 +90,10 @@ class DQNAgent(Agent):
             activation_class=torch.nn.ReLU,
             device=self.device,
         )
+        if cfg.obs_scale:
+            network = torch.nn.Sequential(
+                ObservationScale(cfg.obs_scale, env, self.device), network
+            )
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )

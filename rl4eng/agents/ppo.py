@@ -21,7 +21,13 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from rl4eng.agents.base import Agent, AlgoConfig, make_adam, set_learning_rate
+from rl4eng.agents.base import (
+    Agent,
+    AlgoConfig,
+    ObservationScale,
+    make_adam,
+    set_learning_rate,
+)
 from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["PPOAgent", "PPOConfig"]
@@ -56,15 +62,6 @@ class PPOConfig(AlgoConfig):
     obs_scale: list[float] = dataclasses.field(default_factory=list)
 
 
-class _Scale(nn.Module):
-    def __init__(self, scale: list[float], device) -> None:
-        super().__init__()
-        self.register_buffer("scale", torch.tensor(scale or [1.0], device=device))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.scale
-
-
 class PPOAgent(Agent):
     """PPO on the env's ``observation`` (see the module docstring)."""
 
@@ -84,7 +81,7 @@ class PPOAgent(Agent):
                 activation_class=nn.Tanh,
                 device=self.device,
             )
-            return nn.Sequential(_Scale(cfg.obs_scale, self.device), body)
+            return nn.Sequential(ObservationScale(cfg.obs_scale, env, self.device), body)
 
         if env.discrete_actions:
             logits = TensorDictModule(

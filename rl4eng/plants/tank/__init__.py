@@ -1,7 +1,9 @@
 """The tank: keep the level at a setpoint with the inlet flow (the chapter's PID comparison).
 
 =================  ==========================================================================
-``env.py``         the physics (``tank_dynamics``) and the batched env ``TankLevelEnv``
+``physics.py``     the physics (``tank_dynamics``), the one copy everything below calls
+``env.py``         the batched env ``TankLevelEnv``
+``estimator.py``   the Kalman filter of level and extra inflow (the MPC's; the env's observer)
 ``baselines.py``   the PID control law; the chapter's PID
 ``tuning.py``      the anti-windup PID's gains, tuned on training starts
 ``optimal.py``     the optimum by dynamic programming over a fine level grid
@@ -137,8 +139,8 @@ class TankPlant(Plant):
         # [0, level_max] and every setpoint lies in (0, level_max]; then the changes of the
         # measurement since the earlier ones, in [-level_max, level_max], and the commanded
         # inflows, in [0, max_inflow].
-        if env.oracle_observation:
-            return None  # the hidden parameters have no natural bound
+        if env.oracle_observation or env.observer:
+            return None  # the hidden parameters, the estimated extra inflow: no natural bound
         top, h = env.level_max, env.history_length
         low = [0.0, -top, 0.0] + [-top] * h + [0.0] * h
         high = [top, top, top] + [top] * h + [env.max_inflow] * h

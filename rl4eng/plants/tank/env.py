@@ -31,9 +31,12 @@ of the batch shape (``drawn_<name>``) and part of the plant state a checkpoint s
 
 **What a real controller observes**: with ``history_length = H > 0`` the observation also holds
 the last H measurements (as the changes since each) and the last H commanded inflows, enough to
-infer the plant it is on;
-the hidden parameters (outlet coefficient, area, noise levels) are observed only with
-``oracle_observation=True``.
+infer the plant it is on; with ``observer=True`` it also holds what the offset-free MPC's Kalman
+filter (:class:`~rl4eng.plants.tank.estimator.LevelDisturbanceFilter`) makes of the measurements
+and the commanded inflows alone: the filtered error, the estimated extra inflow of the nominal
+model and the steady-state inflow that implies (a real controller can run that filter: it is
+computed from measurements and actions only, not an oracle). The hidden parameters (outlet
+coefficient, area, noise levels) are observed only with ``oracle_observation=True``.
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
+from rl4eng.plants.tank.estimator import OBSERVER_COVARIANCES, LevelDisturbanceFilter
+from rl4eng.plants.tank.physics import tank_dynamics
 
 __all__ = [
     "DEFAULT_FLOW_RATES",
@@ -94,30 +99,15 @@ _COLUMNS_MIN_NUMEL = 1024
 _GATHER_MIN_NUMEL = 4096
 
 
-def tank_dynamics(
-    level: torch.Tensor,
-    inflow: torch.Tensor,
-    *,
-    area: float,
-    outlet_coefficient: float,
-    dt: float,
-    level_max: float,
-) -> torch.Tensor:
-    """One explicit-Euler step of the tank: the level (m) after ``dt`` seconds at ``inflow`` (m^3/s).
-
-    This is the only copy of the physics: the env, the PID tuner and the dynamic programme call it.
-    """
-    outflow = outlet_coefficient * torch.sqrt(level.clamp(min=0.0))
-    return (level + (inflow - outflow) / area * dt).clamp(0.0, level_max)
-
-
 class TankLevelEnv(EngineeringEnv):
     """Batched tank level control (see the module docstring for the physics and the choices).
 
     Keys: ``observation`` = [measured level, measured level - setpoint, setpoint], then (with
     ``history_length = H``) the change of the measurement since each of the H previous ones
     (``y_t - y_{t-i}``, m, newest first) and the H previous commanded inflows (m^3/s, newest
-    first), then (with ``oracle_observation``) the hidden
+    first), then (with ``observer``) the Kalman filter's [filtered level - setpoint (m),
+    estimated extra inflow (m^3/s), steady-state inflow of the model at the setpoint (m^3/s)],
+    then (with ``oracle_observation``) the hidden
     parameters [outlet coefficient, area, measurement noise std, inflow disturbance std];
     ``state`` = level bin; ``level`` = true level (m); ``setpoint`` (m); ``step_count``. When a
     quantity is drawn per episode, the oracle keys ``outlet_coefficient``, ``area``,
@@ -150,6 +140,10 @@ class TankLevelEnv(EngineeringEnv):
             setpoint drawn from ``setpoint_range`` (which it needs).
         setpoint_step_window: ``[first, last]``: the step at which it happens, uniform.
         history_length: previous measurements and inflows in the observation (>= 0).
+        observer: also observe the estimate of the offset-free MPC's Kalman filter, run on the
+            measurements and commanded inflows with the nominal model (outlet coefficient 0.5,
+            area 1 m^2) and :data:`~rl4eng.plants.tank.estimator.OBSERVER_COVARIANCES`: not an
+            oracle (it reads nothing a real controller could not).
         oracle_observation: also observe the hidden plant parameters (an oracle, not a real
             controller: results of an agent trained so carry ``_oracle`` in its name).
         **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions`` (see ``EngineeringEnv``).
@@ -185,6 +179,7 @@ class TankLevelEnv(EngineeringEnv):
         setpoint_step_share: float = 0.0,
         setpoint_step_window: Sequence[int] = (20, 80),
         history_length: int = 0,
+        observer: bool = False,
         oracle_observation: bool = False,
         **kwargs,
     ) -> None:
@@ -283,6 +278,7 @@ class TankLevelEnv(EngineeringEnv):
         self.setpoint_step_share = float(setpoint_step_share)
         self.setpoint_step_window = window
         self.history_length = int(history_length)
+        self.observer = bool(observer)
         self.oracle_observation = bool(oracle_observation)
         super().__init__(params=params, **kwargs)
         #: setpoint in force at each step, shape ``(max_steps + 1,)``.
@@ -299,6 +295,18 @@ class TankLevelEnv(EngineeringEnv):
             self.measurement_history = torch.zeros(shape, device=self.device)
             self.inflow_history = torch.zeros(shape, device=self.device)
             keys += ["measurement_history", "inflow_history"]
+        if self.observer:
+            #: the controller-side estimator (nominal model; the one copy the MPC uses too).
+            self.filter = LevelDisturbanceFilter(
+                area=1.0,
+                outlet_coefficient=0.5,
+                dt=self.dt,
+                level_max=self.level_max,
+                **OBSERVER_COVARIANCES,
+            )
+            self.observer_state = torch.zeros((*self.batch_size, 2), device=self.device)
+            self.observer_covariance = torch.zeros((*self.batch_size, 3), device=self.device)
+            keys += ["observer_state", "observer_covariance"]
         # The drawn quantities are plant state: an exact resume must restore them.
         for name in self.ranges:
             setattr(self, f"drawn_{name}", torch.zeros(self.batch_size, device=self.device))
@@ -345,7 +353,8 @@ class TankLevelEnv(EngineeringEnv):
     @property
     def n_observations(self) -> int:
         """Length of the ``observation`` vector."""
-        return 3 + 2 * self.history_length + (4 if self.oracle_observation else 0)
+        extra = (3 if self.observer else 0) + (4 if self.oracle_observation else 0)
+        return 3 + 2 * self.history_length + extra
 
     def _make_specs(self) -> None:
         b = self.batch_size
@@ -445,6 +454,9 @@ class TankLevelEnv(EngineeringEnv):
         # A level placed by hand is read without noise at first (the reset's first reading).
         if "level" in names and "measured_level" not in names:
             self.measured_level = self.level.clone()
+        # ... and the observer starts from that reading, as at a reset.
+        if self.observer and "level" in names and "observer_state" not in names:
+            self.observer_state, self.observer_covariance = self.filter.initial(self.measured_level)
 
     def _draw(self, name: str, fresh: torch.Tensor, mask: torch.Tensor | None) -> None:
         old = getattr(self, name)
@@ -479,6 +491,13 @@ class TankLevelEnv(EngineeringEnv):
                 rows = mask.unsqueeze(-1)
                 self.measurement_history = torch.where(rows, repeated, self.measurement_history)
                 self.inflow_history = torch.where(rows, zero, self.inflow_history)
+        if self.observer:
+            state, covariance = self.filter.initial(self.measured_level)
+            if mask is not None:
+                rows = mask.unsqueeze(-1)
+                state = torch.where(rows, state, self.observer_state)
+                covariance = torch.where(rows, covariance, self.observer_covariance)
+            self.observer_state, self.observer_covariance = state, covariance
 
     def _remember(self, inflow: torch.Tensor) -> None:
         """Push the measurement before this step and the inflow commanded into the history."""
@@ -504,6 +523,12 @@ class TankLevelEnv(EngineeringEnv):
             self._remember(inflow)
         self.level = self.dynamics(self.level, actual)
         self._measure()
+        if self.observer:
+            # The filter sees what a controller sees: the new measurement and the inflow it
+            # commanded (not the disturbed actual one).
+            self.observer_state, self.observer_covariance = self.filter.update(
+                self.measured_level, self.observer_state, self.observer_covariance, inflow
+            )
         reward = self.reward_of(self.level, inflow, setpoint)
         return reward, torch.zeros_like(reward, dtype=torch.bool)
 
@@ -530,6 +555,10 @@ class TankLevelEnv(EngineeringEnv):
             # large common level (which a network's first layer would have to cancel exactly).
             change = measured.unsqueeze(-1) - self.measurement_history
             extra += [change, self.inflow_history]
+        if self.observer:
+            level, disturbance = self.observer_state.unbind(-1)
+            steady = self.filter.steady_inflow(disturbance, setpoint)
+            extra.append(torch.stack([level - setpoint, disturbance, steady], dim=-1))
         if self.oracle_observation:
             extra.append(
                 torch.stack(

@@ -8,8 +8,9 @@ What a control engineer would bring to a tank whose outlet, area and sensor are 
 
       h' = h + (F + d - k0 sqrt(h)) / A0 * dt,      d' = d
 
-* **The estimator.** An extended Kalman filter on ``(h, d)`` from the measured level, with the
-  process noise ``q_level`` (m^2), ``q_disturbance`` ((m^3/s)^2) and the measurement noise
+* **The estimator.** An extended Kalman filter on ``(h, d)`` from the measured level
+  (:class:`~rl4eng.plants.tank.estimator.LevelDisturbanceFilter`, which the env's ``observer``
+  option shares), with the process noise ``q_level`` (m^2), ``q_disturbance`` ((m^3/s)^2) and the measurement noise
   ``r_measurement`` (m^2) per step. A wrong outlet coefficient or area shows as a steady ``d``,
   which the planner then compensates: no steady offset (*offset-free MPC*). Without the
   disturbance state (``offset_free=False``) the controller is the certainty-equivalent nominal
@@ -39,7 +40,9 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from rl4eng.plants.tank.env import TankLevelEnv, tank_dynamics
+from rl4eng.plants.tank.env import TankLevelEnv
+from rl4eng.plants.tank.estimator import LevelDisturbanceFilter
+from rl4eng.plants.tank.physics import tank_dynamics
 from rl4eng.plants.tank.tuning import TrainingDraws, training_draws
 from rl4eng.policy import FixedPolicy
 
@@ -201,6 +204,18 @@ class TankMPC(FixedPolicy):
         self.q_level, self.q_disturbance = q_level, q_disturbance
         self.r_measurement = r_measurement
         self.initial_disturbance_var = float(initial_disturbance_var)
+        #: the estimator of (level, disturbance): the one copy the env's ``observer`` uses too.
+        self.filter = LevelDisturbanceFilter(
+            area=self.model.area,
+            outlet_coefficient=self.model.outlet_coefficient,
+            dt=self.model.dt,
+            level_max=self.model.level_max,
+            q_level=q_level,
+            q_disturbance=q_disturbance,
+            r_measurement=r_measurement,
+            initial_disturbance_var=initial_disturbance_var,
+            offset_free=offset_free,
+        )
         self.refine_points = 0 if self.discrete else int(refine_points)
         self.inflow_step = self.max_inflow / (max(len(inflows), 2) - 1)
         started = time.perf_counter()
@@ -215,20 +230,10 @@ class TankMPC(FixedPolicy):
         self.memory_keys = [self.state_key, self.covariance_key, self.inflow_key]
         self.out_keys = ["action", *self.memory_keys]
 
-    # ------------------------------------------------------------------ the model
-    def _model_step(self, level: torch.Tensor, inflow: torch.Tensor, disturbance: torch.Tensor):
-        m = self.model
-        actual = (inflow + disturbance).clamp(min=0.0)
-        return tank_dynamics(
-            level,
-            actual,
-            area=m.area,
-            outlet_coefficient=m.outlet_coefficient,
-            dt=m.dt,
-            level_max=m.level_max,
-        )
-
     # ------------------------------------------------------------------ the estimator
+    def _model_step(self, level: torch.Tensor, inflow: torch.Tensor, disturbance: torch.Tensor):
+        return self.filter.model_step(level, inflow, disturbance)
+
     def estimate(
         self,
         measurement: torch.Tensor,
@@ -237,7 +242,8 @@ class TankMPC(FixedPolicy):
         covariance: torch.Tensor | None,
         inflow: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One Kalman step: predict from the last estimate and inflow, correct with ``measurement``.
+        """One Kalman step (:class:`LevelDisturbanceFilter`): predict from the last estimate and
+        inflow, correct with ``measurement``.
 
         Args:
             measurement: measured level (m), ``(b,)`` float64.
@@ -247,34 +253,10 @@ class TankMPC(FixedPolicy):
         Returns:
             ``(state, covariance)``: ``(b, 2)`` and ``(b, 3)``.
         """
-        m = self.model
-        fresh_state = torch.stack([measurement, torch.zeros_like(measurement)], dim=-1)
-        d0 = self.initial_disturbance_var if self.offset_free else 0.0
-        zero = torch.zeros_like(measurement)
-        fresh_cov = torch.stack([zero + self.r_measurement, zero, zero + d0], dim=-1)
+        fresh_state, fresh_cov = self.filter.initial(measurement)
         if state is None or covariance is None or inflow is None:
             return fresh_state, fresh_cov
-        level, disturbance = state[:, 0], state[:, 1]
-        p_hh, p_hd, p_dd = covariance.unbind(-1)
-        # Predict (the Jacobian of the model at the estimate; sqrt'(h) kept finite near empty).
-        predicted = self._model_step(level, inflow, disturbance)
-        a = 1.0 - m.outlet_coefficient * m.dt / (m.area * 2.0 * level.clamp(min=1e-2).sqrt())
-        b = m.dt / m.area if self.offset_free else 0.0
-        q_d = self.q_disturbance if self.offset_free else 0.0
-        n_hh = a * a * p_hh + 2 * a * b * p_hd + b * b * p_dd + self.q_level
-        n_hd = a * p_hd + b * p_dd
-        n_dd = p_dd + q_d
-        # Correct with the measurement y = h + v.
-        innovation_var = n_hh + self.r_measurement
-        gain_h, gain_d = n_hh / innovation_var, n_hd / innovation_var
-        innovation = measurement - predicted
-        new_state = torch.stack(
-            [predicted + gain_h * innovation, disturbance + gain_d * innovation], -1
-        )
-        new_state[:, 0].clamp_(0.0, m.level_max)
-        new_cov = torch.stack(
-            [n_hh - gain_h * n_hh, n_hd - gain_h * n_hd, n_dd - gain_d * n_hd], dim=-1
-        )
+        new_state, new_cov = self.filter.update(measurement, state, covariance, inflow)
         keep = start.unsqueeze(-1)
         return torch.where(keep, fresh_state, new_state), torch.where(keep, fresh_cov, new_cov)
 
