@@ -112,3 +112,14 @@ def test_tuned_on_the_training_plants_it_keeps_their_settings_on_another():
 def test_a_horizon_below_one_step_is_rejected():
     with pytest.raises(ValueError, match="horizon"):
         TankMPC(TankLevelEnv(), horizon=0)
+
+
+@pytest.mark.slow
+def test_the_observers_covariances_are_the_ones_the_tuner_picks_on_the_training_draws():
+    # env.observer runs the MPC's filter with fixed covariances: they must stay what tune_mpc
+    # selects on env=tank_varying's training draws (tune seed 12345), or the docstring lies.
+    from rl4eng.plants.tank.estimator import OBSERVER_COVARIANCES
+
+    tuning = tune_mpc(TankVaryingEnv(batch_size=1), seed=12345)
+    picked = {k: getattr(tuning, k) for k in OBSERVER_COVARIANCES}
+    assert picked == pytest.approx(OBSERVER_COVARIANCES)

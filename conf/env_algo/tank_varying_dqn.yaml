@@ -1,11 +1,13 @@
 # @package _global_
 # DQN on the tank over a range of conditions: the chapter's five flow rates (DQN needs discrete
-# actions), the chapter tank's DQN settings with twice the frames and a longer exploration
-# (one try: 0.779 on the training distribution, validation seed 7, where pid_tuned scores 0.803
-# and mpc 0.869; DQN has no observation scaling, so the small measurement changes of the
-# history reach its network unscaled).
+# actions), the chapter tank's DQN settings with twice the frames and a longer exploration, and
+# PPO's observation here: the Kalman filter's estimates (env.observer) and the same scale.
+# Seeds 0-4 on the training distribution (validation seed 7; pid_tuned 0.803, mpc 0.869 there):
+# without observer and scale 0.757 (0.706-0.802); the scale alone 0.741 (seed 0, where without
+# it 0.779); observer + scale (this) 0.816 (0.772-0.851).
 env:
   action_mode: discrete
+  observer: true
 algo:
   total_frames: 600000
   num_envs: 256
@@ -21,3 +23,4 @@ algo:
   epsilon_end: 0.02
   epsilon_decay_frames: 200000
   eval_interval: 100000
+  obs_scale: [0.2, 0.4, 0.2, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.4, 2.0, 1.0]

@@ -3,13 +3,18 @@
 # distribution only (final evaluation on 200 drawn plants with a validation seed, eval.seed=7;
 # never on the condition grid or the evaluation seed 1000). Whole episodes per batch (100 steps x
 # 256 plants), the chapter tank's settings otherwise. The observation is [measured level, error,
-# setpoint, 4 measurement changes, 4 inflows], scaled to about [-1, 1]; env.history_length or
-# env.oracle_observation=true change its length: give algo.obs_scale of that length too.
-# Tried (score on the validation draws, one seed; mpc 0.866, pid_tuned 0.804 there):
-#   the history as raw levels 0.793; as changes (this) 0.839; 8 steps of history 0.794;
-#   an error-integral input 0.829; hidden [128, 128] 0.829; 614,400 frames 0.811.
+# setpoint, 4 measurement changes, 4 inflows, and (env.observer) the Kalman filter's filtered
+# error, estimated extra inflow and steady-state inflow], scaled to about [-1, 1]; another
+# env.history_length, env.observer or env.oracle_observation changes its length: give
+# algo.obs_scale of that length too (a wrong length is refused). docs/tuning.md has the numbers.
+# Seeds 0-4 on the validation draws (mpc 0.866, pid_tuned 0.804 there):
+#   without the observer, 1,024,000 frames, no gradient clipping 0.827 (0.818-0.839);
+#   observer 0.835 (0.787-0.853); observer + max_grad_norm 0.5 0.839 (0.827-0.851);
+#   observer + max_grad_norm 0.5, 768,000 frames (this) 0.833 (0.811-0.857), a quarter less time.
+env:
+  observer: true
 algo:
-  total_frames: 1024000
+  total_frames: 768000
   num_envs: 256
   steps_per_batch: 100
   gamma: 0.99
@@ -17,5 +22,6 @@ algo:
   lr_end: 1.0e-5
   epochs: 10
   minibatch_size: 2048
-  obs_scale: [0.2, 0.4, 0.2, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5]
-  eval_interval: 204800
+  max_grad_norm: 0.5
+  obs_scale: [0.2, 0.4, 0.2, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.4, 2.0, 1.0]
+  eval_interval: 256000

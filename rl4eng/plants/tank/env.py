@@ -49,7 +49,12 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
-from rl4eng.plants.tank.estimator import OBSERVER_COVARIANCES, LevelDisturbanceFilter
+from rl4eng.plants.tank.estimator import (
+    NOMINAL_AREA,
+    NOMINAL_OUTLET_COEFFICIENT,
+    OBSERVER_COVARIANCES,
+    LevelDisturbanceFilter,
+)
 from rl4eng.plants.tank.physics import tank_dynamics
 
 __all__ = [
@@ -298,8 +303,8 @@ class TankLevelEnv(EngineeringEnv):
         if self.observer:
             #: the controller-side estimator (nominal model; the one copy the MPC uses too).
             self.filter = LevelDisturbanceFilter(
-                area=1.0,
-                outlet_coefficient=0.5,
+                area=NOMINAL_AREA,
+                outlet_coefficient=NOMINAL_OUTLET_COEFFICIENT,
                 dt=self.dt,
                 level_max=self.level_max,
                 **OBSERVER_COVARIANCES,

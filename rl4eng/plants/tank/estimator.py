@@ -18,7 +18,16 @@ import torch
 
 from rl4eng.plants.tank.physics import tank_dynamics
 
-__all__ = ["OBSERVER_COVARIANCES", "LevelDisturbanceFilter"]
+__all__ = [
+    "NOMINAL_AREA",
+    "NOMINAL_OUTLET_COEFFICIENT",
+    "OBSERVER_COVARIANCES",
+    "LevelDisturbanceFilter",
+]
+
+#: the nominal model of the MPC and the observer: the chapter's tank (m^2, m^2.5/s).
+NOMINAL_AREA = 1.0
+NOMINAL_OUTLET_COEFFICIENT = 0.5
 
 #: the covariances of the env's ``observer``: the ones ``tune_mpc`` selects for the offset-free MPC
 #: on the training draws of ``env=tank_varying`` (tune seed 12345): q_level (m^2), q_disturbance

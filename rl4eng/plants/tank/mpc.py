@@ -41,7 +41,11 @@ import torch
 from tensordict import TensorDictBase
 
 from rl4eng.plants.tank.env import TankLevelEnv
-from rl4eng.plants.tank.estimator import LevelDisturbanceFilter
+from rl4eng.plants.tank.estimator import (
+    NOMINAL_AREA,
+    NOMINAL_OUTLET_COEFFICIENT,
+    LevelDisturbanceFilter,
+)
 from rl4eng.plants.tank.physics import tank_dynamics
 from rl4eng.plants.tank.tuning import TrainingDraws, training_draws
 from rl4eng.policy import FixedPolicy
@@ -164,8 +168,8 @@ class TankMPC(FixedPolicy):
         self,
         env: TankLevelEnv,
         *,
-        model_area: float = 1.0,
-        model_outlet_coefficient: float = 0.5,
+        model_area: float = NOMINAL_AREA,
+        model_outlet_coefficient: float = NOMINAL_OUTLET_COEFFICIENT,
         horizon: int = 20,
         offset_free: bool = True,
         q_level: float | torch.Tensor = 1e-4,
