@@ -1,4 +1,4 @@
-"""Shared test helpers: running a command's ``main()`` in-process, and its one-line errors."""
+"""Shared fixtures: one torch thread, running a command's ``main()`` in-process, its one-line errors."""
 
 from __future__ import annotations
 
@@ -16,6 +16,20 @@ def assert_one_line_error(err: str, *named: str) -> None:
     assert "Traceback" not in err
     for part in named:
         assert part in err, (part, err)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module's tests (the CI machine's cores are shared); restored after.
+
+    A module asks for it with ``pytestmark = pytest.mark.usefixtures("one_thread")``.
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture

@@ -21,13 +21,8 @@ from rl4eng.plants.battery_market import (
 from rl4eng.plants.battery_market.baselines import MPCPolicy, naive_forecast, published_forecast
 from rl4eng.plants.battery_market.tuning import fit_ridge_forecaster
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+#: one torch thread per module (tests/conftest.py): the cores are shared.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_actions(env, steps, seed):

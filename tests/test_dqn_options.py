@@ -12,13 +12,8 @@ from rl4eng.agents.base import IncompatibleEnv
 from rl4eng.agents.dqn import DQNAgent, DQNConfig
 from rl4eng.plants.battery.env import BatteryEnv
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+#: one torch thread per module (tests/conftest.py): the cores are shared.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def collected_batch(env, steps, seed=0):

@@ -52,13 +52,8 @@ PHYSICAL = {
 NOISE_FREE = {"measurement_noise_std_range": None, "inflow_disturbance_std_range": None}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread (the CI machine's cores are shared); restored afterwards."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+#: one torch thread per module (tests/conftest.py): the cores are shared.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_actions(env, steps: int, seed: int) -> torch.Tensor:

@@ -15,12 +15,8 @@ from rl4eng.plants.tank.tuning import training_draws
 NOISE_FREE = {"measurement_noise_std_range": None, "inflow_disturbance_std_range": None}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+#: one torch thread per module (tests/conftest.py): the cores are shared.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def run(env, policy, steps: int | None = None, seed: int = 0):
