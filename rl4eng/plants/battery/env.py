@@ -149,6 +149,21 @@ class BatteryEnv(EngineeringEnv):
         super().__init__(params=params, **kwargs)
         self.prices = torch.tensor(prices, device=self.device)
         self.charge = torch.zeros(self.batch_size, device=self.device)
+        # What the observation shows of each hour 0..hours (the terminal hour included), one row
+        # per hour: [hour / hours, sin, cos, 0 (the charge goes here), price now, next price].
+        hour = torch.arange(self.hours + 1, device=self.device)
+        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
+        self._hour_rows = torch.stack(
+            [
+                hour.to(self.charge.dtype) / self.hours,
+                torch.sin(angle),
+                torch.cos(angle),
+                torch.zeros_like(angle),
+                self.price_at(hour),
+                self.price_at(hour + 1),
+            ],
+            dim=-1,
+        )
 
     stochastic = False
 
@@ -205,19 +220,11 @@ class BatteryEnv(EngineeringEnv):
 
     def _observe(self) -> dict[str, torch.Tensor]:
         hour = self.step_count
-        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
-        price = self.price_at(hour)
-        # Columns written into one preallocated tensor: torch.stack(..., dim=-1) of the six is
-        # a strided copy about 2.5x slower at 65536 plants.
-        observation = torch.empty(
-            (*self.batch_size, 6), dtype=self.charge.dtype, device=self.device
-        )
-        observation[..., 0] = hour.to(self.charge.dtype) / self.hours
-        observation[..., 1] = torch.sin(angle)
-        observation[..., 2] = torch.cos(angle)
+        # The hour's row (one gather: faster than computing six columns at 65536 plants), then
+        # the charge.
+        observation = self._hour_rows.index_select(0, hour.reshape(-1)).reshape(*hour.shape, 6)
         observation[..., 3] = self.charge / self.capacity
-        observation[..., 4] = price
-        observation[..., 5] = self.price_at(hour + 1)
+        price = observation[..., 4].clone()
         return {
             "observation": observation,
             "state": hour * self.n_charge_bins + self.charge_bin(self.charge),
