@@ -149,21 +149,9 @@ class BatteryEnv(EngineeringEnv):
         super().__init__(params=params, **kwargs)
         self.prices = torch.tensor(prices, device=self.device)
         self.charge = torch.zeros(self.batch_size, device=self.device)
-        # What the observation shows of each hour 0..hours (the terminal hour included), one row
-        # per hour: [hour / hours, sin, cos, 0 (the charge goes here), price now, next price].
-        hour = torch.arange(self.hours + 1, device=self.device)
-        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
-        self._hour_rows = torch.stack(
-            [
-                hour.to(self.charge.dtype) / self.hours,
-                torch.sin(angle),
-                torch.cos(angle),
-                torch.zeros_like(angle),
-                self.price_at(hour),
-                self.price_at(hour + 1),
-            ],
-            dim=-1,
-        )
+        # The hour's part of the observation for hours 0..hours (the terminal hour included),
+        # computed once: a step gathers its row (faster than six columns at 65536 plants).
+        self._hour_rows = self.hour_features(torch.arange(self.hours + 1, device=self.device))
 
     stochastic = False
 
@@ -218,11 +206,28 @@ class BatteryEnv(EngineeringEnv):
         # (step + 1 >= hours, without the int64 addition)
         return reward, self.step_count >= self.hours - 1
 
+    def hour_features(self, hour: torch.Tensor) -> torch.Tensor:
+        """The observation without the charge at ``hour``: ``(..., 6)``, column 3 (the charge) 0.
+
+        Columns: hour / hours, sin and cos of the hour's angle, 0, price now, next price.
+        """
+        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
+        columns = [
+            hour.to(self.charge.dtype) / self.hours,
+            torch.sin(angle),
+            torch.cos(angle),
+            torch.zeros_like(angle),
+            self.price_at(hour),
+            self.price_at(hour + 1),
+        ]
+        return torch.stack(columns, dim=-1)
+
     def _observe(self) -> dict[str, torch.Tensor]:
         hour = self.step_count
-        # The hour's row (one gather: faster than computing six columns at 65536 plants), then
-        # the charge.
-        observation = self._hour_rows.index_select(0, hour.reshape(-1)).reshape(*hour.shape, 6)
+        if int(hour.max()) <= self.hours:
+            observation = self._hour_rows.index_select(0, hour.reshape(-1)).reshape(*hour.shape, 6)
+        else:  # stepped past the end of the day without a reset
+            observation = self.hour_features(hour)
         observation[..., 3] = self.charge / self.capacity
         price = observation[..., 4].clone()
         return {
