@@ -11,7 +11,7 @@ Opt-in, off by default (the chapter plants' settings do not use them): ``dueling
 ``afterstate`` (a network the plant builds, e.g. the market battery's hour's reward plus a
 learnt afterstate value) and ``n_steps`` (TorchRL's ``MultiStep`` on each collected batch:
 n-step returns, bootstrapped with ``gamma ** n``; transitions near the end of a batch look ahead
-fewer steps).
+fewer steps) and ``obs_scale`` (a fixed per-feature scale of the observation, as PPO's).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from rl4eng.agents.base import (
     Agent,
     AlgoConfig,
     IncompatibleEnv,
+    ObservationScale,
     anneal_epsilon,
     epsilon_greedy_policies,
     make_adam,
@@ -89,6 +90,10 @@ class DQNConfig(AlgoConfig):
     #: with ``afterstate``: the value after the action is the exact DP over the next hours'
     #: prices the observation holds plus a learnt terminal value (the plant's network).
     afterstate_plan: bool = False
+    #: scale applied to the observation before the network (per feature; empty: none, and no
+    #: scaling layer, as the chapter plants' DQN has; not with ``afterstate``, which reads the
+    #: observation's physical units).
+    obs_scale: list[float] = dataclasses.field(default_factory=list)
 
 
 class DQNAgent(Agent):
@@ -139,6 +144,15 @@ class DQNAgent(Agent):
                 num_cells=list(cfg.hidden),
                 activation_class=torch.nn.ReLU,
                 device=self.device,
+            )
+        if cfg.obs_scale:
+            if cfg.afterstate:
+                raise IncompatibleEnv(
+                    "algo.obs_scale and algo.afterstate=true cannot be combined: the afterstate "
+                    "network reads the observation in its physical units; drop algo.obs_scale"
+                )
+            network = torch.nn.Sequential(
+                ObservationScale(cfg.obs_scale, env, self.device), network
             )
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device

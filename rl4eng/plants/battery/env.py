@@ -149,6 +149,9 @@ class BatteryEnv(EngineeringEnv):
         super().__init__(params=params, **kwargs)
         self.prices = torch.tensor(prices, device=self.device)
         self.charge = torch.zeros(self.batch_size, device=self.device)
+        # The hour's part of the observation for hours 0..hours (the terminal hour included),
+        # computed once: a step gathers its row (faster than six columns at 65536 plants).
+        self._hour_rows = self.hour_features(torch.arange(self.hours + 1, device=self.device))
 
     stochastic = False
 
@@ -203,21 +206,30 @@ class BatteryEnv(EngineeringEnv):
         # (step + 1 >= hours, without the int64 addition)
         return reward, self.step_count >= self.hours - 1
 
+    def hour_features(self, hour: torch.Tensor) -> torch.Tensor:
+        """The observation without the charge at ``hour``: ``(..., 6)``, column 3 (the charge) 0.
+
+        Columns: hour / hours, sin and cos of the hour's angle, 0, price now, next price.
+        """
+        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
+        columns = [
+            hour.to(self.charge.dtype) / self.hours,
+            torch.sin(angle),
+            torch.cos(angle),
+            torch.zeros_like(angle),
+            self.price_at(hour),
+            self.price_at(hour + 1),
+        ]
+        return torch.stack(columns, dim=-1)
+
     def _observe(self) -> dict[str, torch.Tensor]:
         hour = self.step_count
-        angle = hour.to(self.charge.dtype) * (2 * math.pi / 24)
-        price = self.price_at(hour)
-        # Columns written into one preallocated tensor: torch.stack(..., dim=-1) of the six is
-        # a strided copy about 2.5x slower at 65536 plants.
-        observation = torch.empty(
-            (*self.batch_size, 6), dtype=self.charge.dtype, device=self.device
-        )
-        observation[..., 0] = hour.to(self.charge.dtype) / self.hours
-        observation[..., 1] = torch.sin(angle)
-        observation[..., 2] = torch.cos(angle)
+        if int(hour.max()) <= self.hours:
+            observation = self._hour_rows.index_select(0, hour.reshape(-1)).reshape(*hour.shape, 6)
+        else:  # stepped past the end of the day without a reset
+            observation = self.hour_features(hour)
         observation[..., 3] = self.charge / self.capacity
-        observation[..., 4] = price
-        observation[..., 5] = self.price_at(hour + 1)
+        price = observation[..., 4].clone()
         return {
             "observation": observation,
             "state": hour * self.n_charge_bins + self.charge_bin(self.charge),
