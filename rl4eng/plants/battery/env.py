@@ -31,7 +31,15 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
 
-__all__ = ["CHARGE", "DISCHARGE", "HOLD", "BatteryEnv", "battery_dynamics", "chapter_prices"]
+__all__ = [
+    "CHARGE",
+    "DISCHARGE",
+    "HOLD",
+    "BatteryEnv",
+    "BatteryPhysics",
+    "battery_dynamics",
+    "chapter_prices",
+]
 
 CHARGE, HOLD, DISCHARGE = 0, 1, 2
 
@@ -80,7 +88,34 @@ def battery_dynamics(
     return charge_after, grid
 
 
-class BatteryEnv(EngineeringEnv):
+class BatteryPhysics:
+    """The chapter battery's physics for an env: one copy for :class:`BatteryEnv` and the market.
+
+    The env sets ``capacity``, ``charge_rate``, ``efficiency``, ``base_load`` (kWh, kWh per hour)
+    and ``n_charge_bins``; ``export`` (sell a discharge's surplus) is off unless it sets it.
+    """
+
+    export: bool = False
+
+    def dynamics(self, charge: torch.Tensor, action: torch.Tensor):
+        """:func:`battery_dynamics` with this env's parameters: ``(charge after, grid kWh)``."""
+        return battery_dynamics(
+            charge,
+            action,
+            capacity=self.capacity,
+            charge_rate=self.charge_rate,
+            efficiency=self.efficiency,
+            base_load=self.base_load,
+            export=self.export,
+        )
+
+    def charge_bin(self, charge: torch.Tensor) -> torch.Tensor:
+        """The chapter's bin of a charge: ``int(charge / capacity * (n - 1))``, clipped."""
+        frac = charge / self.capacity
+        return (frac * (self.n_charge_bins - 1)).long().clamp(0, self.n_charge_bins - 1)
+
+
+class BatteryEnv(BatteryPhysics, EngineeringEnv):
     """Batched battery arbitrage over one day (see the module docstring for the accounting).
 
     Keys: ``observation`` = [hour / hours, sin, cos of the hour angle, state of charge, price now,
@@ -170,27 +205,11 @@ class BatteryEnv(EngineeringEnv):
         self.action_spec = Categorical(3, shape=b, device=self.device)
         self.reward_spec = Unbounded((*b, 1), device=self.device)
 
-    def dynamics(self, charge: torch.Tensor, action: torch.Tensor):
-        """:func:`battery_dynamics` with this env's parameters."""
-        return battery_dynamics(
-            charge,
-            action,
-            capacity=self.capacity,
-            charge_rate=self.charge_rate,
-            efficiency=self.efficiency,
-            base_load=self.base_load,
-        )
-
     def price_at(self, hour: torch.Tensor) -> torch.Tensor:
         """Price ($/kWh) at ``hour`` (the terminal hour reads the last price)."""
         # index_select, not ``prices[index]``: the same values, about 3x faster at 65536 plants.
         index = hour.clamp(max=self.hours - 1)
         return self.prices.index_select(0, index.reshape(-1)).reshape(index.shape)
-
-    def charge_bin(self, charge: torch.Tensor) -> torch.Tensor:
-        """The chapter's bin of a charge: ``int(charge / capacity * (n - 1))``, clipped."""
-        frac = charge / self.capacity
-        return (frac * (self.n_charge_bins - 1)).long().clamp(0, self.n_charge_bins - 1)
 
     def _init_state(self, mask: torch.Tensor | None) -> None:
         fresh = self._uniform(self.init_soc_low, self.init_soc_high) * self.capacity

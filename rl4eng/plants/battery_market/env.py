@@ -90,7 +90,7 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.errors import ConfigError
-from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD, battery_dynamics
+from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD, BatteryPhysics
 from rl4eng.plants.battery_market.afterstate import AfterstateQNet, PlanAfterstateQNet
 from rl4eng.plants.battery_market.forecast import (
     FORECAST_HOURS,
@@ -166,7 +166,7 @@ def _market_tables(series: PriceSeries, device: str) -> dict[str, torch.Tensor]:
     }
 
 
-class BatteryMarketEnv(EngineeringEnv):
+class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
     """Batched battery arbitrage on real day-ahead prices (see the module docstring).
 
     Args:
@@ -524,23 +524,6 @@ class BatteryMarketEnv(EngineeringEnv):
         self.reward_spec = Unbounded((*b, 1), device=self.device)
 
     # ------------------------------------------------------------------ physics
-    def dynamics(self, charge: torch.Tensor, action: torch.Tensor):
-        """:func:`battery_dynamics` with this env's parameters: ``(charge after, grid kWh)``."""
-        return battery_dynamics(
-            charge,
-            action,
-            capacity=self.capacity,
-            charge_rate=self.charge_rate,
-            efficiency=self.efficiency,
-            base_load=self.base_load,
-            export=self.export,
-        )
-
-    def charge_bin(self, charge: torch.Tensor) -> torch.Tensor:
-        """The chapter's bin of a charge: ``int(charge / capacity * (n - 1))``, clipped."""
-        frac = charge / self.capacity
-        return (frac * (self.n_charge_bins - 1)).long().clamp(0, self.n_charge_bins - 1)
-
     def _init_state(self, mask: torch.Tensor | None) -> None:
         charge = self._uniform(self.init_soc_low, self.init_soc_high) * self.capacity
         pick = torch.randint(
