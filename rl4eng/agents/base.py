@@ -60,7 +60,8 @@ SETTING_RANGES = {
     **dict.fromkeys(("gamma", "epsilon", "epsilon_end", "gae_lambda", "tau"), "in [0, 1]"),
     **dict.fromkeys(("clip_epsilon", "target_update_interval", "lr", "lr_end"), "> 0"),
     **dict.fromkeys(("alpha", "alpha_end", "batch_size", "buffer_size"), "> 0"),
-    **dict.fromkeys(("minibatch_size", "epochs", "updates_per_batch"), "> 0"),
+    **dict.fromkeys(("minibatch_size", "epochs", "updates_per_batch", "n_steps"), "> 0"),
+    "afterstate_segments": ">= 0",
     **dict.fromkeys(
         ("entropy_coeff", "critic_coeff", "learning_starts", "epsilon_decay_frames"), ">= 0"
     ),

@@ -37,6 +37,7 @@ from rl4eng.agents.base import (
     make_adam,
     set_learning_rate,
 )
+from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["DQNAgent", "DQNConfig"]
@@ -95,6 +96,11 @@ class DQNConfig(AlgoConfig):
     #: observation's physical units).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.afterstate_plan and not self.afterstate:
+            raise ConfigError("algo.afterstate_plan=true needs algo.afterstate=true: add it")
+
 
 class DQNAgent(Agent):
     """DQN on the env's ``observation`` (see the module docstring)."""
@@ -107,10 +113,6 @@ class DQNAgent(Agent):
         super().__init__(env, cfg, device=device)
         spec = env.action_spec_unbatched.to(self.device)
         n_obs = env.observation_spec["observation"].shape[-1]
-        if cfg.n_steps < 1:
-            raise ValueError(f"algo.n_steps={cfg.n_steps} is invalid: give an integer >= 1")
-        if cfg.afterstate_plan and not cfg.afterstate:
-            raise ValueError("algo.afterstate_plan=true needs algo.afterstate=true: add it")
         if cfg.afterstate:
             build = getattr(env, "afterstate_q_network", None)
             if build is None:
