@@ -33,6 +33,23 @@ BATTERY_ACTION_COLORS = ("#92c5de", "#d9d9d9", "#f4a582")
 BATTERY_ACTION_NAMES = ("charge", "hold", "discharge")
 
 
+def action_legend(ax, *, x: float) -> None:
+    """The legend of the action colours (charge, hold, discharge), outside ``ax`` at ``x``."""
+    handles = [
+        Patch(color=c, label=lbl)
+        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
+    ]
+    ax.legend(
+        handles=handles,
+        loc="upper left",
+        bbox_to_anchor=(x, 1.0),
+        borderaxespad=0.0,
+        fontsize=8,
+        title="action",
+        title_fontsize=8,
+    )
+
+
 def draw_action_cells(ax, actions: np.ndarray, names: Sequence[str], *, hour_lines=()) -> None:
     """One row of coloured cells per policy, its action in each hour, with the action legend.
 
@@ -56,19 +73,7 @@ def draw_action_cells(ax, actions: np.ndarray, names: Sequence[str], *, hour_lin
         ax.axhline(r - 0.5, color="white", linewidth=2.0)
     ax.set_yticks(range(len(names)), names, fontsize=8)
     ax.set_xlim(0, hours)
-    handles = [
-        Patch(color=c, label=lbl)
-        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
-    ]
-    ax.legend(
-        handles=handles,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        borderaxespad=0.0,
-        fontsize=8,
-        title="action",
-        title_fontsize=8,
-    )
+    action_legend(ax, x=1.01)
 
 
 def plot_battery_trajectories(
@@ -251,19 +256,7 @@ def plot_battery_policy_view(env: Any, policies: Mapping[str, Any], path: str | 
         ax.set_xlabel("hour of day (h)")
         ax.set_xticks(range(0, hours + 1, 3 if hours >= 12 else 1))
     axes.flat[0].set_ylabel("state of charge (kWh)")
-    handles = [
-        Patch(color=c, label=lbl)
-        for c, lbl in zip(BATTERY_ACTION_COLORS, BATTERY_ACTION_NAMES, strict=True)
-    ]
-    axes.flat[-1].legend(
-        handles=handles,
-        loc="upper left",
-        bbox_to_anchor=(1.02, 1.0),
-        borderaxespad=0.0,
-        fontsize=8,
-        title="action",
-        title_fontsize=8,
-    )
+    action_legend(axes.flat[-1], x=1.02)
     fig.suptitle("Battery: the action each policy takes, by hour and state of charge", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
