@@ -529,6 +529,19 @@ def test_a_config_error_in_one_multirun_job_is_recorded_and_the_sweep_goes_on(
 
 
 # ------------------------------------------------------------------------- 3. numerical faults
+#: a grid world PPO run of 128-frame batches with gradient clipping: what nan_gradients_after breaks.
+NAN_PPO = [
+    "env=gridworld",
+    "algo=ppo",
+    "algo.num_envs=64",
+    "algo.steps_per_batch=2",
+    "algo.epochs=1",
+    "algo.minibatch_size=128",
+    "algo.max_grad_norm=1.0",
+    *TINY,
+]
+
+
 def nan_gradients_after(monkeypatch, calls: int) -> list[float]:
     """Make ``clip_grad_norm_`` turn every gradient into NaN from its ``calls``-th call on."""
     original = torch.nn.utils.clip_grad_norm_
@@ -591,14 +604,7 @@ def test_nan_from_the_command_line_is_one_line_and_recorded(tmp_path, monkeypatc
     code, _, err = in_process_cli(
         "train",
         [
-            "env=gridworld",
-            "algo=ppo",
-            "algo.num_envs=64",
-            "algo.steps_per_batch=2",
-            "algo.epochs=1",
-            "algo.minibatch_size=128",
-            "algo.max_grad_norm=1.0",
-            *TINY,
+            *NAN_PPO,
             f"hydra.run.dir={out}",
         ],
     )

@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import assert_one_line_error
-from test_faults import TINY, compose_cfg, nan_gradients_after, train_in_process
+from test_faults import NAN_PPO, TINY, compose_cfg, nan_gradients_after, train_in_process
 
 from rl4eng import checkpoint as checkpoint_module
 from rl4eng import cli as cli_module
@@ -98,14 +98,7 @@ def test_results_and_failure_records_get_the_umasks_mode(tmp_path, umask_022, mo
     code, _, err = cli(
         "train",
         [
-            "env=gridworld",
-            "algo=ppo",
-            "algo.num_envs=64",
-            "algo.steps_per_batch=2",
-            "algo.epochs=1",
-            "algo.minibatch_size=128",
-            "algo.max_grad_norm=1.0",
-            *TINY,
+            *NAN_PPO,
             f"hydra.run.dir={failed}",
         ],
     )
