@@ -50,6 +50,28 @@ def action_legend(ax, *, x: float) -> None:
     )
 
 
+def finish_charge_axes(ax, capacity: float, *, cost_title: str) -> None:
+    """The state-of-charge panel's capacity line, limits, label, grid and cost legend.
+
+    Args:
+        ax: the panel the policies' charge curves were drawn on (each labelled with its cost).
+        capacity: the battery's capacity (kWh), drawn as a dotted line.
+        cost_title: the legend's title, what the labels' costs are (e.g. ``"daily cost"``).
+    """
+    ax.axhline(capacity, color="black", linestyle=":", linewidth=1.2, label="capacity")
+    ax.set_ylim(-0.04 * capacity, 1.12 * capacity)
+    ax.set_ylabel("state of charge (kWh)")
+    ax.grid(True, alpha=0.3)
+    legend(
+        ax,
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        borderaxespad=0.0,
+        title=cost_title,
+        title_fontsize=8,
+    )
+
+
 def draw_action_cells(ax, actions: np.ndarray, names: Sequence[str], *, hour_lines=()) -> None:
     """One row of coloured cells per policy, its action in each hour, with the action legend.
 
@@ -143,20 +165,7 @@ def plot_battery_trajectories(
             **policy_style(name),
         )
         actions[row, first : first + n] = to_numpy(ep["action"].reshape(n))
-    ax_soc.axhline(
-        float(env.capacity), color="black", linestyle=":", linewidth=1.2, label="capacity"
-    )
-    ax_soc.set_ylim(-0.04 * env.capacity, 1.12 * env.capacity)
-    ax_soc.set_ylabel("state of charge (kWh)")
-    ax_soc.grid(True, alpha=0.3)
-    legend(
-        ax_soc,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        borderaxespad=0.0,
-        title="daily cost",
-        title_fontsize=8,
-    )
+    finish_charge_axes(ax_soc, float(env.capacity), cost_title="daily cost")
 
     # White separators between the cells, so consecutive equal actions still read as hours.
     draw_action_cells(ax_act, actions, names, hour_lines=range(1, hours))

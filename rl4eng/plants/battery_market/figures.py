@@ -10,10 +10,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from rl4eng.plants.battery.figures import draw_action_cells
+from rl4eng.plants.battery.figures import draw_action_cells, finish_charge_axes
 from rl4eng.plots import (
     check_episode,
-    legend,
     policy_style,
     save_figure,
     state_series,
@@ -94,18 +93,7 @@ def plot_market_week(
             **policy_style(name),
         )
         actions[row, :n] = to_numpy(ep["action"].reshape(n))
-    ax_soc.axhline(float(env.capacity), color="black", linestyle=":", linewidth=1.0)
-    ax_soc.set_ylim(-0.04 * env.capacity, 1.1 * env.capacity)
-    ax_soc.set_ylabel("state of charge (kWh)")
-    ax_soc.grid(True, alpha=0.3)
-    legend(
-        ax_soc,
-        loc="upper left",
-        bbox_to_anchor=(1.01, 1.0),
-        borderaxespad=0.0,
-        title="cost ($ per week)",
-        title_fontsize=8,
-    )
+    finish_charge_axes(ax_soc, float(env.capacity), cost_title="cost ($ per week)")
     draw_action_cells(ax_act, actions, names)
     for ax in (ax_price, ax_soc, ax_act):
         for m in midnights:
