@@ -221,16 +221,8 @@ def _curve(ax_score, ax_gap, name: str, frames, score, lo=None, hi=None) -> bool
     color = policy_style(name)["color"]
     low_points = score < SCORE_FLOOR
     shown = np.maximum(score, SCORE_FLOOR)
-    ax_score.plot(
-        frames,
-        shown,
-        color=color,
-        marker="o",
-        markersize=3,
-        linewidth=1.8,
-        label=name,
-        zorder=_Z_CURVE,
-    )
+    line = {"color": color, "marker": "o", "markersize": 3, "linewidth": 1.8, "label": name}
+    ax_score.plot(frames, shown, zorder=_Z_CURVE, **line)
     if low_points.any():  # on the panel's floor, marked as below it
         ax_score.plot(
             frames[low_points],
@@ -241,16 +233,7 @@ def _curve(ax_score, ax_gap, name: str, frames, score, lo=None, hi=None) -> bool
             color=color,
             zorder=_Z_CURVE,
         )
-    ax_gap.plot(
-        frames,
-        gap(score),
-        color=color,
-        marker="o",
-        markersize=3,
-        linewidth=1.8,
-        label=name,
-        zorder=_Z_CURVE,
-    )
+    ax_gap.plot(frames, gap(score), zorder=_Z_CURVE, **line)
     if lo is not None and hi is not None:
         lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
         band = {"color": color, "alpha": 0.2, "linewidth": 0, "zorder": _Z_BAND}
