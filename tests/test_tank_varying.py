@@ -364,3 +364,91 @@ def test_an_observation_scale_of_the_wrong_length_is_a_config_error(algo):
         match=f"algo.obs_scale has 3 entries but env=tank_varying observes {n}: give {n} factors",
     ):
         make_agent(algo, env, AGENTS[algo][1](obs_scale=[1.0, 2.0, 3.0]))
+
+
+# ------------------------------------------------------------------ PPO's feedforward actor
+def test_the_tank_says_where_its_steady_state_inflow_is_only_with_the_observer():
+    env = TankVaryingEnv(batch_size=3, seed=2, observer=True)
+    index = env.steady_state_action_index
+    td = env.reset()
+    level, disturbance = env.observer_state.unbind(-1)
+    steady = env.filter.steady_inflow(disturbance, td["setpoint"].squeeze(-1))
+    torch.testing.assert_close(td["observation"][..., index], steady)
+    assert TankVaryingEnv(batch_size=3, seed=2).steady_state_action_index is None
+    discrete = TankVaryingEnv(batch_size=3, seed=2, observer=True, action_mode="discrete")
+    assert discrete.steady_state_action_index is None
+
+
+def test_ppos_feedforward_actor_acts_the_feedforward_when_its_feedback_is_zero():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+
+    env = TankVaryingEnv(batch_size=6, seed=5, observer=True)
+    plain = make_agent("ppo", env, PPOConfig())
+    assert not any("low" in key for key in plain.state_dict())  # off: the network unchanged
+    agent = make_agent("ppo", env, PPOConfig(feedforward=True))
+    network = agent.eval_policy.module[0].module.params[0][1]  # the MLP after the scale
+    with torch.no_grad():
+        network[-1].weight.zero_()
+        network[-1].bias.zero_()
+    td = env.reset()
+    index = env.steady_state_action_index
+    # feedforwards inside the bounds [0, max_inflow] and beyond them on both sides
+    feedforward = torch.tensor([-0.3, 0.0, 0.25, 0.9, 1.7, 2.6]) * env.max_inflow / 2.0
+    td["observation"][:, index] = feedforward
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = agent.eval_policy(td.clone())["action"].squeeze(-1)
+    expected = feedforward.clamp(0.0, env.max_inflow)
+    torch.testing.assert_close(action, expected, atol=2e-4 * env.max_inflow, rtol=0.0)
+    # ... and the network's output moves the action (a feedback, not a constant).
+    with torch.no_grad():
+        network[-1].bias[0] = 0.5
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        moved = agent.eval_policy(td.clone())["action"].squeeze(-1)
+    assert (moved[2:4] > action[2:4] + 1e-3).all()
+
+
+@pytest.mark.parametrize(
+    "env_kwargs",
+    [{}, {"observer": True, "action_mode": "discrete"}],
+    ids=["no-observer", "discrete"],
+)
+def test_ppos_feedforward_without_a_steady_state_feature_is_a_config_error(env_kwargs):
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+    from rl4eng.errors import ConfigError
+
+    env = TankVaryingEnv(batch_size=2, seed=0, **env_kwargs)
+    with pytest.raises(ConfigError, match="algo.feedforward=true needs an env that observes"):
+        make_agent("ppo", env, PPOConfig(feedforward=True))
+
+
+def test_ppos_observation_norm_is_torchrls_observationnorm_with_reproducible_statistics():
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig, observation_statistics
+
+    env = TankVaryingEnv(batch_size=4, seed=3, observer=True)
+    rng = torch.get_rng_state()
+    mean, std = observation_statistics(env)
+    assert torch.equal(torch.get_rng_state(), rng)  # the global random state untouched
+    again, again_std = observation_statistics(TankVaryingEnv(batch_size=9, seed=8, observer=True))
+    assert torch.equal(mean, again) and torch.equal(std, again_std)  # the config, not the seed
+    assert mean.shape == (env.n_observations,) and (std > 0).all()
+    agent = make_agent("ppo", env, PPOConfig(obs_norm=True))
+    state = agent.state_dict()
+    torch.testing.assert_close(state["critic.module.0.norm.loc"], mean)  # checkpointed
+    td = env.reset()
+    with torch.no_grad():
+        value = agent.critic(td.clone())["state_value"]
+        expected = agent.critic.module[1]((td["observation"] - mean) / std)
+    torch.testing.assert_close(value, expected)
+
+
+def test_ppos_observation_norm_replaces_the_fixed_scale():
+    from rl4eng.agents.ppo import PPOConfig
+    from rl4eng.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"algo.obs_norm=true replaces algo.obs_scale"):
+        PPOConfig(obs_norm=True, obs_scale=[1.0])

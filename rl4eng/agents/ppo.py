@@ -6,6 +6,8 @@ way a bang-bang optimum does; for discrete actions a categorical distribution ov
 index. The critic is a ``ValueOperator`` on the same observation. Each collected batch is turned
 into advantages by ``GAE`` once, then the clipped surrogate is optimised for ``epochs`` passes of
 shuffled minibatches. Evaluation uses the distribution's deterministic action (the mode).
+With ``feedforward`` the Gaussian's location is the env's steady-state action estimate plus the
+actor network's output (:class:`FeedforwardLocation`): the network learns a feedback only.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
+from torchrl.envs import ObservationNorm
+from torchrl.envs.utils import step_mdp
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -28,9 +32,10 @@ from rl4eng.agents.base import (
     make_adam,
     set_learning_rate,
 )
+from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
 
-__all__ = ["PPOAgent", "PPOConfig"]
+__all__ = ["FeedforwardLocation", "PPOAgent", "PPOConfig"]
 
 
 @dataclasses.dataclass
@@ -60,6 +65,96 @@ class PPOConfig(AlgoConfig):
     normalize_advantage: bool = True
     #: scale applied to the observation before the networks (per feature; empty: none).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
+    #: feedforward + feedback actor (continuous actions): the policy's mean action is the env's
+    #: steady-state action estimate (``env.steady_state_action_index``) plus a learnt feedback.
+    feedforward: bool = False
+    #: standardise the observation with TorchRL's ``ObservationNorm`` in place of ``obs_scale``:
+    #: per-feature mean and std of one episode of the training plants under uniformly random
+    #: actions (:func:`observation_statistics`), fixed thereafter (and checkpointed).
+    obs_norm: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.obs_norm and self.obs_scale:
+            raise ConfigError(
+                "algo.obs_norm=true replaces algo.obs_scale: give algo.obs_scale=[] with it"
+            )
+
+
+def observation_statistics(
+    env: EngineeringEnv, *, plants: int = 256, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature mean and std of the observation over one episode of ``plants`` plants.
+
+    Run on a copy of ``env`` (:meth:`~EngineeringEnv.with_batch`, its own ``seed``) under
+    uniformly random actions from its own generator: the training env and the global random
+    state are untouched, and the same env config always gives the same statistics.
+    """
+    calibration = env.with_batch(plants, seed=seed)
+    generator = torch.Generator(device="cpu")
+    generator.manual_seed(seed)
+    spec = calibration.action_spec
+    td = calibration.reset()
+    seen = []
+    for _ in range(calibration.max_steps):
+        seen.append(td["observation"])
+        if calibration.discrete_actions:
+            action = torch.randint(calibration.n_actions, spec.shape, generator=generator)
+        else:
+            low, high = spec.space.low.cpu(), spec.space.high.cpu()
+            action = low + (high - low) * torch.rand(spec.shape, generator=generator)
+        td = step_mdp(calibration.step(td.set("action", action.to(calibration.device))))
+    observations = torch.cat(seen).reshape(-1, seen[0].shape[-1])
+    return observations.mean(0), observations.std(0)
+
+
+class StandardisedObservation(nn.Module):
+    """TorchRL's ``ObservationNorm`` (``(x - mean) / std``) on the observation tensor."""
+
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        super().__init__()
+        self.norm = ObservationNorm(
+            loc=mean, scale=std, in_keys=["observation"], standard_normal=True, eps=1e-6
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm._apply_transform(x)
+
+
+class FeedforwardLocation(nn.Module):
+    """The Gaussian's location as a feedforward plus a learnt feedback, before the squash.
+
+    ``TanhNormal`` (``tanh_loc=False``, TorchRL's default) acts deterministically with
+    ``low + (high - low) (tanh(loc) + 1) / 2``. This module adds to the network's ``loc`` the
+    pre-squash image of the observed feedforward action ``u_ff``,
+    ``atanh(2 (u_ff - low) / (high - low) - 1)``, clamped away from the bounds, so that a zero
+    feedback acts ``u_ff`` (clipped to ``[low, high]``) and the network learns only the
+    correction: a control engineer's feedforward + feedback.
+
+    Args:
+        params: maps the observation to ``(loc, scale)`` (the network and its
+            ``NormalParamExtractor``).
+        index: where the feedforward action is in the observation (unscaled, action units).
+        low: the action's lower bound.
+        high: the action's upper bound.
+    """
+
+    #: how close to +-1 the feedforward's squashed image may get (atanh(1 - 1e-4) = 4.95).
+    margin = 1e-4
+
+    def __init__(self, params: nn.Module, index: int, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.params = params
+        self.index = int(index)
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).clone())
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).clone())
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, scale = self.params(observation)
+        feedforward = observation[..., self.index : self.index + 1]
+        squashed = 2.0 * (feedforward - self.low) / (self.high - self.low) - 1.0
+        squashed = squashed.clamp(-1.0 + self.margin, 1.0 - self.margin)
+        return loc + torch.atanh(squashed), scale
 
 
 class PPOAgent(Agent):
@@ -73,6 +168,10 @@ class PPOAgent(Agent):
         n_obs = env.observation_spec["observation"].shape[-1]
         spec = env.action_spec_unbatched.to(self.device)
 
+        if cfg.obs_norm:
+            mean, std = observation_statistics(env)
+            standardise = StandardisedObservation(mean.to(self.device), std.to(self.device))
+
         def mlp(out_features: int) -> nn.Module:
             body = MLP(
                 in_features=n_obs,
@@ -81,8 +180,17 @@ class PPOAgent(Agent):
                 activation_class=nn.Tanh,
                 device=self.device,
             )
+            if cfg.obs_norm:
+                return nn.Sequential(standardise, body)
             return nn.Sequential(ObservationScale(cfg.obs_scale, env, self.device), body)
 
+        feedforward_index = env.steady_state_action_index if cfg.feedforward else None
+        if cfg.feedforward and (env.discrete_actions or feedforward_index is None):
+            raise ConfigError(
+                f"algo.feedforward=true needs an env that observes its steady-state action, "
+                f"which env={env.name} here does not: use env.observer=true (continuous actions) "
+                "or algo.feedforward=false"
+            )
         if env.discrete_actions:
             logits = TensorDictModule(
                 mlp(env.n_actions), in_keys=["observation"], out_keys=["logits"]
@@ -96,8 +204,13 @@ class PPOAgent(Agent):
             )
         else:
             n_act = spec.shape[-1]
+            network: nn.Module = nn.Sequential(mlp(2 * n_act), NormalParamExtractor())
+            if feedforward_index is not None:
+                network = FeedforwardLocation(
+                    network, feedforward_index, spec.space.low, spec.space.high
+                )
             params = TensorDictModule(
-                nn.Sequential(mlp(2 * n_act), NormalParamExtractor()),
+                network,
                 in_keys=["observation"],
                 out_keys=["loc", "scale"],
             )

@@ -135,6 +135,15 @@ class EngineeringEnv(EnvBase):
 
     # ------------------------------------------------------------------ helpers
     @property
+    def steady_state_action_index(self) -> int | None:
+        """Where in ``observation`` the env puts the action that holds the plant at its target.
+
+        The feedforward an agent's ``feedforward`` option adds its learnt feedback to (in the
+        action's units); ``None`` (this default): the env observes no such estimate.
+        """
+        return None
+
+    @property
     def n_states(self) -> int:
         """Number of values of the discrete ``state`` index."""
         return int(self.observation_spec["state"].space.n)

@@ -361,6 +361,14 @@ class TankLevelEnv(EngineeringEnv):
         extra = (3 if self.observer else 0) + (4 if self.oracle_observation else 0)
         return 3 + 2 * self.history_length + extra
 
+    @property
+    def steady_state_action_index(self) -> int | None:
+        """The observer's steady-state inflow (m^3/s) in ``observation``; ``None`` without the
+        observer (or with discrete actions, which have no inflow to add a feedback to)."""
+        if not self.observer or self.action_mode != "continuous":
+            return None
+        return 3 + 2 * self.history_length + 2
+
     def _make_specs(self) -> None:
         b = self.batch_size
         self.observation_spec = Composite(
