@@ -452,3 +452,21 @@ def test_ppos_observation_norm_replaces_the_fixed_scale():
 
     with pytest.raises(ConfigError, match=r"algo.obs_norm=true replaces algo.obs_scale"):
         PPOConfig(obs_norm=True, obs_scale=[1.0])
+
+
+@pytest.mark.parametrize("state_independent", [False, True])
+def test_ppos_initial_action_std_is_the_std_at_a_zero_network_output(state_independent):
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+
+    env = TankVaryingEnv(batch_size=3, seed=1, observer=True)
+    cfg = PPOConfig(initial_action_std=0.3, state_independent_std=state_independent)
+    agent = make_agent("ppo", env, cfg)
+    network = agent.eval_policy.module[0].module[0][1]  # the MLP after the scale
+    with torch.no_grad():
+        network[-1].weight.zero_()
+        network[-1].bias.zero_()
+        std = agent.eval_policy.module[0](env.reset())["scale"]
+    torch.testing.assert_close(std, torch.full((3, 1), 0.3))
+    learnt = [key for key in agent.state_dict() if "state_independent_scale" in key]
+    assert bool(learnt) == state_independent

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.envs import ObservationNorm
 from torchrl.envs.utils import step_mdp
@@ -72,6 +72,12 @@ class PPOConfig(AlgoConfig):
     #: per-feature mean and std of one episode of the training plants under uniformly random
     #: actions (:func:`observation_statistics`), fixed thereafter (and checkpointed).
     obs_norm: bool = False
+    #: continuous actions: the std of the Gaussian before the squash (pre-tanh units, 1: the
+    #: action's half range) at a zero network output, i.e. at the start of training.
+    initial_action_std: float = 1.0
+    #: continuous actions: one learnt std for every state (TensorDict's
+    #: ``AddStateIndependentNormalScale``) rather than a second output of the actor network.
+    state_independent_std: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -204,7 +210,16 @@ class PPOAgent(Agent):
             )
         else:
             n_act = spec.shape[-1]
-            network: nn.Module = nn.Sequential(mlp(2 * n_act), NormalParamExtractor())
+            # softplus shifted to give initial_action_std at a zero input (1.0: TorchRL's default).
+            std_mapping = f"biased_softplus_{cfg.initial_action_std}"
+            if cfg.state_independent_std:
+                head = AddStateIndependentNormalScale(
+                    n_act, scale_mapping=std_mapping, device=self.device
+                )
+                network: nn.Module = nn.Sequential(mlp(n_act), head)
+            else:
+                head = NormalParamExtractor(scale_mapping=std_mapping)
+                network = nn.Sequential(mlp(2 * n_act), head)
             if feedforward_index is not None:
                 network = FeedforwardLocation(
                     network, feedforward_index, spec.space.low, spec.space.high
