@@ -470,3 +470,37 @@ def test_ppos_initial_action_std_is_the_std_at_a_zero_network_output(state_indep
     torch.testing.assert_close(std, torch.full((3, 1), 0.3))
     learnt = [key for key in agent.state_dict() if "state_independent_scale" in key]
     assert bool(learnt) == state_independent
+
+
+def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_its_weights():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+
+    env = TankVaryingEnv(batch_size=5, seed=4, observer=True)
+    td = env.reset()
+    error = env.tracking_error_index
+    level, _ = env.observer_state.unbind(-1)
+    torch.testing.assert_close(td["observation"][..., error], level - td["setpoint"][..., 0])
+    agent = make_agent("ppo", env, PPOConfig(feedforward=True, error_gain_feedback=True))
+    feedforward = torch.tensor([0.2, 0.7, 1.0, 1.3, 1.8])
+    td["observation"][:, env.steady_state_action_index] = feedforward
+    td["observation"][:, error] = 0.0  # at the setpoint: no feedback, the untrained weights
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = agent.eval_policy(td.clone())["action"].squeeze(-1)
+        torch.testing.assert_close(action, feedforward)
+        td["observation"][:, error] = 0.5  # off it: the learnt gain acts
+        moved = agent.eval_policy(td.clone())["action"].squeeze(-1)
+    assert (moved - feedforward).abs().min() > 1e-4
+    assert TankVaryingEnv(batch_size=2, seed=0).tracking_error_index is None
+
+
+def test_ppos_error_gain_feedback_needs_the_feedforward():
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+    from rl4eng.errors import ConfigError
+
+    env = TankVaryingEnv(batch_size=2, seed=0, observer=True)
+    with pytest.raises(ConfigError, match="algo.error_gain_feedback=true needs algo.feedforward"):
+        make_agent("ppo", env, PPOConfig(error_gain_feedback=True))

@@ -68,6 +68,10 @@ class PPOConfig(AlgoConfig):
     #: feedforward + feedback actor (continuous actions): the policy's mean action is the env's
     #: steady-state action estimate (``env.steady_state_action_index``) plus a learnt feedback.
     feedforward: bool = False
+    #: with ``feedforward``: the feedback is the env's filtered tracking error times a learnt,
+    #: state-dependent gain (``env.tracking_error_index``), zero at the setpoint by construction,
+    #: so that the steady state is the feedforward's (offset-free where that estimate is).
+    error_gain_feedback: bool = False
     #: standardise the observation with TorchRL's ``ObservationNorm`` in place of ``obs_scale``:
     #: per-feature mean and std of one episode of the training plants under uniformly random
     #: actions (:func:`observation_statistics`), fixed thereafter (and checkpointed).
@@ -78,6 +82,9 @@ class PPOConfig(AlgoConfig):
     #: continuous actions: one learnt std for every state (TensorDict's
     #: ``AddStateIndependentNormalScale``) rather than a second output of the actor network.
     state_independent_std: bool = False
+    #: the factor on the rewards the critic learns and GAE sees (the returns it reports stay as
+    #: they are); with normalised advantages it changes only the critic's value targets.
+    reward_scale: float = 1.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -135,7 +142,9 @@ class FeedforwardLocation(nn.Module):
     pre-squash image of the observed feedforward action ``u_ff``,
     ``atanh(2 (u_ff - low) / (high - low) - 1)``, clamped away from the bounds, so that a zero
     feedback acts ``u_ff`` (clipped to ``[low, high]``) and the network learns only the
-    correction: a control engineer's feedforward + feedback.
+    correction: a control engineer's feedforward + feedback. With ``error_index`` the feedback is
+    ``error * gain(observation)``, the network's output a state-dependent gain on the observed
+    tracking error: zero at the setpoint whatever the weights.
 
     Args:
         params: maps the observation to ``(loc, scale)`` (the network and its
@@ -143,20 +152,32 @@ class FeedforwardLocation(nn.Module):
         index: where the feedforward action is in the observation (unscaled, action units).
         low: the action's lower bound.
         high: the action's upper bound.
+        error_index: where the tracking error is in the observation (unscaled); ``None``: the
+            network's output is the feedback itself.
     """
 
     #: how close to +-1 the feedforward's squashed image may get (atanh(1 - 1e-4) = 4.95).
     margin = 1e-4
 
-    def __init__(self, params: nn.Module, index: int, low: torch.Tensor, high: torch.Tensor):
+    def __init__(
+        self,
+        params: nn.Module,
+        index: int,
+        low: torch.Tensor,
+        high: torch.Tensor,
+        error_index: int | None = None,
+    ):
         super().__init__()
         self.params = params
         self.index = int(index)
+        self.error_index = error_index
         self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).clone())
         self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).clone())
 
     def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, scale = self.params(observation)
+        if self.error_index is not None:
+            loc = loc * observation[..., self.error_index : self.error_index + 1]
         feedforward = observation[..., self.index : self.index + 1]
         squashed = 2.0 * (feedforward - self.low) / (self.high - self.low) - 1.0
         squashed = squashed.clamp(-1.0 + self.margin, 1.0 - self.margin)
@@ -197,6 +218,13 @@ class PPOAgent(Agent):
                 f"which env={env.name} here does not: use env.observer=true (continuous actions) "
                 "or algo.feedforward=false"
             )
+        error_index = env.tracking_error_index if cfg.error_gain_feedback else None
+        if cfg.error_gain_feedback and (feedforward_index is None or error_index is None):
+            raise ConfigError(
+                "algo.error_gain_feedback=true needs algo.feedforward=true and an env that "
+                f"observes its tracking error, which env={env.name} here does not: use "
+                "env.observer=true with algo.feedforward=true, or algo.error_gain_feedback=false"
+            )
         if env.discrete_actions:
             logits = TensorDictModule(
                 mlp(env.n_actions), in_keys=["observation"], out_keys=["logits"]
@@ -222,7 +250,7 @@ class PPOAgent(Agent):
                 network = nn.Sequential(mlp(2 * n_act), head)
             if feedforward_index is not None:
                 network = FeedforwardLocation(
-                    network, feedforward_index, spec.space.low, spec.space.high
+                    network, feedforward_index, spec.space.low, spec.space.high, error_index
                 )
             params = TensorDictModule(
                 network,
@@ -244,6 +272,8 @@ class PPOAgent(Agent):
         self.advantage = GAE(
             gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.critic, average_gae=False
         )
+        if cfg.reward_scale != 1.0:
+            self.advantage.set_keys(reward="scaled_reward")
         self.loss = ClipPPOLoss(
             self.eval_policy,
             self.critic,
@@ -263,6 +293,8 @@ class PPOAgent(Agent):
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         cfg = self.cfg
         lr = set_learning_rate(self.optimizer, cfg.lr, cfg.lr_end, cfg.total_frames, frames)
+        if cfg.reward_scale != 1.0:  # a new entry: the trainer reads the rewards afterwards
+            batch.set(("next", "scaled_reward"), batch["next", "reward"] * cfg.reward_scale)
         with torch.no_grad():
             self.advantage(batch)
         # Only the entries the loss reads; each epoch gathers them once in a shuffled order and

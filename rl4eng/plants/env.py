@@ -144,6 +144,12 @@ class EngineeringEnv(EnvBase):
         return None
 
     @property
+    def tracking_error_index(self) -> int | None:
+        """Where in ``observation`` the env puts its (filtered) tracking error, the quantity a
+        feedback acts on (``None``, this default: none)."""
+        return None
+
+    @property
     def n_states(self) -> int:
         """Number of values of the discrete ``state`` index."""
         return int(self.observation_spec["state"].space.n)

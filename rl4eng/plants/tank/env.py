@@ -369,6 +369,13 @@ class TankLevelEnv(EngineeringEnv):
             return None
         return 3 + 2 * self.history_length + 2
 
+    @property
+    def tracking_error_index(self) -> int | None:
+        """The observer's filtered level - setpoint (m) in ``observation``; ``None`` without it."""
+        if not self.observer:
+            return None
+        return 3 + 2 * self.history_length
+
     def _make_specs(self) -> None:
         b = self.batch_size
         self.observation_spec = Composite(
