@@ -504,3 +504,20 @@ def test_ppos_error_gain_feedback_needs_the_feedforward():
     env = TankVaryingEnv(batch_size=2, seed=0, observer=True)
     with pytest.raises(ConfigError, match="algo.error_gain_feedback=true needs algo.feedforward"):
         make_agent("ppo", env, PPOConfig(error_gain_feedback=True))
+
+
+def test_ppos_reward_scale_feeds_gae_a_scaled_copy_and_leaves_the_rewards_alone():
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+
+    env = TankVaryingEnv(batch_size=4, seed=6, observer=True)
+    cfg = PPOConfig(reward_scale=0.1, epochs=1, minibatch_size=8, total_frames=16)
+    agent = make_agent("ppo", env, cfg)
+    assert agent.advantage.tensor_keys.reward == "scaled_reward"
+    with torch.no_grad():
+        batch = env.rollout(4, agent.collection_policy)
+    reward = batch["next", "reward"].clone()
+    agent.update(batch, 16)
+    assert torch.equal(batch["next", "reward"], reward)  # what the trainer's returns read
+    torch.testing.assert_close(batch["next", "scaled_reward"], 0.1 * reward)
+    assert make_agent("ppo", env, PPOConfig()).advantage.tensor_keys.reward == "reward"
