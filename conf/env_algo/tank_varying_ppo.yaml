@@ -10,10 +10,17 @@
 # Seeds 0-4 on the validation draws (mpc 0.866, pid_tuned 0.804 there):
 #   without the observer, 1,024,000 frames, no gradient clipping 0.827 (0.818-0.839);
 #   observer 0.835 (0.787-0.853); observer + max_grad_norm 0.5 0.839 (0.827-0.851);
-#   observer + max_grad_norm 0.5, 768,000 frames (this) 0.833 (0.811-0.857), a quarter less time.
+#   observer + max_grad_norm 0.5, 768,000 frames 0.833 (0.811-0.857), a quarter less time;
+#   + the feedforward actor (algo.feedforward: mean inflow = the observer's steady-state inflow +
+#     a learnt feedback) 0.840 (0.800-0.854); + that feedback as the filtered error x a learnt
+#     gain (algo.error_gain_feedback: offset-free by construction; this) 0.868 (0.864-0.870).
+# The actor needs the observer (env.observer=false: also give algo.feedforward=false
+# algo.error_gain_feedback=false and an algo.obs_scale of 11 entries).
 env:
   observer: true
 algo:
+  feedforward: true
+  error_gain_feedback: true
   total_frames: 768000
   num_envs: 256
   steps_per_batch: 100
