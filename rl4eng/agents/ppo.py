@@ -7,7 +7,9 @@ index. The critic is a ``ValueOperator`` on the same observation. Each collected
 into advantages by ``GAE`` once, then the clipped surrogate is optimised for ``epochs`` passes of
 shuffled minibatches. Evaluation uses the distribution's deterministic action (the mode).
 With ``feedforward`` the Gaussian's location is the env's steady-state action estimate plus the
-actor network's output (:class:`FeedforwardLocation`): the network learns a feedback only.
+actor network's output (:class:`FeedforwardLocation`): the network learns a feedback only; with
+``error_gain_feedback`` also that feedback is the tracking error times the network's output, a
+learnt gain, zero at the setpoint (the steady state is the feedforward's).
 """
 
 from __future__ import annotations
@@ -195,6 +197,20 @@ class PPOAgent(Agent):
         n_obs = env.observation_spec["observation"].shape[-1]
         spec = env.action_spec_unbatched.to(self.device)
 
+        feedforward_index = env.steady_state_action_index if cfg.feedforward else None
+        if cfg.feedforward and (env.discrete_actions or feedforward_index is None):
+            raise ConfigError(
+                "algo.feedforward=true needs an env that observes its steady-state action, "
+                f"which env={env.name} here does not: use env.observer=true (continuous actions) "
+                "or algo.feedforward=false"
+            )
+        error_index = env.tracking_error_index if cfg.error_gain_feedback else None
+        if cfg.error_gain_feedback and (feedforward_index is None or error_index is None):
+            raise ConfigError(
+                "algo.error_gain_feedback=true needs algo.feedforward=true and an env that "
+                f"observes its tracking error, which env={env.name} here does not: use "
+                "env.observer=true with algo.feedforward=true, or algo.error_gain_feedback=false"
+            )
         if cfg.obs_norm:
             mean, std = observation_statistics(env)
             standardise = StandardisedObservation(mean.to(self.device), std.to(self.device))
@@ -211,20 +227,6 @@ class PPOAgent(Agent):
                 return nn.Sequential(standardise, body)
             return nn.Sequential(ObservationScale(cfg.obs_scale, env, self.device), body)
 
-        feedforward_index = env.steady_state_action_index if cfg.feedforward else None
-        if cfg.feedforward and (env.discrete_actions or feedforward_index is None):
-            raise ConfigError(
-                f"algo.feedforward=true needs an env that observes its steady-state action, "
-                f"which env={env.name} here does not: use env.observer=true (continuous actions) "
-                "or algo.feedforward=false"
-            )
-        error_index = env.tracking_error_index if cfg.error_gain_feedback else None
-        if cfg.error_gain_feedback and (feedforward_index is None or error_index is None):
-            raise ConfigError(
-                "algo.error_gain_feedback=true needs algo.feedforward=true and an env that "
-                f"observes its tracking error, which env={env.name} here does not: use "
-                "env.observer=true with algo.feedforward=true, or algo.error_gain_feedback=false"
-            )
         if env.discrete_actions:
             logits = TensorDictModule(
                 mlp(env.n_actions), in_keys=["observation"], out_keys=["logits"]
