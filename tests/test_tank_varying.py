@@ -3,6 +3,8 @@ per-plant optimum and the config of ``env=tank_varying``."""
 
 from __future__ import annotations
 
+import io
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -521,3 +523,31 @@ def test_ppos_reward_scale_feeds_gae_a_scaled_copy_and_leaves_the_rewards_alone(
     assert torch.equal(batch["next", "reward"], reward)  # what the trainer's returns read
     torch.testing.assert_close(batch["next", "scaled_reward"], 0.1 * reward)
     assert make_agent("ppo", env, PPOConfig()).advantage.tensor_keys.reward == "reward"
+
+
+def test_ppos_feedforward_agent_restored_from_its_state_learns_exactly_as_the_original():
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+
+    env = TankVaryingEnv(batch_size=4, seed=9, observer=True)
+    cfg = PPOConfig(feedforward=True, error_gain_feedback=True, epochs=2, minibatch_size=8)
+    torch.manual_seed(0)
+    original = make_agent("ppo", env, cfg)
+    with torch.no_grad():
+        first = env.rollout(4, original.collection_policy)
+    original.update(first, 16)
+    torch.manual_seed(1)  # other initial weights: everything must come from the state
+    restored = make_agent("ppo", env, cfg)
+    saved = io.BytesIO()  # through bytes, as a checkpoint: no tensor shared with the original
+    torch.save({"agent": original.state_dict(), "extra": original.extra_state()}, saved)
+    saved.seek(0)
+    payload = torch.load(saved, weights_only=True)
+    restored.load_state_dict(payload["agent"])
+    restored.load_extra_state(payload["extra"])
+    with torch.no_grad():
+        batch = env.rollout(4, original.collection_policy)
+    original.update(batch.clone(), 32)
+    restored.update(batch.clone(), 32)
+    learnt = restored.state_dict()
+    for name, value in original.state_dict().items():
+        assert torch.equal(value, learnt[name]), name
