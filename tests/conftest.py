@@ -18,6 +18,21 @@ def assert_one_line_error(err: str, *named: str) -> None:
         assert part in err, (part, err)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def sb3_logs_in_tmp(tmp_path_factory):
+    """SB3's learn() in a test (as a user calls it) makes an empty ``SB3-<date>`` folder for its
+    default logger: in the session's temporary folder, not the machine's /tmp."""
+    import os
+
+    previous = os.environ.get("SB3_LOGDIR")
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3_logs"))
+    yield
+    if previous is None:
+        os.environ.pop("SB3_LOGDIR", None)
+    else:
+        os.environ["SB3_LOGDIR"] = previous
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """One torch thread for a module's tests (the CI machine's cores are shared); restored after.

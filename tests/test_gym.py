@@ -355,3 +355,18 @@ def test_the_ids_import_rl4eng_registers_are_the_plants_declared_ones(gymnasium)
         # the light list in rl4eng/__init__.py names no other id for a plant than it declares
         assert {i for i, n in GYM_IDS.items() if n == plant.name} == {plant.gym_id}, plant.name
         assert plant.gym_id in gymnasium.registry
+
+
+@pytest.mark.slow
+def test_bench_training_leaves_nothing_in_the_temp_directory(sb3, tmp_path, monkeypatch):
+    # SB3's default logger makes tempdir/SB3-<date> on every learn(); the bench gives its model a
+    # logger of no outputs instead.
+    import tempfile
+
+    from rl4eng.bench.sb3 import train_agent
+
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    model, train, _ = train_agent(AGENTS["sb3_dqn"], 0, timesteps=64)
+    assert train["frames"] >= 64 and model.num_timesteps >= 64
+    assert list(tmp_path.iterdir()) == []

@@ -221,6 +221,12 @@ def train_agent(
     model = getattr(sb3, agent.sb3_class)(
         policy_name, env, seed=int(seed), device="cpu", verbose=0, **hyper
     )
+    # SB3's learn() otherwise configures a logger that makes an empty folder in the system temp
+    # directory (tempdir/SB3-<date>) on every call, even with verbose=0 and nothing to write: a
+    # logger of no outputs instead (this bench records its own history below).
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
     history: list[dict[str, Any]] = []
     episodes = 0
     next_eval = eval_interval
