@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -9,6 +10,9 @@ import pytest
 import torch
 from helpers import drive
 
+from rl4eng.agents.dqn import DQNAgent, DQNConfig
+from rl4eng.checkpoint import restore_agent
+from rl4eng.errors import ConfigError
 from rl4eng.evaluate import evaluate, reference_policies
 from rl4eng.plants import get_plant
 from rl4eng.plants.battery.env import battery_dynamics
@@ -371,6 +375,55 @@ def test_plan_network_in_past_mode_plans_on_the_ridge_forecast_with_or_without_i
     obs_a, obs_b = shown.reset()["observation"], hidden.reset()["observation"]
     torch.testing.assert_close(a.plan_value(obs_a), b.plan_value(obs_b))
     assert a(obs_a).shape == (4, 3)
+
+
+def test_plan_correction_starts_at_zero_so_the_untrained_network_is_the_plan():
+    env, obs, _ = _plan_case({}, hours_left=100)
+    plan = env.afterstate_q_network([16], plan=True)
+    corrected = env.afterstate_q_network([16], plan=True, correction=True)
+    for p in plan.value.parameters():  # a learnt terminal value, not the zero start
+        torch.nn.init.normal_(p, std=0.3)
+    missing, unexpected = corrected.load_state_dict(plan.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("correction.") for k in missing)
+    torch.testing.assert_close(corrected(obs), plan(obs), rtol=0.0, atol=0.0)
+    assert "correction.0.weight" not in plan.state_dict()  # the plan alone keeps its checkpoints
+    # once learnt, the correction moves each action's value by m * A_a + s * B_a
+    torch.nn.init.normal_(corrected.correction[-1].weight, std=0.1)
+    shift = corrected(obs) - plan(obs)
+    assert shift.abs().min() > 0
+    torch.testing.assert_close(shift, corrected.correction_value(obs, plan(obs)))
+    # and its gradient reaches the correction, none of it through the plan's action values
+    corrected.correction_value(obs, plan(obs).detach().requires_grad_()).sum().backward()
+    assert corrected.correction[-1].weight.grad.abs().sum() > 0
+
+
+def test_plan_correction_agent_round_trips_through_a_checkpoint(tmp_path):
+    env = BatteryMarketEnv(batch_size=4, seed=5, reward="savings", price_info="day_ahead")
+    cfg = DQNConfig(
+        hidden=[16],
+        buffer_size=64,
+        afterstate=True,
+        afterstate_plan=True,
+        gamma=1.0,
+        afterstate_plan_correction=True,
+    )
+    agent = DQNAgent(env, cfg, device="cpu")
+    network = agent.eval_policy.module[0].module
+    torch.nn.init.normal_(network.correction[-1].weight, std=0.1)
+    torch.save(
+        {"algo": "dqn", "agent": agent.state_dict(), "extra": agent.extra_state()},
+        tmp_path / "agent.pt",
+    )
+    payload = torch.load(tmp_path / "agent.pt", weights_only=True)
+    fresh = DQNAgent(env, cfg, device="cpu")
+    obs = env.reset()["observation"]
+    assert not torch.equal(fresh.eval_policy.module[0].module(obs), network(obs))
+    restore_agent(fresh, payload)
+    torch.testing.assert_close(fresh.eval_policy.module[0].module(obs), network(obs))
+    # a plan-only agent has no correction to load it into
+    plain = DQNAgent(env, dataclasses.replace(cfg, afterstate_plan_correction=False), device="cpu")
+    with pytest.raises(ConfigError, match="does not fit algo=dqn"):
+        restore_agent(plain, payload)
 
 
 # ------------------------------------------------------------------ the exact optimum

@@ -10,6 +10,7 @@ from torchrl.modules.models.models import DuelingMlpDQNet
 
 from rl4eng.agents.base import IncompatibleEnv
 from rl4eng.agents.dqn import DQNAgent, DQNConfig
+from rl4eng.errors import ConfigError
 from rl4eng.plants.battery.env import BatteryEnv
 
 #: one torch thread per module (tests/conftest.py): the cores are shared.
@@ -80,6 +81,11 @@ def test_afterstate_network_is_refused_where_the_plant_has_none():
 def test_afterstate_plan_without_the_afterstate_network_is_refused():
     with pytest.raises(ValueError, match="algo.afterstate_plan=true needs algo.afterstate=true"):
         DQNAgent(BatteryEnv(batch_size=1), DQNConfig(afterstate_plan=True), device="cpu")
+
+
+def test_plan_correction_without_the_plan_network_is_refused():
+    with pytest.raises(ConfigError, match="needs algo.afterstate_plan=true: add it"):
+        DQNConfig(afterstate=True, afterstate_plan_correction=True)
 
 
 def test_n_steps_below_one_is_refused():

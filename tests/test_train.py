@@ -317,6 +317,10 @@ def in_process_cli(run_main):
         (["eval.episodes=0"], "eval.episodes"),
         (["env=tank", "algo=dqn", "env.action_mode=continuous"], "env.action_mode"),
         (["env=tank", "algo=ppo", "eval.start={level:11}"], "level=11 is out of range"),
+        (
+            ["env=battery_market", "algo=dqn", "algo.afterstate_plan_correction=true"],
+            "algo.afterstate_plan_correction=true needs algo.afterstate_plan=true",
+        ),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,
 )

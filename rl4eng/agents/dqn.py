@@ -91,6 +91,9 @@ class DQNConfig(AlgoConfig):
     #: with ``afterstate``: the value after the action is the exact DP over the next hours'
     #: prices the observation holds plus a learnt terminal value (the plant's network).
     afterstate_plan: bool = False
+    #: with ``afterstate_plan``: add a learnt per-action correction to the plan's action values
+    #: (an MLP of the observation and the plan's action values, zero at the start).
+    afterstate_plan_correction: bool = False
     #: scale applied to the observation before the network (per feature; empty: none, and no
     #: scaling layer, as the chapter plants' DQN has; not with ``afterstate``, which reads the
     #: observation's physical units).
@@ -100,6 +103,10 @@ class DQNConfig(AlgoConfig):
         super().__post_init__()
         if self.afterstate_plan and not self.afterstate:
             raise ConfigError("algo.afterstate_plan=true needs algo.afterstate=true: add it")
+        if self.afterstate_plan_correction and not self.afterstate_plan:
+            raise ConfigError(
+                "algo.afterstate_plan_correction=true needs algo.afterstate_plan=true: add it"
+            )
 
 
 class DQNAgent(Agent):
@@ -120,11 +127,15 @@ class DQNAgent(Agent):
                     f"algo.afterstate=true needs a plant that builds an afterstate network "
                     f"(battery_market does); env {env.name!r} does not: drop algo.afterstate"
                 )
+            plan = {}
+            if cfg.afterstate_plan:
+                plan = {"plan": True, "discount": cfg.gamma}
+                if (
+                    cfg.afterstate_plan_correction
+                ):  # only then: other plants' builders need not know it
+                    plan["correction"] = True
             network = build(
-                list(cfg.hidden),
-                segments=cfg.afterstate_segments,
-                device=self.device,
-                **({"plan": True, "discount": cfg.gamma} if cfg.afterstate_plan else {}),
+                list(cfg.hidden), segments=cfg.afterstate_segments, device=self.device, **plan
             )
         elif cfg.dueling:
             hidden = list(cfg.hidden)

@@ -22,6 +22,13 @@ learnt value of the charge left at the end of that horizon (piecewise linear in 
 an MLP of the observation, in units of the recent price level and spread). The DP and the MPC
 are the same; what RL adds is the worth of the energy left when the horizon ends, which the MPC
 counts as nothing.
+
+``correction=True`` (``algo.afterstate_plan_correction=true``) adds a learnt per-action
+correction to the plan: ``Q(s, a) = Q_plan(s, a) + C(s, a)``, ``C`` an MLP of the observation
+and of the plan's own action values (each action's gap to the plan's best, in units of the
+recent spread), in units of the recent price level and spread. What a point forecast gets wrong
+inside the horizon (its uncertainty) the terminal value cannot learn; ``C`` may. Its last layer
+starts at zero, so the untrained network is the plan.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from torch import nn
 from torchrl.modules import MLP
 
 from rl4eng.plants.battery.env import battery_dynamics
+from rl4eng.plants.battery_market.forecast import MIN_SPREAD
 from rl4eng.plants.battery_market.optimal import ChargeLattice, backward_induction
 
 __all__ = ["AfterstateQNet", "PlanAfterstateQNet"]
@@ -182,6 +190,8 @@ class PlanAfterstateQNet(AfterstateQNet):
         episode_hours: hours per episode.
         segments: segments of the learnt terminal value (> 0).
         discount: DQN's gamma.
+        correction: add the learnt per-action correction ``C(s, a)`` (an MLP of ``hidden``
+            on the observation and the plan's action-value gaps; zero at the start).
     """
 
     def __init__(
@@ -196,6 +206,7 @@ class PlanAfterstateQNet(AfterstateQNet):
         segments: int = 10,
         discount: float = 1.0,
         forecaster=None,
+        correction: bool = False,
         device=None,
         **kwargs,
     ) -> None:
@@ -230,6 +241,20 @@ class PlanAfterstateQNet(AfterstateQNet):
         # The untrained network is the MPC over the horizon (energy left at its end worth 0).
         nn.init.zeros_(self.value[-1].weight)
         nn.init.zeros_(self.value[-1].bias)
+        #: the learnt per-action correction of the plan (None: the plan alone, and a state_dict
+        #: without it, as before the option).
+        self.correction: nn.Module | None = None
+        if correction:
+            self.correction = MLP(
+                in_features=n_observations + 3,
+                out_features=2 * 3,
+                num_cells=list(hidden),
+                activation_class=nn.ReLU,
+                device=device,
+            )
+            # zero at the start: the untrained network is the plan
+            nn.init.zeros_(self.correction[-1].weight)
+            nn.init.zeros_(self.correction[-1].bias)
 
     def terminal_value(self, observation: torch.Tensor) -> torch.Tensor:
         """The learnt value ($) of each lattice charge at the horizon's end, ``(..., S)``."""
@@ -301,3 +326,22 @@ class PlanAfterstateQNet(AfterstateQNet):
         share = ((after - c0) / (c1 - c0)).clamp(0.0, 1.0)
         v0, v1 = value.gather(-1, left), value.gather(-1, right)
         return self.discount * torch.lerp(v0, v1, share)
+
+    def correction_value(self, observation: torch.Tensor, plan_q: torch.Tensor) -> torch.Tensor:
+        """``C(s, a)`` ($) for the three actions: ``m * A_a + s * B_a``, ``(..., 3)``.
+
+        ``A`` and ``B`` are the correction MLP's outputs on the observation and the plan's gap of
+        each action to its best action over the spread ``s`` (how sure the plan is; no gradient
+        flows into the plan through them); ``m`` and ``s`` ($/kWh) scale them like ``W``.
+        """
+        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
+        spread = level[..., 1:].clamp(min=MIN_SPREAD)
+        gap = ((plan_q - plan_q.amax(-1, keepdim=True)) / spread).detach().clamp(-10.0, 10.0)
+        out = self.correction(torch.cat([observation, gap], dim=-1)).unflatten(-1, (2, 3))
+        return (out * level.unsqueeze(-1)).sum(-2)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        plan_q = super().forward(observation)
+        if self.correction is None:
+            return plan_q
+        return plan_q + self.correction_value(observation, plan_q)

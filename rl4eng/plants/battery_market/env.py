@@ -431,6 +431,7 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         segments: int = 0,
         plan: bool = False,
         discount: float = 1.0,
+        correction: bool = False,
         device=None,
     ) -> AfterstateQNet:
         """DQN's ``algo.afterstate=true`` network on this observation (``reward=savings`` only:
@@ -441,7 +442,8 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         ``past``: the ridge forecast of 23 h that ``mpc_forecast`` plans on, read from the
         observation with ``forecast_features=true``, else computed from it) plus a
         learnt terminal value over ``segments`` (0: 10) parts of the capacity, discounted by
-        ``discount`` (DQN's gamma) per hour.
+        ``discount`` (DQN's gamma) per hour; ``correction`` (``algo.afterstate_plan_correction
+        =true``): plus a learnt per-action correction of the plan, zero at the start.
         """
         if self.reward != "savings":
             raise ValueError(
@@ -481,6 +483,7 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
             segments=segments or 10,
             discount=discount,
             forecaster=forecaster,
+            correction=correction,
             **physics,
         )
 
