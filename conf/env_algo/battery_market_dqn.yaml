@@ -7,6 +7,8 @@
 # (DQN learning the terminal value of a 24 h plan, i.e. an MPC with a TD-learnt terminal value)
 # scores what its untrained start, the plan alone, scores: the learning adds nothing measurable,
 # so it answers nothing about RL (README "Real markets" reports it as its own row).
+# A learnt per-action correction on top (algo.afterstate_plan_correction=true) gained less on
+# validation than the seeds' spread: docs/tuning.md, battery_market.
 env:
   reward: savings
 # the replay buffer is most of a checkpoint (150 MB): one at the end, not one per evaluation
