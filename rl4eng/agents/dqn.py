@@ -130,9 +130,8 @@ class DQNAgent(Agent):
             plan = {}
             if cfg.afterstate_plan:
                 plan = {"plan": True, "discount": cfg.gamma}
-                if (
-                    cfg.afterstate_plan_correction
-                ):  # only then: other plants' builders need not know it
+                # passed only when set: a builder without the option need not know it
+                if cfg.afterstate_plan_correction:
                     plan["correction"] = True
             network = build(
                 list(cfg.hidden), segments=cfg.afterstate_segments, device=self.device, **plan
