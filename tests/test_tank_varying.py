@@ -508,6 +508,42 @@ def test_ppos_error_gain_feedback_needs_the_feedforward():
         make_agent("ppo", env, PPOConfig(error_gain_feedback=True))
 
 
+def test_ppos_corrective_gain_acts_against_the_error_whatever_its_weights():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+
+    env = TankVaryingEnv(batch_size=6, seed=4, observer=True)
+    td = env.reset()
+    error = env.tracking_error_index
+    cfg = PPOConfig(feedforward=True, error_gain_feedback=True, corrective_gain=True)
+    torch.manual_seed(3)
+    agent = make_agent("ppo", env, cfg)
+    with torch.no_grad():  # large random weights: a free gain would take either sign
+        for parameter in agent.eval_policy.parameters():
+            parameter.normal_(0.0, 3.0)
+    td["observation"][:, env.steady_state_action_index] = 1.0  # mid-range feedforward
+    errors = torch.tensor([-4.0, -1.0, -0.1, 0.1, 1.0, 4.0])
+    td["observation"][:, error] = errors
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = agent.eval_policy(td.clone())["action"].squeeze(-1)
+        td["observation"][:, error] = 0.0
+        at_setpoint = agent.eval_policy(td.clone())["action"].squeeze(-1)
+    assert (action[errors < 0] >= 1.0).all() and (action[errors > 0] <= 1.0).all()
+    torch.testing.assert_close(at_setpoint, torch.ones(6))
+
+
+def test_ppos_corrective_gain_needs_the_error_gain_feedback():
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.ppo import PPOConfig
+    from rl4eng.errors import ConfigError
+
+    env = TankVaryingEnv(batch_size=2, seed=0, observer=True)
+    with pytest.raises(ConfigError, match="algo.corrective_gain=true constrains the error gain"):
+        make_agent("ppo", env, PPOConfig(feedforward=True, corrective_gain=True))
+
+
 def test_ppos_reward_scale_feeds_gae_a_scaled_copy_and_leaves_the_rewards_alone():
     from rl4eng.agents import make_agent
     from rl4eng.agents.ppo import PPOConfig

@@ -74,6 +74,10 @@ class PPOConfig(AlgoConfig):
     #: state-dependent gain (``env.tracking_error_index``), zero at the setpoint by construction,
     #: so that the steady state is the feedforward's (offset-free where that estimate is).
     error_gain_feedback: bool = False
+    #: with ``error_gain_feedback``: the gain is ``softplus`` of the network's output, so the
+    #: feedback always acts against the error (the env's error is measured - setpoint: a positive
+    #: error lowers the action) and no weights can turn it into a positive feedback.
+    corrective_gain: bool = False
     #: standardise the observation with TorchRL's ``ObservationNorm`` in place of ``obs_scale``:
     #: per-feature mean and std of one episode of the training plants under uniformly random
     #: actions (:func:`observation_statistics`), fixed thereafter (and checkpointed).
@@ -156,6 +160,8 @@ class FeedforwardLocation(nn.Module):
         high: the action's upper bound.
         error_index: where the tracking error is in the observation (unscaled); ``None``: the
             network's output is the feedback itself.
+        corrective: with ``error_index``, the feedback is ``-softplus(output) * error``: a
+            non-negative gain on the error (measured - setpoint), always corrective.
     """
 
     #: how close to +-1 the feedforward's squashed image may get (atanh(1 - 1e-4) = 4.95).
@@ -168,8 +174,10 @@ class FeedforwardLocation(nn.Module):
         low: torch.Tensor,
         high: torch.Tensor,
         error_index: int | None = None,
+        corrective: bool = False,
     ):
         super().__init__()
+        self.corrective = bool(corrective)
         self.params = params
         self.index = int(index)
         self.error_index = error_index
@@ -179,6 +187,8 @@ class FeedforwardLocation(nn.Module):
     def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, scale = self.params(observation)
         if self.error_index is not None:
+            if self.corrective:
+                loc = -nn.functional.softplus(loc)
             loc = loc * observation[..., self.error_index : self.error_index + 1]
         feedforward = observation[..., self.index : self.index + 1]
         squashed = 2.0 * (feedforward - self.low) / (self.high - self.low) - 1.0
@@ -210,6 +220,11 @@ class PPOAgent(Agent):
                 "algo.error_gain_feedback=true needs algo.feedforward=true and an env that "
                 f"observes its tracking error, which env={env.name} here does not: use "
                 "env.observer=true with algo.feedforward=true, or algo.error_gain_feedback=false"
+            )
+        if cfg.corrective_gain and not cfg.error_gain_feedback:
+            raise ConfigError(
+                "algo.corrective_gain=true constrains the error gain: give it with "
+                "algo.error_gain_feedback=true algo.feedforward=true, or algo.corrective_gain=false"
             )
         if cfg.obs_norm:
             mean, std = observation_statistics(env)
@@ -252,7 +267,12 @@ class PPOAgent(Agent):
                 network = nn.Sequential(mlp(2 * n_act), head)
             if feedforward_index is not None:
                 network = FeedforwardLocation(
-                    network, feedforward_index, spec.space.low, spec.space.high, error_index
+                    network,
+                    feedforward_index,
+                    spec.space.low,
+                    spec.space.high,
+                    error_index,
+                    corrective=cfg.corrective_gain,
                 )
             params = TensorDictModule(
                 network,
