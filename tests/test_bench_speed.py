@@ -229,3 +229,34 @@ def test_plain_python_references_simulate_the_same_plants():
     assert _run_env(grid, [torch.tensor([a]) for a in walk]) == pytest.approx(
         _run_reference(chapter.SimpleGridWorld(), walk)
     )
+
+
+def test_whole_command_budget_is_the_plants_and_a_pair_without_target_is_judged_on_time():
+    def row(env, algo, wall, target=None, score=0.5):
+        return {
+            "env": env,
+            "algo": algo,
+            "status": "ok",
+            "target_score": target,
+            "final_score": score,
+            "command_wall_s": wall,
+            "peak_rss_mb": 400.0,
+        }
+
+    report = {
+        "training": [
+            row("tank_varying", "ppo", 38.0),  # no target here: its plant's 60 s
+            row("tank_varying", "dqn", 61.0),
+            row("tank", "qlearning", 25.0, target=0.99, score=0.995),  # the chapter's 20 s
+            row("battery_market", "dqn", 30.0, target=0.8, score=0.71),  # fast, short of target
+        ]
+    }
+    got = {
+        t["subject"]: (t["target"], t["result"])
+        for t in speed.check_targets(report)
+        if t["target"].startswith("whole command")
+    }
+    assert got["tank_varying ppo"] == ("whole command <= 60.0 s", "PASS")
+    assert got["tank_varying dqn"][1] == "FAIL"
+    assert got["tank qlearning"] == ("whole command at its target quality <= 20.0 s", "FAIL")
+    assert got["battery_market dqn"] == ("whole command at its target quality <= 60.0 s", "FAIL")

@@ -38,6 +38,7 @@ Where the time goes, with the profiles' numbers and every variant tried: ``docs/
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -59,6 +60,7 @@ import numpy as np
 
 from rl4eng import chapter
 from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
+from rl4eng.plants import get_plant
 
 __all__ = [
     "BATCH_SIZES",
@@ -444,8 +446,15 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
     """
     checks = []
 
-    def add(subject: str, key: str, value: float | None, note: str = "", result: str = "") -> None:
-        target = TARGETS[key]
+    def add(
+        subject: str,
+        key: str,
+        value: float | None,
+        note: str = "",
+        result: str = "",
+        target: SpeedTarget | None = None,
+    ) -> None:
+        target = target or TARGETS[key]
         sign = ">=" if target.higher_is_better else "<="
         checks.append(
             {
@@ -483,10 +492,20 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
         note = (
             "run failed" if failed else (f"final score {_fmt(score)}" if score is not None else "")
         )
-        if not failed and not reached:
+        if not failed and target is not None and not reached:
             note += f" < target {_fmt(target)}"
+        # The whole command within its plant's budget, at the pair's target quality where the
+        # pair has one (python -m rl4eng.bench quality); the time alone where it has none.
+        wall_target = dataclasses.replace(
+            TARGETS["wall"],
+            name=TARGETS["wall"].name if target is not None else "whole command",
+            threshold=get_plant(row["env"]).command_budget_s,
+        )
+        if target is None and not failed:
+            note += " (no quality target for this pair)"
+        bad = failed or (target is not None and not reached)
         wall = row.get("command_wall_s")
-        add(subject, "wall", wall, note, "FAIL" if failed or not reached else "")
+        add(subject, "wall", wall, note, "FAIL" if bad else "", wall_target)
         add(subject, "rss", row.get("peak_rss_mb"), "", "FAIL" if failed else "")
         if (row["env"], row["algo"]) in FPS_PAIRS:
             add(subject, "fps", row.get("train_fps"), "", "FAIL" if failed else "")

@@ -74,6 +74,9 @@ class Plant:
         quality_targets: what the shipped defaults must reach (``python -m rl4eng.bench quality``).
         report_note: a line the report adds under its header when this plant is in it.
         order: where its tables come in a report (lower first).
+        command_budget_s: the most seconds one default ``python -m rl4eng.train env=<name>
+            algo=A`` may take, whole command, on the project's 2-core CPU machine (the speed
+            bench's target; the chapter's plants 20 s, the larger ones their issues' 60 s).
     """
 
     name: ClassVar[str] = ""
@@ -87,6 +90,7 @@ class Plant:
     quality_targets: ClassVar[tuple[QualityTarget, ...]] = ()
     report_note: ClassVar[str | None] = None
     order: ClassVar[int] = 100
+    command_budget_s: ClassVar[float] = 20.0
 
     # ------------------------------------------------------------------ baselines and optimum
     def baselines(

@@ -93,6 +93,8 @@ class BatteryMarketPlant(Plant):
     # issue's target for the best of dqn and ppo in past mode (dqn is the better of the two);
     # the paired one (P(dqn > mpc_forecast) > 0.5) and the day_ahead ones are in the README.
     quality_targets = (QualityTarget("dqn", "optimal_savings_share", 0.80),)
+    #: week-long episodes, a forecaster and two MPCs: issue 15's 60 s for one default command.
+    command_budget_s = 60.0
     report_note = (
         "- **battery_market**: agents train on the train split (2020-2022), choose nothing on "
         "the test split, and are judged on it (2024); every baseline is tuned, and the ridge "

@@ -37,6 +37,8 @@ class TankVaryingPlant(TankPlant):
     gym_id = "rl4eng/TankVarying-v0"
     # Its targets are on the condition grid: `python -m rl4eng.bench conditions`.
     quality_targets = ()
+    #: a plant drawn per episode and the MPC baselines: issue 16's 60 s for one default command.
+    command_budget_s = 60.0
     report_note = (
         "- **tank_varying**: every evaluation start is another plant drawn from the training "
         "distribution; `optimal` is an oracle there (it knows the drawn plant and reads the true "
