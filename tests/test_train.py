@@ -318,6 +318,10 @@ def in_process_cli(run_main):
         (["env=tank", "algo=dqn", "env.action_mode=continuous"], "env.action_mode"),
         (["env=tank", "algo=ppo", "eval.start={level:11}"], "level=11 is out of range"),
         (["env=tank", "algo=ppo", "algo.feedforward=true"], "algo.feedforward"),
+        (  # the observer-based actor's three options, named at once
+            ["env=tank_varying", "algo=ppo", "env.observer=false"],
+            "algo.feedforward=false algo.error_gain_feedback=false algo.corrective_gain=false",
+        ),
         (
             ["env=battery_market", "algo=dqn", "algo.afterstate_plan_correction=true"],
             "algo.afterstate_plan_correction=true needs algo.afterstate_plan=true",

@@ -209,10 +209,16 @@ class PPOAgent(Agent):
 
         feedforward_index = env.steady_state_action_index if cfg.feedforward else None
         if cfg.feedforward and (env.discrete_actions or feedforward_index is None):
+            # Name every option of the actor that is on, so that one fix is enough.
+            off = " ".join(
+                f"algo.{name}=false"
+                for name in ("feedforward", "error_gain_feedback", "corrective_gain")
+                if getattr(cfg, name)
+            )
             raise ConfigError(
                 "algo.feedforward=true needs an env that observes its steady-state action, "
                 f"which env={env.name} here does not: use env.observer=true (continuous actions) "
-                "or algo.feedforward=false"
+                f"or {off}"
             )
         error_index = env.tracking_error_index if cfg.error_gain_feedback else None
         if cfg.error_gain_feedback and (feedforward_index is None or error_index is None):
