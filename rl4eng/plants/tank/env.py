@@ -359,7 +359,13 @@ class TankLevelEnv(EngineeringEnv):
     def n_observations(self) -> int:
         """Length of the ``observation`` vector."""
         extra = (3 if self.observer else 0) + (4 if self.oracle_observation else 0)
-        return 3 + 2 * self.history_length + extra
+        return self._observer_start + extra
+
+    @property
+    def _observer_start(self) -> int:
+        """Where the observer's entries (filtered error, estimated extra inflow, steady-state
+        inflow; see :meth:`_observe`) start: after the 3 base entries and the history's 2 per step."""
+        return 3 + 2 * self.history_length
 
     @property
     def steady_state_action_index(self) -> int | None:
@@ -367,14 +373,14 @@ class TankLevelEnv(EngineeringEnv):
         observer (or with discrete actions, which have no inflow to add a feedback to)."""
         if not self.observer or self.action_mode != "continuous":
             return None
-        return 3 + 2 * self.history_length + 2
+        return self._observer_start + 2
 
     @property
     def tracking_error_index(self) -> int | None:
         """The observer's filtered level - setpoint (m) in ``observation``; ``None`` without it."""
         if not self.observer:
             return None
-        return 3 + 2 * self.history_length
+        return self._observer_start
 
     def _make_specs(self) -> None:
         b = self.batch_size
