@@ -36,6 +36,7 @@ from rl4eng.agents.base import (
 )
 from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
+from rl4eng.random_policy import RandomPolicy
 
 __all__ = ["FeedforwardLocation", "PPOAgent", "PPOConfig"]
 
@@ -106,23 +107,17 @@ def observation_statistics(
     """Per-feature mean and std of the observation over one episode of ``plants`` plants.
 
     Run on a copy of ``env`` (:meth:`~EngineeringEnv.with_batch`, its own ``seed``) under
-    uniformly random actions from its own generator: the training env and the global random
-    state are untouched, and the same env config always gives the same statistics.
+    uniformly random actions (:class:`~rl4eng.random_policy.RandomPolicy`, its own generator):
+    the training env and the global random state are untouched, and the same env config always
+    gives the same statistics.
     """
     calibration = env.with_batch(plants, seed=seed)
-    generator = torch.Generator(device="cpu")
-    generator.manual_seed(seed)
-    spec = calibration.action_spec
+    policy = RandomPolicy(calibration, seed=seed)
     td = calibration.reset()
     seen = []
     for _ in range(calibration.max_steps):
         seen.append(td["observation"])
-        if calibration.discrete_actions:
-            action = torch.randint(calibration.n_actions, spec.shape, generator=generator)
-        else:
-            low, high = spec.space.low.cpu(), spec.space.high.cpu()
-            action = low + (high - low) * torch.rand(spec.shape, generator=generator)
-        td = step_mdp(calibration.step(td.set("action", action.to(calibration.device))))
+        td = step_mdp(calibration.step(policy(td)))
     observations = torch.cat(seen).reshape(-1, seen[0].shape[-1])
     return observations.mean(0), observations.std(0)
 
