@@ -105,11 +105,30 @@ class AfterstateQNet(nn.Module):
             device=device,
         )
 
+    def level_and_spread(self, observation: torch.Tensor) -> torch.Tensor:
+        """The recent price level ``m`` and spread ``s`` ($/kWh) the observation holds, ``(..., 2)``."""
+        return observation[..., self.level_index : self.level_index + 2] * self.price_scale
+
     def price(self, observation: torch.Tensor) -> torch.Tensor:
         """The price now ($/kWh) from the observation: ``m + s * relative``."""
-        level = observation[..., self.level_index] * self.price_scale
-        spread = observation[..., self.level_index + 1] * self.price_scale
+        level, spread = self.level_and_spread(observation).unbind(-1)
         return level + spread * observation[..., self.price_index]
+
+    def segment_weights(self, observation: torch.Tensor) -> torch.Tensor:
+        """The piecewise-linear value's constant and per-segment values ($), ``(..., K + 1)``.
+
+        The MLP's outputs on the observation without the charge, scaled by ``m`` and ``s``.
+        """
+        rest = observation.clone()
+        rest[..., self.charge_index] = 0.0
+        out = self.value(rest).unflatten(-1, (2, self.segments + 1))
+        return (out * self.level_and_spread(observation).unsqueeze(-1)).sum(-2)
+
+    def segments_filled(self, soc: torch.Tensor) -> torch.Tensor:
+        """How much of each of the ``K`` segments a charge (share of capacity) fills, in [0, 1]:
+        ``(*soc.shape, K)``."""
+        edges = torch.arange(self.segments, device=soc.device)
+        return (soc.unsqueeze(-1) * self.segments - edges).clamp(0.0, 1.0)
 
     def rewards(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The hour's savings against holding ($) and the charge after, per action: ``(..., 3)``."""
@@ -130,18 +149,13 @@ class AfterstateQNet(nn.Module):
         action; the price level ``m`` and spread ``s`` ($/kWh) scale them, so a week of prices
         twice as high is worth twice as much without the network learning the product.
         """
-        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
         if self.segments:
-            rest = observation.clone()
-            rest[..., self.charge_index] = 0.0
-            out = self.value(rest).unflatten(-1, (2, self.segments + 1))
-            weights = (out * level.unsqueeze(-1)).sum(-2)  # (..., K + 1) $: constant, segments
-            # how much of each segment the charge after each action fills, in [0, 1]
-            edges = torch.arange(self.segments, device=observation.device)
-            filled = (soc_after.unsqueeze(-1) * self.segments - edges).clamp(0.0, 1.0)
+            weights = self.segment_weights(observation)
+            filled = self.segments_filled(soc_after)  # (..., 3, K)
             return weights[..., :1] + (filled * weights[..., None, 1:]).sum(-1)
         afterstates = observation.unsqueeze(-2).expand(*observation.shape[:-1], 3, -1).clone()
         afterstates[..., self.charge_index] = soc_after
+        level = self.level_and_spread(observation)
         return (self.value(afterstates) * level.unsqueeze(-2)).sum(-1)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
@@ -258,14 +272,9 @@ class PlanAfterstateQNet(AfterstateQNet):
 
     def terminal_value(self, observation: torch.Tensor) -> torch.Tensor:
         """The learnt value ($) of each lattice charge at the horizon's end, ``(..., S)``."""
-        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
-        rest = observation.clone()
-        rest[..., self.charge_index] = 0.0
-        out = self.value(rest).unflatten(-1, (2, self.segments + 1))
-        weights = (out * level.unsqueeze(-1)).sum(-2)  # (..., K + 1) $: constant, segments
+        weights = self.segment_weights(observation)
         soc = (self.lattice_charges / self.physics["capacity"]).to(observation.dtype)
-        edges = torch.arange(self.segments, device=observation.device)
-        filled = (soc.unsqueeze(-1) * self.segments - edges).clamp(0.0, 1.0)  # (S, K)
+        filled = self.segments_filled(soc)  # (S, K)
         return weights[..., :1] + weights[..., 1:] @ filled.T
 
     def plan_value(self, observation: torch.Tensor) -> torch.Tensor:
@@ -334,7 +343,7 @@ class PlanAfterstateQNet(AfterstateQNet):
         each action to its best action over the spread ``s`` (how sure the plan is; no gradient
         flows into the plan through them); ``m`` and ``s`` ($/kWh) scale them like ``W``.
         """
-        level = observation[..., self.level_index : self.level_index + 2] * self.price_scale
+        level = self.level_and_spread(observation)
         spread = level[..., 1:].clamp(min=MIN_SPREAD)
         gap = ((plan_q - plan_q.amax(-1, keepdim=True)) / spread).detach().clamp(-10.0, 10.0)
         out = self.correction(torch.cat([observation, gap], dim=-1)).unflatten(-1, (2, 3))
