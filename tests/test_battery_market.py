@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 from helpers import drive
+from tensordict import TensorDict
+from torchrl.collectors import Collector
 
 from rl4eng.agents.dqn import DQNAgent, DQNConfig
 from rl4eng.checkpoint import restore_agent
@@ -22,6 +24,7 @@ from rl4eng.plants.battery_market import (
     MarketOptimal,
     backward_induction,
 )
+from rl4eng.plants.battery_market.afterstate import _Rows
 from rl4eng.plants.battery_market.baselines import MPCPolicy, naive_forecast, published_forecast
 from rl4eng.plants.battery_market.tuning import fit_ridge_forecaster
 
@@ -691,3 +694,120 @@ def test_checkpoint_judged_out_of_region_on_its_test_year(tiny_run, tmp_path, ru
     assert judged["env_changed"] == {"region": ["DE-LU", "ES"]}
     assert {"rule_tuned_frozen", "mpc_forecast_frozen"} <= set(judged["policies"])
     assert "ranking_frozen" not in judged["policies"]  # a day_ahead baseline: not in past mode
+
+
+def test_plan_state_values_are_one_more_hour_of_the_exact_dp_for_every_charge():
+    env, obs, _ = _plan_case({"wear_cost": 0.02}, hours_left=100)
+    net = env.afterstate_q_network([16], plan=True, discount=0.95)
+    torch.nn.init.normal_(net.value[-1].weight, std=0.3)  # a learnt terminal value, not zero
+    level, spread = obs[:, net.level_index] * 0.1, obs[:, net.level_index + 1] * 0.1
+    ahead = level[:, None] + spread[:, None] * obs[:, net.ahead_index : net.ahead_index + 24]
+    prices = torch.cat([net.price(obs)[:, None], ahead], dim=-1).double()
+    rows = _Rows(net, 6)
+    terminal = net.terminal_value(obs).double().detach()
+    values, _ = backward_induction(
+        rows, prices, wear_cost=0.02, grid_offset=1.0, terminal=terminal, discount=0.95
+    )
+    with torch.no_grad():
+        torch.testing.assert_close(net.state_values(obs), values)
+    assert net.horizon_gap == 25
+
+
+def test_plan_hours_plans_fewer_hours_and_refuses_more_than_the_observation_holds():
+    env, obs, _ = _plan_case({}, hours_left=100)
+    short = env.afterstate_q_network([16], plan=True, hours=23)
+    assert short.ahead_hours == 23 and short.horizon_gap == 24
+    level, spread = obs[:, short.level_index] * 0.1, obs[:, short.level_index + 1] * 0.1
+    ahead = level[:, None] + spread[:, None] * obs[:, short.ahead_index : short.ahead_index + 23]
+    prices = torch.cat([short.price(obs)[:, None], ahead], dim=-1).double()
+    values, _ = backward_induction(_Rows(short, 6), prices, grid_offset=1.0)
+    with torch.no_grad():  # the untrained network: the plain 24 h DP, energy left worth nothing
+        torch.testing.assert_close(short.state_values(obs), values)
+    with pytest.raises(ValueError, match="afterstate_plan_hours=25 is more than the 24 hours"):
+        env.afterstate_q_network([16], plan=True, hours=25)
+    past = BatteryMarketEnv(reward="savings", batch_size=2, seed=1)
+    with pytest.raises(ValueError, match="more than the 23 hours ahead"):
+        past.afterstate_q_network([16], plan=True, hours=24)
+
+
+def test_terminal_td_reaches_every_charge_where_the_dqn_loss_reaches_only_path_ends():
+    env, obs, _ = _plan_case({}, hours_left=100)
+    net = env.afterstate_q_network([16], plan=True)
+    # the untrained plan empties the battery by its horizon's end: the DQN loss's gradient
+    # reaches the terminal value of an empty battery only, not what a kWh left is worth
+    net(obs).sum().backward()
+    assert net.value[-1].bias.grad[1:11].abs().sum() == 0  # the segments' values (in m)
+    net.zero_grad()
+    later = obs.clone()
+    later[:, net.left_index] -= net.horizon_gap / env.hours
+    with torch.no_grad():
+        target = net.state_values(later)
+    assert bool((target[:, -1] > target[:, 0]).all())  # a full battery is worth more there
+    net.terminal_td_loss(obs, target).backward()
+    assert bool((net.value[-1].bias.grad[1:11].abs() > 0).all())
+
+
+def _terminal_td_agent(**overrides):
+    env = BatteryMarketEnv(batch_size=3, seed=4, reward="savings", price_info="day_ahead")
+    cfg = DQNConfig(
+        hidden=[16],
+        buffer_size=256,
+        batch_size=8,
+        afterstate=True,
+        afterstate_plan=True,
+        afterstate_plan_terminal_td=True,
+        afterstate_plan_hours=3,
+        gamma=1.0,
+        **overrides,
+    )
+    return env, DQNAgent(env, cfg, device="cpu")
+
+
+def _steps(first, count, envs=3, traj=None):
+    """A collector-like batch ``(envs, count)``: observation entry 0 counts the steps."""
+    step = torch.arange(first, first + count, dtype=torch.float32).expand(envs, count)
+    obs = step.unsqueeze(-1).expand(envs, count, 5).clone()
+    obs[..., 1] = torch.arange(envs, dtype=torch.float32)[:, None]  # which env
+    ids = torch.zeros(envs, count, dtype=torch.int64) if traj is None else traj
+    return TensorDict(
+        {"observation": obs, ("collector", "traj_ids"): ids}, batch_size=[envs, count]
+    )
+
+
+def test_terminal_td_pairs_each_step_with_the_one_its_horizon_ends_at_across_batches(tmp_path):
+    _, agent = _terminal_td_agent()
+    gap = agent.terminal_network.horizon_gap
+    assert gap == 4
+    agent._remember_pairs(_steps(0, 3))  # too short for a pair yet
+    assert len(agent.pair_buffer) == 0
+    traj = torch.zeros(3, 6, dtype=torch.int64)
+    traj[2, 2:] = 7  # env 2 starts a new episode at step 5
+    agent._remember_pairs(_steps(3, 6, traj=traj))
+    pairs = agent.pair_buffer[: len(agent.pair_buffer)]
+    early, later = pairs["observation"], pairs["later"]
+    torch.testing.assert_close(later[:, 0] - early[:, 0], torch.full_like(later[:, 0], gap))
+    torch.testing.assert_close(later[:, 1], early[:, 1])  # the same env
+    # envs 0 and 1: steps 0..4 pair with 4..8; env 2 only step 0 (1..4 -> 5..8 cross its reset)
+    assert early[early[:, 1] == 2, 0].tolist() == [0.0]
+    assert len(agent.pair_buffer) == 11
+    # the pairs and the waiting steps go into a checkpoint (weights_only) and come back
+    torch.save(agent.extra_state(), tmp_path / "extra.pt")
+    fresh = _terminal_td_agent()[1]
+    fresh.load_extra_state(torch.load(tmp_path / "extra.pt", weights_only=True))
+    assert len(fresh.pair_buffer) == 11
+    assert torch.equal(fresh._recent["observation"], agent._recent["observation"])
+
+
+def test_terminal_td_agent_trains_and_reports_its_loss():
+    env, agent = _terminal_td_agent(learning_starts=0, updates_per_batch=2)
+    collector = Collector(
+        env, agent.collection_policy, frames_per_batch=24, total_frames=48, device="cpu"
+    )
+    before = [p.detach().clone() for p in agent.loss.value_network_params.values(True, True)]
+    for frames, batch in enumerate(collector, start=1):
+        agent.remember(batch)
+        out = agent.update(batch, 24 * frames)
+    collector.shutdown()
+    assert out["loss_terminal_td"] > 0 and len(agent.pair_buffer) > 0
+    after = list(agent.loss.value_network_params.values(True, True))
+    assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))

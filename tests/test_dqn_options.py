@@ -88,6 +88,19 @@ def test_plan_correction_without_the_plan_network_is_refused():
         DQNConfig(afterstate=True, afterstate_plan_correction=True)
 
 
+@pytest.mark.parametrize(
+    ("options", "named"),
+    [
+        ({"afterstate_plan_terminal_td": True}, "algo.afterstate_plan_terminal_td=true needs"),
+        ({"afterstate_plan_hours": 12}, "algo.afterstate_plan_hours needs algo.afterstate_plan"),
+        ({"afterstate_plan": True, "afterstate_plan_hours": -1}, "afterstate_plan_hours=-1"),
+    ],
+)
+def test_plan_options_without_the_plan_or_out_of_range_are_refused(options, named):
+    with pytest.raises(ConfigError, match=named):
+        DQNConfig(afterstate=True, **options)
+
+
 def test_n_steps_below_one_is_refused():
     with pytest.raises(ValueError, match="algo.n_steps=0 is invalid"):
         DQNAgent(BatteryEnv(batch_size=1), DQNConfig(n_steps=0), device="cpu")

@@ -326,6 +326,15 @@ def in_process_cli(run_main):
             ["env=battery_market", "algo=dqn", "algo.afterstate_plan_correction=true"],
             "algo.afterstate_plan_correction=true needs algo.afterstate_plan=true",
         ),
+        (
+            [
+                "env=battery_market",
+                "algo=dqn",
+                "algo.afterstate_plan=true",
+                "algo.afterstate_plan_hours=30",
+            ],
+            "algo.afterstate_plan_hours=30 is more than the 23 hours ahead",
+        ),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,
 )

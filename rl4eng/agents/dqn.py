@@ -20,7 +20,7 @@ import dataclasses
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
 from torchrl.modules import MLP
@@ -94,6 +94,13 @@ class DQNConfig(AlgoConfig):
     #: with ``afterstate_plan``: add a learnt per-action correction to the plan's action values
     #: (an MLP of the observation and the plan's action values, zero at the start).
     afterstate_plan_correction: bool = False
+    #: with ``afterstate_plan``: plan over this many of the hours after this one (0: all the
+    #: observation holds; 23 in ``day_ahead`` mode plans the same 24 h as the 24 h ``mpc``).
+    afterstate_plan_hours: int = 0
+    #: with ``afterstate_plan``: also learn the plan's terminal value by its own TD target: for
+    #: every charge, the network's value of the state ``horizon`` hours later in the same
+    #: episode (pairs kept from the collected batches, their own replay buffer).
+    afterstate_plan_terminal_td: bool = False
     #: scale applied to the observation before the network (per feature; empty: none, and no
     #: scaling layer, as the chapter plants' DQN has; not with ``afterstate``, which reads the
     #: observation's physical units).
@@ -106,6 +113,20 @@ class DQNConfig(AlgoConfig):
         if self.afterstate_plan_correction and not self.afterstate_plan:
             raise ConfigError(
                 "algo.afterstate_plan_correction=true needs algo.afterstate_plan=true: add it"
+            )
+        if self.afterstate_plan_hours and not self.afterstate_plan:
+            raise ConfigError(
+                "algo.afterstate_plan_hours needs algo.afterstate_plan=true: add it, or drop "
+                "algo.afterstate_plan_hours"
+            )
+        if self.afterstate_plan_terminal_td and not self.afterstate_plan:
+            raise ConfigError(
+                "algo.afterstate_plan_terminal_td=true needs algo.afterstate_plan=true: add it"
+            )
+        if self.afterstate_plan_hours < 0:
+            raise ConfigError(
+                f"algo.afterstate_plan_hours={self.afterstate_plan_hours} is invalid: give 0 "
+                "(all the hours the observation holds) or a positive number of hours"
             )
 
 
@@ -133,6 +154,8 @@ class DQNAgent(Agent):
                 # passed only when set: a builder without the option need not know it
                 if cfg.afterstate_plan_correction:
                     plan["correction"] = True
+                if cfg.afterstate_plan_hours:
+                    plan["hours"] = cfg.afterstate_plan_hours
             network = build(
                 list(cfg.hidden), segments=cfg.afterstate_segments, device=self.device, **plan
             )
@@ -199,6 +222,50 @@ class DQNAgent(Agent):
             batch_size=cfg.updates_per_batch * cfg.batch_size,
         )
         self.gradient_steps = 0
+        #: the plan's terminal-value TD (``afterstate_plan_terminal_td``): the network, the pairs
+        #: (observation, the observation ``horizon_gap`` hours later) and each env's last steps.
+        self.terminal_network = network if cfg.afterstate_plan_terminal_td else None
+        self.pair_buffer = None
+        self._recent: TensorDictBase | None = None
+        if self.terminal_network is not None:
+            self.pair_buffer = TensorDictReplayBuffer(
+                storage=LazyTensorStorage(cfg.buffer_size, device=self.device),
+                batch_size=cfg.updates_per_batch * cfg.batch_size,
+            )
+
+    def _remember_pairs(self, batch: TensorDictBase) -> None:
+        """Keep (observation, the one ``horizon_gap`` steps later in the same episode) pairs.
+
+        ``batch`` is ``(envs, steps)``; the last ``horizon_gap`` steps of each env wait for the
+        next batch, so pairs across batches are kept too.
+        """
+        gap = self.terminal_network.horizon_gap
+        recent = batch.select("observation", ("collector", "traj_ids"))
+        if self._recent is not None:
+            recent = torch.cat([self._recent, recent], dim=-1)
+        if recent.shape[-1] > gap:
+            early, late = recent[..., :-gap], recent[..., gap:]
+            same = early["collector", "traj_ids"] == late["collector", "traj_ids"]
+            pairs = TensorDict(
+                {"observation": early["observation"][same], "later": late["observation"][same]},
+                batch_size=[int(same.sum())],
+                device=self.device,
+            )
+            if pairs.numel():
+                self.pair_buffer.extend(pairs)
+        self._recent = recent[..., -gap:].clone()
+
+    def _terminal_td_loss(self, pairs: TensorDictBase) -> torch.Tensor:
+        """The terminal value's TD loss on ``pairs``; the target from the target network."""
+        network = self.terminal_network
+        with (
+            torch.no_grad(),
+            self.loss.target_value_network_params.to_module(
+                self.loss.value_network, preserve_module_state=False
+            ),
+        ):
+            target = network.state_values(pairs["later"])
+        return network.terminal_td_loss(pairs["observation"], target)
 
     def remember(self, batch: TensorDictBase) -> None:
         """Store the batch's transitions, only the entries ``DQNLoss`` reads.
@@ -206,6 +273,8 @@ class DQNAgent(Agent):
         6 of the collector's 26 entries on the battery: the buffer is 4x smaller and a draw of
         4096 transitions gathers 4x less (1.4 s of 15.6 s training with every entry stored).
         """
+        if self.pair_buffer is not None:
+            self._remember_pairs(batch)
         if self.multi_step is not None:
             batch = self.multi_step(batch.clone(False))
         self.replay_buffer.extend(batch.reshape(-1).select(*self._stored_keys))
@@ -223,9 +292,17 @@ class DQNAgent(Agent):
         # k * batch_size are k independent minibatches, for one sampling call instead of k.
         steps, size = self.cfg.updates_per_batch, self.cfg.batch_size
         samples = self.replay_buffer.sample()
-        losses = []
+        pairs = None
+        if self.pair_buffer is not None and len(self.pair_buffer):
+            pairs = self.pair_buffer.sample()
+        losses, terminal_losses = [], []
         for step in range(steps):
             loss = self.loss(samples[step * size : (step + 1) * size])["loss"]
+            losses.append(loss.detach())
+            if pairs is not None:
+                terminal = self._terminal_td_loss(pairs[step * size : (step + 1) * size])
+                terminal_losses.append(terminal.detach())
+                loss = loss + terminal
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.cfg.max_grad_norm > 0:
@@ -233,8 +310,9 @@ class DQNAgent(Agent):
             self.optimizer.step()
             self.target_updater.step()
             self.gradient_steps += 1
-            losses.append(loss.detach())
         out["loss_td"] = float(torch.stack(losses).mean())
+        if terminal_losses:
+            out["loss_terminal_td"] = float(torch.stack(terminal_losses).mean())
         return out
 
     def extra_state(self) -> dict[str, Any]:
@@ -244,6 +322,10 @@ class DQNAgent(Agent):
         counter = getattr(self.target_updater, "counter", None)
         if counter is not None:
             state["target_updater_counter"] = int(counter)
+        if self.pair_buffer is not None:  # the terminal TD's pairs and the steps waiting for theirs
+            state["pair_buffer"] = self.pair_buffer.state_dict()
+            if self._recent is not None:
+                state["recent"] = {"shape": list(self._recent.shape), **self._recent.to_dict()}
         return state
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
@@ -251,3 +333,10 @@ class DQNAgent(Agent):
         self.gradient_steps = int(state["gradient_steps"])
         if "target_updater_counter" in state:
             self.target_updater.counter = int(state["target_updater_counter"])
+        if self.pair_buffer is not None and "pair_buffer" in state:
+            self.pair_buffer.load_state_dict(state["pair_buffer"])
+            recent = state.get("recent")
+            if recent is not None:
+                recent = dict(recent)
+                shape = recent.pop("shape")
+                self._recent = TensorDict(recent, batch_size=shape, device=self.device)

@@ -194,7 +194,7 @@ class PlanAfterstateQNet(AfterstateQNet):
             charge_rate, efficiency, base_load, export, wear_cost, device: as
             :class:`AfterstateQNet`.
         ahead_index: where the relative prices of hours ``t + 1 ..`` sit in the observation.
-        ahead_hours: how many there are (24 published, or 23 forecast).
+        ahead_hours: how many of them to plan over (at most the 24 published, or 23 forecast).
         forecaster: instead of reading them, forecast them from the observation's first
             ``forecaster.n_features`` entries with this ridge forecast
             (:class:`~rl4eng.plants.battery_market.forecast.RidgeForecaster`, what
@@ -288,7 +288,7 @@ class PlanAfterstateQNet(AfterstateQNet):
             features = flat[:, : self.forecast_weights.shape[0]].to(torch.float64)
             z = (features - self.forecast_mean) / self.forecast_scale
             ahead = (z @ self.forecast_weights + self.forecast_bias).clamp(-10.0, 10.0)
-            ahead = ahead.to(flat.dtype)
+            ahead = ahead[:, : self.ahead_hours].to(flat.dtype)
         else:
             ahead = flat[:, self.ahead_index : self.ahead_index + self.ahead_hours]
         prices = level.unsqueeze(-1) + spread.unsqueeze(-1) * ahead
@@ -320,6 +320,38 @@ class PlanAfterstateQNet(AfterstateQNet):
             picked = terminal.gather(1, end)
             value = value + self.discount**self.ahead_hours * (picked - picked.detach())
         return value.reshape(*batch, -1)
+
+    @property
+    def horizon_gap(self) -> int:
+        """Hours from an observation to the end of its plan's horizon (where ``W_end`` applies)."""
+        return self.ahead_hours + 1
+
+    def state_values(self, observation: torch.Tensor) -> torch.Tensor:
+        """The network's value ($, float64) of each lattice charge at the start of this hour,
+        ``(..., S)``: the best action's reward plus the plan's value after it (no correction).
+
+        What the energy stored at that hour is worth to this network, for every charge at once
+        (the prices do not depend on the charge): the target of the terminal value learnt for the
+        observation :attr:`horizon_gap` hours earlier (:meth:`terminal_td_loss`).
+        """
+        after = self.plan_value(observation)  # (..., S) after this hour
+        price = self.price(observation).to(after.dtype)[..., None, None]
+        q = self.discount * after[..., self.lattice_successor]  # (..., S, 3)
+        q = q - price * (self.lattice_grid - self.physics["base_load"])
+        if self.wear_cost:
+            q = q - self.wear_cost * self.lattice_moved
+        return q.amax(-1)
+
+    def terminal_td_loss(self, observation: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Mean squared error ($^2) of the learnt terminal value of each lattice charge.
+
+        ``target`` is :meth:`state_values` (of the target network) of the observation
+        :attr:`horizon_gap` hours after ``observation`` in the same episode: the TD target of
+        the value of the energy left where this observation's plan ends, for every charge, not
+        only those the plan's paths end at (the DQN loss's gradient reaches only those).
+        """
+        error = self.terminal_value(observation) - target.to(observation.dtype)
+        return error.pow(2).mean()
 
     def afterstate_value(self, observation: torch.Tensor, soc_after: torch.Tensor) -> torch.Tensor:
         """``W`` ($) of the three afterstates: the plan's value, interpolated on the lattice."""

@@ -432,6 +432,7 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         plan: bool = False,
         discount: float = 1.0,
         correction: bool = False,
+        hours: int = 0,
         device=None,
     ) -> AfterstateQNet:
         """DQN's ``algo.afterstate=true`` network on this observation (``reward=savings`` only:
@@ -443,7 +444,8 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         observation with ``forecast_features=true``, else computed from it) plus a
         learnt terminal value over ``segments`` (0: 10) parts of the capacity, discounted by
         ``discount`` (DQN's gamma) per hour; ``correction`` (``algo.afterstate_plan_correction
-        =true``): plus a learnt per-action correction of the plan, zero at the start.
+        =true``): plus a learnt per-action correction of the plan, zero at the start; ``hours``
+        (``algo.afterstate_plan_hours``): plan over only the first ``hours`` of them (0: all).
         """
         if self.reward != "savings":
             raise ValueError(
@@ -473,6 +475,13 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
             ahead_index, ahead_hours = self.n_base_features + 2, FORECAST_HOURS
         else:  # the same forecast, computed from the observation by the network
             ahead_index, ahead_hours, forecaster = 0, FORECAST_HOURS, self.train_forecaster()
+        if hours > ahead_hours:
+            raise ConfigError(
+                f"algo.afterstate_plan_hours={hours} is more than the {ahead_hours} hours ahead "
+                f"the observation holds (env.price_info={self.price_info}): give at most "
+                f"{ahead_hours}, or 0 for all"
+            )
+        ahead_hours = hours or ahead_hours
         return PlanAfterstateQNet(
             self.n_observations,
             hidden,
