@@ -235,9 +235,18 @@ def test_every_group_choice_composes(group, choice):
 
 @pytest.mark.parametrize("pair", _yamls("env_algo"))
 def test_every_env_algo_file_composes_and_applies(pair):
-    env, algo = pair.rsplit("_", 1)  # env names may hold "_", algo names do not
-    assert env in PLANTS and algo in AGENTS
-    cfg = compose_cfg([f"env={env}", f"algo={algo}"])
+    # <env>_<algo> (chosen by env= and algo=) or <env>_<algo>_<variant> (chosen by env_algo=)
+    found = [
+        (env, algo)
+        for env in PLANTS
+        for algo in AGENTS
+        if pair == f"{env}_{algo}" or pair.startswith(f"{env}_{algo}_")
+    ]
+    assert len(found) == 1, f"{pair}.yaml names no single env and algo"
+    (env, algo), variant = found[0], pair != "_".join(found[0])
+    if variant:  # a variant replaces the pair's file
+        assert (CONF_DIR / "env_algo" / f"{env}_{algo}.yaml").exists()
+    cfg = compose_cfg([f"env={env}", f"algo={algo}", *([f"env_algo={pair}"] if variant else [])])
     train_cli.validate(cfg)
     settings = OmegaConf.load(CONF_DIR / "env_algo" / f"{pair}.yaml")
     for group in ("env", "algo"):
