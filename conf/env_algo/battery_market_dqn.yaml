@@ -3,10 +3,11 @@
 # the test split (why each value and what else was tried: docs/tuning.md, battery_market).
 # The afterstate network (rl4eng/plants/battery_market/afterstate.py) computes the hour's
 # savings from the observation, so the reward is the savings in $ (reward=savings).
-# Not the default, on purpose: algo.afterstate_plan=true algo.gamma=1.0 algo.total_frames=51200
-# (DQN learning the terminal value of a 24 h plan, i.e. an MPC with a TD-learnt terminal value)
-# scores what its untrained start, the plan alone, scores: the learning adds nothing measurable,
-# so it answers nothing about RL (README "Real markets" reports it as its own row).
+# Not the default, on purpose: DQN planning over the prices the observation holds with a learnt
+# terminal value (algo.afterstate_plan=true) starts as an MPC, and what its learning adds is
+# small: in past mode it lowers the score below that start; in day_ahead mode, the preset
+# env_algo=battery_market_dqn_plan (conf/env_algo/battery_market_dqn_plan.yaml) is the agent
+# (README "Real markets" reports it, and what of it is learnt, as its own rows).
 # A learnt per-action correction on top (algo.afterstate_plan_correction=true) gained less on
 # validation than the seeds' spread: docs/tuning.md, battery_market.
 env:
