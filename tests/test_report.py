@@ -449,7 +449,7 @@ def test_targets_pass_and_fail_from_the_measured_means(tmp_path):
     assert "**MISSING**" in lines[2]
     assert not ok
     assert check_targets(report, targets[:1])[1]
-    assert len(TARGETS) == 13
+    assert len(TARGETS) == 14
 
 
 def test_bench_command_runs_every_pair_through_multirun(tmp_path):
@@ -461,3 +461,16 @@ def test_bench_command_runs_every_pair_through_multirun(tmp_path):
     assert any(c.startswith("algo.total_frames=") for c in cmd) and cmd[-1] == "device=cpu"
     basic = sweep_command(tmp_path, seeds=1, jobs=None, tiny=False, joblib=False)
     assert not any("launcher" in c for c in basic) and "seed=0" in basic
+    # a variant: its env and algo only, its settings after the bench's
+    variant = sweep_command(
+        tmp_path,
+        seeds=2,
+        jobs=None,
+        tiny=True,
+        joblib=False,
+        overrides=["env_algo=x"],
+        envs=["battery_market"],
+        algos=["dqn"],
+    )
+    assert "env=battery_market" in variant and "algo=dqn" in variant
+    assert variant[-1] == "env_algo=x" and "seed=0,1" in variant

@@ -273,7 +273,7 @@ def test_every_plugin_choice_is_checked(monkeypatch, capsys, override, message):
 @pytest.mark.slow
 def test_bench_quality_tiny(tmp_path, capsys):
     """The whole bench path on tiny runs: sweep, report, target table (all FAIL but gridworld)."""
-    from rl4eng.bench.quality import ALGOS, ENVS, TARGETS, main
+    from rl4eng.bench.quality import ALGOS, ENVS, TARGETS, VARIANTS, main
 
     out = tmp_path / "bench"
     assert main(["--tiny", "--seeds", "1", "--jobs", "2", "--out", str(out)]) == 0
@@ -281,7 +281,12 @@ def test_bench_quality_tiny(tmp_path, capsys):
     assert "launcher: " in printed and "## Targets" in printed
     # one row per target every plant declares, none MISSING
     assert printed.count("**PASS**") + printed.count("**FAIL**") == len(TARGETS)
-    runs = len(ENVS) * len(ALGOS)
+    runs = len(ENVS) * len(ALGOS) + len(VARIANTS)
     assert f"{runs}/{runs} runs finished" in printed
     for name in ("report.md", "report.csv", "targets.md", "gap_bars.png"):
         assert (out / name).exists()
+    # a variant's runs have a folder and a report of their own, and the defaults' report
+    # leaves them out
+    assert VARIANTS and (out / "variants" / "battery_market_dqn_0" / "report.md").exists()
+    assert "dqn (env.price_info=day_ahead env_algo=battery_market_dqn_plan)" in printed
+    assert "day_ahead" not in (out / "report.md").read_text()

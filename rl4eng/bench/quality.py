@@ -1,13 +1,15 @@
 """``python -m rl4eng.bench quality``: every env x algo x 5 seeds, the report, and the targets.
 
 One Hydra multirun of ``python -m rl4eng.train`` with the default budgets and the per-pair settings
-of ``conf/env_algo/``: every plant (tank, battery, grid world) x every algorithm (ppo, dqn,
-qlearning) x ``--seeds`` seeds. On the tank, ppo learns the continuous inflow while dqn and
-qlearning learn the 5 discrete flow rates (``rl4eng.train`` switches them), each scored against
-the optimum of its own action space. Then ``rl4eng.report`` over the sweep folder, and the table
-of the quality targets with PASS/FAIL from the measured means::
+of ``conf/env_algo/``: every plant that declares targets (tank, battery, grid world, market
+battery) x every algorithm (ppo, dqn, qlearning) x ``--seeds`` seeds. On the tank, ppo learns the
+continuous inflow while dqn and qlearning learn the 5 discrete flow rates (``rl4eng.train``
+switches them), each scored against the optimum of its own action space. A target with settings
+beside the defaults (the market battery's day-ahead preset) gets a multirun of its own in
+``variants/<env>_<algo>_<k>``. Then ``rl4eng.report`` over each sweep folder, and the table of
+the quality targets with PASS/FAIL from the measured means::
 
-    python -m rl4eng.bench quality                         # 45 runs, the targets of the README
+    python -m rl4eng.bench quality                         # 65 runs, the targets of the README
     python -m rl4eng.bench quality --jobs 4 --out outputs/bench/quality/main
     python -m rl4eng.bench quality --tiny --seeds 2        # smoke test: tiny budgets (~1 min)
     python -m rl4eng.bench quality device=cuda             # extra overrides go to every run
@@ -60,6 +62,8 @@ class Target:
         algo: the algorithm.
         metric: ``"score"`` or a metric of the report (``success``, ``optimal_savings_share``).
         threshold: the mean over seeds must be at least this.
+        overrides: settings beside the defaults; such a target runs in a sweep of its own
+            (``variants/<env>_<algo>_<k>`` in the bench's folder).
     """
 
     env: str
@@ -67,6 +71,7 @@ class Target:
     algo: str
     metric: str
     threshold: float
+    overrides: tuple[str, ...] = ()
 
     def describe(self) -> str:
         """The target as the table shows it, e.g. ``score >= 0.995``."""
@@ -84,7 +89,7 @@ def _declared_targets() -> tuple[Target, ...]:
 
     plants = sorted(PLANTS.values(), key=lambda p: p.order)
     return tuple(
-        Target(p.name, t.action_mode, t.algo, t.metric, t.threshold)
+        Target(p.name, t.action_mode, t.algo, t.metric, t.threshold, tuple(t.overrides))
         for p in plants
         for t in p.quality_targets
     )
@@ -92,8 +97,12 @@ def _declared_targets() -> tuple[Target, ...]:
 
 #: the quality targets of the README: what each plant declares its algorithms' defaults reach.
 TARGETS: tuple[Target, ...] = _declared_targets()
-#: the plants the benchmark trains on: those that declare targets.
-ENVS = tuple(dict.fromkeys(t.env for t in TARGETS))
+#: the plants the benchmark trains on with their defaults: those that declare such targets.
+ENVS = tuple(dict.fromkeys(t.env for t in TARGETS if not t.overrides))
+#: the settings beside the defaults that targets name: (env, algo, overrides), each its own sweep.
+VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = tuple(
+    dict.fromkeys((t.env, t.algo, t.overrides) for t in TARGETS if t.overrides)
+)
 
 
 def _find_group(report: Report, env: str, action_mode: str | None) -> GroupReport | None:
@@ -128,8 +137,9 @@ def check_targets(report: Report, targets: Sequence[Target] = TARGETS) -> tuple[
             seeds = str(row.seeds)
         all_pass &= result == "PASS"
         actions = t.action_mode or "–"
+        algo = f"{t.algo} ({' '.join(t.overrides)})" if t.overrides else t.algo
         lines.append(
-            f"| {t.env} | {t.algo} | {actions} | {t.describe()} | {measured} | {seeds} | "
+            f"| {t.env} | {algo} | {actions} | {t.describe()} | {measured} | {seeds} | "
             f"**{result}** |"
         )
     return "\n".join(lines) + "\n", all_pass
@@ -162,15 +172,17 @@ def sweep_command(
     tiny: bool,
     joblib: bool,
     overrides: Sequence[str] = (),
+    envs: Sequence[str] = ENVS,
+    algos: Sequence[str] = ALGOS,
 ) -> list[str]:
-    """The ``python -m rl4eng.train -m ...`` command of the benchmark."""
+    """The ``python -m rl4eng.train -m ...`` command of the benchmark (or of one variant)."""
     cmd = [
         sys.executable,
         "-m",
         "rl4eng.train",
         "-m",
-        f"env={','.join(ENVS)}",
-        f"algo={','.join(ALGOS)}",
+        f"env={','.join(envs)}",
+        f"algo={','.join(algos)}",
         f"seed={','.join(str(s) for s in range(seeds))}",
         "progress=false",
         f"hydra.sweep.dir={_quote(str(out_dir.resolve()))}",
@@ -220,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "%Y-%m-%d_%H-%M-%S"
     )
     joblib = _joblib_installed()
-    runs = len(ENVS) * len(ALGOS) * args.seeds
+    runs = (len(ENVS) * len(ALGOS) + len(VARIANTS)) * args.seeds
     if joblib:
         print(f"launcher: joblib, {args.jobs or _cores()} parallel runs")
     else:
@@ -230,48 +242,72 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if args.jobs is not None and not joblib:
         print("note: --jobs needs the joblib launcher: ignored")
-    cmd = sweep_command(
-        out_dir,
-        seeds=args.seeds,
-        jobs=args.jobs,
-        tiny=args.tiny,
-        joblib=joblib,
-        overrides=args.overrides,
-    )
+    common = {"seeds": args.seeds, "jobs": args.jobs, "tiny": args.tiny, "joblib": joblib}
+    # the defaults of every pair, then each variant a target names in a folder of its own
+    sweeps = [(out_dir, sweep_command(out_dir, overrides=args.overrides, **common), TARGETS)]
+    for k, (env_name, algo, overrides) in enumerate(VARIANTS):
+        folder = out_dir / "variants" / f"{env_name}_{algo}_{k}"
+        cmd = sweep_command(
+            folder,
+            overrides=[*overrides, *args.overrides],
+            envs=[env_name],
+            algos=[algo],
+            **common,
+        )
+        named = tuple(
+            t for t in TARGETS if (t.env, t.algo, t.overrides) == (env_name, algo, overrides)
+        )
+        sweeps.append((folder, cmd, named))
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / "sweep.log"
     print(f"{runs} runs{' (tiny budgets)' if args.tiny else ''} into {out_dir}; log: {log_path}")
-    print("$ python " + " ".join(cmd[1:]), flush=True)
     start = time.perf_counter()
     env = dict(os.environ, RL_WARNINGS="False")
+    rcs = []
     with log_path.open("w") as log:
-        proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
-        )
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            log.write(line)
-            # The console gets the progress (Hydra's job lines) and the errors; the runs'
-            # comparison tables stay in the log.
-            if "[HYDRA]" in line or "rl4eng: error" in line or "Traceback" in line:
-                print(line.rstrip(), flush=True)
-        rc = proc.wait()
+        for folder, cmd, _ in sweeps:
+            folder.mkdir(parents=True, exist_ok=True)
+            print("$ python " + " ".join(cmd[1:]), flush=True)
+            log.write("$ python " + " ".join(cmd[1:]) + "\n")
+            proc = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+            )
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                log.write(line)
+                # The console gets the progress (Hydra's job lines) and the errors; the runs'
+                # comparison tables stay in the log.
+                if "[HYDRA]" in line or "rl4eng: error" in line or "Traceback" in line:
+                    print(line.rstrip(), flush=True)
+            rcs.append(proc.wait())
+    rc = max(rcs)
     sweep_s = time.perf_counter() - start
     print(f"sweep: {sweep_s:.1f} s, exit status {rc}")
 
     start = time.perf_counter()
-    try:
-        report = load_report([out_dir])
-    except ReportError as exc:
-        print(f"rl4eng: error: {exc} (see {log_path})", file=sys.stderr)
-        return 2
-    written = write_report(report, out_dir)
+    tables, all_pass, finished, written = [], True, 0, []
+    for folder, _, targets in sweeps:
+        # the defaults' folder holds the variants' folders: its report reads its own runs only
+        paths = [folder]
+        if folder == out_dir:
+            paths = sorted(p for p in folder.iterdir() if p.is_dir() and p.name != "variants")
+        try:
+            report = load_report(paths or [folder])
+        except ReportError as exc:
+            print(f"rl4eng: error: {exc} (see {log_path})", file=sys.stderr)
+            return 2
+        written += write_report(report, folder)
+        finished += len(report.runs)
+        for group in report.groups:
+            print(f"\n## {group.label}{_settings(folder, out_dir)}\n\n{group_table(group)}", end="")
+        for skip in report.skipped:
+            print(f"skipped {skip.path.name}: {skip.reason}")
+        mine = [t for t in targets if not t.overrides] if folder == out_dir else list(targets)
+        table, passed = check_targets(report, mine)
+        tables.append(table if not tables else "\n".join(table.splitlines()[2:]) + "\n")
+        all_pass &= passed
     report_s = time.perf_counter() - start
-    for group in report.groups:
-        print(f"\n## {group.label}\n\n{group_table(group)}", end="")
-    for skip in report.skipped:
-        print(f"skipped {skip.path.name}: {skip.reason}")
-    targets, all_pass = check_targets(report)
+    targets = "".join(tables)
     (out_dir / "targets.md").write_text(
         "# Quality targets\n\n"
         + (
@@ -284,9 +320,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"\n## Targets{' (tiny budgets: not expected to pass)' if args.tiny else ''}\n")
     print(targets, end="")
     print(
-        f"\n{len(report.runs)}/{runs} runs finished; sweep {sweep_s:.1f} s, report "
+        f"\n{finished}/{runs} runs finished; sweep {sweep_s:.1f} s, report "
         f"{report_s:.1f} s; wrote {', '.join(str(p) for p in written)}, {out_dir / 'targets.md'}"
     )
     if rc != 0:
-        return 2 if not report.runs else 1
+        return 2 if not finished else 1
     return 0 if all_pass or args.tiny else 1
+
+
+def _settings(folder: Path, out_dir: Path) -> str:
+    """How a report heading names a variant's folder (nothing for the defaults' sweep)."""
+    return "" if folder == out_dir else f" ({folder.relative_to(out_dir)})"

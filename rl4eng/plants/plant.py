@@ -50,12 +50,15 @@ class QualityTarget:
         metric: ``"score"`` or a metric key of the plant.
         threshold: the mean over seeds must be at least this.
         action_mode: the env's ``action_mode`` the target is for (``None``: the plant has one).
+        overrides: settings beside the defaults (Hydra overrides, e.g. a variant of
+            ``conf/env_algo/``); a target with them is run in a sweep of its own.
     """
 
     algo: str
     metric: str
     threshold: float
     action_mode: str | None = None
+    overrides: tuple[str, ...] = ()
 
 
 class Plant:

@@ -90,9 +90,18 @@ class BatteryMarketPlant(Plant):
     tuned_baselines = ("rule_tuned", "ranking", "mpc_forecast")
     gym_id = "rl4eng/BatteryMarket-v0"
     # The reference is hold, so a score is the share of the perfect-foresight savings. The
-    # issue's target for the best of dqn and ppo in past mode (dqn is the better of the two);
-    # the paired one (P(dqn > mpc_forecast) > 0.5) and the day_ahead ones are in the README.
-    quality_targets = (QualityTarget("dqn", "optimal_savings_share", 0.80),)
+    # issue's targets: for the best of dqn and ppo in past mode (dqn is the better of the two),
+    # and in day_ahead mode for DQN planning over the published prices (its preset); the paired
+    # ones (P(> mpc_forecast) > 0.5, above the 24 h mpc) are in the README.
+    quality_targets = (
+        QualityTarget("dqn", "optimal_savings_share", 0.80),
+        QualityTarget(
+            "dqn",
+            "optimal_savings_share",
+            0.97,
+            overrides=("env.price_info=day_ahead", "env_algo=battery_market_dqn_plan"),
+        ),
+    )
     #: week-long episodes, a forecaster and two MPCs: issue 15's 60 s for one default command.
     command_budget_s = 60.0
     report_note = (
