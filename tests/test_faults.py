@@ -295,6 +295,39 @@ def test_interrupted_run_resumes_to_the_results_of_an_uninterrupted_run(tmp_path
     assert_same_run(reference, run)
 
 
+@pytest.mark.slow
+def test_the_plan_networks_terminal_td_resumes_exactly(tmp_path):
+    # its pairs' replay buffer and each plant's steps waiting for their pair are state too
+    args = [
+        "env=battery_market",
+        "env.price_info=day_ahead",
+        "algo=dqn",
+        "env_algo=battery_market_dqn_plan",
+        "algo.total_frames=4096",  # 64 batches of 16 plants x 4 hours
+        "algo.num_envs=16",
+        "algo.learning_starts=512",
+        "algo.batch_size=64",
+        "algo.buffer_size=4096",
+        "algo.updates_per_batch=2",
+        "algo.hidden=[16,16]",
+        "algo.eval_interval=2048",
+        "checkpoint_interval=1024",
+        *SMALL_EVAL,
+        *QUIET,
+    ]
+    reference = tmp_path / "reference"
+    train_in_process(args, reference)
+    run = tmp_path / "run"
+    proc, _, err = interrupt_at(args, run, tmp_path, signal.SIGTERM, 2560)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    saved = load_checkpoint(run)
+    assert 2560 <= saved["train"]["frames"] < 4096
+    assert len(saved["extra"]["pair_buffer"]) and "recent" in saved["extra"]
+    resumed = run_cli(["-m", "rl4eng.train", f"resume={run}"], tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert_same_run(reference, run)
+
+
 def tensorboard_scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
     """What TensorBoard shows of a run: tag -> [(step, value), ...] after its purges."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
