@@ -98,8 +98,8 @@ class DQNConfig(AlgoConfig):
     #: observation holds; 23 in ``day_ahead`` mode plans the same 24 h as the 24 h ``mpc``).
     afterstate_plan_hours: int = 0
     #: with ``afterstate_plan``: also learn the plan's terminal value by its own TD target: for
-    #: every charge, the network's value of the state ``horizon`` hours later in the same
-    #: episode (pairs kept from the collected batches, their own replay buffer).
+    #: every charge, the network's value of the state where the plan's horizon ends (its hours
+    #: + 1 later, same episode; pairs kept from the collected batches, their own replay buffer).
     afterstate_plan_terminal_td: bool = False
     #: scale applied to the observation before the network (per feature; empty: none, and no
     #: scaling layer, as the chapter plants' DQN has; not with ``afterstate``, which reads the
