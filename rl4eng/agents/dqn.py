@@ -11,7 +11,10 @@ Opt-in, off by default (the chapter plants' settings do not use them): ``dueling
 ``afterstate`` (a network the plant builds, e.g. the market battery's hour's reward plus a
 learnt afterstate value) and ``n_steps`` (TorchRL's ``MultiStep`` on each collected batch:
 n-step returns, bootstrapped with ``gamma ** n``; transitions near the end of a batch look ahead
-fewer steps) and ``obs_scale`` (a fixed per-feature scale of the observation, as PPO's).
+fewer steps) and ``obs_scale`` (a fixed per-feature scale of the observation, as PPO's). With
+the plant's planning network (``afterstate_plan``), ``afterstate_plan_terminal_td`` adds a
+second TD loss for its terminal value: pairs of an observation and the one where its plan's
+horizon ends, kept from the collected batches in a replay buffer of their own.
 """
 
 from __future__ import annotations

@@ -21,7 +21,10 @@ the plant's charge lattice) over the prices the observation holds for the hours 
 learnt value of the charge left at the end of that horizon (piecewise linear in the charge, from
 an MLP of the observation, in units of the recent price level and spread). The DP and the MPC
 are the same; what RL adds is the worth of the energy left when the horizon ends, which the MPC
-counts as nothing.
+counts as nothing. DQN's loss reaches that value only at the charges the plan's optimal paths
+end at (for the untrained plan: an empty battery); :meth:`PlanAfterstateQNet.terminal_td_loss`
+(``algo.afterstate_plan_terminal_td=true``) trains it at every charge, against
+:meth:`PlanAfterstateQNet.state_values` of the observation where the horizon ends.
 
 ``correction=True`` (``algo.afterstate_plan_correction=true``) adds a learnt per-action
 correction to the plan: ``Q(s, a) = Q_plan(s, a) + C(s, a)``, ``C`` an MLP of the observation
