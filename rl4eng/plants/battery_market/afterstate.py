@@ -338,12 +338,17 @@ class PlanAfterstateQNet(AfterstateQNet):
         observation :attr:`horizon_gap` hours earlier (:meth:`terminal_td_loss`).
         """
         after = self.plan_value(observation)  # (..., S) after this hour
-        price = self.price(observation).to(after.dtype)[..., None, None]
-        q = self.discount * after[..., self.lattice_successor]  # (..., S, 3)
-        q = q - price * (self.lattice_grid - self.physics["base_load"])
-        if self.wear_cost:
-            q = q - self.wear_cost * self.lattice_moved
-        return q.amax(-1)
+        flat = after.reshape(-1, after.shape[-1])
+        # one more hour of the same DP: this hour's price, the plan's values as the terminal
+        value, _ = backward_induction(
+            _Rows(self, flat.shape[0]),
+            self.price(observation).reshape(-1, 1),
+            wear_cost=self.wear_cost,
+            grid_offset=self.physics["base_load"],
+            terminal=flat,
+            discount=self.discount,
+        )
+        return value.reshape(after.shape)
 
     def terminal_td_loss(self, observation: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Mean squared error ($^2) of the learnt terminal value of each lattice charge.
