@@ -244,7 +244,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("note: --jobs needs the joblib launcher: ignored")
     common = {"seeds": args.seeds, "jobs": args.jobs, "tiny": args.tiny, "joblib": joblib}
     # the defaults of every pair, then each variant a target names in a folder of its own
-    sweeps = [(out_dir, sweep_command(out_dir, overrides=args.overrides, **common), TARGETS)]
+    defaults = tuple(t for t in TARGETS if not t.overrides)
+    sweeps = [(out_dir, sweep_command(out_dir, overrides=args.overrides, **common), defaults)]
     for k, (env_name, algo, overrides) in enumerate(VARIANTS):
         folder = out_dir / "variants" / f"{env_name}_{algo}_{k}"
         cmd = sweep_command(
@@ -302,8 +303,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"\n## {group.label}{_settings(folder, out_dir)}\n\n{group_table(group)}", end="")
         for skip in report.skipped:
             print(f"skipped {skip.path.name}: {skip.reason}")
-        mine = [t for t in targets if not t.overrides] if folder == out_dir else list(targets)
-        table, passed = check_targets(report, mine)
+        table, passed = check_targets(report, targets)
         tables.append(table if not tables else "\n".join(table.splitlines()[2:]) + "\n")
         all_pass &= passed
     report_s = time.perf_counter() - start
