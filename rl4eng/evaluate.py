@@ -719,6 +719,12 @@ def prepare_checkpoint(args: list[str]) -> list[str]:
     return [*args, *extra]
 
 
+def unpinned_data(plant: Plant, params: Mapping[str, Any]) -> dict[str, Any]:
+    """``plant``'s data parameters (:attr:`Plant.data_params`) of ``params``, unset: the env
+    then reads its data as it is now, and records what it read."""
+    return {k: None for k in plant.data_params if k in params}
+
+
 def _judged_envs(cfg, payload: Mapping[str, Any]) -> tuple[Any, dict, dict]:
     """The saved agent, the training plant's env config and the judged one (``env.*`` on top)."""
     from omegaconf import OmegaConf
@@ -727,9 +733,12 @@ def _judged_envs(cfg, payload: Mapping[str, Any]) -> tuple[Any, dict, dict]:
     from rl4eng.cli import task_overrides
 
     trained = dict(payload["env_config"])
+    plant = get_plant(trained["name"])
     # The plant the run's own final table judged (a plant with data splits: its test split),
-    # with the command line's env.* overrides on top.
-    judged = get_plant(trained["name"]).eval_params(dict(trained), "final")
+    # with the command line's env.* overrides on top. Its data is read as it is now (the
+    # recorded hash, unless given, is not checked but compared: env_changed names a change).
+    judged = plant.eval_params(dict(trained), "final")
+    judged.update(unpinned_data(plant, trained))
     for override in task_overrides():
         key = override.split("=", 1)[0].lstrip("+~")
         if key.startswith("env."):
@@ -737,9 +746,13 @@ def _judged_envs(cfg, payload: Mapping[str, Any]) -> tuple[Any, dict, dict]:
             value = OmegaConf.select(cfg.env, param)
             judged[param] = OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
     run_cfg = OmegaConf.create(payload["config"])
-    agent, _ = build_agent(run_cfg, OmegaConf.create(trained), device=cfg.device)
+    agent, _ = build_agent(
+        run_cfg, OmegaConf.create({**trained, **unpinned_data(plant, trained)}), device=cfg.device
+    )
     restore_agent(agent, payload)
-    trained_env, judged_env = build_env(trained, batch_size=1), build_env(judged, batch_size=1)
+    trained_env = build_env({**trained, **unpinned_data(plant, trained)}, batch_size=1)
+    judged_env = build_env(judged, batch_size=1)
+    judged.update({k: judged_env.params.get(k) for k in plant.data_params if k in trained})
     reads = tuple(agent.eval_policy.in_keys)
     problem = plant_of(trained_env).variant_error(trained_env, judged_env, reads=reads)
     if problem is not None:
@@ -761,9 +774,13 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
     payload = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
     agent, trained, judged = _judged_envs(cfg, payload)
     run_cfg = payload["config"]
-    changed = plant_changes(get_plant(trained["name"]).eval_params(dict(trained), "final"), judged)
+    plant = get_plant(trained["name"])
+    changed = plant_changes(plant.eval_params(dict(trained), "final"), judged)
     eval_env = build_env(judged, batch_size=1, device=cfg.device)
-    trained_env = build_env(trained, batch_size=1, device=cfg.device) if changed else None
+    # The training plant on its data as it is now (edited data: the frozen baselines are tuned
+    # on the new data with the training settings).
+    unpinned = {**trained, **unpinned_data(plant, trained)}
+    trained_env = build_env(unpinned, batch_size=1, device=cfg.device) if changed else None
     policies = reference_policies(eval_env, tune_seed=run_cfg["tune_seed"], trained_on=trained_env)
     name = agent_result_name(agent.name, trained)
     policies[name] = agent.eval_policy
@@ -822,12 +839,9 @@ def _evaluate_job(cfg) -> float | None:
     evaluation = evaluate(
         policies, env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
     )
-    header = {
-        "env": env.name,
-        "algo": None,
-        "seed": None,
-        "env_params": OmegaConf.to_container(cfg.env, resolve=True),
-    }
+    params = OmegaConf.to_container(cfg.env, resolve=True)
+    params.update({k: env.params.get(k) for k in plant_of(env).data_params})  # what was read
+    header = {"env": env.name, "algo": None, "seed": None, "env_params": params}
     results = write_outputs(
         out_dir, env, evaluation, header, policies=policies, **figure_options(cfg)
     )

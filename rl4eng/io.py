@@ -6,18 +6,22 @@ unique name in the same folder (created exclusively, so a symlink planted under 
 never followed), are flushed to disk, get the mode any other file written here gets (the umask's,
 not ``mkstemp``'s private 0600, so teammates on a cluster can read results), and only then is the
 temporary renamed over the target. A reader sees the old file or the new one, never half of one.
+
+JSON is written strict (:func:`write_json`): a NaN or an infinity, which no strict parser reads,
+is written as ``null``, and the file's top level lists where and what it was (``"non_finite"``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "write_json"]
+__all__ = ["NON_FINITE_KEY", "atomic_write", "to_strict_json", "write_json"]
 
 
 def _umask_mode() -> int:
@@ -59,16 +63,53 @@ def atomic_write(
     return path
 
 
-def _json_default(value: Any) -> Any:
+#: the key under which :func:`write_json` lists the values it wrote as null.
+NON_FINITE_KEY = "non_finite"
+
+
+def _plain(value: Any, path: str, non_finite: dict[str, str]) -> Any:
+    """``value`` as plain JSON data, each NaN or infinity replaced by None (noted by path: the
+    elements of a list share one, ``returns[]``)."""
+    if isinstance(value, dict):
+        return {
+            k: _plain(v, f"{path}.{k}" if path else str(k), non_finite) for k, v in value.items()
+        }
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, f"{path}[]", non_finite) for v in value]
+    if isinstance(value, (str, bool, int)) or value is None:
+        return value
+    if isinstance(value, float):
+        if math.isfinite(value):
+            return value
+        kind = "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
+        kinds = set(filter(None, non_finite.get(path or ".", "").split(", "))) | {kind}
+        non_finite[path or "."] = ", ".join(sorted(kinds))
+        return None
     import numpy as np
 
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return _plain(value.item(), path, non_finite)
     if hasattr(value, "tolist"):  # a torch tensor or a NumPy array
-        return value.tolist()
+        return _plain(value.tolist(), path, non_finite)
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
 
 
+def to_strict_json(data: Any, **dumps: Any) -> str:
+    """``data`` as strict JSON text: NaN and infinities become ``null``.
+
+    A dict gets the key ``"non_finite"``: ``{path: "NaN" | "Infinity" | "-Infinity"}`` of the
+    values written as null (``"policies.mpc_forecast.forecast_mae": "NaN"``; a list's elements
+    share one path, ``"policies.dqn.returns[]"``), so a reader knows why a number is missing;
+    nothing is added when every value is finite.
+    """
+    non_finite: dict[str, str] = {}
+    plain = _plain(data, "", non_finite)
+    if non_finite and isinstance(plain, dict):
+        plain[NON_FINITE_KEY] = non_finite
+    return json.dumps(plain, allow_nan=False, **dumps)
+
+
 def write_json(path: str | Path, data: Any) -> Path:
-    """Write ``data`` as indented JSON, atomically (see :func:`atomic_write`)."""
-    return atomic_write(path, json.dumps(data, indent=2, default=_json_default) + "\n")
+    """Write ``data`` as indented strict JSON (:func:`to_strict_json`), atomically
+    (see :func:`atomic_write`)."""
+    return atomic_write(path, to_strict_json(data, indent=2) + "\n")

@@ -174,6 +174,10 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
         agent, train_env = build_agent(cfg, env_cfg, device=device)
         # The plant may judge on other draws than it trains on (a held-out split of its data).
         plant = plant_of(train_env)
+        # What the plant read besides its config (a price file's content hash) is recorded
+        # with the run's config and checkpoint: a resume on other data is refused.
+        for key in plant.data_params:
+            cfg.env[key] = env_cfg[key] = train_env.params.get(key)
         train_params = OmegaConf.to_container(env_cfg, resolve=True)
         eval_env = build_env(
             plant.eval_params(train_params, "periodic"), batch_size=1, device=device

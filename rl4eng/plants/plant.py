@@ -80,6 +80,11 @@ class Plant:
         command_budget_s: the most seconds one default ``python -m rl4eng.train env=<name>
             algo=A`` may take, whole command, on the project's 2-core CPU machine (the speed
             bench's target; the chapter's plants 20 s, the larger ones their issues' 60 s).
+        data_params: env parameters that pin the data the env read from outside its config
+            (a file's content hash): the env fills them in ``env.params``, a training run
+            records them with its config (so a resume refuses other data), and
+            ``evaluate checkpoint=`` reads the data as it is now and names a change in
+            ``env_changed``.
     """
 
     name: ClassVar[str] = ""
@@ -94,6 +99,7 @@ class Plant:
     report_note: ClassVar[str | None] = None
     order: ClassVar[int] = 100
     command_budget_s: ClassVar[float] = 20.0
+    data_params: ClassVar[tuple[str, ...]] = ()
 
     # ------------------------------------------------------------------ baselines and optimum
     def baselines(

@@ -111,6 +111,8 @@ class BatteryMarketPlant(Plant):
         "prices: with `price_info=past` no policy can reach it."
     )
     order = 3
+    #: a user's price file is pinned by its content hash (BatteryMarketEnv's prices_sha256).
+    data_params = ("prices_sha256",)
 
     # ------------------------------------------------------------------ baselines and optimum
     def baselines(self, env, *, tune_seed, tuned_on=None):

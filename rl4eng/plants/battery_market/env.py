@@ -99,6 +99,7 @@ from rl4eng.plants.battery_market.forecast import (
     fit_ridge,
 )
 from rl4eng.plants.battery_market.prices import (
+    PRICE_OUTLIERS,
     REGIONS,
     PriceSeries,
     load_prices_csv,
@@ -118,6 +119,8 @@ __all__ = [
     "BatteryMarketEnv",
 ]
 
+#: the market trained on unless ``region`` or ``prices_csv`` names another.
+DEFAULT_REGION = "DE-LU"
 #: hours of prices a day-ahead market publishes ahead (and that every episode keeps in its split).
 DAY_AHEAD_HOURS = 24
 #: the price unit of the level features ($/kWh): 0.1 $/kWh = 100 $/MWh.
@@ -173,7 +176,20 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         region: a shipped market: ``DE-LU`` (Germany-Luxembourg), ``ES`` (Spain),
             ``US-CAL-CISO`` (California).
         prices_csv: a CSV file of your own hourly prices instead (see
-            :mod:`~rl4eng.plants.battery_market.prices` for the formats and rules).
+            :mod:`~rl4eng.plants.battery_market.prices` for the formats and rules); with a
+            ``region`` other than the default ``DE-LU`` it is an error (which one is meant
+            cannot be known).
+        price_outliers: what is done with an outlier of ``prices_csv``, a price further than
+            1000 median absolute deviations (MAD, at least 0.01 $/kWh) from the file's median:
+            ``error`` (one line naming the row and the value), ``clip`` (to the median +- 1000
+            MAD) or ``keep``. Real spikes and negative prices pass: the shipped markets' largest
+            deviation is 72 MAD; a cell of 1e9 $/MWh is caught.
+        prices_sha256: the SHA-256 of ``prices_csv``'s bytes, which a training run records here
+            (results.json ``env_params``, its config and checkpoint); when set, a file with
+            other content is refused, so ``resume=`` never continues on edited prices
+            (``evaluate checkpoint=`` judges the file as it is and names the change in
+            ``env_changed``). ``None``: not checked. The shipped markets are pinned by the
+            rl4eng version.
         split: which dates the episodes start in: ``train``, ``validation`` or ``test``.
         days: days per episode (24 hourly steps each, from local midnight).
         price_info: ``past`` (what a real-time operator knows) or ``day_ahead`` (also the next
@@ -210,8 +226,10 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
     def __init__(
         self,
         *,
-        region: str = "DE-LU",
+        region: str = DEFAULT_REGION,
         prices_csv: str | None = None,
+        price_outliers: Literal["error", "clip", "keep"] = "error",
+        prices_sha256: str | None = None,
         split: Literal["train", "validation", "test"] = "train",
         days: int = 7,
         price_info: Literal["past", "day_ahead"] = "past",
@@ -263,6 +281,7 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
             ("price_info", price_info, ("past", "day_ahead")),
             ("calendar", calendar, tuple(_CALENDAR_WIDTH)),
             ("reward", reward, ("cost", "savings", "scaled")),
+            ("price_outliers", price_outliers, PRICE_OUTLIERS),
         ):
             if value not in choices:
                 raise ValueError(f"{key}={value!r} is invalid: choose one of {', '.join(choices)}")
@@ -309,11 +328,33 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
                 "are known; drop forecast_features"
             )
         self.split_dates = windows
+        self.price_outliers = price_outliers
+        if prices_csv and region != DEFAULT_REGION:
+            raise ConfigError(
+                f"prices_csv={prices_csv} and region={region} name two sources of prices: give "
+                f"one (env.prices_csv=null to use the shipped {region}, or drop env.region to "
+                "use the file)"
+            )
         if prices_csv:
             try:
-                self.series = load_prices_csv(prices_csv)
+                self.series = load_prices_csv(prices_csv, price_outliers=price_outliers)
             except ConfigError as exc:
                 raise ConfigError(f"prices_csv: {exc}") from None
+            if prices_sha256 is not None and prices_sha256 != self.series.sha256:
+                raise ConfigError(
+                    f"prices_csv: {self.series.source} has changed: its sha256 is now "
+                    f"{self.series.sha256}, but prices_sha256={prices_sha256} was recorded (by "
+                    "the run that trained on it): put the recorded file back, or train afresh "
+                    "on this one"
+                )
+            # Recorded with the env's parameters: a copy of this env (and a run's record of it)
+            # reads the same bytes or fails.
+            params["prices_sha256"] = self.series.sha256
+        elif prices_sha256 is not None:
+            raise ConfigError(
+                f"prices_sha256={prices_sha256} pins the content of prices_csv, but no "
+                "prices_csv is given: give the file, or drop prices_sha256"
+            )
         else:
             if region not in REGIONS:
                 raise ValueError(
@@ -321,6 +362,8 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
                     "give your own file with prices_csv=PATH"
                 )
             self.series = load_region(region)
+        #: the SHA-256 of prices_csv's bytes (None: a shipped market).
+        self.prices_sha256 = params["prices_sha256"]
         #: where the prices come from, for tables and figures.
         self.market = self.prices_csv or self.region
         super().__init__(params=params, **kwargs)

@@ -10,7 +10,7 @@ Two file formats are read (a ``.gz`` file is decompressed first):
 * a **plain two-column** file, ``timestamp,price``, with or without a header row. A timestamp
   with a UTC offset (``2024-01-01T01:00+01:00``, ``...Z``) gives both the instant and the local
   clock; a timestamp without one is read as UTC, and its clock is also the calendar the plant
-  observes.
+  observes. Every timestamp of a file is written the same way: all with offsets, or all without.
 
 Prices are per MWh unless the price column's header names kWh (``price ($/kWh)``,
 ``EUR per kWh``); the plant works in $/kWh (currency units per kWh: no currency is converted).
@@ -41,12 +41,24 @@ empty prices at the start or end of file    drop    the series starts or ends at
 a price that is not a number (``"abc"``,    error   names the line and the text
 ``"45,3"``, ``"€45"``), or infinite
 a timestamp that is not on the hour         error   the plant steps hourly: aggregate first
+a first row whose timestamp is not one      error   a header's price cell is text; a row whose
+(``2020-13-01,45``)                                 price is a number (or whose first cell starts
+                                                    with a digit) is data, so it is named
+timestamps with and without offsets in one  error   which clock the naive ones are on cannot be
+file                                                known: write them all one way
+a price far from the file's others          error   an *outlier*: ``|price - median| > 1000 *
+(``1e9``, ``1e300``)                        (or     max(MAD, 0.01 $/kWh)`` (median and median
+                                            clip,   absolute deviation over the file's prices);
+                                            keep)   ``price_outliers=clip`` clips it to that bound,
+                                                    ``keep`` keeps it (see :data:`OUTLIER_MADS`)
 a median price above 2 $/kWh or below       error   plainly the wrong unit (prices of thousands
 0.001 $/kWh (after the unit conversion)             per kWh, or $/kWh read as $/MWh): label the
                                                     price column with its unit
 ==========================================  ======  =============================================
 
 Every error is one :class:`~rl4eng.errors.ConfigError` line naming the file, the line and the fix.
+A series read from a file carries the SHA-256 of the file's bytes (:attr:`PriceSeries.sha256`), so
+a run can record which data it read.
 """
 
 from __future__ import annotations
@@ -56,6 +68,7 @@ import dataclasses
 import datetime as dt
 import functools
 import gzip
+import hashlib
 import io
 import math
 import re
@@ -67,6 +80,8 @@ from rl4eng.errors import ConfigError
 
 __all__ = [
     "DATA_DIR",
+    "OUTLIER_MADS",
+    "PRICE_OUTLIERS",
     "REGIONS",
     "PriceSeries",
     "load_prices_csv",
@@ -82,6 +97,17 @@ REGIONS = ("DE-LU", "ES", "US-CAL-CISO")
 MAX_FILL_HOURS = 3
 #: plausible median |price| in $/kWh after the unit conversion (outside: the unit is wrong).
 PLAUSIBLE_MEDIAN = (0.001, 2.0)
+#: a price further than this many median absolute deviations (MAD) from the file's median is an
+#: outlier. Real markets stay well inside it: the shipped files' largest deviation is 72 MADs
+#: (California's 1,201 $/MWh of 2022 against a median of 45 and a MAD of 16 $/MWh, 2020-2024),
+#: their negative prices (-484 $/MWh in Germany, 2023) 12; a cell of 1e9 $/MWh is 2e7.
+OUTLIER_MADS = 1000.0
+#: the smallest MAD the outlier rule uses ($/kWh): a file of (nearly) constant prices still
+#: allows deviations of 1000 * 0.01 = 10 $/kWh (10,000 $/MWh).
+MIN_OUTLIER_MAD = 0.01
+#: what is done with an outlier: ``error`` (one line naming the row), ``clip`` (to the rule's
+#: bound, median +- OUTLIER_MADS * MAD) or ``keep``.
+PRICE_OUTLIERS = ("error", "clip", "keep")
 #: price cells read as "no price" (compared lower-case).
 _EMPTY = {"", "nan", "na", "n/a", "null", "none"}
 _UNIT = re.compile(r"(?:/|\bper\b)\s*([km])wh", re.IGNORECASE)
@@ -100,6 +126,8 @@ class PriceSeries:
         utc_offset_minutes: the local clock's offset from UTC in each hour (int, ``(hours,)``).
         filled_hours: hours without a price in the file, filled by interpolation.
         dropped_duplicates: rows dropped because they repeated an hour with the same price.
+        clipped_outliers: outliers clipped to the rule's bound (``price_outliers="clip"``).
+        sha256: the SHA-256 (hex) of the file's bytes as stored (``""``: parsed from text).
     """
 
     source: str
@@ -108,6 +136,8 @@ class PriceSeries:
     utc_offset_minutes: np.ndarray
     filled_hours: int = 0
     dropped_duplicates: int = 0
+    clipped_outliers: int = 0
+    sha256: str = ""
 
     def __len__(self) -> int:
         return int(self.prices.shape[0])
@@ -157,21 +187,41 @@ def load_region(region: str) -> PriceSeries:
     return _cached_read(str(path), *_stamp(path), source=f"shipped {region}")
 
 
-def load_prices_csv(path: str | Path, *, max_fill_hours: int = MAX_FILL_HOURS) -> PriceSeries:
+def load_prices_csv(
+    path: str | Path,
+    *,
+    max_fill_hours: int = MAX_FILL_HOURS,
+    price_outliers: str = "error",
+) -> PriceSeries:
     """A user's own hourly prices (see the module docstring for the formats and the rules).
+
+    Args:
+        path: the CSV file (``.gz``: compressed).
+        max_fill_hours: the longest run of missing hours filled by interpolation.
+        price_outliers: what to do with an outlier (:data:`PRICE_OUTLIERS`).
 
     Raises:
         ConfigError: the file cannot be read or breaks a rule; one line naming the file, the
             line and the fix.
     """
     path = Path(path).expanduser()
+    if path.is_dir():
+        raise ConfigError(
+            f"{path} is a directory: give the path of a CSV file of hourly prices inside it"
+        )
     if not path.is_file():
         raise ConfigError(
             f"{path} does not exist: give the path of a CSV file of hourly prices "
             "(timestamp,price or the standardized Datetime (UTC),Datetime (Local),Price (USD/MWh))"
         )
     resolved = str(path.resolve())
-    return _cached_read(resolved, *_stamp(path), source=resolved, max_fill_hours=max_fill_hours)
+    return _cached_read(
+        resolved,
+        *_stamp(path),
+        source=resolved,
+        max_fill_hours=max_fill_hours,
+        price_outliers=price_outliers,
+    )
 
 
 def _stamp(path: Path) -> tuple[int, int]:
@@ -181,11 +231,18 @@ def _stamp(path: Path) -> tuple[int, int]:
 
 @functools.lru_cache(maxsize=16)
 def _cached_read(
-    path: str, mtime_ns: int, size: int, *, source: str, max_fill_hours: int = MAX_FILL_HOURS
+    path: str,
+    mtime_ns: int,
+    size: int,
+    *,
+    source: str,
+    max_fill_hours: int = MAX_FILL_HOURS,
+    price_outliers: str = "error",
 ) -> PriceSeries:
     # Keyed on the file's modification time and size: an edited file is read again. Every env
     # (and every copy the baselines and the evaluation make) shares one parsed series.
     raw = Path(path).read_bytes()
+    digest = hashlib.sha256(raw).hexdigest()
     if path.endswith(".gz"):
         try:
             raw = gzip.decompress(raw)
@@ -197,7 +254,10 @@ def _cached_read(
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
         text = raw.decode("latin-1")
-    return read_prices(text, source=source, max_fill_hours=max_fill_hours)
+    series = read_prices(
+        text, source=source, max_fill_hours=max_fill_hours, price_outliers=price_outliers
+    )
+    return dataclasses.replace(series, sha256=digest)
 
 
 # ---------------------------------------------------------------------------------- parsing
@@ -231,10 +291,30 @@ def _unit_factor(header: str | None) -> float:
     return 1.0 if match and match.group(1).lower() == "k" else 1e-3
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def read_prices(
-    text: str, *, source: str = "<text>", max_fill_hours: int = MAX_FILL_HOURS
+    text: str,
+    *,
+    source: str = "<text>",
+    max_fill_hours: int = MAX_FILL_HOURS,
+    price_outliers: str = "error",
 ) -> PriceSeries:
-    """Parse the text of a price file (see the module docstring); ``source`` names it in errors."""
+    """Parse the text of a price file (see the module docstring); ``source`` names it in errors.
+
+    ``price_outliers``: what to do with an outlier, one of :data:`PRICE_OUTLIERS`.
+    """
+    if price_outliers not in PRICE_OUTLIERS:
+        raise ConfigError(
+            f"price_outliers={price_outliers!r} is invalid: choose one of "
+            f"{', '.join(PRICE_OUTLIERS)}"
+        )
     lines = text.splitlines()
     first = next((line for line in lines if line.strip()), None)
     if first is None:
@@ -245,6 +325,8 @@ def read_prices(
     columns = None
     standardized = False
     naive = False
+    #: the first line with a UTC offset and the first without (a file must not mix them).
+    first_of: dict[bool, int] = {}
     for number, cells in enumerate(reader, start=1):
         if not any(c.strip() for c in cells):
             continue  # blank line: dropped
@@ -256,7 +338,11 @@ def read_prices(
                     "the standardized three (Datetime (UTC),Datetime (Local),Price (USD/MWh))"
                 )
             standardized = columns == 3
-            if _parse_time(cells[0]) is None:
+            # A header's price cell is text. A first row with a price (or a first cell that
+            # starts like a date) is data, whose timestamp is checked below, not a header.
+            first_cell = cells[0].strip()
+            data_like = _is_number(cells[-1].strip()) or first_cell[:1].isdigit()
+            if _parse_time(cells[0]) is None and not data_like:
                 header = cells
                 continue
         if len(cells) != columns:
@@ -270,6 +356,16 @@ def read_prices(
             raise ConfigError(
                 f"{source} line {number}: {cells[0]!r} is not a timestamp: write ISO 8601, e.g. "
                 "2024-01-01 00:00:00+00:00 (UTC) or 2024-01-01T01:00+01:00 (local with offset)"
+            )
+        aware = stamp.utcoffset() is not None
+        first_of.setdefault(aware, number)
+        if len(first_of) == 2:
+            has, other = ("has a", "has none") if aware else ("has no", "has one")
+            raise ConfigError(
+                f"{source} line {number}: {cells[0].strip()} {has} UTC offset, line "
+                f"{first_of[not aware]} {other}: timestamps with and without offsets are mixed, "
+                "so the clock of those without cannot be known; write every timestamp with its "
+                "offset (2024-01-01T01:00+01:00), or all in UTC"
             )
         if standardized:
             local = _parse_time(cells[1])
@@ -316,7 +412,14 @@ def read_prices(
     if not rows:
         raise ConfigError(f"{source} has a header but no rows: give one row per hour")
     factor = _unit_factor(header[-1] if header else None)
-    return _assemble(rows, source, factor, naive=naive, max_fill_hours=max_fill_hours)
+    return _assemble(
+        rows,
+        source,
+        factor,
+        naive=naive,
+        max_fill_hours=max_fill_hours,
+        price_outliers=price_outliers,
+    )
 
 
 def _looks_like_dst(rows: list[_Row], hour: int, day_rows: int) -> bool:
@@ -335,10 +438,53 @@ def _show_hour(hour: int) -> str:
     return (_EPOCH + dt.timedelta(hours=hour)).strftime("%Y-%m-%d %H:%M")
 
 
+def _outliers(
+    rows: list[_Row], source: str, factor: float, price_outliers: str
+) -> tuple[list[_Row], int]:
+    """Apply the outlier rule (:data:`OUTLIER_MADS`) to the rows' prices (in the file's unit).
+
+    Returns the rows (outliers clipped with ``clip``) and how many were clipped.
+    """
+    prices = np.array([r.price for r in rows], dtype=np.float64)
+    priced = prices[~np.isnan(prices)]
+    if priced.size == 0 or price_outliers == "keep":
+        return rows, 0
+    median = float(np.median(priced))
+    mad = max(float(np.median(np.abs(priced - median))), MIN_OUTLIER_MAD / factor)
+    low, high = median - OUTLIER_MADS * mad, median + OUTLIER_MADS * mad
+    far = [r for r in rows if not math.isnan(r.price) and not low <= r.price <= high]
+    if not far:
+        return rows, 0
+    if price_outliers == "error":
+        first = min(far, key=lambda r: r.line)
+        unit = "kWh" if factor == 1.0 else "MWh"
+        more = f" (and {len(far) - 1} more)" if len(far) > 1 else ""
+        raise ConfigError(
+            f"{source} line {first.line}: the price {first.price:g} per {unit} is an outlier"
+            f"{more}: {abs(first.price - median) / mad:.3g} median absolute deviations from the "
+            f"file's median {median:g} (more than {OUTLIER_MADS:g} are refused): fix the cell, or "
+            f"set price_outliers=clip (to the median +- {OUTLIER_MADS:g} MAD) or price_outliers=keep"
+        )
+    clipped = [
+        dataclasses.replace(r, price=min(max(r.price, low), high)) if not math.isnan(r.price) else r
+        for r in rows
+    ]
+    return clipped, len(far)
+
+
 def _assemble(
-    rows: list[_Row], source: str, factor: float, *, naive: bool, max_fill_hours: int
+    rows: list[_Row],
+    source: str,
+    factor: float,
+    *,
+    naive: bool,
+    max_fill_hours: int,
+    price_outliers: str = "error",
 ) -> PriceSeries:
     rows.sort(key=lambda r: r.hour)  # out of order: sorted (stable: file order among equals)
+    # Before the duplicates are compared and the gaps filled: an interpolation never spreads
+    # an outlier into the hours around it.
+    rows, clipped = _outliers(rows, source, factor, price_outliers)
     kept: list[_Row] = [rows[0]]
     dropped = 0
     dst_fix = (
@@ -426,4 +572,5 @@ def _assemble(
         utc_offset_minutes=offsets,
         filled_hours=filled,
         dropped_duplicates=dropped,
+        clipped_outliers=clipped,
     )
