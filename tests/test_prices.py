@@ -507,7 +507,8 @@ def test_a_run_records_its_files_hash_resume_refuses_and_evaluate_names_a_change
 
     judged = tmp_path / "judged"
     code, out, err = in_process_cli(
-        "evaluate", [f"checkpoint={run}", *QUICK[:1], "eval.plots=false", f"hydra.run.dir={judged}"]
+        "evaluate",
+        [f"checkpoint={run}", "eval.episodes=4", "eval.plots=false", f"hydra.run.dir={judged}"],
     )
     assert code == 0, err
     assert strict_json(judged / "results.json")["env_changed"] == {
@@ -537,15 +538,16 @@ def test_results_json_is_strict_json_when_kept_outliers_make_nan(tmp_path, in_pr
     rows[100] = rows[100].rsplit(",", 1)[0] + ",1e300"  # a training-split hour
     path = write(tmp_path, rows, "spiked.csv")
     out = tmp_path / "ev"
-    args = [*SMALL_ENV, f"env.prices_csv={path}", *QUICK, f"hydra.run.dir={out}"]
+    args = [*SMALL_ENV, f"env.prices_csv={path}", "eval.episodes=4", f"hydra.run.dir={out}"]
     code, _, err = in_process_cli("evaluate", args)
     assert code == 2
     assert_one_line_error(err, "line 101: the price 1e+300 per MWh is an outlier")
     code, _, err = in_process_cli("evaluate", [*args, "env.price_outliers=keep"])
     assert code == 0, err
     results = strict_json(out / "results.json")
-    assert results["non_finite"]["policies.mpc_forecast.forecast_mae"] == "NaN"
-    assert results["policies"]["mpc_forecast"]["forecast_mae"] is None
+    # The NaN: the ridge forecast fitted on a training split holding 1e300.
+    assert results["non_finite"]["policies.mpc_forecast.metrics.forecast_mae"] == "NaN"
+    assert results["policies"]["mpc_forecast"]["metrics"]["forecast_mae"] is None
     assert results["env_params"]["prices_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
