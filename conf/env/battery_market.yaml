@@ -4,7 +4,8 @@
 # Training runs on env.split (train: 2020-2022), periodic evaluations on the validation split
 # (2023), the final table on the test split (2024). Optional features: env.forecast_features=true
 # (past: the train-split ridge forecast of the next 23 h), env.window_features=true (rank, min,
-# max, mean of the last and next 24 h).
+# max, mean of the last and next 24 h). A price file's outliers are an error unless
+# env.price_outliers=clip|keep; a training run records the file's sha256 (env.prices_sha256).
 defaults:
   - battery_market_schema
   - _self_

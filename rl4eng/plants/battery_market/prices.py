@@ -41,9 +41,10 @@ empty prices at the start or end of file    drop    the series starts or ends at
 a price that is not a number (``"abc"``,    error   names the line and the text
 ``"45,3"``, ``"€45"``), or infinite
 a timestamp that is not on the hour         error   the plant steps hourly: aggregate first
-a first row whose timestamp is not one      error   a header's price cell is text; a row whose
-(``2020-13-01,45``)                                 price is a number (or whose first cell starts
-                                                    with a digit) is data, so it is named
+a bad timestamp in the first row            error   names the line: a header's price cell is
+(``2020-13-01,45``)                                 text, so a first row whose price is a number
+                                                    (or whose first cell starts with a digit) is
+                                                    data, never taken for a header
 timestamps with and without offsets in one  error   which clock the naive ones are on cannot be
 file                                                known: write them all one way
 a price far from the file's others          error   an *outlier*: ``|price - median| > 1000 *
