@@ -1,5 +1,5 @@
 # @package _global_
-# DQN on the battery: the tuned defaults of this pair (why each value: docs/tuning.md).
+# DQN on the battery: the tuned defaults of this pair (why each value: docs/experiments/2026-12-tuning.md).
 algo:
   total_frames: 400000
   num_envs: 256

@@ -3,7 +3,7 @@
 # for env.price_info=day_ahead: `python -m rl4eng.train env=battery_market algo=dqn
 # env.price_info=day_ahead env_algo=battery_market_dqn_plan` (selecting this file in place of
 # conf/env_algo/battery_market_dqn.yaml). Chosen on the validation split (2023, DE-LU, seeds 0-4),
-# never on the test split: docs/tuning.md, battery_market.
+# never on the test split: docs/experiments/2026-12-tuning.md, battery_market.
 # The Q-network (PlanAfterstateQNet, rl4eng/plants/battery_market/afterstate.py) is the exact DP
 # over the 24 published hours plus a terminal value of the charge left at the horizon's end,
 # learnt by TD twice over: through DQN's loss, and by its own target for every charge (the

@@ -1,6 +1,6 @@
 # @package _global_
 # PPO on the battery with real day-ahead prices: chosen on the validation split (2023), never on
-# the test split (why each value and what else was tried: docs/tuning.md, battery_market).
+# the test split (why each value and what else was tried: docs/experiments/2026-12-tuning.md, battery_market).
 env:
   reward: scaled
 algo:

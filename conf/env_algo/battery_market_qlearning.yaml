@@ -1,6 +1,6 @@
 # @package _global_
 # Tabular Q-learning on the battery with real day-ahead prices: chosen on the validation split
-# (2023), never on the test split (why each value: docs/tuning.md, battery_market).
+# (2023), never on the test split (why each value: docs/experiments/2026-12-tuning.md, battery_market).
 env:
   reward: scaled
   n_price_bins: 8

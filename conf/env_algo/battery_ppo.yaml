@@ -1,5 +1,5 @@
 # @package _global_
-# PPO on the battery: whole days per batch (24 steps x 512 plants); why each value: docs/tuning.md.
+# PPO on the battery: whole days per batch (24 steps x 512 plants); why each value: docs/experiments/2026-12-tuning.md.
 algo:
   total_frames: 600000
   num_envs: 512

@@ -1,5 +1,5 @@
 # @package _global_
-# Tabular Q-learning on the battery (why each value: docs/tuning.md).
+# Tabular Q-learning on the battery (why each value: docs/experiments/2026-12-tuning.md).
 env:
   n_charge_bins: 21
 algo:

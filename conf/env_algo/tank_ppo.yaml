@@ -1,5 +1,5 @@
 # @package _global_
-# PPO on the continuous tank: whole episodes per batch (why each value: docs/tuning.md).
+# PPO on the continuous tank: whole episodes per batch (why each value: docs/experiments/2026-12-tuning.md).
 algo:
   total_frames: 409600
   num_envs: 256
@@ -10,9 +10,8 @@ algo:
   epochs: 10
   minibatch_size: 2048
   obs_scale: [0.2, 0.4, 0.2]
-  # A periodic evaluation every 2 batches: 9 points on the learning curve (frame 0 included)
-  # instead of 4. Timed inside one run each (2-core machine, load 5): the evaluations took 7.0%
-  # of the training time (9 x 0.24 s), against 4.2% with 102400 (5 x 0.27 s).
+  # every 2 batches: 9 points on the learning curve for a few % of the training time
+  # (measured: docs/experiments/2026-12-performance.md, "Periodic evaluations of tank PPO")
   eval_interval: 51200
-# Checkpoints as often as before (by default one is taken at every periodic evaluation).
+# one checkpoint every 4 batches, not one at each periodic evaluation (the default)
 checkpoint_interval: 102400

@@ -1,5 +1,5 @@
 # @package _global_
-# Tabular Q-learning on the tank, the chapter's five flow rates (why: docs/tuning.md).
+# Tabular Q-learning on the tank, the chapter's five flow rates (why: docs/experiments/2026-12-tuning.md).
 env:
   action_mode: discrete
   n_level_bins: 100

@@ -6,7 +6,7 @@
 # setpoint, 4 measurement changes, 4 inflows, and (env.observer) the Kalman filter's filtered
 # error, estimated extra inflow and steady-state inflow], scaled to about [-1, 1]; another
 # env.history_length, env.observer or env.oracle_observation changes its length: give
-# algo.obs_scale of that length too (a wrong length is refused). docs/tuning.md has the numbers.
+# algo.obs_scale of that length too (a wrong length is refused). docs/experiments/2026-12-tuning.md has the numbers.
 # Seeds 0-4 on the validation draws (mpc 0.866, pid_tuned 0.804 there):
 #   without the observer, 1,024,000 frames, no gradient clipping 0.827 (0.818-0.839);
 #   observer 0.835 (0.787-0.853); observer + max_grad_norm 0.5 0.839 (0.827-0.851);

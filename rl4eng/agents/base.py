@@ -185,8 +185,8 @@ class ObservationScale(nn.Module):
 def make_adam(parameters, lr: float) -> torch.optim.Adam:
     """Adam with PyTorch's fused kernel (one kernel over all parameters, CPU and CUDA).
 
-    Measured on this 2-core CPU with the DQN's 128x128 network: 109 us per step fused, 279 us
-    with the default for-loop implementation (the same update up to floating point rounding).
+    The same update as the default for-loop implementation, in less time per step (measured in
+    docs/experiments/2026-12-performance.md, "Fused Adam").
     """
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 

@@ -9,10 +9,16 @@ beside the defaults (the market battery's day-ahead preset) gets a multirun of i
 ``variants/<env>_<algo>_<k>``. Then ``rl4eng.report`` over each sweep folder, and the table of
 the quality targets with PASS/FAIL from the measured means::
 
-    python -m rl4eng.bench quality                         # 65 runs, the targets of the README
+    python -m rl4eng.bench quality                         # 65 runs, docs/results/quality.md
     python -m rl4eng.bench quality --jobs 4 --out outputs/bench/quality/main
     python -m rl4eng.bench quality --tiny --seeds 2        # smoke test: tiny budgets (~1 min)
     python -m rl4eng.bench quality device=cuda             # extra overrides go to every run
+    python -m rl4eng.bench quality --from outputs/bench/quality/main   # only re-render the docs
+
+Run from a checkout, it writes its tables, the targets and the two figures into
+``docs/results/quality.md`` (between the markers :mod:`rl4eng.bench.docs` describes), the headline
+table into ``README.md`` and the figures into ``docs/img/``; ``--docs DIR`` names another docs
+folder, ``--no-docs`` writes none, and ``--tiny`` writes none unless ``--docs`` is given.
 
 Runs go through the joblib launcher (``--jobs`` parallel runs, default: every core) when the
 ``sweep`` extra is installed, else one after the other through Hydra's basic launcher; the bench
@@ -24,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import math
 import os
 import subprocess
@@ -34,9 +41,31 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-from rl4eng.report import GroupReport, Report, ReportError, group_table, load_report, write_report
+from rl4eng.bench import docs
+from rl4eng.report import (
+    GroupReport,
+    Report,
+    ReportError,
+    group_table,
+    load_report,
+    provenance_lines,
+    write_report,
+)
 
-__all__ = ["ALGOS", "ENVS", "TARGETS", "Target", "check_targets", "main", "sweep_command"]
+__all__ = [
+    "ALGOS",
+    "ENVS",
+    "TARGETS",
+    "Target",
+    "check_targets",
+    "main",
+    "render_docs",
+    "sweep_command",
+]
+
+#: the page of the docs folder the tables and figures go to, and the README's headline table.
+PAGE = "results/quality.md"
+HEADLINE = "headline"
 
 ALGOS = ("ppo", "dqn", "qlearning")
 
@@ -95,7 +124,7 @@ def _declared_targets() -> tuple[Target, ...]:
     )
 
 
-#: the quality targets of the README: what each plant declares its algorithms' defaults reach.
+#: the quality targets: what each plant declares its algorithms' defaults reach.
 TARGETS: tuple[Target, ...] = _declared_targets()
 #: the plants the benchmark trains on with their defaults: those that declare such targets.
 ENVS = tuple(dict.fromkeys(t.env for t in TARGETS if not t.overrides))
@@ -217,7 +246,37 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "overrides", nargs="*", help="extra Hydra overrides for every run, e.g. device=cuda"
     )
+    docs.add_arguments(parser, "quality", PAGE)
     return parser
+
+
+def _sweeps(out_dir: Path) -> list[tuple[Path, tuple[Target, ...]]]:
+    """Each sweep folder of a benchmark and the targets its report is checked against."""
+    defaults = tuple(t for t in TARGETS if not t.overrides)
+    sweeps = [(out_dir, defaults)]
+    for k, (env_name, algo, overrides) in enumerate(VARIANTS):
+        named = tuple(
+            t for t in TARGETS if (t.env, t.algo, t.overrides) == (env_name, algo, overrides)
+        )
+        sweeps.append((out_dir / "variants" / f"{env_name}_{algo}_{k}", named))
+    return sweeps
+
+
+def _load(folder: Path, out_dir: Path) -> Report:
+    """The report of one sweep folder (the defaults' folder holds the variants': left out)."""
+    paths = [folder]
+    if folder == out_dir:
+        paths = sorted(p for p in folder.iterdir() if p.is_dir() and p.name != "variants")
+    return load_report(paths or [folder])
+
+
+def _docs_pages(docs_dir: Path) -> dict[Path, list[tuple[str, str | None]]]:
+    """The pages the benchmark writes into, and the parts each holds (the README's is optional)."""
+    pages: dict[Path, list[tuple[str, str | None]]] = {docs_dir / PAGE: [("quality", None)]}
+    readme = docs_dir.resolve().parent / "README.md"
+    if readme.is_file() and docs.marker("quality", HEADLINE, False) in readme.read_text():
+        pages[readme] = [("quality", HEADLINE)]
+    return pages
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -228,6 +287,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--seeds={args.seeds} is invalid: it must be >= 1")
     if args.jobs is not None and args.jobs < 1:
         parser.error(f"--jobs={args.jobs} is invalid: it must be >= 1")
+    docs_dir = docs.docs_dir(args, PAGE, smoke=args.tiny)
+    try:  # the pages are checked before any work, not after an hour of training
+        if docs_dir is not None:
+            docs.check_pages(_docs_pages(docs_dir))
+        if args.from_dir is not None:
+            return _render_from(args.from_dir, docs_dir)
+    except (docs.DocsError, ReportError) as exc:
+        print(f"rl4eng: error: {exc}", file=sys.stderr)
+        return 2
     out_dir = args.out or Path("outputs/bench/quality") / datetime.now().strftime(
         "%Y-%m-%d_%H-%M-%S"
     )
@@ -244,21 +312,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("note: --jobs needs the joblib launcher: ignored")
     common = {"seeds": args.seeds, "jobs": args.jobs, "tiny": args.tiny, "joblib": joblib}
     # the defaults of every pair, then each variant a target names in a folder of its own
-    defaults = tuple(t for t in TARGETS if not t.overrides)
-    sweeps = [(out_dir, sweep_command(out_dir, overrides=args.overrides, **common), defaults)]
-    for k, (env_name, algo, overrides) in enumerate(VARIANTS):
-        folder = out_dir / "variants" / f"{env_name}_{algo}_{k}"
-        cmd = sweep_command(
-            folder,
-            overrides=[*overrides, *args.overrides],
-            envs=[env_name],
-            algos=[algo],
-            **common,
-        )
-        named = tuple(
-            t for t in TARGETS if (t.env, t.algo, t.overrides) == (env_name, algo, overrides)
-        )
-        sweeps.append((folder, cmd, named))
+    sweeps = []
+    for folder, targets in _sweeps(out_dir):
+        if folder == out_dir:
+            cmd = sweep_command(out_dir, overrides=args.overrides, **common)
+        else:
+            env_name, algo, overrides = targets[0].env, targets[0].algo, targets[0].overrides
+            cmd = sweep_command(
+                folder,
+                overrides=[*overrides, *args.overrides],
+                envs=[env_name],
+                algos=[algo],
+                **common,
+            )
+        sweeps.append((folder, cmd, targets))
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / "sweep.log"
     print(f"{runs} runs{' (tiny budgets)' if args.tiny else ''} into {out_dir}; log: {log_path}")
@@ -286,19 +353,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"sweep: {sweep_s:.1f} s, exit status {rc}")
 
     start = time.perf_counter()
-    tables, all_pass, finished, written = [], True, 0, []
+    tables, all_pass, finished, written, reports = [], True, 0, [], []
     for folder, _, targets in sweeps:
-        # the defaults' folder holds the variants' folders: its report reads its own runs only
-        paths = [folder]
-        if folder == out_dir:
-            paths = sorted(p for p in folder.iterdir() if p.is_dir() and p.name != "variants")
         try:
-            report = load_report(paths or [folder])
+            report = _load(folder, out_dir)
         except ReportError as exc:
             print(f"rl4eng: error: {exc} (see {log_path})", file=sys.stderr)
             return 2
         written += write_report(report, folder)
         finished += len(report.runs)
+        reports.append((folder, report))
         for group in report.groups:
             print(f"\n## {group.label}{_settings(folder, out_dir)}\n\n{group_table(group)}", end="")
         for skip in report.skipped:
@@ -317,17 +381,175 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         + targets
     )
+    # What made the numbers, for the docs (and for `--from` later): the command and its time.
+    command = ["python -m rl4eng.bench quality", f"--seeds {args.seeds}"]
+    command += [f"--jobs {args.jobs}"] * (args.jobs is not None) + ["--tiny"] * args.tiny
+    meta = {
+        "command": " ".join(command + list(args.overrides)),
+        "sweep_s": round(sweep_s, 1),
+        "runs": runs,
+        "finished": finished,
+        "tiny": args.tiny,
+        "date": datetime.now().strftime("%Y-%m-%d"),
+    }
+    (out_dir / "bench.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(f"\n## Targets{' (tiny budgets: not expected to pass)' if args.tiny else ''}\n")
     print(targets, end="")
     print(
         f"\n{finished}/{runs} runs finished; sweep {sweep_s:.1f} s, report "
         f"{report_s:.1f} s; wrote {', '.join(str(p) for p in written)}, {out_dir / 'targets.md'}"
     )
+    if docs_dir is not None:
+        try:
+            pages = render_docs(out_dir, docs_dir, reports=reports)
+        except docs.DocsError as exc:
+            print(f"rl4eng: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"docs: wrote {', '.join(str(p) for p in pages)}")
+    else:
+        print("docs: not written (--docs DIR writes them)")
     if rc != 0:
         return 2 if not finished else 1
     return 0 if all_pass or args.tiny else 1
 
 
+def _render_from(out_dir: Path, docs_dir: Path | None) -> int:
+    """``--from OUT_DIR``: the docs rendered from a finished benchmark, nothing run again."""
+    if not (out_dir / "multirun.yaml").is_file() and not any(out_dir.glob("*/results.json")):
+        raise ReportError(
+            f"{out_dir} holds no benchmark output (no multirun.yaml, no run folder): --from "
+            "names the --out folder of an earlier `python -m rl4eng.bench quality`"
+        )
+    if docs_dir is None:
+        raise docs.DocsError(
+            "--from renders the docs, but none are to be written: give --docs DIR (or run from "
+            "the project's folder, which holds docs/" + PAGE + ")"
+        )
+    pages = render_docs(out_dir, docs_dir)
+    print(f"docs: wrote {', '.join(str(p) for p in pages)} from {out_dir}")
+    return 0
+
+
+def render_docs(
+    out_dir: Path,
+    docs_dir: Path,
+    *,
+    reports: Sequence[tuple[Path, Report]] | None = None,
+) -> list[Path]:
+    """Write a finished benchmark's tables, targets and figures into the docs.
+
+    ``docs_dir/results/quality.md`` gets every table of the report, the targets with PASS/FAIL,
+    the two figures (copied into ``docs_dir/img/``) and what made them; the README beside
+    ``docs_dir`` gets the headline table when it holds its markers.
+
+    Args:
+        out_dir: the benchmark's folder (``--out``).
+        docs_dir: the docs folder.
+        reports: the reports of its sweep folders when the caller built them already.
+
+    Returns:
+        The pages and figures written.
+
+    Raises:
+        DocsError: a page or its markers are missing.
+        ReportError: a sweep folder holds no finished run.
+    """
+    if reports is None:
+        reports = [(f, _load(f, out_dir)) for f, _ in _sweeps(out_dir) if f.is_dir()]
+    targets = dict(_sweeps(out_dir))
+    meta_path = out_dir / "bench.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    page = docs_dir / PAGE
+    runs = [r for _, report in reports for r in report.runs]
+    made = meta.get("command") or "python -m rl4eng.bench quality"
+    when = f" in {meta['sweep_s']:.0f} s of sweep" if meta.get("sweep_s") else ""
+    lines = [
+        f"_Generated by `{made}`{when}: {len(runs)} finished runs, read from the folder "
+        f"`{out_dir.name}`. Re-render with `python -m rl4eng.bench quality --from OUT_DIR`._",
+        "",
+        *(f"_{line}_" for line in provenance_lines(runs)),
+        "",
+    ]
+    if meta.get("tiny"):
+        lines += ["**Tiny budgets (a smoke test): these numbers mean nothing.**", ""]
+    target_tables = []
+    for folder, report in reports:
+        for group in report.groups:
+            n_runs = sum(len(r.runs) for r in group.rows)
+            lines += [
+                f"### {group.label}{_variant(folder, out_dir)}",
+                "",
+                f"{n_runs} run{'s' if n_runs != 1 else ''} · {group.episodes} paired evaluation "
+                f"starts (eval seed "
+                f"{group.eval_seed}) · score 0 = `{group.reference}`, 1 = `optimal`",
+                "",
+                group_table(group).rstrip("\n"),
+                *(f"> note: {note}" for note in group.notes),
+                "",
+            ]
+        table, _ = check_targets(report, targets.get(folder, ()))
+        target_tables.append(table if not target_tables else "\n".join(table.splitlines()[2:]))
+    lines += ["### Targets", "", "\n".join(t.rstrip("\n") for t in target_tables), ""]
+    figures = {}
+    report_md = out_dir / "report.md"
+    for title, name, caption in docs.report_figures(
+        report_md.read_text() if report_md.is_file() else ""
+    ):
+        if (out_dir / name).is_file():
+            figures[out_dir / name] = docs_dir / "img" / name
+            lines += [f"### {title}", "", f"![{title}](../img/{name})", "", caption, ""]
+    blocks: dict[Path, list[tuple[str, str | None, str]]] = {
+        page: [("quality", None, "\n".join(lines))]
+    }
+    pages = _docs_pages(docs_dir)
+    readme = next((p for p in pages if p.name == "README.md"), None)
+    if readme is not None:
+        blocks[readme] = [("quality", HEADLINE, headline_table(reports, docs_dir, readme))]
+    return docs.write_blocks(blocks, figures)
+
+
+def headline_table(reports: Sequence[tuple[Path, Report]], docs_dir: Path, readme: Path) -> str:
+    """The README's short table: each agent's score against the best baseline of its plant."""
+    lines = [
+        "| plant | agent | score [95% CI] | the best baseline | P(agent > it) |",
+        "|---|---|---|---|---|",
+    ]
+    out_dir = reports[0][0] if reports else Path()
+    for folder, report in reports:
+        for group in report.groups:
+            baselines = [r for r in group.rows if r.kind == "baseline" and r.score is not None]
+            best = max(baselines, key=lambda r: r.score, default=None)
+            for row in (r for r in group.rows if r.kind == "agent"):
+                label = group.label + _variant(folder, out_dir)
+                score = "–" if row.score is None else f"{row.score:.3f}"
+                if row.score_ci is not None and all(math.isfinite(c) for c in row.score_ci):
+                    score += f" [{row.score_ci[0]:.3f}, {row.score_ci[1]:.3f}]"
+                if best is None:
+                    versus, p = "–", "–"
+                else:
+                    versus = f"`{best.policy}` {best.score:.3f}"
+                    win = row.wins.get(best.policy)
+                    p = "–" if win is None else f"{win[0]:.2f}"
+                lines.append(f"| {label} | `{row.policy}` | {score} | {versus} | {p} |")
+    link = Path(docs_dir.resolve().relative_to(readme.parent.resolve())) / PAGE
+    starts = sorted({g.episodes for _, report in reports for g in report.groups})
+    lines += [
+        "",
+        "Score: 0 = the plant's reference baseline, 1 = the exact optimum, on the same "
+        f"{' or '.join(map(str, starts))} paired evaluation starts; mean over seeds. Every "
+        f"table, the targets and the figures: [{link.as_posix()}]({link.as_posix()}).",
+    ]
+    return "\n".join(lines)
+
+
 def _settings(folder: Path, out_dir: Path) -> str:
     """How a report heading names a variant's folder (nothing for the defaults' sweep)."""
     return "" if folder == out_dir else f" ({folder.relative_to(out_dir)})"
+
+
+def _variant(folder: Path, out_dir: Path) -> str:
+    """How the docs name a variant's sweep: by its settings (nothing for the defaults' sweep)."""
+    targets = dict(_sweeps(out_dir)).get(folder)
+    if folder == out_dir or not targets:
+        return ""
+    return f" ({' '.join(targets[0].overrides)})"

@@ -32,7 +32,7 @@ What it measures
 Exit status: 0 when every measured target passes (always with ``--quick``), 1 when one fails, 2
 when a training run failed.
 
-Where the time goes, with the profiles' numbers and every variant tried: ``docs/performance.md``.
+Where the time goes, with the profiles' numbers and every variant tried: ``docs/experiments/2026-12-performance.md``.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 A :class:`Plant` is a small class next to its env (``rl4eng/plants/<name>/__init__.py``). The
 evaluation harness, the report, the figures, the Gymnasium wrapper and the benchmarks read these
 declarations; none of them tests a plant's name or type. Adding a plant is one env class, one
-declaration and one call to :func:`rl4eng.plants.register_plant` (see the README's "Extending").
+declaration and one call to :func:`rl4eng.plants.register_plant` (see docs/guide/extending.md).
 """
 
 from __future__ import annotations

@@ -92,7 +92,7 @@ class BatteryMarketPlant(Plant):
     # The reference is hold, so a score is the share of the perfect-foresight savings. The
     # issue's targets: for the best of dqn and ppo in past mode (dqn is the better of the two),
     # and in day_ahead mode for DQN planning over the published prices (its preset); the paired
-    # ones (P(> mpc_forecast) > 0.5, above the 24 h mpc) are in the README.
+    # ones (P(> mpc_forecast) > 0.5, above the 24 h mpc) are on docs/results/markets.md.
     quality_targets = (
         QualityTarget("dqn", "optimal_savings_share", 0.80),
         QualityTarget(

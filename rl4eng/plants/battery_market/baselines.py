@@ -183,8 +183,9 @@ def ranking_action(
     Args:
         price: ``(..., 1)`` price now.
         ahead: ``(..., 24)`` the published prices of the next hours.
-        cheapest, dearest: how many hours of the 25 (now and the next 24); ints or tensors
-            broadcastable to ``price[..., 0]``.
+        cheapest: how many hours of the 25 (now and the next 24) to charge in; an int or a
+            tensor broadcastable to ``price[..., 0]``.
+        dearest: how many of them to discharge in, the same way.
 
     Returns:
         int64 actions: charge if fewer than ``cheapest`` known prices are below the price now,

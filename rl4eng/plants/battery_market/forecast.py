@@ -49,7 +49,8 @@ class RidgeForecaster:
     Args:
         weights: ``(features, 23)`` on standardised features.
         bias: ``(23,)``.
-        mean, scale: the standardisation of the features, ``(features,)``.
+        mean: the features' means in the standardisation, ``(features,)``.
+        scale: the features' scales in the standardisation, ``(features,)``.
         price_history: the env's ``price_history``.
         alpha: the ridge penalty chosen.
         holdout_mae: its mean absolute error on the held-out end of the train split ($/MWh).

@@ -252,7 +252,9 @@ class TankMPC(FixedPolicy):
         Args:
             measurement: measured level (m), ``(b,)`` float64.
             start: ``(b,)`` bool, true at an episode start (the estimate restarts there).
-            state, covariance, inflow: the memory (``None``: nothing remembered).
+            state: the estimate remembered (``None``: nothing remembered).
+            covariance: its covariance (``None``: nothing remembered).
+            inflow: the inflow commanded last (``None``: nothing remembered).
 
         Returns:
             ``(state, covariance)``: ``(b, 2)`` and ``(b, 3)``.

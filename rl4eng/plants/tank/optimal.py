@@ -90,8 +90,12 @@ def solve_plants(
         levels: the level grid (m), shape ``(L,)``, uniform on ``[0, level_max]``, float64.
         inflows: the commanded inflows searched (m^3/s), shape ``(F,)``.
         schedule: each plant's setpoint at each step (m), shape ``(P, T + 1)``.
-        area, outlet_coefficient, disturbance_std: each plant's, shape ``(P,)``.
-        dt, level_max, inflow_penalty: the env's.
+        area: each plant's tank area (m^2), shape ``(P,)``.
+        outlet_coefficient: each plant's outlet coefficient (m^2.5/s), shape ``(P,)``.
+        disturbance_std: each plant's inflow disturbance std (m^3/s), shape ``(P,)``.
+        dt: the env's step (s).
+        level_max: the env's rim (m).
+        inflow_penalty: the env's weight of the squared inflow in the reward.
         quadrature_nodes: Gauss-Hermite nodes of the expectation over the disturbance (plants
             with ``disturbance_std == 0`` are deterministic whatever it is).
 
