@@ -260,3 +260,42 @@ def test_whole_command_budget_is_the_plants_and_a_pair_without_target_is_judged_
     assert got["tank_varying dqn"][1] == "FAIL"
     assert got["tank qlearning"] == ("whole command at its target quality <= 20.0 s", "FAIL")
     assert got["battery_market dqn"] == ("whole command at its target quality <= 60.0 s", "FAIL")
+
+
+def test_the_bench_writes_its_tables_into_the_docs_from_a_saved_report(tmp_path, capsys):
+    """`bench speed --from SPEED_JSON --docs DIR`: its tables between the page's markers only."""
+    from conftest import assert_one_line_error
+
+    from rl4eng.bench.docs import marker
+
+    meta = {"quick": False, "date": "2026-12-21T12:00:00", "machine": "x86_64, 2 logical CPUs"}
+    meta |= {"torch": "2.13.0", "torchrl": "0.15.0", "load_start": [1.0], "load_end": [1.0]}
+    meta |= {"repeats": 7, "training_overrides": []}
+    report = {
+        "meta": meta,
+        "training": [{"env": "tank", "algo": "ppo", "status": "skipped"}],
+        "targets": [],
+    }
+    saved = tmp_path / "speed.json"
+    saved.write_text(json.dumps(report))
+    docs_dir = tmp_path / "docs"
+    (docs_dir / "results").mkdir(parents=True)
+    page = docs_dir / "results" / "speed.md"
+    begin, end = marker("speed", None, False), marker("speed", None, True)
+    page.write_text(f"# by hand\n\n{begin}\nold tables\n{end}\n\nafter\n")
+    assert speed.main(["--from", str(saved), "--docs", str(docs_dir)]) == 0
+    assert "docs: wrote" in capsys.readouterr().out
+    text = page.read_text()
+    assert text.startswith(f"# by hand\n\n{begin}\n") and text.endswith(f"{end}\n\nafter\n")
+    block = text[text.index(begin) : text.index(end)]
+    assert "old tables" not in block and "Speed benchmark (full), 2026-12-21T12:00:00" in block
+    table = speed.format_table(report).split("\n", 1)[1].replace("\n## ", "\n### ").strip()
+    assert table in block
+    # not a report of this bench, or a page without its markers: one line, nothing written
+    saved.write_text("{}")
+    assert speed.main(["--from", str(saved), "--docs", str(docs_dir)]) == 2
+    assert_one_line_error(capsys.readouterr().err, "is not the JSON report")
+    page.write_text("# no markers\n")
+    assert speed.main(["--from", str(tmp_path / "none.json"), "--docs", str(docs_dir)]) == 2
+    assert_one_line_error(capsys.readouterr().err, "--no-docs")
+    assert page.read_text() == "# no markers\n"

@@ -209,3 +209,61 @@ def test_the_bench_aggregates_seeds_and_checks_the_targets():
     reported = next(c for t, c in checks.items() if t.startswith("outside"))
     assert reported["passed"] is None and "area_2" in reported["target"]
     assert not any(t.startswith("a setpoint step") for t in checks)  # none in this set
+
+
+def test_the_bench_writes_its_tables_into_the_docs_from_a_finished_run(tmp_path, capsys):
+    """`bench conditions --from OUT --docs DIR`: the tables between the page's markers, nothing else."""
+    import shutil
+
+    from rl4eng.bench import conditions as bench
+    from rl4eng.bench.docs import marker
+
+    out = tmp_path / "bench"
+    for seed, score in ((0, 0.97), (1, 0.99)):
+        run = out / "train" / f"{seed}_tank_varying_ppo_seed{seed}"
+        (run / "tank_grid").mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps({"train": {"wall_s": 10.0 + seed}}))
+        env = {"area": 1.0, "outlet_coefficient": 0.4, "measurement_noise_std": 0.0}
+        policies = {
+            "ppo": {"score": score, "p_beats": {"pid_tuned": 0.7, "mpc": 0.4}},
+            "pid_tuned": {"score": 0.95},
+            "mpc": {"score": 0.99},
+        }
+        results = {
+            "algo": "ppo",
+            "agent": "ppo",
+            "seed": seed,
+            "compared": ["ppo", "pid_tuned", "mpc"],
+            "train_env_params": {"outlet_coefficient_range": [0.35, 0.65]},
+            "conditions": {
+                "k=0.4": {
+                    "params": {"outlet_coefficient": 0.4},
+                    "env_params": env,
+                    "optimal_label": "optimal",
+                    "policies": policies,
+                }
+            },
+        }
+        (run / "tank_grid" / "results.json").write_text(json.dumps(results))
+    docs_dir = tmp_path / "docs"
+    (docs_dir / "results").mkdir(parents=True)
+    page = docs_dir / "results" / "conditions.md"
+    begin, end = marker("conditions", None, False), marker("conditions", None, True)
+    page.write_text(f"# by hand\n\n{begin}\nold\n{end}\n\nafter\n")
+    assert bench.main(["--from", str(out), "--docs", str(docs_dir)]) == 0
+    assert "docs: wrote" in capsys.readouterr().out
+    text = page.read_text()
+    assert text.startswith(f"# by hand\n\n{begin}\n") and text.endswith(f"{end}\n\nafter\n")
+    block = text[text.index(begin) : text.index(end)]
+    assert "\nold\n" not in block and "### ppo: mean score over seeds [0, 1]" in block
+    assert "| k=0.4 | 0.980 | 0.950 | 0.990 | 0.70 | 0.40 | `optimal` |" in block
+    assert "| ppo | noise-free" in block and "**PASS**" in block
+    # a page without its markers: one line, and the page as it was
+    page.write_text("# by hand\n")
+    assert bench.main(["--from", str(out), "--docs", str(docs_dir)]) == 2
+    assert_one_line_error(capsys.readouterr().err, "--no-docs")
+    assert page.read_text() == "# by hand\n"
+    shutil.rmtree(out / "train")
+    page.write_text(f"{begin}\n{end}\n")
+    assert bench.main(["--from", str(out), "--docs", str(docs_dir)]) == 2
+    assert_one_line_error(capsys.readouterr().err, "no grid evaluation")

@@ -23,6 +23,11 @@ evaluation), never on this grid. The targets (PPO, mean over seeds):
   advance, so that no controller of the current setpoint comes near 1) and the inflow
   disturbance: reported.
 
+Run from a checkout, it writes ``conditions.md``'s tables and seed 0's figure into
+``docs/results/conditions.md`` and ``docs/img/`` (between the markers :mod:`rl4eng.bench.docs`
+describes); ``--docs DIR`` names another docs folder, ``--no-docs`` writes none, ``--tiny`` none
+unless ``--docs`` is given, and ``--from OUT_DIR`` re-renders them from a finished run.
+
 Exit status: 0 when every target passes (always with ``--tiny``), 1 when one fails, 2 when the
 runs could not be made.
 """
@@ -44,9 +49,13 @@ from typing import Any
 
 import numpy as np
 
+from rl4eng.bench import docs
 from rl4eng.bench.quality import _cores, _joblib_installed, _quote
 
 __all__ = ["TargetResult", "aggregate", "check_targets", "main"]
+
+#: the page of the docs folder the tables and the figure go to.
+PAGE = "results/conditions.md"
 
 #: the overrides of ``--tiny``: budgets that finish in seconds per run.
 TINY_TRAIN = (
@@ -260,6 +269,7 @@ def _parser() -> argparse.ArgumentParser:
         help="judge the agents already trained under --out/train (no new training; agents "
         "judged already keep their results)",
     )
+    docs.add_arguments(parser, "conditions", PAGE)
     return parser
 
 
@@ -313,6 +323,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.seeds < 1:
         parser.error(f"--seeds={args.seeds} is invalid: it must be >= 1")
+    docs_dir = docs.docs_dir(args, PAGE, smoke=args.tiny)
+    try:  # the page is checked before any work, not after the training
+        if docs_dir is not None:
+            docs.check_pages({docs_dir / PAGE: [("conditions", None)]})
+        if args.from_dir is not None:
+            if docs_dir is None:
+                raise docs.DocsError(
+                    f"--from renders the docs, but none are to be written: give --docs DIR (or "
+                    f"run from the project's folder, which holds docs/{PAGE})"
+                )
+            text, _ = summarise(args.from_dir, args.conditions)
+            written = render_docs(args.from_dir, args.conditions, text, docs_dir)
+            print(f"docs: wrote {', '.join(str(p) for p in written)} from {args.from_dir}")
+            return 0
+    except docs.DocsError as exc:
+        print(f"rl4eng: error: {exc}", file=sys.stderr)
+        return 2
     jobs = args.jobs or _cores()
     out = args.out or Path("outputs/bench/conditions") / datetime.now().strftime(
         "%Y-%m-%d_%H-%M-%S"
@@ -335,19 +362,58 @@ def main(argv: Sequence[str] | None = None) -> int:
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         judged = list(pool.map(lambda run: _judge(run, args), runs))
     print(f"grid evaluations: {len(judged)} in {time.perf_counter() - began:.1f} s")
-    by_algo: dict[str, list[dict[str, Any]]] = {}
-    wall: dict[str, list[float]] = {}
     for (dest, code, _), run in zip(judged, runs, strict=True):
         if code != 0 or not (dest / "results.json").is_file():
             print(
                 f"skipped {run.name}: the grid evaluation failed (see {run}/{args.conditions}.log)"
             )
-            continue
-        results = json.loads((dest / "results.json").read_text())
+    report, all_pass = summarise(out, args.conditions)
+    (out / "conditions.md").write_text(report)
+    print(report)
+    print(f"wrote {out / 'conditions.md'}")
+    if docs_dir is not None:
+        try:
+            written = render_docs(out, args.conditions, report, docs_dir)
+        except docs.DocsError as exc:
+            print(f"rl4eng: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"docs: wrote {', '.join(str(p) for p in written)}")
+    else:
+        print("docs: not written (--docs DIR writes them)")
+    if args.tiny:
+        return 0
+    return 0 if all_pass else 1
+
+
+def _judged(out: Path, conditions: str) -> list[tuple[Path, dict[str, Any]]]:
+    """Each trained run with a finished grid evaluation, and that evaluation's results."""
+    found = []
+    for run in sorted(p.parent for p in (out / "train").glob("*/results.json")):
+        dest = run / conditions / "results.json"
+        if dest.is_file():
+            found.append((run, json.loads(dest.read_text())))
+    return found
+
+
+def summarise(out: Path, conditions: str) -> tuple[str, bool]:
+    """``conditions.md`` of a benchmark's folder, and whether PPO's targets pass.
+
+    Raises:
+        docs.DocsError: no run of ``out`` has a finished grid evaluation (``--from``).
+    """
+    by_algo: dict[str, list[dict[str, Any]]] = {}
+    wall: dict[str, list[float]] = {}
+    judged = _judged(out, conditions)
+    if not judged:
+        raise docs.DocsError(
+            f"no grid evaluation under {out / 'train'}: --from names the --out folder of an "
+            "earlier `python -m rl4eng.bench conditions`"
+        )
+    for run, results in judged:
         trained = json.loads((run / "results.json").read_text())
         by_algo.setdefault(results["algo"], []).append(results)
         wall.setdefault(results["algo"], []).append(trained["train"]["wall_s"])
-    text = [f"# {args.conditions}: agents trained on env=tank_varying, judged on held-out plants\n"]
+    text = [f"# {conditions}: agents trained on env=tank_varying, judged on held-out plants\n"]
     all_pass = True
     for algo, results in by_algo.items():
         results.sort(key=lambda r: r["seed"])
@@ -361,10 +427,44 @@ def main(argv: Sequence[str] | None = None) -> int:
         text.append(table(summary))
         text.append("\n" + targets_table(algo, checks))
         (out / f"{algo}_summary.json").write_text(json.dumps(summary, indent=1))
-    report = "".join(text)
-    (out / "conditions.md").write_text(report)
-    print(report)
-    print(f"wrote {out / 'conditions.md'}")
-    if args.tiny:
-        return 0
-    return 0 if all_pass else 1
+    return "".join(text), all_pass
+
+
+def render_docs(out: Path, conditions: str, report: str, docs_dir: Path) -> list[Path]:
+    """Write ``report`` (``conditions.md``) and seed 0's grid figure into the docs.
+
+    Returns:
+        The page and the figure written.
+
+    Raises:
+        docs.DocsError: the page or its markers are missing.
+    """
+    from types import SimpleNamespace
+
+    from rl4eng.report import provenance_lines
+
+    judged = _judged(out, conditions)
+    runs = [SimpleNamespace(results=results) for _, results in judged]
+    body = report.split("\n", 1)[1].replace("\n## ", "\n### ")  # under the page's headings
+    lines = [
+        f"_Generated by `python -m rl4eng.bench conditions` from {len(judged)} judged agents, "
+        f"read from the folder `{out.name}`. Re-render with `python -m rl4eng.bench conditions "
+        "--from OUT_DIR`._",
+        "",
+        *(f"_{line}_" for line in provenance_lines(runs)),
+        body,
+    ]
+    figures = {}
+    first = next((run for run, r in judged if r["algo"] == "ppo" and r["seed"] == 0), None)
+    figure = None if first is None else first / conditions / "conditions.png"
+    if figure is not None and figure.is_file():
+        name = f"conditions_{conditions}.png"
+        figures[figure] = docs_dir / "img" / name
+        lines += [
+            "",
+            "PPO (seed 0) and the baselines on conditions of the grid, from the same start:",
+            "",
+            f"![Conditions](../img/{name})",
+        ]
+    blocks = {docs_dir / PAGE: [("conditions", None, "\n".join(lines))]}
+    return docs.write_blocks(blocks, figures)

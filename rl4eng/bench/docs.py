@@ -113,13 +113,16 @@ def write_blocks(
     return written
 
 
-def add_arguments(parser: argparse.ArgumentParser, bench: str, page: str) -> None:
+def add_arguments(
+    parser: argparse.ArgumentParser, bench: str, page: str, *, source: str = "OUT_DIR"
+) -> None:
     """Add ``--docs``, ``--no-docs`` and ``--from`` to a benchmark's command line.
 
     Args:
         parser: the benchmark's parser.
         bench: its name (``quality``).
         page: its page under the docs folder (``results/quality.md``), for the help text.
+        source: what ``--from`` names: the benchmark's output folder, or its JSON report.
     """
     group = parser.add_argument_group("documentation")
     group.add_argument(
@@ -136,7 +139,7 @@ def add_arguments(parser: argparse.ArgumentParser, bench: str, page: str) -> Non
         "--from",
         dest="from_dir",
         type=Path,
-        metavar="OUT_DIR",
+        metavar=source,
         help=f"run nothing: render the docs from the output of an earlier `bench {bench}`",
     )
 
