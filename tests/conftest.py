@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -95,3 +96,22 @@ def in_process_cli(run_main, capsys):
         return code, out, err
 
     return run
+
+
+@pytest.fixture(scope="session", autouse=True)
+def the_docs_stay_as_they_are():
+    """No test writes into the project's docs/ or README (the benchmarks write there for real).
+
+    Tests that exercise the benchmarks' docs writing copy the pages under ``tmp_path`` first.
+    """
+    root = Path(__file__).resolve().parent.parent
+
+    def snapshot() -> dict[str, bytes]:
+        files = [root / "README.md", *(root / "docs").rglob("*")]
+        return {str(f.relative_to(root)): f.read_bytes() for f in files if f.is_file()}
+
+    before = snapshot()
+    yield
+    after = snapshot()
+    changed = sorted(f for f in before.keys() | after.keys() if before.get(f) != after.get(f))
+    assert not changed, f"a test wrote into the project's docs: {changed}"
