@@ -266,4 +266,4 @@ def test_the_bench_writes_its_tables_into_the_docs_from_a_finished_run(tmp_path,
     shutil.rmtree(out / "train")
     page.write_text(f"{begin}\n{end}\n")
     assert bench.main(["--from", str(out), "--docs", str(docs_dir)]) == 2
-    assert_one_line_error(capsys.readouterr().err, "no grid evaluation")
+    assert_one_line_error(capsys.readouterr().err, "no finished grid evaluation")

@@ -367,7 +367,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(
                 f"skipped {run.name}: the grid evaluation failed (see {run}/{args.conditions}.log)"
             )
-    report, all_pass = summarise(out, args.conditions)
+    try:
+        report, all_pass = summarise(out, args.conditions)
+    except docs.DocsError as exc:  # every grid evaluation failed
+        print(f"rl4eng: error: {exc}", file=sys.stderr)
+        return 2
     (out / "conditions.md").write_text(report)
     print(report)
     print(f"wrote {out / 'conditions.md'}")
@@ -406,8 +410,9 @@ def summarise(out: Path, conditions: str) -> tuple[str, bool]:
     judged = _judged(out, conditions)
     if not judged:
         raise docs.DocsError(
-            f"no grid evaluation under {out / 'train'}: --from names the --out folder of an "
-            "earlier `python -m rl4eng.bench conditions`"
+            f"no finished grid evaluation under {out / 'train'} (see the runs' "
+            f"{conditions}.log; --from names the --out folder of an earlier `python -m "
+            "rl4eng.bench conditions`)"
         )
     for run, results in judged:
         trained = json.loads((run / "results.json").read_text())
