@@ -38,6 +38,9 @@ class StepModel:
             physical units of the plant (actions are physical values, not indices).
         action_values: ``(K, n_action)`` physical values of a discrete action set (the env's
             action ``i`` is ``action_values[i]``); ``None``: continuous in the bounds.
+        time_invariant: ``step`` does not read ``t`` (fixed setpoint and costs): the planners
+            then compute the grid's transitions once instead of at every step. Leave it ``False``
+            when in doubt; it only saves time.
     """
 
     state_names: tuple[str, ...]
@@ -48,6 +51,7 @@ class StepModel:
     horizon: int
     step: StepFn
     action_values: torch.Tensor | None = None
+    time_invariant: bool = False
 
     def __post_init__(self) -> None:
         names = tuple(self.state_names)
