@@ -8,9 +8,13 @@ import torch
 from rl4eng.config import EVAL_SEED
 from rl4eng.control.dp import TooManyStatesError, refine_check, solve
 from rl4eng.control.model import StepModel
+from rl4eng.control.pid import PID, PIDMemory
+from rl4eng.control.tuning import simulate_returns, tune, tune_pid
+from rl4eng.errors import ConfigError
 from rl4eng.evaluate import evaluate
 from rl4eng.plants import TankLevelEnv
 from rl4eng.plants.tank.optimal import TankOptimal
+from rl4eng.policy import FixedPolicy
 from rl4eng.seeding import derive_seed
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -191,3 +195,209 @@ def test_step_model_checks_its_fields():
     ]:
         with pytest.raises(ValueError, match=match):
             StepModel(**{**good, **change})
+
+
+# ---------------------------------------------------------------------------------- PID
+def _pid_steps(pid, measurements, setpoint, steps=None):
+    """Outputs of ``pid`` through its tensordict memory for a sequence of (B,) measurements."""
+    from tensordict import TensorDict
+
+    memory: dict = {}
+    outputs = []
+    for t, level in enumerate(measurements):
+        level = torch.as_tensor(level, dtype=torch.float32).reshape(-1, 1)
+        step = torch.full_like(level, t, dtype=torch.int64) if steps is None else steps[t]
+        td = TensorDict(
+            {"level": level, "setpoint": torch.full_like(level, setpoint), "step_count": step},
+            batch_size=[level.shape[0]],
+        )
+        td.update(memory)
+        td = pid(td)
+        memory = {key: td.get(key) for key in pid.memory_keys}
+        outputs.append(td.get("action").clone())
+    return torch.stack(outputs)
+
+
+def test_pid_filters_the_derivative_with_its_time_constant():
+    env = TankLevelEnv()  # dt = 0.5 s, inflow in [0, 2]
+    filtered = PID(env, measured="level", kp=1.0, kd=0.5)  # T_f = dt: weight 1/2
+    raw = PID(env, measured="level", kp=1.0, kd=0.5, derivative_filter_time=0.0)
+    assert filtered.memory_keys == ["pid_integral", "pid_prev_measurement", "pid_derivative"]
+    assert raw.memory_keys == ["pid_integral", "pid_prev_measurement"]
+    levels = [5.0, 5.5, 5.5]
+    # e = 1, 0.5, 0.5; d = 0, -1, 0 m/s; filtered D = 0, -0.5, -0.25.
+    got = _pid_steps(filtered, levels, 6.0)[:, 0, 0]
+    assert torch.allclose(got, torch.tensor([1.0, 0.5 - 0.25, 0.5 - 0.125]))
+    got = _pid_steps(raw, levels, 6.0)[:, 0, 0]
+    assert torch.allclose(got, torch.tensor([1.0, 0.0, 0.5]))
+    # A filter time of 3 dt weighs the new derivative by 1/4.
+    slow = PID(env, measured="level", kp=1.0, kd=0.5, derivative_filter_time=1.5)
+    assert slow.filter_weight == pytest.approx(0.25)
+
+
+def test_pid_clears_its_memory_where_an_episode_starts():
+    env = TankLevelEnv(batch_size=2)
+    pid = PID(env, measured="level", kp=0.1, ki=0.5)
+    steps = [torch.tensor([[0], [0]]), torch.tensor([[1], [0]]), torch.tensor([[2], [1]])]
+    out = _pid_steps(pid, [[4.0, 4.0]] * 3, 5.0, steps)[:, :, 0]
+    # Plant 1 restarts at step 1: its integral is cleared there, so it lags plant 0 by a step.
+    assert out[1, 1] == out[0, 1] == out[0, 0]
+    assert out[2, 1] == out[1, 0]
+    assert out[2, 0] > out[1, 0] > out[0, 0]
+
+
+def test_pid_reverse_acting_winds_up_only_off_the_limit():
+    """Negative gains (more actuator lowers the measurement): anti-windup reads Ki e's sign."""
+    env = TankLevelEnv()
+    pid = PID(env, measured="level", kp=-2.0, ki=-1.0, derivative_filter_time=0.0)
+    setpoint = torch.tensor([[5.0], [5.0]])
+    measurement = torch.tensor([[9.0], [5.2]])  # above the setpoint: e < 0, push = Ki e > 0
+    integral = torch.zeros(2, 1)
+    output, memory = pid.step_law(measurement, setpoint, None, PIDMemory(integral, measurement))
+    assert output[0, 0] == 2.0  # saturated high: the integral is frozen
+    assert memory.integral[0, 0] == 0.0
+    assert 0.0 < output[1, 0] < 2.0  # inside the limits: it integrates
+    assert memory.integral[1, 0] == pytest.approx(-0.2 * 0.5)
+    wound = PID(env, measured="level", kp=-2.0, ki=-1.0, anti_windup=False)
+    _, memory = wound.step_law(measurement, setpoint, None, PIDMemory(integral, measurement))
+    assert memory.integral[0, 0] == pytest.approx(-4.0 * 0.5)
+
+
+def test_pid_gains_per_plant_are_many_pids_at_once():
+    env = TankLevelEnv(batch_size=3)
+    gains = torch.tensor([0.1, 0.4, 1.5])
+    batched = _pid_steps(
+        PID(env, measured="level", kp=gains, ki=0.3 * gains, kd=gains),
+        [[2.0, 2.0, 2.0], [2.5, 2.5, 2.5], [3.5, 3.5, 3.5]],
+        5.0,
+    )
+    for i, gain in enumerate(gains.tolist()):
+        single = PID(TankLevelEnv(), measured="level", kp=gain, ki=0.3 * gain, kd=gain)
+        alone = _pid_steps(single, [[2.0], [2.5], [3.5]], 5.0)
+        assert torch.allclose(batched[:, i], alone[:, 0])
+
+
+def test_pid_reads_an_observation_entry_and_a_fixed_setpoint_and_rounds_discrete_actions():
+    env = TankLevelEnv(action_mode="discrete", batch_size=4)
+    td = env.reset()
+    with pytest.raises(ValueError, match="no action_values: pass action_values="):
+        PID(env, measured=("observation", 0), kp=1.0)
+    pid = PID(env, measured=("observation", 0), setpoint=5.0, kp=0.3, action_values=env.flow_rates)
+    assert pid.low == 0.0 and pid.high == 2.0
+    output, _ = pid.step_law(td["observation"][..., :1], 5.0, td["step_count"] == 0)
+    expected = (0.3 * (5.0 - td["observation"][..., 0])).clamp(0.0, 2.0)
+    assert torch.allclose(output[..., 0], expected)
+    index = pid(td)["action"]
+    assert index.dtype == torch.int64 and index.shape == (4,)
+    assert torch.equal(index, (expected.unsqueeze(-1) - env.flow_rates).abs().argmin(-1))
+
+
+def test_pid_says_what_is_wrong_with_its_options():
+    env = TankLevelEnv()
+    with pytest.raises(ValueError, match="measured=3 is invalid"):
+        PID(env, measured=3, kp=1.0)
+    with pytest.raises(ValueError, match="derivative='setpoint' is invalid"):
+        PID(env, measured="level", kp=1.0, derivative="setpoint")
+    with pytest.raises(ValueError, match="derivative_filter_time=-1.0 is invalid"):
+        PID(env, measured="level", kp=1.0, derivative_filter_time=-1.0)
+    pid = PID(env, measured="observation", kp=1.0)
+    with pytest.raises(
+        ValueError, match=r"holds 3 entries per plant: name one.*\('observation', 0\)"
+    ):
+        pid(env.reset())
+
+
+def test_tank_pids_are_generic_pids():
+    from rl4eng.plants.tank.baselines import PIDPolicy, chapter_pid
+
+    env = TankLevelEnv()
+    chapter = chapter_pid(env)
+    assert isinstance(chapter, PID)
+    assert (chapter.kp, chapter.ki, chapter.kd) == (0.8, 0.1, 0.2)
+    assert chapter.derivative == "error" and not chapter.anti_windup and not chapter.filtered
+    tuned = PIDPolicy(env, kp=1.0, ki=1.0, kd=0.1, anti_windup=True, derivative_on_measurement=True)
+    assert tuned.derivative == "measurement" and tuned.anti_windup and not tuned.filtered
+
+
+# ---------------------------------------------------------------------------------- tuner
+class ConstantInflow(FixedPolicy):
+    """A policy of one parameter per plant: a constant inflow (m^3/s)."""
+
+    def __init__(self, env, inflow: torch.Tensor) -> None:
+        super().__init__(in_keys=["level"])
+        self.inflow = inflow.to(torch.float32).reshape(-1, 1)
+
+    def act(self, tensordict):
+        return self.inflow.clone()
+
+
+@pytest.mark.slow
+def test_tune_finds_the_best_constant_inflow_of_a_brute_force_grid():
+    env = TankLevelEnv(max_steps=20)
+    space = {"inflow": (0.0, 2.0)}
+    result = tune(ConstantInflow, space, env, budget=300, seed=3, n_starts=8)
+    assert result.evaluations == 300 and result.n_starts == 8
+    grid = torch.linspace(0.0, 2.0, 401, dtype=torch.float64).unsqueeze(-1)
+    draws = derive_seed(3, "tune draws")
+    brute = simulate_returns(env, ConstantInflow, grid, n_starts=8, draw_seed=draws)
+    assert result.train_return >= float(brute.max()) - 1e-4
+    again = simulate_returns(
+        env, ConstantInflow, torch.tensor([[result.inflow]]), n_starts=8, draw_seed=draws
+    )
+    assert float(again[0]) == pytest.approx(result.train_return, abs=1e-9)
+    assert tune(ConstantInflow, space, env, budget=300, seed=3, n_starts=8) == result
+
+
+def test_tune_is_deterministic_and_spends_its_budget():
+    env = TankLevelEnv(max_steps=5)
+    first = tune(ConstantInflow, {"inflow": (0.0, 2.0)}, env, budget=40, seed=1, n_starts=4)
+    assert first.evaluations == 30  # two generations of 15: the budget rounded down
+    assert 0.0 <= first.inflow <= 2.0 and first.params == {"inflow": first.inflow}
+    assert tune(ConstantInflow, {"inflow": (0.0, 2.0)}, env, budget=40, seed=1, n_starts=4) == first
+    other = tune(ConstantInflow, {"inflow": (0.0, 2.0)}, env, budget=40, seed=2, n_starts=4)
+    assert other.inflow != first.inflow
+
+
+def test_tune_draws_training_plants_not_the_evaluation_starts():
+    env = TankLevelEnv()
+    tuning_starts = env.with_batch(32, seed=derive_seed(12345, "tune draws")).reset()["level"]
+    assert not torch.isin(tuning_starts, eval_starts(env)["level"]).any()
+
+
+def test_tune_checks_its_space_and_budget():
+    env = TankLevelEnv(max_steps=5)
+    with pytest.raises(ConfigError, match="budget=10 is too small.*budget >= 30"):
+        tune(ConstantInflow, {"inflow": (0.0, 2.0)}, env, budget=10)
+    with pytest.raises(ConfigError, match=r"inflow=\(0.0, 2.0, 'log'\) is invalid"):
+        tune(ConstantInflow, {"inflow": (0.0, 2.0, "log")}, env)
+    with pytest.raises(ConfigError, match="space is empty"):
+        tune(ConstantInflow, {}, env)
+    with pytest.raises(ConfigError, match=r"tunes kp, ki and kd.*\['inflow'\]"):
+        tune_pid(env, measured="level", space={"inflow": (0.0, 1.0)})
+
+
+@pytest.mark.slow
+def test_tune_pid_is_at_least_as_good_as_the_tank_tuner_on_its_training_draws():
+    """Same PID structure, same 32 training starts, about the same budget (1980 vs 2049)."""
+    from rl4eng.plants.tank.tuning import pid_returns, training_draws
+    from rl4eng.plants.tank.tuning import tune_pid as tank_tune_pid
+
+    env = TankLevelEnv()
+    tank = tank_tune_pid(env, seed=12345)
+    generic = tune_pid(
+        env,
+        measured=("observation", 0),
+        seed=12345,
+        draw_seed=12345,  # the tank tuner's training starts
+        n_starts=32,
+        derivative_filter_time=0.0,  # the tank's tuned PID: unfiltered, anti-windup, on y
+    )
+    assert generic.evaluations <= tank.n_candidates
+    draws = training_draws(env, 32, 12345)
+
+    def train_return(t) -> float:
+        gains = [torch.tensor([g], dtype=torch.float32) for g in (t.kp, t.ki, t.kd)]
+        return float(pid_returns(env, draws.starts, *gains, draws=draws).mean())
+
+    assert train_return(generic) == pytest.approx(generic.train_return, abs=1e-6)
+    assert train_return(generic) >= train_return(tank)
