@@ -4,15 +4,20 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.envs.utils import step_mdp
 
 from rl4eng.config import EVAL_SEED
 from rl4eng.control.dp import TooManyStatesError, refine_check, solve
 from rl4eng.control.model import StepModel
+from rl4eng.control.mpc import MPC
 from rl4eng.control.pid import PID, PIDMemory
 from rl4eng.control.tuning import simulate_returns, tune, tune_pid
 from rl4eng.errors import ConfigError
 from rl4eng.evaluate import evaluate
 from rl4eng.plants import TankLevelEnv
+from rl4eng.plants.tank.baselines import chapter_pid
 from rl4eng.plants.tank.optimal import TankOptimal
 from rl4eng.policy import FixedPolicy
 from rl4eng.seeding import derive_seed
@@ -200,8 +205,6 @@ def test_step_model_checks_its_fields():
 # ---------------------------------------------------------------------------------- PID
 def _pid_steps(pid, measurements, setpoint, steps=None):
     """Outputs of ``pid`` through its tensordict memory for a sequence of (B,) measurements."""
-    from tensordict import TensorDict
-
     memory: dict = {}
     outputs = []
     for t, level in enumerate(measurements):
@@ -308,7 +311,7 @@ def test_pid_says_what_is_wrong_with_its_options():
 
 
 def test_tank_pids_are_generic_pids():
-    from rl4eng.plants.tank.baselines import PIDPolicy, chapter_pid
+    from rl4eng.plants.tank.baselines import PIDPolicy
 
     env = TankLevelEnv()
     chapter = chapter_pid(env)
@@ -401,3 +404,133 @@ def test_tune_pid_is_at_least_as_good_as_the_tank_tuner_on_its_training_draws():
 
     assert train_return(generic) == pytest.approx(generic.train_return, abs=1e-6)
     assert train_return(generic) >= train_return(tank)
+
+
+# ---------------------------------------------------------------------------------- MPC
+def _tank_policies_act(env, policies, steps):
+    """The actions of each policy along the first policy's trajectory (equal policies: same)."""
+    td = env.reset()
+    actions = {name: [] for name in policies}
+    lead = next(iter(policies.values()))
+    for _ in range(steps):
+        for name, policy in policies.items():
+            actions[name].append(policy.act(td.clone()))
+        td = env.step(lead(td))
+        td = step_mdp(td, keep_other=True)
+    return {name: torch.stack(a) for name, a in actions.items()}
+
+
+@pytest.mark.parametrize("setpoint_steps", [[], [[6, 7.0]]])
+def test_mpc_over_the_whole_episode_is_the_dp_optimum(setpoint_steps):
+    """A window reaching the end is the DP's tail: solved once (time-invariant) or per step."""
+    env = TankLevelEnv(max_steps=12, batch_size=16, setpoint_steps=setpoint_steps)
+    model = tank_model(env)
+    options = {"points": 51, "action_points": 11}
+    optimum = solve(model, **options).policy(env)
+    mpc = MPC(model, env, horizon=50, **options)
+    acts = _tank_policies_act(env, {"optimal": optimum, "mpc": mpc}, 12)
+    assert torch.equal(acts["mpc"], acts["optimal"])
+    assert list(mpc.solutions) == ([-1] if not setpoint_steps else list(range(12)))
+
+
+def test_mpc_with_a_short_horizon_is_between_the_pid_and_the_optimum():
+    env = TankLevelEnv(max_steps=30)
+    model = tank_model(env)
+    options = {"points": 101, "action_points": 21}
+    policies = {
+        "optimal": solve(model, **options).policy(env),
+        "mpc": MPC(model, env, horizon=3, **options),
+        "pid": chapter_pid(env),
+    }
+    result = evaluate(policies, env, episodes=16).summary()
+    returns = {name: entry["return_mean"] for name, entry in result.items()}
+    # Not above the optimum beyond the grid DP's own accuracy (the grid optimum is within ~1e-4).
+    assert returns["pid"] < returns["mpc"] <= returns["optimal"] + 1e-4 * abs(returns["optimal"])
+    assert list(policies["mpc"].solutions) == [-1]  # one 3-step solve serves every step
+
+
+def _three_tanks(steps: int) -> tuple[StepModel, StepModel]:
+    """Three independent continuous tanks as one 3-D model (too large for the grid DP)."""
+    single = tank_model(TankLevelEnv(max_steps=steps))
+
+    def step(state, action, t):
+        parts = [single.step(state[:, i : i + 1], action[:, i : i + 1], t) for i in range(3)]
+        return torch.cat([p[0] for p in parts], dim=-1), sum(p[1] for p in parts)
+
+    triple = StepModel(
+        state_names=("level_1", "level_2", "level_3"),
+        state_low=torch.zeros(3),
+        state_high=torch.full((3,), 10.0),
+        action_low=torch.zeros(3),
+        action_high=torch.full((3,), 2.0),
+        horizon=steps,
+        step=step,
+        time_invariant=True,
+    )
+    return single, triple
+
+
+class _ThreeTankEnv:
+    """What the MPC reads of an env: its action spec (three inflows)."""
+
+    action_spec = Bounded(0.0, 2.0, (1, 3))
+
+
+def _cem_returns(mpc, triple, starts, steps):
+    state, total = starts.clone(), torch.zeros(starts.shape[0], dtype=torch.float64)
+    for t in range(steps):
+        step = torch.full((starts.shape[0],), t)
+        td = TensorDict(
+            {**{n: state[:, i : i + 1] for i, n in enumerate(triple.state_names)}},
+            batch_size=[starts.shape[0]],
+        )
+        td["step_count"] = step.unsqueeze(-1)
+        action = mpc.act(td)
+        assert action.shape == (starts.shape[0], 3)
+        state, reward = triple.step(state, action.double(), step)
+        total += reward
+    return total
+
+
+def test_mpc_of_a_large_state_plans_with_torchrl_cem_reproducibly():
+    single, triple = _three_tanks(6)
+    with pytest.raises(ValueError, match="at most 2 dimensions, this one has 3: use planner='cem'"):
+        MPC(triple, _ThreeTankEnv(), planner="dp")
+    mpc = MPC(triple, _ThreeTankEnv(), horizon=3, num_candidates=32, optim_steps=2, top_k=4)
+    assert mpc.planner == "cem"
+    starts = torch.tensor([[2.0, 5.0, 8.0], [9.0, 1.0, 4.0]], dtype=torch.float64)
+    first = _cem_returns(mpc, triple, starts, 6)
+    mpc.reset_seed()
+    assert torch.equal(_cem_returns(mpc, triple, starts, 6), first)
+
+
+@pytest.mark.slow
+def test_mpc_cem_comes_close_to_the_optimum_of_three_tanks():
+    """Three independent tanks: the optimum is three 1-D DPs; the CEM MPC is within 5 % of it."""
+    single, triple = _three_tanks(20)
+    generator = torch.Generator().manual_seed(0)
+    starts = torch.tensor([[2.0, 5.0, 8.0]]) + torch.rand(8, 3, generator=generator)
+    starts = starts.double()
+    optimum = solve(single, 201, action_points=21)
+    best = sum(optimum.mean_return(starts[:, i : i + 1]) for i in range(3))
+    mpc = MPC(triple, _ThreeTankEnv(), horizon=5)
+    achieved = float(_cem_returns(mpc, triple, starts, 20).mean())
+    constant = torch.zeros(8, dtype=torch.float64)
+    state = starts.clone()
+    for t in range(20):  # the steady-state inflow at the setpoint, held: far from optimal
+        state, reward = triple.step(state, torch.full((8, 3), 0.5 * 5**0.5), torch.full((8,), t))
+        constant += reward
+    assert achieved <= best + 1e-4 * abs(best)
+    assert best - achieved <= 0.05 * abs(best)
+    assert achieved > float(constant.mean()) / 3
+
+
+def test_mpc_checks_its_options():
+    env = TankLevelEnv()
+    model = tank_model(env)
+    with pytest.raises(ValueError, match="horizon=0 is invalid"):
+        MPC(model, env, horizon=0)
+    with pytest.raises(ValueError, match="planner='ilqr' is invalid"):
+        MPC(model, env, planner="ilqr")
+    with pytest.raises(ValueError, match="env's action spec is discrete"):
+        MPC(model, TankLevelEnv(action_mode="discrete"))

@@ -11,6 +11,34 @@
 
 from __future__ import annotations
 
+from rl4eng.control.dp import (
+    DPPolicy,
+    DPSolution,
+    Refinement,
+    TooManyStatesError,
+    refine_check,
+    solve,
+)
 from rl4eng.control.model import StepFn, StepModel
+from rl4eng.control.mpc import MPC, StepModelEnv
+from rl4eng.control.pid import PID, PIDMemory
+from rl4eng.control.tuning import Tuning, simulate_returns, tune, tune_pid
 
-__all__ = ["StepFn", "StepModel"]
+__all__ = [
+    "MPC",
+    "PID",
+    "DPPolicy",
+    "DPSolution",
+    "PIDMemory",
+    "Refinement",
+    "StepFn",
+    "StepModel",
+    "StepModelEnv",
+    "TooManyStatesError",
+    "Tuning",
+    "refine_check",
+    "simulate_returns",
+    "solve",
+    "tune",
+    "tune_pid",
+]

@@ -35,7 +35,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-from scipy.optimize import differential_evolution
 from torchrl.data import Bounded
 from torchrl.envs.utils import step_mdp
 
@@ -190,6 +189,10 @@ def tune(
     Raises:
         ConfigError: an empty or invalid space, or a budget below two generations.
     """
+    # Imported here: scipy.optimize takes longer to import than the rest of rl4eng.control, and
+    # every plant imports the PID through this package.
+    from scipy.optimize import differential_evolution
+
     names, lows, highs, logs = _ranges(space)
     population = popsize * len(names)
     generations = int(budget) // population - 1

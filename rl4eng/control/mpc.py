@@ -1,0 +1,273 @@
+"""Certainty-equivalent receding-horizon control (MPC) of any plant from its :class:`StepModel`.
+
+At every step each plant plans the action sequence over the next ``horizon`` steps that maximises
+the model's return from its present state (no terminal cost; the window ends at the episode's end
+where that comes first), applies the first action and plans again at the next step. The model is
+taken as exact (certainty equivalence): the controller reads the true state.
+
+**Small states (1-2 dimensions): exact DP over the horizon.** The ``horizon``-step problem is
+solved by the grid DP of :mod:`rl4eng.control.dp` (same grids, same multilinear interpolation,
+same one-step lookahead at the true state with a local refinement of a continuous action), so the
+first move is the exact one up to the grids:
+
+* a ``time_invariant`` model is solved **once**: the tables of 1 to ``horizon`` steps to go serve
+  every step (a plant at step ``t`` reads the ``min(horizon, T - t)``-steps-to-go table);
+* otherwise the window starting at each step ``t`` is solved when a plant first reaches ``t``, and
+  cached (``T`` solves of ``horizon`` steps at most).
+
+With ``horizon >= T`` and a time-invariant model this is the DP optimum itself.
+
+**Larger states: TorchRL's cross-entropy planner** (:class:`torchrl.modules.planners.CEMPlanner`)
+on a stateless env made from the model (:class:`StepModelEnv`, actions normalised to ``[-1, 1]``):
+``optim_steps`` rounds of ``num_candidates`` sampled action sequences, refitted to the ``top_k``
+best (defaults 8, 256, 32). It is a sampling planner: approximate, and random (seeded per policy).
+A discrete action set is planned over its range and the nearest value applied. (TorchRL's
+``MPPIPlanner`` needs a learnt value estimator, which a declared plant does not have.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.modules.planners import CEMPlanner
+
+from rl4eng.control.dp import MAX_STATE_DIMS, DPSolution, solve
+from rl4eng.control.model import StepModel
+from rl4eng.control.pid import nearest_index
+from rl4eng.policy import FixedPolicy
+
+__all__ = ["MPC", "StepModelEnv"]
+
+
+def _shifted(model: StepModel, start: int, length: int) -> StepModel:
+    """The ``length``-step problem of ``model`` that starts at step ``start``."""
+
+    def step(state, action, t):
+        return model.step(state, action, t + start)
+
+    return dataclasses.replace(model, horizon=length, step=step)
+
+
+class StepModelEnv(EnvBase):
+    """A stateless TorchRL env of a :class:`StepModel`, for TorchRL's planners.
+
+    Not batch-locked: it steps whatever batch of states it is given. Keys: ``"state"``
+    (``(..., n_state)`` float64, the model's state), ``"step_count"`` (``(..., 1)`` int64) and
+    ``"action"`` in ``[-1, 1]`` per entry (mapped linearly onto ``[action_low, action_high]``);
+    steps past the model's horizon earn no reward (never ``done``: it has no states to reset to).
+
+    Args:
+        model: the plant's one-step model.
+    """
+
+    batch_locked = False
+
+    def __init__(self, model: StepModel) -> None:
+        super().__init__(batch_size=torch.Size([]))
+        self.model = model
+        self.observation_spec = Composite(
+            state=Unbounded((model.n_state,), dtype=torch.float64),
+            step_count=Unbounded((1,), dtype=torch.int64),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, (model.n_action,))
+        self.reward_spec = Unbounded((1,), dtype=torch.float64)
+
+    def physical(self, action: torch.Tensor) -> torch.Tensor:
+        """The actuator values (model units) of normalised actions in ``[-1, 1]``."""
+        low = self.model.action_low.to(torch.float64)
+        high = self.model.action_high.to(torch.float64)
+        return low + (action.to(torch.float64).clamp(-1.0, 1.0) + 1.0) / 2.0 * (high - low)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        raise RuntimeError("StepModelEnv is stepped from given states; it draws none itself")
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        shape = tensordict.batch_size
+        state = tensordict.get("state").reshape(-1, self.model.n_state)
+        step = tensordict.get("step_count").reshape(-1)
+        action = self.physical(tensordict.get("action")).reshape(-1, self.model.n_action)
+        arrival, reward = self.model.step(state, action, step.clamp(max=self.model.horizon - 1))
+        # Past the episode's end a step earns nothing. It is not flagged done: TorchRL's rollout
+        # would reset a done candidate, and this env has no states of its own to reset to.
+        reward = torch.where(step < self.model.horizon, reward.reshape(-1).to(torch.float64), 0.0)
+        following = step + 1
+        done = torch.zeros((*shape, 1), dtype=torch.bool)
+        return TensorDict(
+            {
+                "state": arrival.to(torch.float64).reshape(*shape, -1),
+                "step_count": following.reshape(*shape, 1),
+                "reward": reward.to(torch.float64).reshape(*shape, 1),
+                "done": done,
+                "terminated": done.clone(),
+            },
+            batch_size=shape,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Nothing to seed: the model is deterministic."""
+
+
+class MPC(FixedPolicy):
+    """Receding-horizon controller of a :class:`StepModel` (see the module docstring).
+
+    Reads the model's state keys (each ``(*batch, 1)``) and ``step_count``; writes the action in
+    the env's format (continuous ``(*batch, n_action)``; discrete: the index ``(*batch,)`` into
+    the model's ``action_values``).
+
+    Args:
+        model: the plant's one-step model.
+        env: the env it acts on (its action spec).
+        horizon: planning window in steps (>= 1).
+        planner: ``"dp"`` (1-2 state dimensions), ``"cem"`` (TorchRL's CEM planner) or
+            ``"auto"`` (DP where the state is small enough, else CEM).
+        points: DP grid nodes per state dimension.
+        action_points: DP action grid of a continuous actuator (see :func:`~rl4eng.control.dp.solve`).
+        refine_points: DP local re-search of a continuous action.
+        optim_steps: CEM rounds per step.
+        num_candidates: CEM action sequences sampled per round.
+        top_k: CEM elite size.
+        seed: seed of the CEM planner's sampling.
+
+    Raises:
+        ValueError: a horizon below 1, an unknown planner, or ``"dp"`` for a state of more than
+            two dimensions.
+    """
+
+    def __init__(
+        self,
+        model: StepModel,
+        env,
+        *,
+        horizon: int = 20,
+        planner: Literal["auto", "dp", "cem"] = "auto",
+        points: int | Sequence[int] = 201,
+        action_points: int | None = None,
+        refine_points: int = 21,
+        optim_steps: int = 8,
+        num_candidates: int = 256,
+        top_k: int = 32,
+        seed: int = 0,
+    ) -> None:
+        if int(horizon) < 1:
+            raise ValueError(f"horizon={horizon!r} is invalid: the MPC plans >= 1 step ahead")
+        if planner not in ("auto", "dp", "cem"):
+            raise ValueError(f"planner={planner!r} is invalid: choose 'auto', 'dp' or 'cem'")
+        small = model.n_state <= MAX_STATE_DIMS
+        if planner == "dp" and not small:
+            raise ValueError(
+                f"planner='dp' solves states of at most {MAX_STATE_DIMS} dimensions, this one has "
+                f"{model.n_state}: use planner='cem'"
+            )
+        super().__init__(in_keys=[*model.state_names, "step_count"])
+        self.model = model
+        self.horizon = int(horizon)
+        self.planner = (
+            "dp" if planner == "auto" and small else ("cem" if planner == "auto" else planner)
+        )
+        self.discrete = model.action_values is not None
+        spec_discrete = not env.action_spec.dtype.is_floating_point
+        if spec_discrete != self.discrete:
+            raise ValueError(
+                f"the model's actions are {'discrete' if self.discrete else 'continuous'} but the "
+                f"env's action spec is {'discrete' if spec_discrete else 'continuous'}: build the "
+                "StepModel from this env"
+            )
+        self.action_dtype = env.action_spec.dtype
+        self._dp_options = {
+            "points": points,
+            "action_points": action_points,
+            "refine_points": refine_points,
+        }
+        #: DP solutions by the step their window starts at (-1: the time-invariant one).
+        self.solutions: dict[int, DPSolution] = {}
+        if self.planner == "cem":
+            self.model_env = StepModelEnv(model)
+            self._cem = CEMPlanner(
+                self.model_env,
+                planning_horizon=self.horizon,
+                optim_steps=int(optim_steps),
+                num_candidates=int(num_candidates),
+                top_k=int(top_k),
+            )
+            self.seed = int(seed)
+            self._generator_state = torch.Generator().manual_seed(self.seed).get_state()
+
+    # ------------------------------------------------------------------ DP
+    def _solution(self, start: int) -> tuple[DPSolution, int]:
+        """The DP of the window starting at ``start`` and the step index to read it at."""
+        remaining = self.model.horizon - start
+        if self.model.time_invariant:
+            if -1 not in self.solutions:
+                length = min(self.horizon, self.model.horizon)
+                window = _shifted(self.model, 0, length)
+                self.solutions[-1] = solve(window, **self._dp_options)
+            solution = self.solutions[-1]
+            # The table of min(horizon, T - t) steps to go.
+            return solution, solution.horizon - min(solution.horizon, remaining)
+        if start not in self.solutions:
+            window = _shifted(self.model, start, min(self.horizon, remaining))
+            self.solutions[start] = solve(window, **self._dp_options)
+        return self.solutions[start], 0
+
+    def _dp_act(self, state: torch.Tensor, step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        step = step.clamp(0, self.model.horizon - 1)
+        action = torch.zeros(state.shape[0], self.model.n_action, dtype=torch.float64)
+        index = torch.zeros(state.shape[0], dtype=torch.int64)
+        for start in step.unique().tolist():
+            rows = step == start
+            solution, at = self._solution(int(start))
+            _, best, best_index = solution.lookahead(state[rows], at)
+            action[rows], index[rows] = best, best_index
+        return action, index
+
+    # ------------------------------------------------------------------ CEM
+    def _cem_act(
+        self, state: torch.Tensor, step: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        td = TensorDict(
+            {"state": state, "step_count": step.reshape(-1, 1)}, batch_size=[state.shape[0]]
+        )
+        # The planner samples from torch's global generator: run it on this policy's own stream,
+        # so its actions are reproducible, and leave the global stream as it was.
+        with torch.random.fork_rng():
+            generator = torch.Generator()
+            generator.set_state(self._generator_state)
+            torch.manual_seed(int(torch.randint(2**62, (), generator=generator)))
+            self._generator_state = generator.get_state()
+            normalised = self._cem.planning(td)
+        action = self.model_env.physical(normalised)
+        index = torch.zeros(state.shape[0], dtype=torch.int64)
+        if self.discrete:
+            values = self.model.action_values.to(torch.float64)
+            index = (action.unsqueeze(1) - values.unsqueeze(0)).abs().sum(-1).argmin(-1)
+            if values.shape[-1] == 1:
+                index = nearest_index(action[:, 0], values[:, 0])
+            action = values[index]
+        return action, index
+
+    def reset_seed(self) -> None:
+        """Restart the CEM planner's random stream (the harness calls it before an evaluation)."""
+        if self.planner == "cem":
+            self._generator_state = torch.Generator().manual_seed(self.seed).get_state()
+
+    # ------------------------------------------------------------------ the policy
+    def act(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The first planned action of every plant of ``tensordict``."""
+        columns = [
+            tensordict.get(name).reshape(-1).to(torch.float64) for name in self.model.state_names
+        ]
+        state = torch.stack(columns, dim=-1)
+        step = tensordict.get("step_count").reshape(-1).to(torch.int64)
+        if self.planner == "dp":
+            action, index = self._dp_act(state, step)
+        else:
+            action, index = self._cem_act(state, step)
+        if self.discrete:
+            return index.reshape(tensordict.batch_size)
+        return action.to(self.action_dtype).reshape(*tensordict.batch_size, -1)
