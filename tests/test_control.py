@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -13,6 +15,7 @@ from rl4eng.control.dp import TooManyStatesError, refine_check, solve
 from rl4eng.control.model import StepModel
 from rl4eng.control.mpc import MPC
 from rl4eng.control.pid import PID, PIDMemory
+from rl4eng.control.simc import simc_gains, step_test
 from rl4eng.control.tuning import simulate_returns, tune, tune_pid
 from rl4eng.errors import ConfigError
 from rl4eng.evaluate import evaluate
@@ -534,3 +537,75 @@ def test_mpc_checks_its_options():
         MPC(model, env, planner="ilqr")
     with pytest.raises(ValueError, match="env's action spec is discrete"):
         MPC(model, TankLevelEnv(action_mode="discrete"))
+
+
+# ---------------------------------------------------------------------------------- SIMC
+def _first_order(gain: float, tau: float, dt: float, *, delay: bool = False) -> StepModel:
+    """``tau dy/dt = gain u - y`` by explicit Euler, with (``delay``) one step of input delay."""
+
+    def step(state, action, t):
+        drive = state[:, 1:] if delay else action
+        level = state[:, :1] + dt / tau * (gain * drive - state[:, :1])
+        if delay:
+            return torch.cat([level, action], dim=-1), -(level[:, 0] ** 2)
+        return level, -(level[:, 0] ** 2)
+
+    n = 2 if delay else 1
+    return StepModel(
+        state_names=("y", "u_delayed")[:n],
+        state_low=torch.full((n,), -100.0),
+        state_high=torch.full((n,), 100.0),
+        action_low=torch.tensor([-1.0]),
+        action_high=torch.tensor([1.0]),
+        horizon=100,
+        step=step,
+        time_invariant=True,
+    )
+
+
+def test_step_test_fits_a_first_order_plant():
+    test = step_test(_first_order(3.0, 20.0, 0.5), measured="y", setpoint=0.6, dt=0.5)
+    assert not test.integrating
+    assert test.gain == pytest.approx(3.0, rel=1e-4)  # 400 steps: settled to e^-10
+    assert test.operating_action == pytest.approx(0.2, abs=1e-3)
+    assert test.time_constant == pytest.approx(20.0, rel=0.03)
+    assert test.dead_time < 0.5
+    gains = simc_gains(_first_order(3.0, 20.0, 0.5), measured="y", setpoint=0.6, dt=0.5)
+    theta = test.dead_time + 0.25
+    assert gains.kp == pytest.approx(test.time_constant / (test.gain * 2 * theta), rel=1e-9)
+    assert gains.ki == pytest.approx(gains.kp / (8 * theta), rel=1e-9)
+    assert gains.kd == 0.0
+
+
+def test_step_test_sees_dead_time_sign_and_integration():
+    delayed = step_test(
+        _first_order(3.0, 20.0, 0.5, delay=True), measured="y", setpoint=0.6, dt=0.5
+    )
+    assert delayed.dead_time == pytest.approx(0.5, abs=0.25)
+    reverse = simc_gains(_first_order(-2.0, 10.0, 0.5), measured="y", setpoint=-1.0, dt=0.5)
+    assert reverse.test.gain == pytest.approx(-2.0, rel=1e-6)
+    assert reverse.kp < 0 and reverse.ki < 0
+
+    def integrator(state, action, t):
+        level = (state + 0.5 * 0.3 * (action - 0.1)).clamp(-100.0, 100.0)
+        return level, -(level[:, 0] ** 2)
+
+    model = dataclasses.replace(_first_order(1.0, 1.0, 0.5), step=integrator, horizon=25)
+    test = step_test(model, measured="y", setpoint=0.0, dt=0.5)
+    assert test.integrating and test.gain == pytest.approx(0.3, rel=1e-6)
+    with pytest.raises(ValueError, match="measured='level' is not a state of the model"):
+        step_test(model, measured="level", setpoint=0.0, dt=0.5)
+    stuck = dataclasses.replace(model, step=lambda s, a, t: (s, -(s[:, 0] ** 2)))
+    with pytest.raises(ValueError, match="does not move the measurement there; give pid gains"):
+        step_test(stuck, measured="y", setpoint=0.0, dt=0.5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["continuous", "discrete"])
+def test_simc_pi_of_the_tank_beats_the_chapter_pid(mode):
+    env = TankLevelEnv(action_mode=mode)
+    gains = simc_gains(tank_model(env), measured="level", setpoint=5.0, dt=env.dt)
+    values = {"action_values": env.flow_rates} if mode == "discrete" else {}
+    simc = PID(env, measured="level", kp=gains.kp, ki=gains.ki, kd=gains.kd, **values)
+    result = evaluate({"simc": simc, "pid": chapter_pid(env)}, env, episodes=32).summary()
+    assert result["simc"]["return_mean"] > 0.5 * result["pid"]["return_mean"]

@@ -5,6 +5,7 @@
 ``dp``             finite-horizon dynamic programme over a grid of the state (the optimum)
 ``pid``            a batched PID policy with filtered derivative and anti-windup
 ``tuning``         parameter search for a baseline on training draws of the plant
+``simc``           rule-of-thumb PI gains from a simulated step test (Skogestad's SIMC)
 ``mpc``            certainty-equivalent receding-horizon control from the model
 =================  ======================================================================
 """
@@ -22,6 +23,7 @@ from rl4eng.control.dp import (
 from rl4eng.control.model import StepFn, StepModel
 from rl4eng.control.mpc import MPC, StepModelEnv
 from rl4eng.control.pid import PID, PIDMemory
+from rl4eng.control.simc import SIMCGains, StepTest, simc_gains, step_test
 from rl4eng.control.tuning import Tuning, simulate_returns, tune, tune_pid
 
 __all__ = [
@@ -31,14 +33,18 @@ __all__ = [
     "DPSolution",
     "PIDMemory",
     "Refinement",
+    "SIMCGains",
     "StepFn",
     "StepModel",
     "StepModelEnv",
+    "StepTest",
     "TooManyStatesError",
     "Tuning",
     "refine_check",
+    "simc_gains",
     "simulate_returns",
     "solve",
+    "step_test",
     "tune",
     "tune_pid",
 ]
