@@ -26,8 +26,10 @@ optimal mean return as :class:`~rl4eng.plants.tank.optimal.TankOptimal` to 1e-4 
 it). :func:`refine_check` halves the grid step and calls the optimum "exact" only where that moves
 the optimal mean return over the given starts by less than 1e-3 of (optimum - reference).
 
-**Cost.** ``T * N * K`` model steps for ``N`` grid nodes and ``K`` actions, in chunks of at most
-``2**21`` transitions; the tank's 2001 x 201 grid and 100 steps take about a second on one core.
+**Cost.** ``T * N * K`` transitions for ``N`` grid nodes and ``K`` actions, in chunks of at most
+``2**21``; a ``time_invariant`` model's transitions are computed once (where they fit in
+``2**24`` corner entries) and only the value gathers repeat. The tank's 2001 x 201 grid over 100
+steps takes 0.33 s of CPU on one thread (the tank's own DP: 0.28 s).
 More than two state dimensions raise :class:`TooManyStatesError` (the grid would grow as
 ``points**d``): the caller says the plant has no optimum.
 """

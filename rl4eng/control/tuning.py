@@ -21,7 +21,10 @@ maximises the mean episode return of a policy over a box of its parameters:
 * **Budget.** ``budget`` parameter sets in all (default 2000): a population of
   ``popsize * n_params`` (default 15 per parameter) over ``budget // population - 1``
   generations; the search runs its generations to the end (``tol=0``), so the budget is what
-  is spent. With the defaults on the chapter tank (32 draws, 100 steps): 2000 x 32 episodes.
+  is spent. With the defaults on the chapter tank (32 draws, 100 steps): 1980 x 32 episodes in
+  44 generations, 8 s of CPU on one thread (most of it TorchRL's per-step env overhead: 44 x 100
+  steps), to a training return of -6.8976 against -6.8977 for the tank's own tuner
+  (:mod:`rl4eng.plants.tank.tuning`, 2049 gain sets, 0.4 s: it steps its physics directly).
 * **Deterministic.** The draws and the search's generator both come from ``seed``.
 """
 
