@@ -10,6 +10,11 @@ as if no signal had come. Nothing has been written yet, so there is nothing to c
 command starts (:func:`imports_done`), the handler raises ``SystemExit`` as before, so that
 ``finally`` blocks run; while a run trains, TorchRL's ``StopOnSignal`` takes over (checkpoint,
 then exit) and restores this handler when it is done.
+
+The same call makes a :class:`~rl4eng.errors.ConfigError` or
+:class:`~rl4eng.errors.PluginError` that escapes the command's imports (a plant plugin named in
+``RL4ENG_PLUGINS`` that is missing or fails on import: plugins load when ``rl4eng.plants`` is
+first imported, before any command code runs) one line, ``rl4eng: error: ...``, exit status 2.
 """
 
 from __future__ import annotations
@@ -37,10 +42,29 @@ def _exit(signal_number: int, frame) -> None:
     sys.exit(128 + signal_number)
 
 
+def _one_line_errors(kind: type[BaseException], exc: BaseException, tb) -> None:
+    from rl4eng.errors import ConfigError, PluginError
+
+    if not isinstance(exc, (ConfigError, PluginError)):
+        _previous_hook(kind, exc, tb)
+        return
+    print(f"rl4eng: error: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    # The interpreter would exit with status 1 after the hook: a config error's status is 2.
+    os._exit(2)
+
+
+_previous_hook = sys.excepthook
+
+
 def exit_quietly_on_interrupt() -> None:
-    """SIGINT and SIGTERM end the command with one line and status 128 + the signal number."""
+    """SIGINT and SIGTERM end the command with one line and status 128 + the signal number.
+
+    A config or plugin error that escapes the command's imports ends it with one line too.
+    """
     signal.signal(signal.SIGINT, _exit_now)
     signal.signal(signal.SIGTERM, _exit_now)
+    sys.excepthook = _one_line_errors
 
 
 def imports_done() -> None:

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import contextlib
 import pickle
+import pickletools
 import re
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -90,13 +92,18 @@ def load_checkpoint(
 def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict[str, Any]:
     _check_archive(path)
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():
+            # A foreign pickle's protocol warns before it is refused: the refusal says it all.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            payload = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
-        found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(exc))
-        if found:
+        found = re.search(r"unsupported global:? GLOBAL ([\w.]+)", str(exc), re.IGNORECASE)
+        code = found.group(1) if found else _code_in_pickle(path)
+        if code:
             raise ConfigError(
-                f"checkpoint {str(path)!r} is refused: loading it would run code "
-                f"({found.group(1)}), and an rl4eng checkpoint holds only tensors and plain data"
+                f"checkpoint {str(path)!r} is refused: loading it would run code ({code}), so it "
+                "is not a checkpoint rl4eng wrote (an rl4eng checkpoint holds only tensors and "
+                "plain data); it was not loaded"
             ) from None
         raise ConfigError(
             f"checkpoint {str(path)!r} cannot be loaded: it is corrupt or not an rl4eng "
@@ -170,6 +177,44 @@ def _check_archive(path: Path) -> None:
             f"checkpoint {str(path)!r} is corrupt: the checksum of its entry {bad} does not match "
             "its content (a damaged copy or an edited file; use another copy, or train again)"
         )
+
+
+def _code_in_pickle(path: Path) -> str | None:
+    """The first callable a pickle names that ``weights_only`` loading does not allow, or None.
+
+    The opcodes are read, never executed (:func:`pickletools.genops`): a file that names
+    ``os.system`` or ``builtins.open`` holds code, whatever else is wrong with it (a plain
+    pickle, not a ``torch.save`` archive, fails the weights-only reader before it reaches the
+    name). ``None`` when it names none, or cannot be parsed that far (then it is corrupt).
+    """
+    from torch._weights_only_unpickler import _get_allowed_globals
+
+    allowed = set(_get_allowed_globals())
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                entry = next(n for n in archive.namelist() if n.endswith("data.pkl"))
+                data = archive.read(entry)
+        else:
+            data = path.read_bytes()
+    except (OSError, StopIteration, zipfile.BadZipFile, EOFError, ValueError, zlib.error):
+        return None
+    strings: list[str] = []
+    try:
+        for opcode, arg, _ in pickletools.genops(data):
+            if opcode.name in ("GLOBAL", "INST"):
+                name = str(arg).replace(" ", ".")
+            elif opcode.name == "STACK_GLOBAL" and len(strings) >= 2:
+                name = f"{strings[-2]}.{strings[-1]}"
+            else:
+                if isinstance(arg, str):
+                    strings.append(arg)
+                continue
+            if name not in allowed:
+                return name
+    except Exception:  # a damaged stream: what it names up to there is all that can be known
+        return None
+    return None
 
 
 def _has_interpolation(value: Any) -> bool:

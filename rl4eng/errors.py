@@ -1,9 +1,19 @@
-"""The error every command turns into one line: a configuration value that cannot work."""
+"""The errors every command turns into one line: a configuration value that cannot work, and a
+plant plugin that cannot be loaded."""
 
 from __future__ import annotations
 
-__all__ = ["ConfigError"]
+__all__ = ["ConfigError", "PluginError"]
 
 
 class ConfigError(ValueError):
     """A configuration value that cannot work; the message names the value and the fix."""
+
+
+class PluginError(ImportError):
+    """A plant plugin (an ``rl4eng.plants`` entry point or an ``RL4ENG_PLUGINS`` module) failed.
+
+    Raised while ``rl4eng.plants`` is imported; its message is one line naming the plugin, what
+    went wrong and the fix. The commands print it as ``rl4eng: error: ...`` (exit status 2)
+    instead of a traceback (:func:`rl4eng._startup.exit_quietly_on_interrupt`).
+    """

@@ -713,6 +713,14 @@ def prepare_checkpoint(args: list[str]) -> list[str]:
             f"checkpoint={given[-1]} is an agent of env={name}, but env={asked[-1]} names another "
             f"plant: drop env=... (change the plant with env.<param>=... overrides instead)"
         )
+    renamed = values("env.name")
+    if renamed and renamed[-1] != name:
+        # env.name=... would judge the agent on another plant's env with this plant's parameters.
+        raise ConfigError(
+            f"checkpoint={given[-1]} is a {name} agent (env={name}), but env.name={renamed[-1]} "
+            f"names another plant: drop env.name=... (a saved agent is judged on its own plant; "
+            f"change it with env.<param>=... overrides)"
+        )
     extra = [] if asked else [f"env={name}"]
     if not values("hydra.run.dir"):
         extra.append(f"hydra.run.dir=outputs/evaluate/{name}_{algo}/${{now:%Y-%m-%d_%H-%M-%S}}")

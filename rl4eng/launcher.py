@@ -16,7 +16,11 @@ matters) and runs the jobs on ``n_jobs`` worker processes of its own:
   launcher only, which forwards it once to each running job: each checkpoints at the end of its
   batch and stops, queued jobs do not start, and the sweep prints the one command that continues
   it, ``python -m rl4eng.train -m resume=SWEEP_DIR`` (exit status 130 or 143); a second signal
-  stops the jobs at once.
+  stops the jobs at once;
+* multiprocessing's resource tracker (the helper process that removes leaked semaphores) may be
+  killed by whoever cleans up processes: the launcher and the workers then start a new one
+  without a word (Python warns, and a register racing the death prints tracebacks), and the
+  sweep ends with one note that it happened. The jobs never depended on it.
 """
 
 from __future__ import annotations
@@ -30,7 +34,9 @@ import signal
 import sys
 import traceback
 import types
+import warnings
 from collections import deque
+from collections.abc import Callable
 from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any, Optional
@@ -55,12 +61,42 @@ def _interrupt(signal_number: int, frame) -> None:
     raise KeyboardInterrupt
 
 
+#: what multiprocessing warns when its resource tracker process was killed (it starts another).
+TRACKER_DIED = "resource_tracker: process died unexpectedly"
+
+
+def _from_resource_tracker(exc: BaseException | None) -> bool:
+    """True when ``exc`` was raised inside multiprocessing's resource tracker client."""
+    frames = traceback.extract_tb(exc.__traceback__) if exc is not None else []
+    return isinstance(exc, OSError) and any(
+        f.filename.endswith("resource_tracker.py") for f in frames
+    )
+
+
+def _quiet_resource_tracker() -> None:
+    """A killed resource tracker costs this process no output (it restarts one by itself).
+
+    A finalizer (a semaphore's unregister) that raced the tracker's death raises
+    ``BrokenPipeError`` where nobody can catch it: such an "unraisable" error is dropped, any
+    other still reaches the usual hook.
+    """
+    warnings.filterwarnings("ignore", message=TRACKER_DIED)
+    previous = sys.unraisablehook
+
+    def hook(unraisable) -> None:
+        if not _from_resource_tracker(unraisable.exc_value):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+
+
 def _worker(conn) -> None:
     """A worker process: run the jobs sent over ``conn`` until it closes."""
     os.setpgrp()  # a terminal's Ctrl-C reaches the launcher only, which forwards it once
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     os.environ[WORKER_ENV] = "1"
+    _quiet_resource_tracker()
     from rl4eng.sweeps import SweepFailures
 
     try:
@@ -176,6 +212,28 @@ class _Pool:
         self.signals = 0
         self.results: dict[int, JobReturn] = {}
         self.interrupted: list[int] = []
+        self.tracker_restarted = False
+
+    def _new_slot(self) -> _Slot:
+        """A new worker; a resource tracker that died is replaced first, noted, not warned."""
+        return self._tracker_checked(lambda: _Slot(self.context))
+
+    def _tracker_checked(self, start: Callable[[], Any]) -> Any:
+        """``start()`` after the resource tracker is checked (restarted if it died, noted)."""
+        from multiprocessing import resource_tracker
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            resource_tracker.ensure_running()
+            result = start()
+        for warning in caught:
+            if TRACKER_DIED in str(warning.message):
+                self.tracker_restarted = True
+            else:
+                warnings.showwarning(
+                    warning.message, warning.category, warning.filename, warning.lineno
+                )
+        return result
 
     # ------------------------------------------------------------------------------- signals
     def _on_signal(self, signal_number: int, frame) -> None:
@@ -205,7 +263,7 @@ class _Pool:
             while True:
                 if self.stop is None:
                     while len(self.slots) < min(self.size, len(pending) + self._busy()):
-                        self.slots.append(_Slot(self.context))
+                        self.slots.append(self._new_slot())
                     for slot in self.slots:
                         if slot.ready and slot.job is None and pending:
                             self._send(slot, pending.popleft(), state)
@@ -222,6 +280,14 @@ class _Pool:
                     slot.process.join()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+        self._tracker_checked(lambda: None)  # did it die while the workers ran?
+        if self.tracker_restarted:
+            print(
+                "rl4eng: note: multiprocessing's resource tracker process died during the sweep "
+                "and was started again; the jobs do not depend on it",
+                file=sys.stderr,
+                flush=True,
+            )
         if self.stop is not None:
             name = signal.Signals(self.stop).name
             left = len(pending) + len(self.interrupted)

@@ -1010,12 +1010,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-plots", action="store_true", help="write no PNGs (faster)")
     parser.add_argument("--quiet", action="store_true", help="print no tables")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    from rl4eng.outpaths import output_dir_problem
+
+    if args.out is not None and (problem := output_dir_problem(args.out)) is not None:
+        print(f"rl4eng: error: {problem}", file=sys.stderr)
+        return 2
     try:
         report = load_report(args.paths)
     except ReportError as exc:
         print(f"rl4eng: error: {exc}", file=sys.stderr)
         return 2
     out_dir = args.out if args.out is not None else _default_out(args.paths)
+    if args.out is None and (problem := output_dir_problem(out_dir, "the report's folder")):
+        print(f"rl4eng: error: {problem} (give --out a writable folder)", file=sys.stderr)
+        return 2
     written = write_report(report, out_dir, plots=not args.no_plots)
     for skip in report.skipped:
         print(f"skipped {skip.path}: {skip.reason}")

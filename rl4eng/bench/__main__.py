@@ -29,7 +29,13 @@ def main(argv: list[str] | None = None) -> int:
         given = f"unknown benchmark {argv[0]!r}" if argv else "no benchmark given"
         print(f"rl4eng: error: {given}: {USAGE} (--help lists them)", file=sys.stderr)
         return 2
-    module = importlib.import_module(BENCHMARKS[argv[0]][0])
+    from rl4eng.errors import PluginError
+
+    try:  # a broken plant plugin fails the imports: one line, as the other commands say it
+        module = importlib.import_module(BENCHMARKS[argv[0]][0])
+    except PluginError as exc:
+        print(f"rl4eng: error: {exc}", file=sys.stderr)
+        return 2
     return int(module.main(argv[1:]) or 0)
 
 

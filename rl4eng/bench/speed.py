@@ -60,6 +60,7 @@ import numpy as np
 
 from rl4eng import chapter
 from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
+from rl4eng.outpaths import output_file_problem
 from rl4eng.plants import get_plant
 
 __all__ = [
@@ -785,6 +786,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats={args.repeats} is invalid: it must be >= 1")
+    if args.out is not None and (problem := output_file_problem(args.out)) is not None:
+        # Checked before the minutes of measuring, which a failed write at the end would lose.
+        print(f"rl4eng: error: {problem}", file=sys.stderr)
+        return 2
     quick = args.quick
     settings = _Settings(
         batch_sizes=args.batch_sizes or list(QUICK_BATCH_SIZES if quick else BATCH_SIZES),

@@ -12,14 +12,18 @@ from __future__ import annotations
 
 import importlib
 import os
+import traceback
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any
 
+from rl4eng.errors import PluginError
 from rl4eng.plants.env import EngineeringEnv
 from rl4eng.plants.plant import Plant
 
 __all__ = [
     "PLANTS",
+    "PluginError",
     "build_env",
     "get_plant",
     "load_plugins",
@@ -111,21 +115,69 @@ def build_env(env_cfg: Any, **runtime: Any) -> EngineeringEnv:
 _loaded = False
 
 
+def _import_failure(exc: BaseException) -> str:
+    """What went wrong importing a plugin, in one line, with the plugin's file and line."""
+    if isinstance(exc, SyntaxError):
+        where = f"{exc.filename}:{exc.lineno}" if exc.filename else "its source"
+        return f"a syntax error at {where} ({exc.msg})"
+    text = " ".join(str(exc).split()) or "no message"
+    # The plugin's own line: the last frame outside rl4eng and the import machinery (an error
+    # raised by register_plant is the plugin's call to it).
+    package = str(Path(__file__).resolve().parents[1])
+    frames = [
+        f
+        for f in traceback.extract_tb(exc.__traceback__)
+        if "importlib" not in f.filename
+        and not f.filename.startswith("<frozen")
+        and not str(Path(f.filename).resolve()).startswith(package)
+    ]
+    where = f" at {frames[-1].filename}:{frames[-1].lineno}" if frames else ""
+    return f"{type(exc).__name__}{where}: {text}"
+
+
+def _load_plugin_module(module: str) -> None:
+    """Import one module named in ``RL4ENG_PLUGINS``; any failure is one :class:`PluginError`."""
+    try:
+        importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and module.split(".")[0] != exc.name.split(".")[0]:
+            # The plugin was found but imports something that is missing.
+            raise PluginError(
+                f"RL4ENG_PLUGINS names {module!r}, which failed on import: it needs module "
+                f"{exc.name!r}, which is not installed (install it, or drop {module!r} from "
+                "RL4ENG_PLUGINS)"
+            ) from None
+        raise PluginError(
+            f"RL4ENG_PLUGINS names {module!r}, which cannot be imported (no module named "
+            f"{exc.name or module!r} on the path): fix RL4ENG_PLUGINS or PYTHONPATH"
+        ) from None
+    except Exception as exc:  # a syntax error, a bad registration, any error of its own code
+        raise PluginError(
+            f"RL4ENG_PLUGINS names {module!r}, which failed on import with "
+            f"{_import_failure(exc)} (fix the module, or drop it from RL4ENG_PLUGINS)"
+        ) from None
+
+
 def load_plugins() -> None:
-    """Import the plant modules of installed packages and of ``RL4ENG_PLUGINS`` (once)."""
+    """Import the plant modules of installed packages and of ``RL4ENG_PLUGINS`` (once).
+
+    Raises:
+        PluginError: a plugin cannot be found or fails on import (one line naming it).
+    """
     global _loaded
     if _loaded:
         return
     _loaded = True
     for entry in entry_points(group="rl4eng.plants"):
-        entry.load()
+        try:
+            entry.load()
+        except Exception as exc:
+            raise PluginError(
+                f"the plant plugin {entry.name!r} ({entry.value}, an 'rl4eng.plants' entry point "
+                f"of an installed package) failed on import with {_import_failure(exc)} (fix or "
+                "uninstall that package)"
+            ) from None
     for module in filter(
         None, (m.strip() for m in os.environ.get("RL4ENG_PLUGINS", "").split(","))
     ):
-        try:
-            importlib.import_module(module)
-        except ImportError as exc:
-            raise ImportError(
-                f"RL4ENG_PLUGINS names {module!r}, which cannot be imported ({exc}): fix "
-                "RL4ENG_PLUGINS or PYTHONPATH"
-            ) from None
+        _load_plugin_module(module)

@@ -129,7 +129,8 @@ class TankLevelEnv(EngineeringEnv):
         init_level_low: lower end of the uniform initial level (m).
         init_level_high: upper end of the uniform initial level (m).
         action_mode: ``"continuous"`` inflow or ``"discrete"`` index into ``flow_rates``.
-        flow_rates: the discrete inflows in m^3/s (non-empty, each in ``[0, max_inflow]``).
+        flow_rates: the discrete inflows in m^3/s (non-empty; in discrete mode each in
+            ``[0, max_inflow]``; unused in continuous mode).
         max_inflow: upper bound of the continuous inflow in m^3/s.
         inflow_penalty: weight of ``F_in^2`` in the reward (>= 0).
         n_level_bins: number of tabular level bins (>= 2).
@@ -208,8 +209,11 @@ class TankLevelEnv(EngineeringEnv):
         flow_rates = tuple(float(f) for f in flow_rates)
         if not flow_rates:
             raise ValueError("flow_rates=[] is invalid: give at least one flow rate")
-        for rate in flow_rates:
-            check_range("flow_rates[i]", rate, 0.0, max_inflow)
+        if action_mode == "discrete":
+            # Only the discrete actions are flow_rates; a continuous tank's bound is max_inflow
+            # alone (so max_inflow=1.8 does not have to drop the default rate 2.0).
+            for rate in flow_rates:
+                check_range("flow_rates[i]", rate, 0.0, max_inflow)
         if int(n_level_bins) < 2:
             raise ValueError(f"n_level_bins={n_level_bins!r} is invalid: it must be >= 2")
         schedule = [float(setpoint)] * (int(max_steps) + 1)
