@@ -296,6 +296,9 @@ def register_configs() -> None:
             cs.store(group="env", name=name, node=schema)
     for name, (_, algo_cfg) in AGENTS.items():
         cs.store(group="algo", name=f"{name}_schema", node=algo_cfg)
+        if not (conf_dir() / "algo" / f"{name}.yaml").is_file():
+            # An algorithm registered from outside the package: `algo=<name>` is its defaults.
+            cs.store(group="algo", name=name, node=algo_cfg)
     cs.store(group="logger", name="logger_schema", node=LoggerConfig)
     cs.store(group="conditions", name="conditions_schema", node=ConditionsConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)

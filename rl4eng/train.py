@@ -41,7 +41,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.checkpoint import StopOnSignal
 
-from rl4eng.agents import AGENTS, build_agent
+from rl4eng.agents import AGENTS, IncompatibleEnv, build_agent
 from rl4eng.checkpoint import (
     CHECKPOINT_NAME,
     checkpoint_in_use,
@@ -167,9 +167,11 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
     with StopOnSignal(on_request=interrupt_now) as stop:
         # Create the envs and the agent
         if env_cfg is not cfg.env:
+            mode = env_cfg.action_mode
+            rates = f" (flow rates {list(env_cfg.flow_rates)})" if "flow_rates" in env_cfg else ""
             print(
-                f"note: algo={cfg.algo.name} needs discrete actions: training on "
-                f"env.action_mode=discrete (flow rates {list(env_cfg.flow_rates)})"
+                f"note: algo={cfg.algo.name} needs {mode} actions: training on "
+                f"env.action_mode={mode}{rates}"
             )
         agent, train_env = build_agent(cfg, env_cfg, device=device)
         # The plant may judge on other draws than it trains on (a held-out split of its data).
@@ -332,14 +334,18 @@ def env_config_for(cfg: DictConfig) -> DictConfig:
     """
     agent_cls, _ = AGENTS[cfg.algo.name]
     env_cfg = cfg.env
-    if agent_cls.needs_discrete_actions and env_cfg.get("action_mode") == "continuous":
-        if any(override_key(o) == "env.action_mode" for o in task_overrides()):
-            raise ConfigError(
-                f"algo={cfg.algo.name} needs discrete actions but env.action_mode=continuous was "
-                f"asked for: use env.action_mode=discrete or algo=ppo"
-            )
-        env_cfg = env_cfg.copy()
-        env_cfg.action_mode = "discrete"
+    mode = env_cfg.get("action_mode")
+    if mode not in ("continuous", "discrete") or agent_cls.supports(discrete=mode == "discrete"):
+        return env_cfg
+    other = "discrete" if mode == "continuous" else "continuous"
+    if any(override_key(o) == "env.action_mode" for o in task_overrides()):
+        fit = sorted(a for a, (c, _) in AGENTS.items() if c.supports(discrete=mode == "discrete"))
+        raise ConfigError(
+            f"algo={cfg.algo.name} needs {other} actions but env.action_mode={mode} was "
+            f"asked for: use env.action_mode={other} or algo={' or algo='.join(fit)}"
+        )
+    env_cfg = env_cfg.copy()
+    env_cfg.action_mode = other
     return env_cfg
 
 
@@ -398,7 +404,11 @@ def validate(cfg: DictConfig) -> None:
         # A bad env parameter of a single run fails here, before Hydra makes the run folder. In
         # a sweep it is the failure of the jobs with that value (each records it), and the
         # other jobs go on.
-        build_env(env_cfg, batch_size=1)
+        env = build_env(env_cfg, batch_size=1)
+        try:  # an algorithm that cannot take the plant's actions: refused before any folder
+            AGENTS[cfg.algo.name][0].check_env(env)
+        except IncompatibleEnv as exc:
+            raise ConfigError(str(exc)) from None
     if payload is not None:
         # A checkpoint that does not fit the config (resume=RUN 'algo.hidden=[64,64]'), or was
         # edited by hand, is refused here: before Hydra or the run change anything in its folder.

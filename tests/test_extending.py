@@ -21,7 +21,7 @@ import pytest
 from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
 from rl4eng import train as train_cli
-from rl4eng.agents import AGENTS
+from rl4eng.agents import AGENTS, fits
 from rl4eng.plants import PLANTS
 
 TESTS = Path(__file__).resolve().parent
@@ -53,7 +53,7 @@ def trained(carriage, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("carriage")
     runs = {}
-    for algo in AGENTS:
+    for algo in [a for a in AGENTS if fits(a, "carriage")]:
         folder = root / algo
         sys_argv = sys.argv
         sys.argv = [

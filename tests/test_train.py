@@ -24,7 +24,7 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
 from rl4eng import train as train_cli
-from rl4eng.agents import AGENTS
+from rl4eng.agents import AGENTS, fits
 from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import CONF_DIR
 from rl4eng.config import register_configs
@@ -47,7 +47,7 @@ BASELINES = {
     "battery_market": ["hold", "rule", "rule_tuned", "mpc", "mpc_forecast", "random", "optimal"],
     "gridworld": ["random", "optimal"],
 }
-PAIRS = [(env, algo) for env in PLANTS for algo in AGENTS]
+PAIRS = [(env, algo) for env in PLANTS for algo in AGENTS if fits(algo, env)]
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -1,7 +1,11 @@
 """The learning agents and the registry that names them.
 
-Adding an algorithm: one module here with an :class:`Agent` subclass and its config dataclass,
-one line in :data:`AGENTS`, one yaml in ``conf/algo/``. The tests walk this registry.
+Adding an algorithm: one module with an :class:`Agent` subclass (declaring the action spaces it
+supports: ``supports_discrete_actions`` / ``supports_continuous_actions``) and its config
+dataclass, and one call, ``register_agent(MyAgent, MyConfig)``; ``algo=<name>`` then works on
+every command (its config is the dataclass's defaults unless ``conf/algo/<name>.yaml`` exists).
+The tests, the benchmarks and ``--help`` walk this registry and pair an algorithm only with the
+plants whose actions it supports.
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ __all__ = [
     "algo_config",
     "build_agent",
     "make_agent",
+    "register_agent",
+    "action_modes",
+    "fits",
 ]
 
 #: registry: algo name -> (agent class, config dataclass).
@@ -27,6 +34,55 @@ AGENTS: dict[str, tuple[type[Agent], type[AlgoConfig]]] = {
     "dqn": (DQNAgent, DQNConfig),
     "ppo": (PPOAgent, PPOConfig),
 }
+
+
+def register_agent(agent_cls: type[Agent], config_cls: type[AlgoConfig]) -> type[Agent]:
+    """Make ``agent_cls`` (with its config dataclass) the algorithm ``algo=<agent_cls.name>``.
+
+    Raises:
+        ValueError: no name, a config that is no :class:`AlgoConfig` or names another algorithm,
+            no action space supported, or another algorithm has the name.
+    """
+    import dataclasses
+
+    name = agent_cls.name
+    if not name or not (isinstance(agent_cls, type) and issubclass(agent_cls, Agent)):
+        raise ValueError(f"{agent_cls!r} cannot be registered: give an Agent subclass a `name`")
+    if not (dataclasses.is_dataclass(config_cls) and issubclass(config_cls, AlgoConfig)):
+        raise ValueError(f"algo {name!r}: its config must be an AlgoConfig dataclass")
+    if config_cls().name != name:
+        raise ValueError(
+            f"algo {name!r}: its config's `name` default is {config_cls().name!r}: set it to "
+            f"{name!r}"
+        )
+    if not (agent_cls.supports_discrete_actions or agent_cls.supports_continuous_actions):
+        raise ValueError(f"algo {name!r} supports neither discrete nor continuous actions")
+    known = AGENTS.get(name)
+    if known is not None and known[0] is not agent_cls:
+        raise ValueError(
+            f"an algorithm named {name!r} is registered already ({known[0].__name__}): choose "
+            "another name"
+        )
+    AGENTS[name] = (agent_cls, config_cls)
+    return agent_cls
+
+
+def action_modes(plant: str) -> tuple[bool, ...]:
+    """The action spaces plant ``plant`` offers: ``(discrete,)`` flags of its default env, and
+    the other one where its env takes an ``action_mode``."""
+    import inspect
+
+    from rl4eng.plants import get_plant, make_env
+
+    env_cls = get_plant(plant).env_cls
+    if "action_mode" in inspect.signature(env_cls.__init__).parameters:
+        return (True, False)
+    return (make_env(plant, batch_size=1).discrete_actions,)
+
+
+def fits(algo: str, plant: str) -> bool:
+    """True when algorithm ``algo`` can train on plant ``plant`` (in one of its action modes)."""
+    return any(AGENTS[algo][0].supports(discrete=d) for d in action_modes(plant))
 
 
 def make_agent(name: str, env, cfg: AlgoConfig, *, device="cpu") -> Agent:

@@ -35,6 +35,7 @@ __all__ = [
     "AlgoConfig",
     "IncompatibleEnv",
     "ObservationScale",
+    "action_space_error",
     "anneal_epsilon",
     "epsilon_greedy_policies",
     "linear_schedule",
@@ -159,6 +160,31 @@ def anneal_epsilon(exploration: EGreedyModule, cfg, frames: int) -> float:
     return eps
 
 
+def action_space_error(agent_cls: type[Agent], env_cls: type, discrete: bool) -> str:
+    """The one line for ``agent_cls`` on a plant of ``env_cls`` whose actions it cannot take.
+
+    It names a fix the plant has: ``env.action_mode=...`` only where the env's constructor takes
+    an ``action_mode`` (and the agent supports the other mode), and the algorithms that fit.
+    """
+    import inspect
+
+    from rl4eng.agents import AGENTS
+
+    have, want = ("discrete", "continuous") if discrete else ("continuous", "discrete")
+    name = getattr(env_cls, "name", env_cls.__name__)
+    fixes = []
+    if "action_mode" in inspect.signature(env_cls.__init__).parameters and agent_cls.supports(
+        discrete=not discrete
+    ):
+        fixes.append(f"env.action_mode={want}")
+    fit = sorted(a for a, (cls, _) in AGENTS.items() if cls.supports(discrete=discrete))
+    if fit:
+        fixes.append(f"an algorithm for {have} actions: algo={' or algo='.join(fit)}")
+    return f"{agent_cls.name} needs {want} actions but env {name!r} has {have} ones" + (
+        f": use {', or '.join(fixes)}" if fixes else ""
+    )
+
+
 class ObservationScale(nn.Module):
     """Multiply the observation by a fixed per-feature scale (``algo.obs_scale``) before a network.
 
@@ -208,8 +234,11 @@ class Agent(nn.Module):
     name: ClassVar[str] = ""
     #: True: ``update`` learns from the fresh batch; False: from the replay buffer.
     on_policy: ClassVar[bool] = True
-    #: the agent needs discrete actions (an env with an ``action_mode`` is switched to discrete).
-    needs_discrete_actions: ClassVar[bool] = False
+    #: the action spaces the agent learns on. Everything that pairs plants with algorithms (the
+    #: tests, the benchmarks, ``--help``) reads these; an env with an ``action_mode`` is switched
+    #: to the mode the agent supports.
+    supports_discrete_actions: ClassVar[bool] = True
+    supports_continuous_actions: ClassVar[bool] = True
 
     #: what the trainer may use, and all it may use: the exploring policy the collector runs,
     #: the deterministic policy the evaluation runs, the replay buffer of an off-policy agent
@@ -227,13 +256,15 @@ class Agent(nn.Module):
         self.device = torch.device(device)
 
     @classmethod
+    def supports(cls, *, discrete: bool) -> bool:
+        """True when the agent learns on discrete (``discrete=True``) or continuous actions."""
+        return cls.supports_discrete_actions if discrete else cls.supports_continuous_actions
+
+    @classmethod
     def check_env(cls, env: EngineeringEnv) -> None:
         """Raise :class:`IncompatibleEnv` if the agent cannot learn on ``env``."""
-        if cls.needs_discrete_actions and not env.discrete_actions:
-            raise IncompatibleEnv(
-                f"{cls.name} needs discrete actions but env {env.name!r} has continuous ones: "
-                "use env.action_mode=discrete or algo=ppo"
-            )
+        if not cls.supports(discrete=env.discrete_actions):
+            raise IncompatibleEnv(action_space_error(cls, type(env), env.discrete_actions))
 
     def remember(self, batch: TensorDictBase) -> None:
         """Off-policy agents: add the collected ``batch`` to the replay buffer (before ``update``)."""

@@ -138,7 +138,7 @@ class DQNAgent(Agent):
 
     name = "dqn"
     on_policy = False
-    needs_discrete_actions = True
+    supports_continuous_actions = False
 
     def __init__(self, env: EngineeringEnv, cfg: DQNConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)

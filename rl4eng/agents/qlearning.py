@@ -72,7 +72,7 @@ class QLearningAgent(Agent):
 
     name = "qlearning"
     on_policy = True  # learns online from each fresh transition, as in the chapter
-    needs_discrete_actions = True
+    supports_continuous_actions = False
 
     def __init__(self, env: EngineeringEnv, cfg: QLearningConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)

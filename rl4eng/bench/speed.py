@@ -257,11 +257,12 @@ def plain_throughput(
 
 # ---------------------------------------------------------------------------- training runs
 def default_pairs() -> list[tuple[str, str]]:
-    """Every (env, algo) pair of the registries: what ``python -m rl4eng.train`` can run."""
-    from rl4eng.agents import AGENTS
+    """Every (env, algo) pair of the registries whose actions agree (``rl4eng.agents.fits``):
+    what ``python -m rl4eng.train`` can run."""
+    from rl4eng.agents import AGENTS, fits
     from rl4eng.plants import PLANTS
 
-    return [(env, algo) for env in PLANTS for algo in AGENTS]
+    return [(env, algo) for env in PLANTS for algo in AGENTS if fits(algo, env)]
 
 
 def time_to_target(
