@@ -75,7 +75,12 @@ def _describe(exc: BaseException) -> str:
         group = wanted.strip("'").rsplit("/", 1)[0]
         choices = sorted(o for o in (exc.options or []) if not o.endswith("_schema"))
         if choices:
-            return f"unknown choice {wanted}; valid choices for '{group}': {', '.join(choices)}"
+            line = f"unknown choice {wanted}; valid choices for '{group}': {', '.join(choices)}"
+            if group == "env":
+                from rl4eng.plants.registry import PLUGIN_HINT
+
+                line += f"; {PLUGIN_HINT}"
+            return line
         return _one_line(str(exc).split("Config search path")[0])
     cause = exc.__cause__
     first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

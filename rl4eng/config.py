@@ -283,10 +283,46 @@ def conf_dir() -> Path:
     )
 
 
+def plant_config_dirs() -> list[Path]:
+    """The config folders the registered plants declare (``Plant.config_dir``), in order."""
+    return [
+        Path(plant.config_dir).resolve()
+        for plant in PLANTS.values()
+        if getattr(plant, "config_dir", None) is not None
+    ]
+
+
+def _register_plant_search_path() -> None:
+    """Put every plant's ``config_dir`` on Hydra's search path (a Hydra ``SearchPathPlugin``).
+
+    Registered only when a plant declares one: registering makes Hydra scan its installed
+    plugins now, which the built-in plants never need.
+    """
+    if not plant_config_dirs():
+        return
+    from hydra.core.plugins import Plugins
+    from hydra.plugins.search_path_plugin import SearchPathPlugin
+
+    class PlantConfigSearchPath(SearchPathPlugin):
+        """The plants' own config folders, after rl4eng's ``conf/``."""
+
+        def manipulate_search_path(self, search_path) -> None:
+            for folder in plant_config_dirs():
+                search_path.append(provider="rl4eng-plant", path=f"file://{folder}")
+
+    plugins = Plugins.instance()
+    name = f"{__name__}.PlantConfigSearchPath"
+    if name not in plugins.class_name_to_class:
+        PlantConfigSearchPath.__module__ = __name__
+        plugins.register(PlantConfigSearchPath)
+
+
 def register_configs() -> None:
-    """Register every schema in Hydra's ``ConfigStore`` (idempotent)."""
+    """Register every schema in Hydra's ``ConfigStore`` (idempotent), and the plants' own
+    config folders on Hydra's search path."""
     from rl4eng.agents import AGENTS
 
+    _register_plant_search_path()
     cs = ConfigStore.instance()
     for name, plant in PLANTS.items():
         schema = env_schema(plant.env_cls)

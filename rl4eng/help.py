@@ -27,7 +27,7 @@ import typing
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ["dataclass_docs", "docstring_args", "help_text", "print_help"]
+__all__ = ["dataclass_docs", "docstring_args", "env_docs", "help_text", "print_help"]
 
 #: what each command is, for the first line of its help.
 COMMANDS = {
@@ -186,6 +186,35 @@ def _compose(config_name: str, overrides: Sequence[str]):
     return cfg, choices, options, search
 
 
+def _env_algo_file(pair: str) -> str:
+    """Where ``env_algo/<pair>.yaml`` is: rl4eng's ``conf/``, a plant's ``config_dir``, or the
+    ``hydra.searchpath`` the command line gave."""
+    from rl4eng.config import conf_dir, plant_config_dirs
+
+    shipped = conf_dir() / "env_algo" / f"{pair}.yaml"
+    if shipped.is_file():
+        return f"conf/env_algo/{pair}.yaml"
+    for folder in plant_config_dirs():
+        if (folder / "env_algo" / f"{pair}.yaml").is_file():
+            return str(folder / "env_algo" / f"{pair}.yaml")
+    return f"env_algo/{pair}.yaml on hydra.searchpath"
+
+
+def env_docs(env_cls: type) -> dict[str, str]:
+    """Parameter name -> its doc, wherever the plant's author wrote it: the ``Args:`` section of
+    the env class's docstring or of its ``__init__``'s (the class's wins where both have one),
+    searched up the classes it derives from."""
+    docs: dict[str, str] = {}
+    for klass in reversed(env_cls.__mro__):
+        if klass is object:
+            continue
+        docs.update(
+            docstring_args(klass.__dict__.get("__init__")) if "__init__" in klass.__dict__ else {}
+        )
+        docs.update(docstring_args(klass) if klass.__doc__ else {})
+    return docs
+
+
 def help_text(config_name: str, overrides: Sequence[str] = ()) -> str:
     """The help of the command over ``conf/<config_name>.yaml``, for the given overrides."""
     from rl4eng.agents import AGENTS
@@ -223,11 +252,18 @@ def help_text(config_name: str, overrides: Sequence[str] = ()) -> str:
             out.append(f"  {'':<{width}}({', '.join(extra)}: pip install -e '.[sweep]')")
     if search:
         out.append(f"  {'+search':<{width}}{', '.join(search)}  (an Optuna search, with -m)")
-    if choices.get("env_algo"):
-        out.append(
-            f"  (the pair's tuned settings apply by themselves: conf/env_algo/"
-            f"{choices['env_algo']}.yaml)"
-        )
+    if config_name == "config" and cfg.env.name in PLANTS:
+        from rl4eng.agents import fits
+
+        fit = [a for a in options.get("algo", []) if a in AGENTS and fits(a, cfg.env.name)]
+        out.append(f"  (algorithms that take env={cfg.env.name}'s actions: {', '.join(fit)})")
+    pair = choices.get("env_algo")
+    if pair:
+        found = _env_algo_file(pair) if pair in options.get("env_algo", []) else None
+        if found is not None:
+            out.append(f"  (the pair's tuned settings apply by themselves: {found})")
+        else:
+            out.append(f"  (no env_algo/{pair}.yaml: the algorithm's defaults apply)")
 
     env_name = cfg.env.name
     out += [
@@ -248,7 +284,7 @@ def help_text(config_name: str, overrides: Sequence[str] = ()) -> str:
         out += _fields("algo.", algo_cls, cfg, dataclass_docs(algo_cls))
     plant = PLANTS.get(env_name)
     if plant is not None:
-        docs = docstring_args(plant.env_cls)
+        docs = env_docs(plant.env_cls)
         docs.setdefault("name", "the plant (the choice of the env group)")
         title = (inspect.getdoc(plant.env_cls) or "").splitlines()[0]
         out += ["", f"env.* (env={env_name}: {title})"]

@@ -80,6 +80,9 @@ class Plant:
         command_budget_s: the most seconds one default ``python -m rl4eng.train env=<name>
             algo=A`` may take, whole command, on the project's 2-core CPU machine (the speed
             bench's target; the chapter's plants 20 s, the larger ones their issues' 60 s).
+        config_dir: a folder of the plant's own Hydra configs, laid out like ``conf/`` (e.g.
+            ``env_algo/<name>_ppo.yaml``, its tuned settings for PPO); every command adds it to
+            Hydra's search path, so no ``hydra.searchpath=`` is needed (``None``: none).
     """
 
     name: ClassVar[str] = ""
@@ -94,6 +97,7 @@ class Plant:
     report_note: ClassVar[str | None] = None
     order: ClassVar[int] = 100
     command_budget_s: ClassVar[float] = 20.0
+    config_dir: ClassVar[Path | str | None] = None
 
     # ------------------------------------------------------------------ baselines and optimum
     def baselines(

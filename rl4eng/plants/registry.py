@@ -23,6 +23,7 @@ from rl4eng.plants.plant import Plant
 
 __all__ = [
     "PLANTS",
+    "PLUGIN_HINT",
     "PluginError",
     "build_env",
     "get_plant",
@@ -69,12 +70,22 @@ def register_plant(plant: type[Plant] | Plant) -> type[Plant] | Plant:
     return plant
 
 
+#: how a plant of one's own becomes a choice, said wherever an env name is unknown.
+PLUGIN_HINT = (
+    "a plant of your own becomes a choice through RL4ENG_PLUGINS=<module>, a module on "
+    "PYTHONPATH that calls register_plant, or an 'rl4eng.plants' entry point of an installed "
+    "package"
+)
+
+
 def get_plant(name: str) -> Plant:
     """The declaration of the plant registered as ``name``."""
     try:
         return PLANTS[name]
     except KeyError:
-        raise ValueError(f"unknown env {name!r}: choose one of {sorted(PLANTS)}") from None
+        raise ValueError(
+            f"unknown env {name!r}: choose one of {sorted(PLANTS)}; {PLUGIN_HINT}"
+        ) from None
 
 
 def plant_of(env: EngineeringEnv) -> Plant:
