@@ -14,15 +14,10 @@ except ImportError:  # no sb3 extra: everything but the Gymnasium API works with
 else:
     # gymnasium.make("rl4eng/TankLevel-v0", ...) works after `import rl4eng`. Registering imports
     # gymnasium only; torch and the envs load at the first gymnasium.make. The ids are the
-    # built-in plants' declared `gym_id`s, written here so that importing rl4eng stays light
-    # (tests/test_gym.py checks they agree); a plant registered later registers its own id.
+    # built-in plants' declared `gym_id`s, read from their declarations' source (importing the
+    # plants would load torch); a plant registered later registers its own id.
+    from rl4eng.gym_ids import declared_gym_ids as _declared_gym_ids
     from rl4eng.gym_ids import register_gym_id as _register_gym_id
 
-    for _id, _plant in (
-        ("rl4eng/TankLevel-v0", "tank"),
-        ("rl4eng/TankVarying-v0", "tank_varying"),
-        ("rl4eng/Battery-v0", "battery"),
-        ("rl4eng/BatteryMarket-v0", "battery_market"),
-        ("rl4eng/GridWorld-v0", "gridworld"),
-    ):
+    for _id, _plant in _declared_gym_ids().items():
         _register_gym_id(_id, _plant)

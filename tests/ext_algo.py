@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from rl4eng.agents import Agent, AlgoConfig, register_agent
-from rl4eng.agents.base import make_adam
+from rl4eng.agents.base import make_adam, setting
 
 
 @dataclasses.dataclass
@@ -32,9 +32,9 @@ class LinearGaussianConfig(AlgoConfig):
     #: steps per plant in each collected batch.
     steps_per_batch: int = 8
     #: Adam's learning rate.
-    lr: float = 1e-2
+    lr: float = setting(1e-2, range="> 0")
     #: the exploration noise, as a fraction of the action range.
-    std: float = 0.2
+    std: float = setting(0.2, range="> 0")
 
 
 class _Mean(nn.Module):

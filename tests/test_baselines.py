@@ -341,6 +341,31 @@ def test_random_policy_is_reproducible_and_in_spec(name):
 
 
 # ------------------------------------------------------------------ registry and batching
+#: what each plant's table shows before the agent (the optimum last).
+BASELINES = {
+    "tank": ["pid", "pid_tuned", "random", "optimal"],
+    "tank_varying": ["pid", "pid_tuned", "mpc", "mpc_nominal", "random", "optimal"],
+    "battery": ["hold", "rule", "rule_tuned", "random", "optimal"],
+    "battery_market": ["hold", "rule", "rule_tuned", "mpc", "mpc_forecast", "random", "optimal"],
+    "gridworld": ["random", "optimal"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_each_plant_names_its_baselines_without_building_them(name, monkeypatch):
+    from rl4eng.plants import get_plant, make_env
+
+    plant, env = get_plant(name), make_env(name)
+    factories = plant.baseline_factories(env, tune_seed=0)
+    # Names come from the one declaration; building (tuning) any of them here would fail.
+    monkeypatch.setattr(
+        type(plant), "baseline_factories", lambda *a, **k: {n: None for n in factories}
+    )
+    assert [*plant.baseline_names(env), "optimal"] == BASELINES[name]
+    frozen = plant.baseline_names(env, frozen=True)
+    assert frozen[len(factories) :] == tuple(f"{n}_frozen" for n in plant.tuned_baselines)
+
+
 @pytest.mark.slow
 def test_make_baselines_names():
     assert {"tank", "battery", "gridworld"} <= set(PLANTS)

@@ -7,6 +7,7 @@ and every command refuses it on the others with one line naming the algorithms t
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import math
@@ -62,6 +63,20 @@ def test_a_second_algorithm_of_that_name_is_refused(ext_algo):
         register_agent(Other, ext_algo.LinearGaussianConfig)
     with pytest.raises(ValueError, match="its config's `name` default is ''"):
         register_agent(type("Nameless", (ext_algo.LinearGaussianAgent,), {"name": "x"}), AlgoConfig)
+
+
+def test_its_settings_declare_their_ranges_on_their_fields(ext_algo):
+    from rl4eng.agents import base
+    from rl4eng.agents.ppo import PPOConfig
+    from rl4eng.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^algo.std=0.0 is invalid: it must be > 0$"):
+        ext_algo.LinearGaussianConfig(std=0.0)
+    with pytest.raises(ConfigError, match=r"^algo.num_envs=0 is invalid: it must be > 0$"):
+        ext_algo.LinearGaussianConfig(num_envs=0)  # the shared fields' own declarations
+    assert not hasattr(base, "SETTING_RANGES")  # no table keyed by name across algorithms
+    ranges = {f.name: f.metadata.get("range") for f in dataclasses.fields(PPOConfig)}
+    assert ranges["lr"] == "> 0" and ranges["gae_lambda"] == "in [0, 1]"
 
 
 @pytest.mark.slow

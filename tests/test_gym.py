@@ -10,6 +10,7 @@ import json
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -352,9 +353,22 @@ def test_the_ids_import_rl4eng_registers_are_the_plants_declared_ones(gymnasium)
     from rl4eng.plants import PLANTS
 
     for plant in PLANTS.values():
-        # the light list in rl4eng/__init__.py names no other id for a plant than it declares
+        # the ids read from the declarations' source name no other id than a plant declares
         assert {i for i, n in GYM_IDS.items() if n == plant.name} == {plant.gym_id}, plant.name
         assert plant.gym_id in gymnasium.registry
+
+
+def test_the_light_ids_are_read_from_the_declarations_not_a_list(tmp_path):
+    from rl4eng.gym_ids import declared_gym_ids
+
+    (tmp_path / "kettle").mkdir()
+    (tmp_path / "kettle" / "__init__.py").write_text(
+        "import torch\n\nclass KettlePlant(Plant):\n    name = 'kettle'\n"
+        "    gym_id = 'rl4eng/Kettle-v0'\n\nclass Helper:\n    name = 'no id'\n"
+    )
+    assert declared_gym_ids(tmp_path) == {"rl4eng/Kettle-v0": "kettle"}  # parsed, never run
+    source = (Path(rl4eng.__file__).parent / "__init__.py").read_text()
+    assert "GridWorld-v0" not in source  # the package's own ids are not written out again
 
 
 @pytest.mark.slow

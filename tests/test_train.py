@@ -9,6 +9,7 @@ the pre-flight check). One end-to-end run and one error caught inside the job go
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import math
@@ -29,7 +30,7 @@ from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import CONF_DIR
 from rl4eng.config import register_configs
 from rl4eng.evaluate import evaluate_checkpoint
-from rl4eng.plants import PLANTS
+from rl4eng.plants import PLANTS, make_env
 
 #: the smoke budget: a few batches of training, a small final evaluation, no plots.
 TINY = [
@@ -40,13 +41,15 @@ TINY = [
     "eval.plots=false",
     "progress=false",
 ]
-BASELINES = {
-    "tank": ["pid", "pid_tuned", "random", "optimal"],
-    "tank_varying": ["pid", "pid_tuned", "mpc", "mpc_nominal", "random", "optimal"],
-    "battery": ["hold", "rule", "rule_tuned", "random", "optimal"],
-    "battery_market": ["hold", "rule", "rule_tuned", "mpc", "mpc_forecast", "random", "optimal"],
-    "gridworld": ["random", "optimal"],
-}
+
+
+@functools.cache
+def baselines(env: str) -> list[str]:
+    """The table's rows before the agent: the plant's baselines as it names them, the optimum
+    (tests/test_baselines.py checks the names each plant gives)."""
+    return [*PLANTS[env].baseline_names(make_env(env)), "optimal"]
+
+
 PAIRS = [(env, algo) for env in PLANTS for algo in AGENTS if fits(algo, env)]
 
 
@@ -97,7 +100,7 @@ def test_every_pair_trains_and_writes_complete_results(runs, env, algo):
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["policies"][algo]["returns"] == results["policies"][algo]["returns"]
     assert on_disk["env"] == env and on_disk["algo"] == algo and on_disk["seed"] == 0
-    assert list(on_disk["policies"]) == [*BASELINES[env], algo]
+    assert list(on_disk["policies"]) == [*baselines(env), algo]
     assert on_disk["eval"] == {"episodes": 20, "seed": 1000}
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     per_batch = cfg["algo"]["num_envs"] * cfg["algo"]["steps_per_batch"]
@@ -210,7 +213,7 @@ def test_same_seed_same_numbers_other_seed_other_numbers(runs, tmp_path, env, al
         assert other["policies"][algo]["returns"] != first["policies"][algo]["returns"]
     # (PPO's greedy policy after 2000 frames on the battery is the same for seeds 0, 1, 2)
     # the baselines do not depend on the training seed: they are paired with the agent
-    for name in BASELINES[env]:
+    for name in baselines(env):
         assert other["policies"][name]["returns"] == first["policies"][name]["returns"]
 
 

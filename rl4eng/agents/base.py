@@ -41,6 +41,7 @@ __all__ = [
     "linear_schedule",
     "make_adam",
     "set_learning_rate",
+    "setting",
 ]
 
 
@@ -48,28 +49,37 @@ class IncompatibleEnv(ValueError):
     """The algorithm cannot handle this env (its action space or its state)."""
 
 
+#: the ranges a setting may declare, and the test of each.
 _RANGE_TESTS = {
     "> 0": lambda value: value > 0,
     ">= 0": lambda value: value >= 0,
     "in [0, 1]": lambda value: 0.0 <= value <= 1.0,
+    "each > 0": lambda value: all(size > 0 for size in value),
 }
-#: the range of every algorithm setting of that name, in any algorithm's config (checked when the
-#: config is built, before any work).
-SETTING_RANGES = {
-    **dict.fromkeys(("total_frames", "num_envs", "steps_per_batch"), "> 0"),
-    **dict.fromkeys(("eval_interval", "max_grad_norm"), ">= 0"),
-    **dict.fromkeys(("gamma", "epsilon", "epsilon_end", "gae_lambda", "tau"), "in [0, 1]"),
-    **dict.fromkeys(("clip_epsilon", "target_update_interval", "lr", "lr_end"), "> 0"),
-    **dict.fromkeys(("alpha", "alpha_end", "batch_size", "buffer_size"), "> 0"),
-    **dict.fromkeys(("minibatch_size", "epochs", "updates_per_batch", "n_steps"), "> 0"),
-    "afterstate_segments": ">= 0",
-    **dict.fromkeys(("initial_action_std", "reward_scale"), "> 0"),
-    **dict.fromkeys(
-        ("entropy_coeff", "critic_coeff", "learning_starts", "epsilon_decay_frames"), ">= 0"
-    ),
-}
-#: string settings and the values they accept.
-SETTING_CHOICES = {"loss_function": ("l2", "l1", "smooth_l1"), "target_update": ("soft", "hard")}
+
+
+def setting(
+    default: Any = dataclasses.MISSING,
+    *,
+    default_factory: Any = dataclasses.MISSING,
+    range: str | None = None,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    """A config field with its range or its choices declared on it, checked when built.
+
+    ``lr: float = setting(3e-4, range="> 0")``; ``loss_function: str = setting("l2",
+    choices=("l2", "l1"))``. The ranges: ``"> 0"``, ``">= 0"``, ``"in [0, 1]"``, and
+    ``"each > 0"`` (a list of layer sizes). :class:`AlgoConfig` checks every field so declared,
+    in any subclass, before any work (``algo.lr=0 is invalid: it must be > 0``).
+    """
+    if range is not None and range not in _RANGE_TESTS:
+        raise ValueError(f"range={range!r} is not one of {', '.join(_RANGE_TESTS)}")
+    metadata: dict[str, Any] = {}
+    if range is not None:
+        metadata["range"] = range
+    if choices is not None:
+        metadata["choices"] = tuple(choices)
+    return dataclasses.field(default=default, default_factory=default_factory, metadata=metadata)
 
 
 @dataclasses.dataclass
@@ -79,34 +89,32 @@ class AlgoConfig:
     #: registry name of the algorithm.
     name: str = ""
     #: frames (plant-steps) to collect in total.
-    total_frames: int = 100_000
+    total_frames: int = setting(100_000, range="> 0")
     #: plants simulated side by side by the training collector.
-    num_envs: int = 64
+    num_envs: int = setting(64, range="> 0")
     #: steps per plant in each collected batch (frames per batch = num_envs * steps_per_batch).
-    steps_per_batch: int = 1
+    steps_per_batch: int = setting(1, range="> 0")
     #: discount factor in [0, 1].
-    gamma: float = 0.99
+    gamma: float = setting(0.99, range="in [0, 1]")
     #: frames between two periodic evaluations (0: only at the end).
-    eval_interval: int = 10_000
+    eval_interval: int = setting(10_000, range=">= 0")
     #: gradient-norm clipping (0 disables it; unused by tabular agents).
-    max_grad_norm: float = 0.0
+    max_grad_norm: float = setting(0.0, range=">= 0")
 
     def __post_init__(self) -> None:
-        """Refuse a setting out of its range (:data:`SETTING_RANGES`, :data:`SETTING_CHOICES`)."""
-        for setting in dataclasses.fields(self):
-            key, value = setting.name, getattr(self, setting.name)
-            if key in SETTING_RANGES:
-                rule = SETTING_RANGES[key]
-                if not _RANGE_TESTS[rule](value):
-                    raise ConfigError(f"algo.{key}={value} is invalid: it must be {rule}")
-            elif key in SETTING_CHOICES and value not in SETTING_CHOICES[key]:
+        """Refuse a setting out of the range or choices its field declares (:func:`setting`)."""
+        for field in dataclasses.fields(self):
+            key, value = field.name, getattr(self, field.name)
+            rule, choices = field.metadata.get("range"), field.metadata.get("choices")
+            if rule == "each > 0" and not _RANGE_TESTS[rule](value):
                 raise ConfigError(
-                    f"algo.{key}={value!r} is invalid: it must be one of "
-                    f"{', '.join(SETTING_CHOICES[key])}"
+                    f"algo.{key}={list(value)} is invalid: it must be a list of layer sizes > 0"
                 )
-            elif key == "hidden" and not all(size > 0 for size in value):
+            if rule is not None and not _RANGE_TESTS[rule](value):
+                raise ConfigError(f"algo.{key}={value} is invalid: it must be {rule}")
+            if choices is not None and value not in choices:
                 raise ConfigError(
-                    f"algo.hidden={list(value)} is invalid: it must be a list of layer sizes > 0"
+                    f"algo.{key}={value!r} is invalid: it must be one of {', '.join(choices)}"
                 )
 
     @property

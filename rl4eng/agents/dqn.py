@@ -39,6 +39,7 @@ from rl4eng.agents.base import (
     epsilon_greedy_policies,
     make_adam,
     set_learning_rate,
+    setting,
 )
 from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
@@ -52,45 +53,45 @@ class DQNConfig(AlgoConfig):
 
     name: str = "dqn"
     #: hidden layer sizes of the Q network.
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    hidden: list[int] = setting(default_factory=lambda: [64, 64], range="each > 0")
     #: Adam learning rate at the start (annealed linearly to ``lr_end`` over ``total_frames``).
-    lr: float = 1e-3
+    lr: float = setting(1e-3, range="> 0")
     #: learning rate at the end of training.
-    lr_end: float = 1e-3
+    lr_end: float = setting(1e-3, range="> 0")
     #: transitions per gradient step.
-    batch_size: int = 256
+    batch_size: int = setting(256, range="> 0")
     #: replay buffer capacity (transitions).
-    buffer_size: int = 100_000
+    buffer_size: int = setting(100_000, range="> 0")
     #: gradient steps after each collected batch.
-    updates_per_batch: int = 1
+    updates_per_batch: int = setting(1, range="> 0")
     #: frames collected before the first gradient step.
-    learning_starts: int = 1_000
+    learning_starts: int = setting(1_000, range=">= 0")
     #: ``"soft"`` (Polyak, rate ``tau``) or ``"hard"`` (copy every ``target_update_interval``).
-    target_update: str = "soft"
+    target_update: str = setting("soft", choices=("soft", "hard"))
     #: Polyak rate of the soft target update.
-    tau: float = 0.01
+    tau: float = setting(0.01, range="in [0, 1]")
     #: gradient steps between hard target copies.
-    target_update_interval: int = 500
+    target_update_interval: int = setting(500, range="> 0")
     #: use the online network to pick the bootstrap action (double DQN).
     double_dqn: bool = True
     #: TD loss: ``"l2"``, ``"smooth_l1"`` or ``"l1"``.
-    loss_function: str = "l2"
+    loss_function: str = setting("l2", choices=("l2", "l1", "smooth_l1"))
     #: exploration rate at the start.
-    epsilon: float = 1.0
+    epsilon: float = setting(1.0, range="in [0, 1]")
     #: exploration rate after ``epsilon_decay_frames``.
-    epsilon_end: float = 0.05
+    epsilon_end: float = setting(0.05, range="in [0, 1]")
     #: frames over which epsilon decays linearly.
-    epsilon_decay_frames: int = 20_000
+    epsilon_decay_frames: int = setting(20_000, range=">= 0")
     #: a dueling network (value + advantages on a shared trunk of ``hidden``) instead of an MLP.
     dueling: bool = False
     #: TD targets over this many steps (1: the one-step target).
-    n_steps: int = 1
+    n_steps: int = setting(1, range="> 0")
     #: the plant's physics-aware network instead (``env.afterstate_q_network``): the hour's
     #: reward computed from the observation plus a learnt value of the state after the action.
     afterstate: bool = False
     #: with ``afterstate``: 0, the value of the state after the action is an MLP of it; K > 0,
     #: it is piecewise linear in the charge over K segments (the plant's network decides how).
-    afterstate_segments: int = 0
+    afterstate_segments: int = setting(0, range=">= 0")
     #: with ``afterstate``: the value after the action is the exact DP over the next hours'
     #: prices the observation holds plus a learnt terminal value (the plant's network).
     afterstate_plan: bool = False

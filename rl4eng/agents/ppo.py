@@ -33,6 +33,7 @@ from rl4eng.agents.base import (
     ObservationScale,
     make_adam,
     set_learning_rate,
+    setting,
 )
 from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
@@ -47,23 +48,23 @@ class PPOConfig(AlgoConfig):
 
     name: str = "ppo"
     #: hidden layer sizes of the actor and of the critic.
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    hidden: list[int] = setting(default_factory=lambda: [64, 64], range="each > 0")
     #: Adam learning rate at the start (annealed linearly to ``lr_end``).
-    lr: float = 3e-4
+    lr: float = setting(3e-4, range="> 0")
     #: learning rate at the end of training.
-    lr_end: float = 3e-4
+    lr_end: float = setting(3e-4, range="> 0")
     #: passes over each collected batch.
-    epochs: int = 10
+    epochs: int = setting(10, range="> 0")
     #: transitions per minibatch.
-    minibatch_size: int = 1024
+    minibatch_size: int = setting(1024, range="> 0")
     #: PPO clipping range of the probability ratio.
-    clip_epsilon: float = 0.2
+    clip_epsilon: float = setting(0.2, range="> 0")
     #: GAE lambda.
-    gae_lambda: float = 0.95
+    gae_lambda: float = setting(0.95, range="in [0, 1]")
     #: weight of the entropy bonus.
-    entropy_coeff: float = 0.0
+    entropy_coeff: float = setting(0.0, range=">= 0")
     #: weight of the value loss.
-    critic_coeff: float = 0.5
+    critic_coeff: float = setting(0.5, range=">= 0")
     #: normalise advantages within each minibatch.
     normalize_advantage: bool = True
     #: scale applied to the observation before the networks (per feature; empty: none).
@@ -85,13 +86,13 @@ class PPOConfig(AlgoConfig):
     obs_norm: bool = False
     #: continuous actions: the std of the Gaussian before the squash (pre-tanh units, 1: the
     #: action's half range) at a zero network output, i.e. at the start of training.
-    initial_action_std: float = 1.0
+    initial_action_std: float = setting(1.0, range="> 0")
     #: continuous actions: one learnt std for every state (TensorDict's
     #: ``AddStateIndependentNormalScale``) rather than a second output of the actor network.
     state_independent_std: bool = False
     #: the factor on the rewards the critic learns and GAE sees (the returns it reports stay as
     #: they are); with normalised advantages it changes only the critic's value targets.
-    reward_scale: float = 1.0
+    reward_scale: float = setting(1.0, range="> 0")
 
     def __post_init__(self) -> None:
         super().__post_init__()

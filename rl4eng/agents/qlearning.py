@@ -27,6 +27,7 @@ from rl4eng.agents.base import (
     anneal_epsilon,
     epsilon_greedy_policies,
     linear_schedule,
+    setting,
 )
 from rl4eng.plants.env import EngineeringEnv
 
@@ -39,17 +40,17 @@ class QLearningConfig(AlgoConfig):
 
     name: str = "qlearning"
     #: learning rate at the start of training.
-    alpha: float = 0.2
+    alpha: float = setting(0.2, range="> 0")
     #: learning rate at the end of ``alpha_decay_frames`` (then constant).
-    alpha_end: float = 0.2
+    alpha_end: float = setting(0.2, range="> 0")
     #: frames over which alpha decays linearly (0: constant alpha).
     alpha_decay_frames: int = 0
     #: exploration rate at the start.
-    epsilon: float = 0.2
+    epsilon: float = setting(0.2, range="in [0, 1]")
     #: exploration rate after ``epsilon_decay_frames``.
-    epsilon_end: float = 0.2
+    epsilon_end: float = setting(0.2, range="in [0, 1]")
     #: frames over which epsilon decays linearly.
-    epsilon_decay_frames: int = 1
+    epsilon_decay_frames: int = setting(1, range=">= 0")
     #: initial value of every table entry.
     initial_value: float = 0.0
 

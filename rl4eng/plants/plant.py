@@ -9,7 +9,7 @@ declaration and one call to :func:`rl4eng.plants.register_plant` (see the README
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -100,6 +100,21 @@ class Plant:
     config_dir: ClassVar[Path | str | None] = None
 
     # ------------------------------------------------------------------ baselines and optimum
+    def baseline_factories(
+        self,
+        env: EngineeringEnv,
+        *,
+        tune_seed: int,
+        tuned_on: EngineeringEnv | None = None,
+    ) -> dict[str, Callable[[], FixedPolicy]]:
+        """Every baseline of the plant, by name, as a function that builds it (tuning included).
+
+        The one place a plant names its baselines: :meth:`baselines` builds them and
+        :meth:`baseline_names` lists them without building any (the tests and the figures read
+        the names). Arguments as :meth:`baselines`.
+        """
+        raise NotImplementedError
+
     def baselines(
         self,
         env: EngineeringEnv,
@@ -107,7 +122,8 @@ class Plant:
         tune_seed: int,
         tuned_on: EngineeringEnv | None = None,
     ) -> dict[str, FixedPolicy]:
-        """Every baseline of the plant, by name, for ``env``.
+        """Every baseline of the plant, by name, for ``env`` (built from
+        :meth:`baseline_factories`; a plant may override this instead).
 
         Args:
             env: the plant the baselines will run on (any batch size).
@@ -116,7 +132,24 @@ class Plant:
             tuned_on: tune on this plant instead of ``env`` (the training plant, for the frozen
                 baselines of a changed plant).
         """
-        raise NotImplementedError
+        factories = self.baseline_factories(env, tune_seed=tune_seed, tuned_on=tuned_on)
+        return {name: build() for name, build in factories.items()}
+
+    def baseline_names(self, env: EngineeringEnv, *, frozen: bool = False) -> tuple[str, ...]:
+        """The names :meth:`baselines` gives for ``env``, in order, none of them built.
+
+        Args:
+            env: the plant (its options may add or remove baselines).
+            frozen: also the ``<name>_frozen`` copies of the tuned baselines that a changed
+                plant's table shows.
+        """
+        if type(self).baseline_factories is Plant.baseline_factories:
+            names = tuple(self.baselines(env, tune_seed=0))  # overrides baselines: build them
+        else:
+            names = tuple(self.baseline_factories(env, tune_seed=0))
+        if frozen:
+            names += tuple(f"{n}_frozen" for n in self.tuned_baselines)
+        return names
 
     def optimum(self, env: EngineeringEnv) -> FixedPolicy:
         """The optimal policy of ``env`` (a FixedPolicy, with ``optimal_return(tensordict)``)."""

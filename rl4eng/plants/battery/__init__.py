@@ -78,13 +78,13 @@ class BatteryPlant(Plant):
     )
     order = 1
 
-    def baselines(self, env, *, tune_seed, tuned_on=None):
+    def baseline_factories(self, env, *, tune_seed, tuned_on=None):
         """``hold``, ``rule`` (the chapter's), ``rule_tuned`` and ``random`` (seed 0)."""
         return {
-            "hold": HoldPolicy(),
-            "rule": RulePolicy(*CHAPTER_THRESHOLDS),
-            "rule_tuned": tuned_rule(env, tune_seed=tune_seed, tuned_on=tuned_on),
-            "random": RandomPolicy(env, seed=0),
+            "hold": HoldPolicy,
+            "rule": lambda: RulePolicy(*CHAPTER_THRESHOLDS),
+            "rule_tuned": lambda: tuned_rule(env, tune_seed=tune_seed, tuned_on=tuned_on),
+            "random": lambda: RandomPolicy(env, seed=0),
         }
 
     def optimum(self, env):

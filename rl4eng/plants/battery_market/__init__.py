@@ -113,36 +113,36 @@ class BatteryMarketPlant(Plant):
     order = 3
 
     # ------------------------------------------------------------------ baselines and optimum
-    def baselines(self, env, *, tune_seed, tuned_on=None):
+    def baseline_factories(self, env, *, tune_seed, tuned_on=None):
         """``hold``, ``rule``, ``rule_tuned``, ``ranking`` (day_ahead), ``mpc``, ``mpc_forecast``
         (past) and ``random``; everything tuned on the train split of ``tuned_on`` or ``env``."""
         source = env if tuned_on is None else tuned_on
         policies = {
-            "hold": HoldPolicy(),
-            "rule": RulePolicy(*CHAPTER_THRESHOLDS),
-            "rule_tuned": tuned_rule(env, tune_seed=tune_seed, tuned_on=source),
+            "hold": HoldPolicy,
+            "rule": lambda: RulePolicy(*CHAPTER_THRESHOLDS),
+            "rule_tuned": lambda: tuned_rule(env, tune_seed=tune_seed, tuned_on=source),
         }
         horizon = env.mpc_horizon
         if env.day_ahead:
-            policies["ranking"] = tuned_ranking(env, tune_seed=tune_seed, tuned_on=source)
-            policies["mpc"] = MPCPolicy(
+            policies["ranking"] = lambda: tuned_ranking(env, tune_seed=tune_seed, tuned_on=source)
+            policies["mpc"] = lambda: MPCPolicy(
                 env,
                 published_forecast,
                 horizon=horizon,
                 in_keys=["price", "price_history", "price_ahead"],
             )
         else:
-            policies["mpc"] = MPCPolicy(
+            policies["mpc"] = lambda: MPCPolicy(
                 env, naive_forecast, horizon=horizon, in_keys=["price", "price_history"]
             )
             if not source.day_ahead:
-                policies["mpc_forecast"] = MPCPolicy(
+                policies["mpc_forecast"] = lambda: MPCPolicy(
                     env,
                     fit_ridge_forecaster(source),
                     horizon=horizon,
                     in_keys=["price", "price_history", "observation"],
                 )
-        policies["random"] = RandomPolicy(env, seed=0)
+        policies["random"] = lambda: RandomPolicy(env, seed=0)
         return policies
 
     def optimum(self, env):
@@ -182,18 +182,12 @@ class BatteryMarketPlant(Plant):
 
     # ------------------------------------------------------------------ what the user sees
     def plot_trajectories(self, env, trajectories, alive, out_dir, *, policies):
-        known = set(self.baselines_names(env))
+        known = set(self.baseline_names(env, frozen=True))
         agents = [n for n in trajectories if n not in known and n != "optimal"]
         names = [*agents, *[n for n in FIGURE_BASELINES if n in trajectories], "optimal"]
         return [
             plot_market_week(env, trajectories, alive, out_dir / "trajectories.png", names=names)
         ]
-
-    @staticmethod
-    def baselines_names(env) -> tuple[str, ...]:
-        """The names of every baseline (frozen ones included) the plant can produce."""
-        names = ("hold", "rule", "rule_tuned", "ranking", "mpc", "mpc_forecast", "random")
-        return (*names, *(f"{n}_frozen" for n in BatteryMarketPlant.tuned_baselines))
 
     def observation_bounds(self, env):
         prices = env.series.prices

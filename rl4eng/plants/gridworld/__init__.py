@@ -50,9 +50,9 @@ class GridWorldPlant(Plant):
     )
     order = 2
 
-    def baselines(self, env, *, tune_seed, tuned_on=None):
+    def baseline_factories(self, env, *, tune_seed, tuned_on=None):
         """``random`` (seed 0); nothing is tuned."""
-        return {"random": RandomPolicy(env, seed=0)}
+        return {"random": lambda: RandomPolicy(env, seed=0)}
 
     def optimum(self, env):
         return GridWorldOptimal(env)

@@ -72,12 +72,12 @@ class TankPlant(Plant):
     )
     order = 0
 
-    def baselines(self, env, *, tune_seed, tuned_on=None):
+    def baseline_factories(self, env, *, tune_seed, tuned_on=None):
         """``pid`` (the chapter's), ``pid_tuned`` (anti-windup, tuned) and ``random`` (seed 0)."""
         return {
-            "pid": chapter_pid(env),
-            "pid_tuned": tuned_pid(env, tune_seed=tune_seed, tuned_on=tuned_on),
-            "random": RandomPolicy(env, seed=0),
+            "pid": lambda: chapter_pid(env),
+            "pid_tuned": lambda: tuned_pid(env, tune_seed=tune_seed, tuned_on=tuned_on),
+            "random": lambda: RandomPolicy(env, seed=0),
         }
 
     def optimum(self, env):

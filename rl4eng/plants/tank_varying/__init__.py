@@ -46,15 +46,15 @@ class TankVaryingPlant(TankPlant):
     )
     order = 1
 
-    def baselines(self, env, *, tune_seed, tuned_on=None):
+    def baseline_factories(self, env, *, tune_seed, tuned_on=None):
         """``pid``; ``pid_tuned`` and ``mpc``/``mpc_nominal`` tuned over ``tuned_on`` (the
         training distribution; default ``env``) on noisy training draws; ``random``."""
         return {
-            "pid": chapter_pid(env),
-            "pid_tuned": tuned_pid(env, tune_seed=tune_seed, tuned_on=tuned_on),
-            "mpc": tuned_mpc(env, tune_seed=tune_seed, tuned_on=tuned_on),
-            "mpc_nominal": tuned_mpc(
+            "pid": lambda: chapter_pid(env),
+            "pid_tuned": lambda: tuned_pid(env, tune_seed=tune_seed, tuned_on=tuned_on),
+            "mpc": lambda: tuned_mpc(env, tune_seed=tune_seed, tuned_on=tuned_on),
+            "mpc_nominal": lambda: tuned_mpc(
                 env, tune_seed=tune_seed, tuned_on=tuned_on, offset_free=False
             ),
-            "random": RandomPolicy(env, seed=0),
+            "random": lambda: RandomPolicy(env, seed=0),
         }
