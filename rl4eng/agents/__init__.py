@@ -10,7 +10,7 @@ plants whose actions it supports.
 
 from __future__ import annotations
 
-from rl4eng.agents.base import Agent, AlgoConfig, IncompatibleEnv
+from rl4eng.agents.base import AGENTS, Agent, AlgoConfig, IncompatibleEnv
 from rl4eng.agents.dqn import DQNAgent, DQNConfig
 from rl4eng.agents.ppo import PPOAgent, PPOConfig
 from rl4eng.agents.qlearning import QLearningAgent, QLearningConfig
@@ -28,12 +28,14 @@ __all__ = [
     "fits",
 ]
 
-#: registry: algo name -> (agent class, config dataclass).
-AGENTS: dict[str, tuple[type[Agent], type[AlgoConfig]]] = {
-    "qlearning": (QLearningAgent, QLearningConfig),
-    "dqn": (DQNAgent, DQNConfig),
-    "ppo": (PPOAgent, PPOConfig),
-}
+#: registry: algo name -> (agent class, config dataclass) (the dict lives in agents/base.py).
+AGENTS.update(
+    {
+        "qlearning": (QLearningAgent, QLearningConfig),
+        "dqn": (DQNAgent, DQNConfig),
+        "ppo": (PPOAgent, PPOConfig),
+    }
+)
 
 
 def register_agent(agent_cls: type[Agent], config_cls: type[AlgoConfig]) -> type[Agent]:

@@ -31,6 +31,7 @@ from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
 
 __all__ = [
+    "AGENTS",
     "Agent",
     "AlgoConfig",
     "IncompatibleEnv",
@@ -176,8 +177,6 @@ def action_space_error(agent_cls: type[Agent], env_cls: type, discrete: bool) ->
     """
     import inspect
 
-    from rl4eng.agents import AGENTS
-
     have, want = ("discrete", "continuous") if discrete else ("continuous", "discrete")
     name = getattr(env_cls, "name", env_cls.__name__)
     fixes = []
@@ -233,6 +232,12 @@ def set_learning_rate(
     for group in optimizer.param_groups:
         group["lr"] = lr
     return lr
+
+
+#: registry: algo name -> (agent class, config dataclass); filled by ``rl4eng.agents`` (the
+#: built-in algorithms and :func:`rl4eng.agents.register_agent`). Here, beside :class:`Agent`,
+#: so that an agent's checks can name the algorithms that fit a plant.
+AGENTS: dict[str, tuple[type[Agent], type[AlgoConfig]]] = {}
 
 
 class Agent(nn.Module):
