@@ -67,6 +67,7 @@ import numpy as np
 from rl4eng import chapter
 from rl4eng.bench import docs
 from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
+from rl4eng.outpaths import output_file_problem
 from rl4eng.plants import get_plant
 
 __all__ = [
@@ -263,11 +264,12 @@ def plain_throughput(
 
 # ---------------------------------------------------------------------------- training runs
 def default_pairs() -> list[tuple[str, str]]:
-    """Every (env, algo) pair of the registries: what ``python -m rl4eng.train`` can run."""
-    from rl4eng.agents import AGENTS
+    """Every (env, algo) pair of the registries whose actions agree (``rl4eng.agents.fits``):
+    what ``python -m rl4eng.train`` can run."""
+    from rl4eng.agents import AGENTS, fits
     from rl4eng.plants import PLANTS
 
-    return [(env, algo) for env in PLANTS for algo in AGENTS]
+    return [(env, algo) for env in PLANTS for algo in AGENTS if fits(algo, env)]
 
 
 def time_to_target(
@@ -815,6 +817,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats={args.repeats} is invalid: it must be >= 1")
+    if args.out is not None and (problem := output_file_problem(args.out)) is not None:
+        # Checked before the minutes of measuring, which a failed write at the end would lose.
+        print(f"rl4eng: error: {problem}", file=sys.stderr)
+        return 2
     quick = args.quick
     settings = _Settings(
         batch_sizes=args.batch_sizes or list(QUICK_BATCH_SIZES if quick else BATCH_SIZES),
