@@ -72,6 +72,7 @@ nav:
       - Derived plants: api/derived_plants.md
       - Agents: api/agents.md
       - Policies: api/policy.md
+      - Control library: api/control.md
       - Evaluation: api/evaluate.md
       - Report and statistics: api/report.md
       - Training: api/train.md
