@@ -6,6 +6,7 @@
 ``battery/``        battery arbitrage against one day's price curve (the chapter's rules)
 ``battery_market/`` the same battery on real day-ahead prices, judged on an unseen year
 ``gridworld/``      the chapter's 4x4 grid world (tabular Q-learning)
+``physics.py``      a plant declared from its physics (:class:`PhysicsPlant`): env, baselines, optimum
 ==================  =====================================================================
 
 Each folder's ``__init__.py`` holds the plant's :class:`~rl4eng.plants.plant.Plant` declaration
@@ -21,6 +22,7 @@ from rl4eng.plants.battery import BatteryEnv, BatteryPlant  # noqa: E402
 from rl4eng.plants.battery_market import BatteryMarketEnv, BatteryMarketPlant  # noqa: E402
 from rl4eng.plants.env import EngineeringEnv
 from rl4eng.plants.gridworld import GridWorldEnv, GridWorldPlant  # noqa: E402
+from rl4eng.plants.physics import Param, PhysicsEnv, PhysicsPlant
 from rl4eng.plants.plant import Metric, Plant, QualityTarget
 from rl4eng.plants.registry import (
     PLANTS,
@@ -46,6 +48,9 @@ __all__ = [
     "GridWorldEnv",
     "GridWorldPlant",
     "Metric",
+    "Param",
+    "PhysicsEnv",
+    "PhysicsPlant",
     "Plant",
     "QualityTarget",
     "TankLevelEnv",

@@ -1,0 +1,44 @@
+"""A heated room: one temperature, an electric heater that saturates, electricity that costs.
+
+Lumped thermal model (one air-and-furniture node)::
+
+    C dT/dt = P - (T - T_out) / R
+
+with C the heat capacity (kWh/K), R the thermal resistance to outside (K/kW) and P the heater's
+power (kW). The heater saturates at 3 kW; holding 21 °C against 5 °C outside takes 1.6 kW, so a
+cold start needs the full power for a while, and each kWh costs: a PID that only tracks the
+temperature cannot be optimal.
+"""
+
+from __future__ import annotations
+
+from rl4eng.plants import Param, PhysicsPlant, register_plant
+
+
+@register_plant
+class HeatedRoom(PhysicsPlant):
+    """A room with an electric heater: C dT/dt = P - (T - T_out) / R."""
+
+    name = "heated_room"
+    states = {"temperature": (0.0, 35.0)}
+    actions = {"heater_power": (0.0, 3.0)}
+    units = {"temperature": "°C", "heater_power": "kW"}
+    measured = "temperature"
+    starts = {"temperature": (12.0, 20.0)}
+    dt = 120.0  # s per control step
+    horizon = 120  # 4 h
+    dp_points = 351
+
+    capacity = Param(0.5, "heat capacity of air and furniture (kWh/K)", gt=0.0)
+    resistance = Param(10.0, "thermal resistance to outside (K/kW)", gt=0.0)
+    outdoor = Param(5.0, "outdoor temperature (°C)")
+    setpoint = Param(21.0, "wanted temperature (°C)")
+    energy_price = Param(0.3, "cost of one kW of heating over a step, in reward units", low=0.0)
+
+    def derivatives(self, state, action, p):
+        heat_loss = (state["temperature"] - p.outdoor) / p.resistance  # kW
+        return {"temperature": (action["heater_power"] - heat_loss) / p.capacity / 3600.0}
+
+    def reward(self, state, action, next_state, p):
+        error = next_state["temperature"] - p.setpoint
+        return -(error**2) - p.energy_price * action["heater_power"]
