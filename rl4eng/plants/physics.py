@@ -422,8 +422,11 @@ class PhysicsPlant(Plant):
         integrator, substeps: how ``derivatives`` is integrated (``"rk4"`` or ``"euler"``;
             steps per control step).
         pid_gains: ``(kp, ki, kd)`` of the ``pid`` baseline (``None``: rule-of-thumb gains).
-        dp_points: grid points per state dimension of the optimum (the refinement check doubles
-            the resolution once to see whether it is fine enough).
+        dp_points: grid points per state dimension of the optimum (the refinement check halves
+            the grid step once to see whether it is fine enough).
+        dp_action_points: actuator values the optimum's backward pass searches per actuator
+            (``None``: :func:`rl4eng.control.dp.solve`'s default); the policy re-searches finely
+            around the best one at run time.
         gym_id: the Gymnasium id (default ``rl4eng/<ClassName>-v0``).
         any :class:`Param`: a physical parameter (an env argument).
 
@@ -444,6 +447,7 @@ class PhysicsPlant(Plant):
     substeps: ClassVar[int] = 4
     pid_gains: ClassVar[tuple[float, float, float] | None] = None
     dp_points: ClassVar[int | tuple[int, ...]] = 101
+    dp_action_points: ClassVar[int | None] = None
     reference = "pid"
     reference_text = "PID (`pid`)"
     tuned_baselines = ("pid_tuned",)

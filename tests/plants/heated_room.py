@@ -25,9 +25,10 @@ class HeatedRoom(PhysicsPlant):
     units = {"temperature": "°C", "heater_power": "kW"}
     measured = "temperature"
     starts = {"temperature": (12.0, 20.0)}
-    dt = 120.0  # s per control step
-    horizon = 120  # 4 h
-    dp_points = 351
+    dt = 300.0  # s per control step
+    horizon = 48  # 4 h
+    substeps = 1  # RK4 over 5 min of a 5 h time constant: one step is exact to 1e-6 K
+    dp_points = 1001
 
     capacity = Param(0.5, "heat capacity of air and furniture (kWh/K)", gt=0.0)
     resistance = Param(10.0, "thermal resistance to outside (K/kW)", gt=0.0)

@@ -1,0 +1,201 @@
+"""What a :class:`~rl4eng.plants.physics.PhysicsPlant` gets from its declaration alone.
+
+* ``pid``: :class:`rl4eng.control.pid.PID` on the measured state against ``setpoint``, with the
+  declared ``pid_gains`` or, without them, rule-of-thumb gains from a simulated step test;
+* ``pid_tuned``: the same PID with gains chosen by :func:`rl4eng.control.tuning.tune_pid` on
+  training draws of the plant (never the evaluation starts);
+* ``mpc``: :mod:`rl4eng.control.mpc`'s receding-horizon controller on the plant's StepModel;
+* ``random``: uniform actions (seed 0);
+* ``optimal``: :func:`rl4eng.control.dp.solve` over a grid of the declared states, checked by
+  :func:`rl4eng.control.dp.refine_check` on the standard evaluation starts against ``pid``.
+
+The optimum and its refinement are solved once per plant and parameter set (cached on the
+declaration), so a command that asks for the label, the note and the policy solves once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
+from rl4eng.random_policy import RandomPolicy
+
+if TYPE_CHECKING:
+    from tensordict import TensorDictBase
+
+    from rl4eng.control.dp import Refinement
+    from rl4eng.plants.physics import PhysicsEnv, PhysicsPlant
+    from rl4eng.policy import FixedPolicy
+
+__all__ = [
+    "REFINE_EPISODES",
+    "physics_baselines",
+    "physics_optimum",
+    "physics_refinement",
+    "plot_physics_trajectories",
+    "standard_starts",
+]
+
+#: the evaluation starts the refinement check averages over (the standard evaluation set's).
+REFINE_EPISODES = 200
+
+_REFINEMENTS: dict[tuple, Refinement] = {}
+
+
+def _key(plant: PhysicsPlant, env: PhysicsEnv) -> tuple:
+    return (type(plant), tuple(sorted((k, repr(v)) for k, v in env.params.items())))
+
+
+def standard_starts(env: PhysicsEnv, episodes: int = REFINE_EPISODES) -> torch.Tensor:
+    """The states the standard evaluation set starts from, ``(episodes, n_state)`` float64.
+
+    The same draw as :func:`rl4eng.evaluate.evaluate` with its default seed makes.
+    """
+    from rl4eng.config import EVAL_SEED
+    from rl4eng.seeding import derive_seed
+
+    starts = env.with_batch(episodes, seed=0)
+    starts.set_seed(derive_seed(EVAL_SEED, "eval"))
+    td = starts.reset()
+    return torch.cat([td.get(name).double().cpu() for name in env.state_names], dim=-1)
+
+
+def make_pid(
+    plant: PhysicsPlant, env: PhysicsEnv, gains: tuple[float, float, float]
+) -> FixedPolicy:
+    """The PID of ``plant`` with ``gains`` ``(kp, ki, kd)``: the measured state to ``setpoint``."""
+    from rl4eng.control.pid import PID
+
+    kp, ki, kd = gains
+    return PID(env, measured=plant.measured, setpoint="setpoint", kp=kp, ki=ki, kd=kd)
+
+
+def pid_gains(plant: PhysicsPlant, env: PhysicsEnv) -> tuple[float, float, float]:
+    """The declared ``pid_gains``, or rule-of-thumb gains from the model's step test."""
+    if plant.pid_gains is not None:
+        return tuple(float(g) for g in plant.pid_gains)
+    from rl4eng.control.tuning import simc_gains
+
+    return tuple(float(g) for g in simc_gains(env, measured=plant.measured, setpoint="setpoint"))
+
+
+def physics_baselines(
+    plant: PhysicsPlant, env: PhysicsEnv, *, tune_seed: int, tuned_on: PhysicsEnv | None = None
+) -> dict[str, FixedPolicy]:
+    """``pid``, ``pid_tuned``, ``mpc`` and ``random`` of a declared plant, for ``env``."""
+    from rl4eng.control.mpc import mpc_policy
+    from rl4eng.control.tuning import tune_pid
+
+    tuning_env = tuned_on if tuned_on is not None else env
+    tuned = tune_pid(tuning_env, measured=plant.measured, setpoint="setpoint", seed=tune_seed)
+    return {
+        "pid": make_pid(plant, env, pid_gains(plant, env)),
+        "pid_tuned": make_pid(plant, env, tuned),
+        "mpc": mpc_policy(plant.step_model(env), env),
+        "random": RandomPolicy(env, seed=0),
+    }
+
+
+def physics_refinement(plant: PhysicsPlant, env: PhysicsEnv) -> Refinement:
+    """The DP on ``plant.dp_points``, checked by halving its step (cached per parameter set).
+
+    The check's reference is ``pid``'s mean return on the standard evaluation starts.
+    """
+    key = _key(plant, env)
+    if key not in _REFINEMENTS:
+        from rl4eng.config import EVAL_SEED
+        from rl4eng.control.dp import refine_check
+        from rl4eng.evaluate import rollout_episodes
+        from rl4eng.seeding import derive_seed
+
+        starts = standard_starts(env)
+        probe = env.with_batch(starts.shape[0], seed=0)
+        trajectory, alive = rollout_episodes(
+            probe,
+            make_pid(plant, probe, pid_gains(plant, env)),
+            seed=derive_seed(EVAL_SEED, "eval"),
+        )
+        reference = float((trajectory["next", "reward"][..., 0] * alive).sum(-1).double().mean())
+        _REFINEMENTS[key] = refine_check(
+            plant.step_model(env),
+            starts,
+            reference,
+            points=plant.dp_points,
+            action_points=plant.dp_action_points,
+        )
+    return _REFINEMENTS[key]
+
+
+def physics_optimum(plant: PhysicsPlant, env: PhysicsEnv) -> FixedPolicy:
+    """The DP optimum's policy for ``env`` (the grid the refinement check judged)."""
+    return physics_refinement(plant, env).solution.policy(env)
+
+
+# ---------------------------------------------------------------------------------- figure
+def plot_physics_trajectories(
+    plant: PhysicsPlant,
+    env: PhysicsEnv,
+    trajectories: Mapping[str, TensorDictBase],
+    alive: Mapping[str, torch.Tensor],
+    path: Path,
+    *,
+    episode: int = 0,
+) -> Path:
+    """Every state and actuator of one episode against time, one line per policy.
+
+    The measured state's panel shows the setpoint (pale grey); time is in minutes where an
+    episode lasts longer than 10 minutes, else in seconds.
+    """
+    check_episode(trajectories, episode)
+    rows = [*plant.states, *plant.actions]
+    fig, axes = plt.subplots(len(rows), 1, figsize=(7.5, 2.2 * len(rows) + 0.6), sharex=True)
+    axes = np.atleast_1d(axes)
+    span = plant.dt * env.max_steps
+    scale, unit = (60.0, "min") if span > 600 else (1.0, "s")
+    first = next(iter(trajectories.values()))[episode]
+    for name, traj in trajectories.items():
+        n = steps_alive(alive, name, episode, traj.batch_size[1])
+        ep = traj[episode, :n]
+        time = np.arange(n + 1) * plant.dt / scale
+        style = policy_style(name)
+        for ax, state in zip(axes, plant.states, strict=False):
+            series = np.concatenate([to_numpy(ep[state][:1, 0]), to_numpy(ep["next", state][:, 0])])
+            ax.plot(time, series, label=name, linewidth=1.4, **style)
+        values = _actuator_values(env, ep["action"])
+        for i, ax in enumerate(axes[len(plant.states) :]):
+            ax.step(time[:-1], values[:, i], where="post", linewidth=1.2, label=name, **style)
+    measured = list(plant.states).index(plant.measured)
+    setpoint = to_numpy(first["setpoint"][:, 0])
+    full_time = np.arange(len(setpoint) + 1) * plant.dt / scale
+    axes[measured].step(
+        full_time,
+        np.append(setpoint, setpoint[-1]),
+        where="post",
+        color="#d0d0d0",
+        linewidth=4.0,
+        label="setpoint",
+        zorder=1,
+    )
+    for ax, row in zip(axes, rows, strict=True):
+        unit_of = plant.units.get(row, "")
+        ax.set_ylabel(f"{row} ({unit_of})" if unit_of else row, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel(f"time ({unit})")
+    legend(axes[0], loc="best")
+    start = ", ".join(f"{s} {float(first[s][0, 0]):.3g}" for s in plant.states)
+    axes[0].set_title(f"{plant.title}: every policy from the same start ({start})", fontsize=10)
+    return save_figure(fig, path)
+
+
+def _actuator_values(env: PhysicsEnv, action: torch.Tensor) -> np.ndarray:
+    """``(T, n_actions)`` physical values of an episode's actions."""
+    if env.discrete_actions:
+        return to_numpy(env.action_values.cpu()[action.reshape(-1).cpu()])
+    low, high = env.action_low.cpu(), env.action_high.cpu()
+    return to_numpy(action.reshape(action.shape[0], -1).cpu().clamp(low, high))
