@@ -11,6 +11,10 @@ BENCHMARKS = {
         "rl4eng.bench.conditions",
         "a saved agent per algorithm on a condition set (the varying tank), 5 seeds",
     ),
+    "plants": (
+        "rl4eng.bench.plants",
+        "default PPO and DQN on plants declared from their physics vs the tuned PID, 5 seeds",
+    ),
     "speed": ("rl4eng.bench.speed", "plant-steps/s, training frames/s, time to target, memory"),
     "sb3": ("rl4eng.bench.sb3", "Stable-Baselines3's PPO and DQN in the same paired comparison"),
 }

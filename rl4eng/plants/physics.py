@@ -228,6 +228,8 @@ class PhysicsEnv(EngineeringEnv):
         self.state_bins = _check_int("state_bins", kwargs.get("state_bins", 20), 2)
         self.max_steps = _check_int("horizon", kwargs.get("horizon", plant.horizon), 1)
         self.horizon = self.max_steps
+        #: seconds per control step (the PID's control period).
+        self.dt = float(plant.dt)
         #: the plant's parameters as the physics reads them (``p``); see :class:`Params`.
         self.p = Params(**values)
         plant.check_params(self.p)

@@ -46,6 +46,7 @@ __all__ = [
 REFINE_EPISODES = 200
 
 _REFINEMENTS: dict[tuple, Refinement] = {}
+_TUNED: dict[tuple, tuple[float, float, float]] = {}
 
 
 def _key(plant: PhysicsPlant, env: PhysicsEnv) -> tuple:
@@ -85,21 +86,58 @@ def pid_gains(plant: PhysicsPlant, env: PhysicsEnv) -> tuple[float, float, float
     return tuple(float(g) for g in simc_gains(env, measured=plant.measured, setpoint="setpoint"))
 
 
+def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
+    """True when more actuator lowers the measured state (e.g. cooling), read off the model.
+
+    One step of the model from the middle of the start box, at the actuator's low and high end.
+    """
+    model = plant.step_model(env)
+    middle = torch.stack([(model.state_low + model.state_high) / 2] * 2)
+    starts = {
+        n: torch.tensor(plant.starts.get(n, (0.0, 0.0)), dtype=torch.float64) for n in plant.states
+    }
+    if plant.starts:
+        middle = torch.stack([torch.stack([starts[n].mean() for n in plant.states])] * 2)
+    action = torch.stack([model.action_low, model.action_high])
+    new, _ = model.step(middle, action, torch.zeros(2, dtype=torch.int64))
+    index = plant.state_names.index(plant.measured)
+    return bool(new[1, index] < new[0, index])
+
+
+def tuned_gains(plant: PhysicsPlant, env: PhysicsEnv, *, seed: int) -> tuple[float, float, float]:
+    """``(kp, ki, kd)`` chosen by :func:`rl4eng.control.tuning.tune_pid` on training draws."""
+    from rl4eng.control.tuning import tune_pid
+
+    key = (*_key(plant, env), "tuned", seed)
+    if key not in _TUNED:
+        tuning = tune_pid(
+            env,
+            measured=plant.measured,
+            setpoint="setpoint",
+            seed=seed,
+            reverse=reverse_acting(plant, env),
+        )
+        _TUNED[key] = tuple(float(tuning.params.get(g, 0.0)) for g in ("kp", "ki", "kd"))
+    return _TUNED[key]
+
+
 def physics_baselines(
     plant: PhysicsPlant, env: PhysicsEnv, *, tune_seed: int, tuned_on: PhysicsEnv | None = None
 ) -> dict[str, FixedPolicy]:
     """``pid``, ``pid_tuned``, ``mpc`` and ``random`` of a declared plant, for ``env``."""
-    from rl4eng.control.mpc import mpc_policy
-    from rl4eng.control.tuning import tune_pid
-
     tuning_env = tuned_on if tuned_on is not None else env
-    tuned = tune_pid(tuning_env, measured=plant.measured, setpoint="setpoint", seed=tune_seed)
-    return {
+    policies = {
         "pid": make_pid(plant, env, pid_gains(plant, env)),
-        "pid_tuned": make_pid(plant, env, tuned),
-        "mpc": mpc_policy(plant.step_model(env), env),
-        "random": RandomPolicy(env, seed=0),
+        "pid_tuned": make_pid(plant, env, tuned_gains(plant, tuning_env, seed=tune_seed)),
     }
+    try:
+        from rl4eng.control.mpc import mpc_policy
+    except ImportError:  # TODO: the generic MPC of rl4eng.control
+        pass
+    else:
+        policies["mpc"] = mpc_policy(plant.step_model(env), env)
+    policies["random"] = RandomPolicy(env, seed=0)
+    return policies
 
 
 def physics_refinement(plant: PhysicsPlant, env: PhysicsEnv) -> Refinement:

@@ -20,7 +20,7 @@ class HeatedRoom(PhysicsPlant):
     """A room with an electric heater: C dT/dt = P - (T - T_out) / R."""
 
     name = "heated_room"
-    states = {"temperature": (0.0, 35.0)}
+    states = {"temperature": (5.0, 30.0)}
     actions = {"heater_power": (0.0, 3.0)}
     units = {"temperature": "°C", "heater_power": "kW"}
     measured = "temperature"
@@ -28,7 +28,8 @@ class HeatedRoom(PhysicsPlant):
     dt = 300.0  # s per control step
     horizon = 48  # 4 h
     substeps = 1  # RK4 over 5 min of a 5 h time constant: one step is exact to 1e-6 K
-    dp_points = 1001
+    pid_gains = (1.0, 1.0 / 1800.0, 0.0)  # kW/K; integral time 30 min
+    dp_points = 2001
 
     capacity = Param(0.5, "heat capacity of air and furniture (kWh/K)", gt=0.0)
     resistance = Param(10.0, "thermal resistance to outside (K/kW)", gt=0.0)

@@ -1,0 +1,295 @@
+"""Plants declared from their physics (``tests/plants/``): the env, baselines and optimum they get.
+
+The three plants (a heated room, two tanks in cascade, a CSTR) are declared in ``tests/plants/``
+as a user would, outside the package; importing one registers it. The tank declared from its
+physics (``tests/plants/tank_physics.py``) has the same optimum as the shipped tank's own DP.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.data import Bounded
+from torchrl.envs.utils import check_env_specs
+
+from rl4eng.errors import ConfigError
+from rl4eng.evaluate import evaluate, reference_policies
+from rl4eng.plants import PLANTS, Param, PhysicsPlant, build_env, get_plant, make_env
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+PLANT_DIR = Path(__file__).resolve().parent / "plants"
+MODULES = {"heated_room": "heated_room", "two_tanks": "two_tanks", "cstr": "cstr"}
+
+
+@pytest.fixture(scope="module")
+def plants():
+    """The test plants, registered for this module only (other tests walk the registry)."""
+    sys.path.insert(0, str(PLANT_DIR))
+    try:
+        for module in [*MODULES.values(), "tank_physics"]:
+            importlib.import_module(module)
+        yield {name: get_plant(name) for name in MODULES}
+    finally:
+        from hydra.core.config_store import ConfigStore
+
+        group = ConfigStore.instance().repo.get("env", {})
+        for name in [*MODULES, "tank_physics"]:
+            PLANTS.pop(name, None)
+            for entry in (f"{name}.yaml", f"{name}_schema.yaml"):
+                group.pop(entry, None)
+        for module in [*MODULES.values(), "tank_physics"]:
+            sys.modules.pop(module, None)
+        sys.path.remove(str(PLANT_DIR))
+
+
+# ---------------------------------------------------------------------------------- declaration
+def test_each_test_plant_is_one_short_file():
+    for module in [*MODULES.values(), "tank_physics"]:
+        lines = (PLANT_DIR / f"{module}.py").read_text().splitlines()
+        assert len(lines) <= 80, (module, len(lines))
+
+
+def _declare(**overrides):
+    """A declaration class with ``overrides`` (name left out: it is not generated)."""
+    body = {
+        "states": {"x": (0.0, 1.0)},
+        "actions": {"u": (0.0, 1.0)},
+        "measured": "x",
+        "starts": {"x": (0.0, 1.0)},
+        "setpoint": Param(0.5, "wanted x"),
+        "derivatives": lambda self, s, a, p: {"x": a["u"] - s["x"]},
+        "reward": lambda self, s, a, n, p: -((n["x"] - p.setpoint) ** 2),
+        "name": "probe_plant",
+    }
+    body.update(overrides)
+    return type("Probe", (PhysicsPlant,), body)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "says"),
+    [
+        ({"measured": "y"}, "measured='y' is not a state"),
+        ({"starts": {}}, "`starts` has no range for ['x']"),
+        ({"states": {"x": (1.0, 0.0)}}, "give (low, high) with low < high"),
+        ({"states": {"observation": (0.0, 1.0)}, "measured": "observation"}, "not allowed"),
+        ({"step": lambda self, s, a, p: s}, "exactly one of `derivatives"),
+        ({"integrator": "rk45"}, "integrator='rk45'"),
+        ({"horizon": Param(3, "steps")}, "takes a name the env uses"),
+        ({"starts": {"x": (0.0, 2.0)}}, "must lie within its bounds"),
+    ],
+)
+def test_a_declaration_that_cannot_work_is_refused_at_once(overrides, says):
+    with pytest.raises(TypeError) as info:
+        _declare(**overrides)
+    assert says in str(info.value) and "\n" not in str(info.value)
+
+
+def test_params_check_their_range_and_type_in_one_line(plants):
+    with pytest.raises(ConfigError, match=r"^env\.capacity=-1\.0 is out of range: it must be > 0$"):
+        build_env({"name": "heated_room", "capacity": -1.0})
+    with pytest.raises(ConfigError, match=r"^env\.capacity='big' is invalid: it must be a number$"):
+        build_env({"name": "heated_room", "capacity": "big"})
+    with pytest.raises(ConfigError, match="setpoint=50 is out of range: it must lie in the"):
+        build_env({"name": "heated_room", "setpoint": 50.0})
+    with pytest.raises(ConfigError, match="env.action_levels=1 is invalid"):
+        build_env({"name": "heated_room", "action_levels": 1})
+    with pytest.raises(ConfigError, match="env.colour is not a parameter of the heated_room plant"):
+        build_env({"name": "heated_room", "colour": 1})
+
+
+def test_the_config_group_and_help_come_from_the_param_table(plants):
+    import dataclasses
+
+    from rl4eng.config import env_schema
+    from rl4eng.help import docstring_args
+
+    env_cls = plants["heated_room"].env_cls
+    fields = {f.name: f.default for f in dataclasses.fields(env_schema(env_cls))}
+    assert fields["capacity"] == 0.5 and fields["setpoint"] == 21.0
+    assert fields["action_mode"] == "continuous" and fields["horizon"] == 48
+    docs = docstring_args(env_cls)
+    assert docs["capacity"] == "heat capacity of air and furniture (kWh/K) (> 0)"
+    assert "action_levels" in docs
+
+
+def test_gymnasium_makes_a_declared_plant(plants):
+    gymnasium = pytest.importorskip("gymnasium")
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make("rl4eng/HeatedRoom-v0", outdoor=0.0)
+    check_env(env.unwrapped)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (4,)
+
+
+# ---------------------------------------------------------------------------------- the env
+@pytest.mark.parametrize("name", list(MODULES))
+@pytest.mark.parametrize("mode", ["continuous", "discrete"])
+def test_env_specs_and_bounded_observation(plants, name, mode):
+    env = make_env(name, batch_size=5, seed=3, action_mode=mode)
+    check_env_specs(env)
+    spec = env.observation_spec["observation"]
+    assert isinstance(spec, Bounded)
+    td = env.rollout(env.max_steps, break_when_any_done=False)
+    observation = td["next", "observation"]
+    assert bool((observation >= spec.space.low).all() and (observation <= spec.space.high).all())
+    plant = plants[name]
+    for state, (low, high) in plant.states.items():
+        assert bool((td["next", state] >= low).all() and (td["next", state] <= high).all())
+    assert bool(td["next", "done"][:, -1].all()) and not bool(td["next", "done"][:, :-1].any())
+    if mode == "discrete":
+        levels = env.action_levels ** len(plant.actions)
+        assert env.action_values.shape == (levels, len(plant.actions))
+        assert env.n_actions == levels
+
+
+def test_batching_seeding_and_partial_reset(plants):
+    one = make_env("two_tanks", batch_size=8, seed=11).reset()
+    two = make_env("two_tanks", batch_size=8, seed=11).reset()
+    other = make_env("two_tanks", batch_size=8, seed=12).reset()
+    assert torch.equal(one["level_1"], two["level_1"])
+    assert not torch.equal(one["level_1"], other["level_1"])
+    env = make_env("two_tanks", batch_size=4, seed=0)
+    td = env.reset()
+    td["action"] = torch.full((4, 1), 30.0)
+    td = env.step(td)["next"]
+    before = td["level_2"].clone()
+    mask = torch.tensor([True, False, True, False]).unsqueeze(-1)
+    reset = env.reset(td.set("_reset", mask))
+    assert torch.equal(reset["level_2"][~mask[:, 0]], before[~mask[:, 0]])
+    assert (
+        reset["step_count"][mask[:, 0]].eq(0).all() and reset["step_count"][~mask[:, 0]].eq(1).all()
+    )
+
+
+def test_the_step_model_is_the_env_step(plants):
+    plant = plants["cstr"]
+    env = make_env("cstr", batch_size=6, seed=1)
+    td = env.reset()
+    action = torch.linspace(285.0, 315.0, 6).unsqueeze(-1)
+    state = torch.cat([td[name] for name in plant.state_names], dim=-1).double()
+    model = plant.step_model(env)
+    new, reward = model.step(state, action.double(), torch.zeros(6, dtype=torch.int64))
+    out = env.step(td.set("action", action))["next"]
+    env_new = torch.cat([out[name] for name in plant.state_names], dim=-1).double()
+    torch.testing.assert_close(new, env_new, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(reward, out["reward"][:, 0].double(), rtol=1e-4, atol=1e-3)
+
+
+# ---------------------------------------------------------------------------------- baselines, optimum
+@pytest.fixture(scope="module")
+def evaluated(plants):
+    out = {}
+    for name in MODULES:
+        env = make_env(name)
+        policies = reference_policies(env)
+        out[name] = (env, policies, evaluate(policies, env, episodes=200).summary())
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(MODULES))
+def test_every_baseline_and_the_optimum_come_from_the_declaration(plants, evaluated, name):
+    env, policies, summary = evaluated[name]
+    assert {"pid", "pid_tuned", "mpc", "random", "optimal"} <= set(summary)
+    optimum = summary["optimal"]["return_mean"]
+    for policy, entry in summary.items():
+        assert entry["return_mean"] <= optimum + 1e-6 * abs(optimum), (policy, entry["return_mean"])
+    # The tuned PID beats the author's, and no PID is optimal (the problems are not trivial).
+    assert summary["pid_tuned"]["return_mean"] >= summary["pid"]["return_mean"]
+    assert summary["pid_tuned"]["score"] < 0.999
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(MODULES))
+def test_the_optimum_passes_its_refinement_check(plants, evaluated, name):
+    env = evaluated[name][0]
+    plant = plants[name]
+    refinement = plant.refinement(env)
+    assert refinement.exact, refinement.label
+    assert plant.optimum_is_exact(env) and plant.optimum_label(env) == "optimal"
+    assert plant.optimum_note(env) is None
+
+
+@pytest.mark.slow
+def test_the_trajectory_figure(plants, evaluated, tmp_path):
+    env, policies, _ = evaluated["two_tanks"]
+    shown = evaluate(policies, env, episodes=2, keep_trajectories=True)
+    trajectories = {n: r.trajectory for n, r in shown.results.items()}
+    alive = {n: r.alive for n, r in shown.results.items()}
+    (path,) = plants["two_tanks"].plot_trajectories(
+        env.with_batch(1), trajectories, alive, tmp_path, policies=policies
+    )
+    assert path.name == "trajectories.png" and path.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_the_tank_declared_from_its_physics_has_the_tanks_optimum(plants):
+    from rl4eng.plants.tank import TankOptimal
+
+    declared = make_env("tank_physics")
+    tank = make_env("tank")
+    ours = evaluate({"optimal": get_plant("tank_physics").optimum(declared)}, declared)
+    theirs = evaluate({"optimal": TankOptimal(tank, oracle=True)}, tank)
+    mine = float(ours.results["optimal"].returns.double().mean())
+    shipped = float(theirs.results["optimal"].returns.double().mean())
+    assert abs(mine - shipped) <= 1e-4 * abs(shipped), (mine, shipped)
+
+
+# ---------------------------------------------------------------------------------- commands
+def _command(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {
+        **os.environ,
+        "RL4ENG_PLUGINS": "heated_room",
+        "PYTHONPATH": os.pathsep.join([str(PLANT_DIR), os.environ.get("PYTHONPATH", "")]),
+    }
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        env=env,
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+@pytest.mark.slow
+def test_evaluate_a_plugin_plant_from_the_command_line(tmp_path):
+    out = tmp_path / "room"
+    done = _command("rl4eng.evaluate", "env=heated_room", f"hydra.run.dir={out}", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    results = json.loads((out / "results.json").read_text())
+    assert {"pid", "pid_tuned", "mpc", "random", "optimal"} <= set(results["policies"])
+    assert results["optimal_is_exact"] is True
+    assert (out / "trajectories.png").stat().st_size > 10_000
+    bad = _command("rl4eng.evaluate", "env=heated_room", "env.capacity=0", cwd=tmp_path)
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == "rl4eng: error: env.capacity=0.0 is out of range: it must be > 0"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["ppo", "dqn", "qlearning"])
+def test_every_algorithm_trains_on_a_declared_plant_with_defaults(tmp_path, algo):
+    out = tmp_path / algo
+    done = _command(
+        "rl4eng.train",
+        "env=heated_room",
+        f"algo={algo}",
+        "algo.total_frames=2048",
+        "progress=false",
+        "eval.episodes=10",
+        "periodic_eval_episodes=5",
+        f"hydra.run.dir={out}",
+        cwd=tmp_path,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    results = json.loads((out / "results.json").read_text())
+    assert results["algo"] == algo and algo in results["policies"]
