@@ -167,9 +167,15 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
     with StopOnSignal(on_request=interrupt_now) as stop:
         # Create the envs and the agent
         if env_cfg is not cfg.env:
+            # The tank names its discrete flow rates; a declared plant its levels per actuator.
+            levels = (
+                f"flow rates {list(env_cfg.flow_rates)}"
+                if "flow_rates" in env_cfg
+                else f"{env_cfg.get('action_levels')} levels per actuator"
+            )
             print(
                 f"note: algo={cfg.algo.name} needs discrete actions: training on "
-                f"env.action_mode=discrete (flow rates {list(env_cfg.flow_rates)})"
+                f"env.action_mode=discrete ({levels})"
             )
         agent, train_env = build_agent(cfg, env_cfg, device=device)
         # The plant may judge on other draws than it trains on (a held-out split of its data).

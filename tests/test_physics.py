@@ -140,7 +140,8 @@ def test_env_specs_and_bounded_observation(plants, name, mode):
     assert isinstance(spec, Bounded)
     td = env.rollout(env.max_steps, break_when_any_done=False)
     observation = td["next", "observation"]
-    assert bool((observation >= spec.space.low).all() and (observation <= spec.space.high).all())
+    low, high = spec.space.low[0], spec.space.high[0]
+    assert bool((observation >= low).all() and (observation <= high).all())
     plant = plants[name]
     for state, (low, high) in plant.states.items():
         assert bool((td["next", state] >= low).all() and (td["next", state] <= high).all())

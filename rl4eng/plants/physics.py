@@ -39,8 +39,8 @@ From that declaration come:
   are the ``env=<name>`` config group and its ``--help`` (the Param docs);
 * :meth:`PhysicsPlant.step_model`, the control step the planners read
   (:class:`rl4eng.control.model.StepModel`): the same function the env steps with;
-* the baselines ``pid`` (the declared ``pid_gains``, or rule-of-thumb gains from a simulated step
-  test), ``pid_tuned`` (tuned on training draws), ``mpc`` and ``random``, and the optimum: dynamic
+* the baselines ``pid`` (the declared ``pid_gains``, the reference; without them the tuned
+  gains), ``pid_tuned`` (tuned on training draws), ``mpc`` and ``random``, and the optimum: dynamic
   programming over a grid of the declared states, its grid checked by refinement;
 * a trajectory figure (every state and actuator against time, one line per policy), the tracking
   metrics of the tables, and a Gymnasium id (``rl4eng/<ClassName>-v0`` unless ``gym_id`` is set).
@@ -423,12 +423,19 @@ class PhysicsPlant(Plant):
             measured state's bounds.
         integrator, substeps: how ``derivatives`` is integrated (``"rk4"`` or ``"euler"``;
             steps per control step).
-        pid_gains: ``(kp, ki, kd)`` of the ``pid`` baseline (``None``: rule-of-thumb gains).
+        pid_gains: ``(kp, ki, kd)`` of the ``pid`` baseline, the reference (score 0): the
+            engineer's own gains (``None``: the tuned gains, ``pid`` is then ``pid_tuned``).
         dp_points: grid points per state dimension of the optimum (the refinement check halves
             the grid step once to see whether it is fine enough).
         dp_action_points: actuator values the optimum's backward pass searches per actuator
             (``None``: :func:`rl4eng.control.dp.solve`'s default); the policy re-searches finely
             around the best one at run time.
+        mpc_horizon: the ``mpc`` baseline's planning window in steps (``None``: a quarter of the
+            episode); it plans by the optimum's DP on the same grid over that window, reading
+            the true state, with no terminal cost (a window as long as the episode is the
+            optimum itself).
+        time_varying: the physics or the reward reads ``p.t`` (a setpoint method makes the plant
+            time-varying by itself); the planners then solve each step's window apart.
         gym_id: the Gymnasium id (default ``rl4eng/<ClassName>-v0``).
         any :class:`Param`: a physical parameter (an env argument).
 
@@ -450,6 +457,8 @@ class PhysicsPlant(Plant):
     pid_gains: ClassVar[tuple[float, float, float] | None] = None
     dp_points: ClassVar[int | tuple[int, ...]] = 101
     dp_action_points: ClassVar[int | None] = None
+    mpc_horizon: ClassVar[int | None] = None
+    time_varying: ClassVar[bool] = False
     reference = "pid"
     reference_text = "PID (`pid`)"
     tuned_baselines = ("pid_tuned",)
@@ -486,6 +495,9 @@ class PhysicsPlant(Plant):
         def fail(problem: str) -> None:
             raise TypeError(f"{where}: {problem}")
 
+        for pname in cls.param_table:
+            if pname in _ENV_ARGS or pname in _RUNTIME_ARGS or pname == "t":
+                fail(f"Param {pname!r} takes a name the env uses: rename it")
         if not cls.states:
             fail("declare `states = {name: (low, high)}`")
         if not cls.actions:
@@ -522,9 +534,6 @@ class PhysicsPlant(Plant):
             fail(f"integrator={cls.integrator!r}: choose one of {_INTEGRATORS}")
         if int(cls.substeps) < 1 or float(cls.dt) <= 0 or int(cls.horizon) < 1:
             fail("dt, substeps and horizon must be positive")
-        for pname in cls.param_table:
-            if pname in _ENV_ARGS or pname in _RUNTIME_ARGS or pname == "t":
-                fail(f"Param {pname!r} takes a name the env uses: rename it")
         setpoint = vars(cls).get("setpoint", getattr(cls, "setpoint", None))
         if setpoint is None:
             fail("declare `setpoint` (a Param, a number or a method setpoint(self, t, p))")
@@ -684,7 +693,13 @@ class PhysicsPlant(Plant):
             horizon=env.max_steps,
             step=step,
             action_values=env.action_values.double().cpu() if env.discrete_actions else None,
+            time_invariant=not self.is_time_varying,
         )
+
+    @property
+    def is_time_varying(self) -> bool:
+        """True when the step depends on ``t``: a setpoint method, or ``time_varying``."""
+        return self.time_varying or not isinstance(type(self).setpoint, (Param, int, float))
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -724,7 +739,9 @@ class PhysicsPlant(Plant):
 
     def optimum_label(self, env) -> str:
         if not self.has_optimum(env):
-            return "optimal (none: best baseline)"
+            from rl4eng.plants.physics_baselines import best_baseline
+
+            return f"optimal (none: the best baseline, {best_baseline(self, env)})"
         refinement = self.refinement(env)
         return "optimal" if refinement.exact else f"optimal ({refinement.label})"
 
@@ -732,7 +749,8 @@ class PhysicsPlant(Plant):
         if not self.has_optimum(env):
             return (
                 f"**No optimum**: the {self.title} has {len(self.states)} states, too many for the "
-                "dynamic programme's grid; score 1 is the best baseline."
+                "dynamic programme's grid; `optimal` (score 1) is the best baseline on training "
+                "draws, not an optimum."
             )
         refinement = self.refinement(env)
         if refinement.exact:

@@ -1,7 +1,7 @@
 """What a :class:`~rl4eng.plants.physics.PhysicsPlant` gets from its declaration alone.
 
 * ``pid``: :class:`rl4eng.control.pid.PID` on the measured state against ``setpoint``, with the
-  declared ``pid_gains`` or, without them, rule-of-thumb gains from a simulated step test;
+  declared ``pid_gains`` (the engineer's) or, without them, the tuned gains;
 * ``pid_tuned``: the same PID with gains chosen by :func:`rl4eng.control.tuning.tune_pid` on
   training draws of the plant (never the evaluation starts);
 * ``mpc``: :mod:`rl4eng.control.mpc`'s receding-horizon controller on the plant's StepModel;
@@ -47,6 +47,7 @@ REFINE_EPISODES = 200
 
 _REFINEMENTS: dict[tuple, Refinement] = {}
 _TUNED: dict[tuple, tuple[float, float, float]] = {}
+_BEST: dict[tuple, str] = {}
 
 
 def _key(plant: PhysicsPlant, env: PhysicsEnv) -> tuple:
@@ -78,12 +79,10 @@ def make_pid(
 
 
 def pid_gains(plant: PhysicsPlant, env: PhysicsEnv) -> tuple[float, float, float]:
-    """The declared ``pid_gains``, or rule-of-thumb gains from the model's step test."""
+    """The declared ``pid_gains``; without them, the tuned gains (``pid`` is then ``pid_tuned``)."""
     if plant.pid_gains is not None:
         return tuple(float(g) for g in plant.pid_gains)
-    from rl4eng.control.tuning import simc_gains
-
-    return tuple(float(g) for g in simc_gains(env, measured=plant.measured, setpoint="setpoint"))
+    return tuned_gains(plant, env, seed=_default_tune_seed())
 
 
 def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
@@ -130,12 +129,15 @@ def physics_baselines(
         "pid": make_pid(plant, env, pid_gains(plant, env)),
         "pid_tuned": make_pid(plant, env, tuned_gains(plant, tuning_env, seed=tune_seed)),
     }
-    try:
-        from rl4eng.control.mpc import mpc_policy
-    except ImportError:  # TODO: the generic MPC of rl4eng.control
-        pass
-    else:
-        policies["mpc"] = mpc_policy(plant.step_model(env), env)
+    from rl4eng.control.mpc import MPC
+
+    policies["mpc"] = MPC(
+        plant.step_model(env),
+        env,
+        horizon=plant.mpc_horizon or max(1, env.max_steps // 4),
+        points=plant.dp_points,
+        action_points=plant.dp_action_points,
+    )
     policies["random"] = RandomPolicy(env, seed=0)
     return policies
 
@@ -171,8 +173,42 @@ def physics_refinement(plant: PhysicsPlant, env: PhysicsEnv) -> Refinement:
 
 
 def physics_optimum(plant: PhysicsPlant, env: PhysicsEnv) -> FixedPolicy:
-    """The DP optimum's policy for ``env`` (the grid the refinement check judged)."""
+    """The DP optimum's policy for ``env`` (the grid the refinement check judged).
+
+    A plant with more than two states has no optimum: this is then its best baseline, chosen
+    by mean return on training draws (:func:`best_baseline`), never on the evaluation starts.
+    """
+    if not plant.has_optimum(env):
+        return physics_baselines(plant, env, tune_seed=_default_tune_seed())[
+            best_baseline(plant, env)
+        ]
     return physics_refinement(plant, env).solution.policy(env)
+
+
+def _default_tune_seed() -> int:
+    from rl4eng.config import EvaluateConfig
+    from rl4eng.seeding import derive_seed
+
+    return derive_seed(EvaluateConfig.tune_seed, "tune") % (2**31)
+
+
+def best_baseline(plant: PhysicsPlant, env: PhysicsEnv, *, draws: int = 64) -> str:
+    """The baseline (not ``random``) of the best mean return on ``draws`` training starts."""
+    key = (*_key(plant, env), "best")
+    if key not in _BEST:
+        from rl4eng.evaluate import rollout_episodes
+        from rl4eng.seeding import derive_seed
+
+        probe = env.with_batch(draws, seed=0)
+        seed = derive_seed(_default_tune_seed(), "best baseline")
+        returns = {}
+        for name, policy in physics_baselines(plant, probe, tune_seed=_default_tune_seed()).items():
+            if name == "random":
+                continue
+            trajectory, alive = rollout_episodes(probe, policy, seed=seed)
+            returns[name] = float((trajectory["next", "reward"][..., 0] * alive).sum(-1).mean())
+        _BEST[key] = max(returns, key=returns.get)
+    return _BEST[key]
 
 
 # ---------------------------------------------------------------------------------- figure

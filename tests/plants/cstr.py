@@ -31,7 +31,7 @@ class CSTR(PhysicsPlant):
     dt = 15.0  # s
     horizon = 20  # 5 min
     substeps = 4
-    pid_gains = (2.0, 2.0 / 60.0, 0.0)  # K/K; integral time 1 min
+    pid_gains = (10.0, 10.0 / 120.0, 0.0)  # K/K; integral time 2 min
     dp_points = (101, 101)
     dp_action_points = 31
 

@@ -32,7 +32,7 @@ class TwoTanks(PhysicsPlant):
     dt = 30.0  # s
     horizon = 20  # 10 min
     substeps = 2
-    pid_gains = (20.0, 20.0 / 200.0, 0.0)  # (L/s)/m; integral time 200 s
+    pid_gains = (40.0, 40.0 / 400.0, 0.0)  # (L/s)/m; integral time 400 s
     dp_points = (101, 101)
     dp_action_points = 31
 
