@@ -202,8 +202,10 @@ def test_every_baseline_and_the_optimum_come_from_the_declaration(plants, evalua
     env, policies, summary = evaluated[name]
     assert {"pid", "pid_tuned", "mpc", "random", "optimal"} <= set(summary)
     optimum = summary["optimal"]["return_mean"]
+    # The optimum is known to within its grid's error: what halving the grid step changed.
+    slack = plants[name].refinement(env).change
     for policy, entry in summary.items():
-        assert entry["return_mean"] <= optimum + 1e-6 * abs(optimum), (policy, entry["return_mean"])
+        assert entry["return_mean"] <= optimum + slack, (policy, entry["return_mean"], slack)
     # The tuned PID beats the author's, and no PID is optimal (the problems are not trivial).
     assert summary["pid_tuned"]["return_mean"] >= summary["pid"]["return_mean"]
     assert summary["pid_tuned"]["score"] < 0.999

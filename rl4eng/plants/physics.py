@@ -434,6 +434,8 @@ class PhysicsPlant(Plant):
             episode); it plans by the optimum's DP on the same grid over that window, reading
             the true state, with no terminal cost (a window as long as the episode is the
             optimum itself).
+        mpc_points: the MPC's grid (``None``: ``dp_points``); a coarser one makes a plant that
+            varies in time (one window solved per step) cheaper.
         time_varying: the physics or the reward reads ``p.t`` (a setpoint method makes the plant
             time-varying by itself); the planners then solve each step's window apart.
         gym_id: the Gymnasium id (default ``rl4eng/<ClassName>-v0``).
@@ -458,6 +460,7 @@ class PhysicsPlant(Plant):
     dp_points: ClassVar[int | tuple[int, ...]] = 101
     dp_action_points: ClassVar[int | None] = None
     mpc_horizon: ClassVar[int | None] = None
+    mpc_points: ClassVar[int | tuple[int, ...] | None] = None
     time_varying: ClassVar[bool] = False
     reference = "pid"
     reference_text = "PID (`pid`)"

@@ -135,7 +135,7 @@ def physics_baselines(
         plant.step_model(env),
         env,
         horizon=plant.mpc_horizon or max(1, env.max_steps // 4),
-        points=plant.dp_points,
+        points=plant.mpc_points or plant.dp_points,
         action_points=plant.dp_action_points,
     )
     policies["random"] = RandomPolicy(env, seed=0)
