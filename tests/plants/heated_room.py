@@ -7,8 +7,8 @@ Lumped thermal model (one air-and-furniture node)::
 with C the heat capacity (kWh/K), R the thermal resistance to outside (K/kW) and P the heater's
 power (kW). The heater saturates at 3 kW; holding 21 °C against 5 °C outside takes 1.6 kW, so a
 cold start needs the full power for a while. Electricity costs more in the last two hours (the
-evening peak): the optimum stores heat in the room before it and lets it cool a little during it.
-A PID that tracks the temperature cannot know the tariff.
+evening peak): the optimum then holds the room a little cooler and lets it cool at the end. A PID
+that tracks the temperature cannot know the tariff.
 """
 
 from __future__ import annotations
