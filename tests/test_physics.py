@@ -244,7 +244,8 @@ def test_the_tank_declared_from_its_physics_has_the_tanks_optimum(plants):
     theirs = evaluate({"optimal": TankOptimal(tank, oracle=True)}, tank)
     mine = float(ours.results["optimal"].returns.double().mean())
     shipped = float(theirs.results["optimal"].returns.double().mean())
-    assert abs(mine - shipped) <= 1e-4 * abs(shipped), (mine, shipped)
+    assert abs(mine - shipped) <= 1e-4, (mine, shipped)
+    assert get_plant("tank_physics").refinement(declared).exact
 
 
 # ---------------------------------------------------------------------------------- commands
@@ -296,3 +297,36 @@ def test_every_algorithm_trains_on_a_declared_plant_with_defaults(tmp_path, algo
     assert done.returncode == 0, done.stderr[-2000:]
     results = json.loads((out / "results.json").read_text())
     assert results["algo"] == algo and algo in results["policies"]
+
+
+def test_bench_plants_names_a_missing_plant_module(tmp_path, capsys):
+    from rl4eng.bench import plants as bench
+
+    with pytest.raises(SystemExit) as info:
+        bench.main(
+            ["--plants", "no_such_plant", "--plants-dir", str(PLANT_DIR), "--out", str(tmp_path)]
+        )
+    assert info.value.code == 2
+    assert "no module no_such_plant.py in" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_plants_runs_and_judges_against_the_tuned_pid(tmp_path):
+    out = tmp_path / "bench"
+    args = [
+        "--tiny",
+        "--seeds",
+        "1",
+        "--plants",
+        "heated_room",
+        "--algos",
+        "ppo",
+        "--out",
+        str(out),
+    ]
+    done = _command("rl4eng.bench", "plants", *args, cwd=tmp_path)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    targets = (out / "targets.md").read_text()
+    assert "| heated_room | ppo |" in targets and "P(> `pid_tuned`)" in targets
+    timings = json.loads((out / "timings.json").read_text())
+    assert timings["heated_room_ppo_0"]["exit"] == 0 and timings["heated_room_ppo_0"]["seconds"] > 0
