@@ -330,3 +330,33 @@ def test_bench_plants_runs_and_judges_against_the_tuned_pid(tmp_path):
     assert "| heated_room | ppo |" in targets and "P(> `pid_tuned`)" in targets
     timings = json.loads((out / "timings.json").read_text())
     assert timings["heated_room_ppo_0"]["exit"] == 0 and timings["heated_room_ppo_0"]["seconds"] > 0
+
+
+@pytest.mark.slow
+def test_a_plant_of_three_states_scores_against_its_best_baseline():
+    class ThreeTanks(PhysicsPlant):
+        """Three linear tanks in series (a test of the no-optimum path)."""
+
+        states = {"h1": (0.0, 2.0), "h2": (0.0, 2.0), "h3": (0.0, 2.0)}
+        actions = {"pump": (0.0, 1.0)}
+        measured = "h3"
+        starts = {"h1": (0.0, 1.0), "h2": (0.0, 1.0), "h3": (0.0, 1.0)}
+        dt, horizon, substeps, integrator = 1.0, 10, 1, "euler"
+        pid_gains = (1.0, 0.1, 0.0)
+        setpoint = Param(1.0, "wanted h3")
+        name = "three_tanks_probe"
+
+        def derivatives(self, s, a, p):
+            return {"h1": a["pump"] - s["h1"], "h2": s["h1"] - s["h2"], "h3": s["h2"] - s["h3"]}
+
+        def reward(self, s, a, n, p):
+            return -((n["h3"] - p.setpoint) ** 2)
+
+    plant = ThreeTanks()
+    env = plant.env_cls(batch_size=4)
+    assert not plant.has_optimum(env) and not plant.optimum_is_exact(env)
+    label = plant.optimum_label(env)
+    assert label.startswith("optimal (none: the best baseline, ") and "random" not in label
+    assert "No optimum" in plant.optimum_note(env)
+    td = plant.optimum(env)(env.reset())
+    assert td["action"].shape == (4, 1)

@@ -93,7 +93,8 @@ def check_plants(
     lines = [header, "|---|---|---|---|---|---|---|---|"]
     all_pass = True
     for (plant, algo), times in seconds.items():
-        group = next((g for g in report.groups if g.env == plant), None)
+        # DQN trains on the discrete actions: its table (and pid_tuned's row) is the discrete one.
+        group = next((g for g in report.groups if g.env == plant and g.agent_rows(algo)), None)
         rows = group.agent_rows(algo) if group is not None else []
         rival = group.row(RIVAL) if group is not None else None
         row = rows[0] if rows else None
