@@ -28,6 +28,7 @@ from omegaconf import MISSING, OmegaConf
 
 from rl4eng.errors import ConfigError
 from rl4eng.plants import PLANTS, EngineeringEnv
+from rl4eng.seeding import EVAL_SEED
 
 __all__ = [
     "EVAL_SEED",
@@ -43,8 +44,6 @@ __all__ = [
     "validate_config",
 ]
 
-#: the seed of the standard evaluation set (initial states of the 200 evaluation episodes).
-EVAL_SEED = 1000
 
 # Keyword arguments of EngineeringEnv that are not physical parameters of a plant.
 _RUNTIME_ARGS = {"batch_size", "device", "seed", "check_actions", "params"}

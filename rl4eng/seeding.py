@@ -12,7 +12,10 @@ import zlib
 
 import numpy as np
 
-__all__ = ["derive_seed", "seed_everything"]
+__all__ = ["EVAL_SEED", "derive_seed", "seed_everything"]
+
+#: the seed of the standard evaluation set (initial states of the 200 evaluation episodes).
+EVAL_SEED = 1000
 
 
 def derive_seed(seed: int, purpose: str) -> int:

@@ -25,6 +25,7 @@ import torch
 
 from rl4eng.plots import check_episode, legend, policy_style, save_figure, steps_alive, to_numpy
 from rl4eng.random_policy import RandomPolicy
+from rl4eng.seeding import EVAL_SEED, derive_seed
 
 if TYPE_CHECKING:
     from tensordict import TensorDictBase
@@ -34,7 +35,9 @@ if TYPE_CHECKING:
     from rl4eng.policy import FixedPolicy
 
 __all__ = [
+    "BEST_SEED",
     "REFINE_EPISODES",
+    "episode_returns",
     "physics_baselines",
     "physics_optimum",
     "physics_refinement",
@@ -44,6 +47,12 @@ __all__ = [
 
 #: the evaluation starts the refinement check averages over (the standard evaluation set's).
 REFINE_EPISODES = 200
+
+#: the seed of the training draws on which a plant without an optimum picks its best baseline.
+BEST_SEED = 0
+#: the refinement check's reference is ``pid``: without declared gains, the PID tuned with this
+#: seed on training draws.
+REFERENCE_TUNE_SEED = 0
 
 _REFINEMENTS: dict[tuple, Refinement] = {}
 _TUNED: dict[tuple, tuple[float, float, float]] = {}
@@ -59,9 +68,6 @@ def standard_starts(env: PhysicsEnv, episodes: int = REFINE_EPISODES) -> torch.T
 
     The same draw as :func:`rl4eng.evaluate.evaluate` with its default seed makes.
     """
-    from rl4eng.config import EVAL_SEED
-    from rl4eng.seeding import derive_seed
-
     starts = env.with_batch(episodes, seed=0)
     starts.set_seed(derive_seed(EVAL_SEED, "eval"))
     td = starts.reset()
@@ -78,11 +84,13 @@ def make_pid(
     return PID(env, measured=plant.measured, setpoint="setpoint", kp=kp, ki=ki, kd=kd)
 
 
-def pid_gains(plant: PhysicsPlant, env: PhysicsEnv) -> tuple[float, float, float]:
+def pid_gains(
+    plant: PhysicsPlant, env: PhysicsEnv, *, tune_seed: int
+) -> tuple[float, float, float]:
     """The declared ``pid_gains``; without them, the tuned gains (``pid`` is then ``pid_tuned``)."""
     if plant.pid_gains is not None:
         return tuple(float(g) for g in plant.pid_gains)
-    return tuned_gains(plant, env, seed=_default_tune_seed())
+    return tuned_gains(plant, env, seed=tune_seed)
 
 
 def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
@@ -126,7 +134,7 @@ def physics_baselines(
     """``pid``, ``pid_tuned``, ``mpc`` and ``random`` of a declared plant, for ``env``."""
     tuning_env = tuned_on if tuned_on is not None else env
     policies = {
-        "pid": make_pid(plant, env, pid_gains(plant, env)),
+        "pid": make_pid(plant, env, pid_gains(plant, tuning_env, tune_seed=tune_seed)),
         "pid_tuned": make_pid(plant, env, tuned_gains(plant, tuning_env, seed=tune_seed)),
     }
     from rl4eng.control.mpc import MPC
@@ -145,23 +153,18 @@ def physics_baselines(
 def physics_refinement(plant: PhysicsPlant, env: PhysicsEnv) -> Refinement:
     """The DP on ``plant.dp_points``, checked by halving its step (cached per parameter set).
 
-    The check's reference is ``pid``'s mean return on the standard evaluation starts.
+    The check's reference is ``pid``'s mean return on the standard evaluation starts (declared
+    gains; without them the PID tuned with :data:`REFERENCE_TUNE_SEED`).
     """
     key = _key(plant, env)
     if key not in _REFINEMENTS:
-        from rl4eng.config import EVAL_SEED
         from rl4eng.control.dp import refine_check
-        from rl4eng.evaluate import rollout_episodes
-        from rl4eng.seeding import derive_seed
 
         starts = standard_starts(env)
         probe = env.with_batch(starts.shape[0], seed=0)
-        trajectory, alive = rollout_episodes(
-            probe,
-            make_pid(plant, probe, pid_gains(plant, env)),
-            seed=derive_seed(EVAL_SEED, "eval"),
-        )
-        reference = float((trajectory["next", "reward"][..., 0] * alive).sum(-1).double().mean())
+        probe.set_seed(derive_seed(EVAL_SEED, "eval"))
+        pid = make_pid(plant, probe, pid_gains(plant, env, tune_seed=REFERENCE_TUNE_SEED))
+        reference = float(episode_returns(probe, pid).mean())
         _REFINEMENTS[key] = refine_check(
             plant.step_model(env),
             starts,
@@ -179,34 +182,39 @@ def physics_optimum(plant: PhysicsPlant, env: PhysicsEnv) -> FixedPolicy:
     by mean return on training draws (:func:`best_baseline`), never on the evaluation starts.
     """
     if not plant.has_optimum(env):
-        return physics_baselines(plant, env, tune_seed=_default_tune_seed())[
-            best_baseline(plant, env)
-        ]
+        best = best_baseline(plant, env)
+        return physics_baselines(plant, env, tune_seed=BEST_SEED)[best]
     return physics_refinement(plant, env).solution.policy(env)
 
 
-def _default_tune_seed() -> int:
-    from rl4eng.config import EvaluateConfig
-    from rl4eng.seeding import derive_seed
+def episode_returns(env: PhysicsEnv, policy: FixedPolicy) -> torch.Tensor:
+    """Each plant's return over one episode of ``policy`` from a reset of ``env`` (float64).
 
-    return derive_seed(EvaluateConfig.tune_seed, "tune") % (2**31)
+    TorchRL's ``EnvBase.rollout`` carries the policy's memory keys from step to step; a declared
+    plant never terminates early, so every step of the horizon counts.
+    """
+    td = env.reset()
+    trajectory = env.rollout(
+        env.max_steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False
+    )
+    return trajectory["next", "reward"].double().sum(dim=(-2, -1))
 
 
 def best_baseline(plant: PhysicsPlant, env: PhysicsEnv, *, draws: int = 64) -> str:
-    """The baseline (not ``random``) of the best mean return on ``draws`` training starts."""
+    """The baseline (not ``random``) of the best mean return on ``draws`` training starts.
+
+    Tuned with seed :data:`BEST_SEED` and judged on draws of ``derive_seed(BEST_SEED, ...)``: a
+    training stream, never the evaluation starts.
+    """
     key = (*_key(plant, env), "best")
     if key not in _BEST:
-        from rl4eng.evaluate import rollout_episodes
-        from rl4eng.seeding import derive_seed
-
-        probe = env.with_batch(draws, seed=0)
-        seed = derive_seed(_default_tune_seed(), "best baseline")
         returns = {}
-        for name, policy in physics_baselines(plant, probe, tune_seed=_default_tune_seed()).items():
+        probe = env.with_batch(draws, seed=0)
+        for name, policy in physics_baselines(plant, probe, tune_seed=BEST_SEED).items():
             if name == "random":
                 continue
-            trajectory, alive = rollout_episodes(probe, policy, seed=seed)
-            returns[name] = float((trajectory["next", "reward"][..., 0] * alive).sum(-1).mean())
+            probe.set_seed(derive_seed(BEST_SEED, "best baseline draws"))
+            returns[name] = float(episode_returns(probe, policy).mean())
         _BEST[key] = max(returns, key=returns.get)
     return _BEST[key]
 
