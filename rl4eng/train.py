@@ -168,10 +168,15 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
         # Create the envs and the agent
         if env_cfg is not cfg.env:
             mode = env_cfg.action_mode
-            rates = f" (flow rates {list(env_cfg.flow_rates)})" if "flow_rates" in env_cfg else ""
+            # The tank names its discrete flow rates; a declared plant its levels per actuator.
+            detail = ""
+            if mode == "discrete" and "flow_rates" in env_cfg:
+                detail = f" (flow rates {list(env_cfg.flow_rates)})"
+            elif mode == "discrete" and "action_levels" in env_cfg:
+                detail = f" ({env_cfg.action_levels} levels per actuator)"
             print(
                 f"note: algo={cfg.algo.name} needs {mode} actions: training on "
-                f"env.action_mode={mode}{rates}"
+                f"env.action_mode={mode}{detail}"
             )
         agent, train_env = build_agent(cfg, env_cfg, device=device)
         # The plant may judge on other draws than it trains on (a held-out split of its data).
