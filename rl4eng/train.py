@@ -222,8 +222,8 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
             # TensorBoard's writer queues events).
             _flush(logger, cfg)
 
-        # Train
-        algo = cfg.algo
+        # Train (with the settings the agent derived from the plant where the config left them)
+        algo = agent.cfg
         in_loop = True
         try:
             state = train(

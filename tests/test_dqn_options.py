@@ -10,6 +10,7 @@ from torchrl.modules.models.models import DuelingMlpDQNet
 
 from rl4eng.agents.base import IncompatibleEnv
 from rl4eng.agents.dqn import DQNAgent, DQNConfig
+from rl4eng.agents.normalize import NormalisedObservation
 from rl4eng.errors import ConfigError
 from rl4eng.plants.battery.env import BatteryEnv
 
@@ -33,7 +34,9 @@ def collected_batch(env, steps, seed=0):
 def test_defaults_are_the_plain_mlp_and_one_step_targets():
     env = BatteryEnv(batch_size=4, seed=0)
     agent = DQNAgent(env, DQNConfig(hidden=[16, 16], buffer_size=100), device="cpu")
-    assert isinstance(agent.eval_policy.module[0].module, MLP)
+    # The MLP behind the observation's calibrated standardisation (rl4eng/agents/normalize.py).
+    norm, mlp = agent.eval_policy.module[0].module
+    assert isinstance(norm, NormalisedObservation) and isinstance(mlp, MLP)
     assert agent.multi_step is None
     agent.remember(collected_batch(env, 3))
     assert "steps_to_next_obs" not in agent.replay_buffer[:]
@@ -43,7 +46,7 @@ def test_dueling_network_gives_one_value_per_action():
     env = BatteryEnv(batch_size=4, seed=0)
     cfg = DQNConfig(hidden=[16, 8], buffer_size=100, dueling=True)
     agent = DQNAgent(env, cfg, device="cpu")
-    network = agent.eval_policy.module[0].module
+    network = agent.eval_policy.module[0].module[-1]  # after the calibrated norm
     assert isinstance(network, DuelingMlpDQNet)
     td = agent.eval_policy(env.reset())
     assert td["action_value"].shape == (4, 3)
@@ -52,7 +55,8 @@ def test_dueling_network_gives_one_value_per_action():
 def test_n_step_targets_sum_the_discounted_rewards_and_bootstrap_with_gamma_to_the_n():
     env = BatteryEnv(batch_size=2, seed=1)
     gamma, n, steps = 0.9, 3, 6
-    cfg = DQNConfig(hidden=[8], buffer_size=100, n_steps=n, gamma=gamma)
+    # The n-step returns in the plant's units (``reward_scale=1``: no scaled copy beside them).
+    cfg = DQNConfig(hidden=[8], buffer_size=100, n_steps=n, gamma=gamma, reward_scale=1.0)
     agent = DQNAgent(env, cfg, device="cpu")
     batch = collected_batch(env, steps)
     agent.remember(batch)

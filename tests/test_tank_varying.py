@@ -340,9 +340,11 @@ def test_dqn_scales_its_observation_only_when_asked():
     from rl4eng.agents.dqn import DQNConfig
 
     env = TankVaryingEnv(batch_size=4, seed=13, action_mode="discrete")
-    # Off by default: no scaling layer, the chapter plants' networks (and checkpoints) unchanged.
-    plain = make_agent("dqn", env, DQNConfig())
+    # Off with obs_norm=false (the shipped plants' files): no scaling layer, the chapter plants'
+    # networks (and checkpoints) unchanged; by default the calibrated norm instead.
+    plain = make_agent("dqn", env, DQNConfig(obs_norm=False, reward_scale=1.0))
     assert not any("scale" in key for key in plain.state_dict())
+    assert any(".norm." in key for key in make_agent("dqn", env, DQNConfig()).state_dict())
     n = env.n_observations
     scale = [0.5 + 0.1 * i for i in range(n)]
     scaled = make_agent("dqn", env, DQNConfig(obs_scale=scale))
@@ -425,35 +427,6 @@ def test_ppos_feedforward_without_a_steady_state_feature_is_a_config_error(env_k
     env = TankVaryingEnv(batch_size=2, seed=0, **env_kwargs)
     with pytest.raises(ConfigError, match="algo.feedforward=true needs an env that observes"):
         make_agent("ppo", env, PPOConfig(feedforward=True))
-
-
-def test_ppos_observation_norm_is_torchrls_observationnorm_with_reproducible_statistics():
-    from rl4eng.agents import make_agent
-    from rl4eng.agents.ppo import PPOConfig, observation_statistics
-
-    env = TankVaryingEnv(batch_size=4, seed=3, observer=True)
-    rng = torch.get_rng_state()
-    mean, std = observation_statistics(env)
-    assert torch.equal(torch.get_rng_state(), rng)  # the global random state untouched
-    again, again_std = observation_statistics(TankVaryingEnv(batch_size=9, seed=8, observer=True))
-    assert torch.equal(mean, again) and torch.equal(std, again_std)  # the config, not the seed
-    assert mean.shape == (env.n_observations,) and (std > 0).all()
-    agent = make_agent("ppo", env, PPOConfig(obs_norm=True))
-    state = agent.state_dict()
-    torch.testing.assert_close(state["critic.module.0.norm.loc"], mean)  # checkpointed
-    td = env.reset()
-    with torch.no_grad():
-        value = agent.critic(td.clone())["state_value"]
-        expected = agent.critic.module[1]((td["observation"] - mean) / std)
-    torch.testing.assert_close(value, expected)
-
-
-def test_ppos_observation_norm_replaces_the_fixed_scale():
-    from rl4eng.agents.ppo import PPOConfig
-    from rl4eng.errors import ConfigError
-
-    with pytest.raises(ConfigError, match=r"algo.obs_norm=true replaces algo.obs_scale"):
-        PPOConfig(obs_norm=True, obs_scale=[1.0])
 
 
 @pytest.mark.parametrize("state_independent", [False, True])
@@ -558,7 +531,8 @@ def test_ppos_reward_scale_feeds_gae_a_scaled_copy_and_leaves_the_rewards_alone(
     agent.update(batch, 16)
     assert torch.equal(batch["next", "reward"], reward)  # what the trainer's returns read
     torch.testing.assert_close(batch["next", "scaled_reward"], 0.1 * reward)
-    assert make_agent("ppo", env, PPOConfig()).advantage.tensor_keys.reward == "reward"
+    unscaled = make_agent("ppo", env, PPOConfig(reward_scale=1.0))
+    assert unscaled.advantage.tensor_keys.reward == "reward"
 
 
 def test_ppos_feedforward_agent_restored_from_its_state_learns_exactly_as_the_original():

@@ -15,3 +15,6 @@ algo:
   epsilon_end: 0.02
   epsilon_decay_frames: 160000
   eval_interval: 50000
+  # Tuned on the observation and rewards in the plant's own units (the defaults calibrate both).
+  obs_norm: false
+  reward_scale: 1.0

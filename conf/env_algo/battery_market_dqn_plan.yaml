@@ -33,3 +33,6 @@ algo:
   epsilon_end: 0.02
   epsilon_decay_frames: 60000
   eval_interval: 25600
+  # Tuned on the observation and rewards in the plant's own units (the defaults calibrate both).
+  obs_norm: false
+  reward_scale: 1.0

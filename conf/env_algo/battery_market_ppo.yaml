@@ -16,3 +16,6 @@ algo:
   entropy_coeff: 0.01
   hidden: [128, 128]
   eval_interval: 61440
+  # Tuned on the observation and rewards in the plant's own units (the defaults calibrate both).
+  obs_norm: false
+  reward_scale: 1.0

@@ -12,3 +12,6 @@ algo:
   minibatch_size: 4096
   entropy_coeff: 0.01
   eval_interval: 122880
+  # Tuned on the observation and rewards in the plant's own units (the defaults calibrate both).
+  obs_norm: false
+  reward_scale: 1.0

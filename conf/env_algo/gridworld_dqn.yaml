@@ -13,3 +13,8 @@ algo:
   eval_interval: 5000
   lr: 1.0e-3
   lr_end: 1.0e-4
+  # Tuned on the observation and rewards in the plant's own units (the defaults calibrate both).
+  obs_norm: false
+  reward_scale: 1.0
+  hidden: [64, 64]
+  updates_per_batch: 1

@@ -9,3 +9,6 @@ algo:
   lr_end: 1.0e-3
   minibatch_size: 512
   eval_interval: 10240
+  # Tuned on the observation and rewards in the plant's own units (the defaults calibrate both).
+  obs_norm: false
+  reward_scale: 1.0

@@ -24,3 +24,6 @@ algo:
   epsilon_decay_frames: 200000
   eval_interval: 100000
   obs_scale: [0.2, 0.4, 0.2, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.4, 2.0, 1.0]
+  # Tuned on the observation and rewards in the plant's own units (the defaults calibrate both).
+  obs_norm: false
+  reward_scale: 1.0

@@ -37,4 +37,6 @@ algo:
   minibatch_size: 2048
   max_grad_norm: 0.5
   obs_scale: [0.2, 0.4, 0.2, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.4, 2.0, 1.0]
+  # Tuned on the rewards in the plant's own units (the defaults calibrate their scale).
+  reward_scale: 1.0
   eval_interval: 256000

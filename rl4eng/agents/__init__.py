@@ -35,7 +35,7 @@ def make_agent(name: str, env, cfg: AlgoConfig, *, device="cpu") -> Agent:
         cls, _ = AGENTS[name]
     except KeyError:
         raise ValueError(f"unknown algo {name!r}: choose one of {sorted(AGENTS)}") from None
-    return cls(env, cfg, device=device)
+    return cls(env, cfg.resolved(env), device=device)
 
 
 def algo_config(cfg) -> AlgoConfig:
@@ -64,7 +64,8 @@ def build_agent(cfg, env_cfg, *, device="cpu"):
     from rl4eng.plants import build_env
     from rl4eng.seeding import derive_seed
 
-    settings = algo_config(cfg)
+    # Settings left to the plant (the batch shape, ...) are derived from a one-plant probe of it.
+    settings = algo_config(cfg).resolved(build_env(env_cfg, batch_size=1, seed=0, device=device))
     train_env = build_env(
         env_cfg, batch_size=settings.num_envs, seed=derive_seed(cfg.seed, "train"), device=device
     )

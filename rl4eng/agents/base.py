@@ -19,6 +19,7 @@ target network, exploration schedule, buffer), so a checkpoint restores the agen
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, ClassVar
 
 import torch
@@ -41,6 +42,10 @@ __all__ = [
     "make_adam",
     "set_learning_rate",
 ]
+
+
+#: the most steps per plant in one batch when ``steps_per_batch`` is derived from the episode.
+MAX_STEPS_PER_BATCH = 256
 
 
 class IncompatibleEnv(ValueError):
@@ -94,6 +99,8 @@ class AlgoConfig:
         """Refuse a setting out of its range (:data:`SETTING_RANGES`, :data:`SETTING_CHOICES`)."""
         for setting in dataclasses.fields(self):
             key, value = setting.name, getattr(self, setting.name)
+            if value is None:  # derived from the plant (:meth:`resolved`)
+                continue
             if key in SETTING_RANGES:
                 rule = SETTING_RANGES[key]
                 if not _RANGE_TESTS[rule](value):
@@ -110,8 +117,32 @@ class AlgoConfig:
 
     @property
     def frames_per_batch(self) -> int:
-        """Frames in one collected batch."""
+        """Frames in one collected batch (of a config :meth:`resolved` for its plant)."""
         return self.num_envs * self.steps_per_batch
+
+    def resolved(self, env: EngineeringEnv) -> AlgoConfig:
+        """This config with every setting left ``None`` derived from the plant ``env``.
+
+        The base derives the batch shape: ``steps_per_batch`` whole episodes
+        (``env.max_steps``, at most :data:`MAX_STEPS_PER_BATCH`) and ``num_envs`` plants so that a
+        batch holds about :attr:`target_batch_frames` frames (a power of two, 8 to 1024).
+        ``eval_interval`` (where ``None``) is an eighth of ``total_frames``, at least one batch.
+        Subclasses derive their own settings on top.
+        """
+        changes: dict[str, Any] = {}
+        steps = self.steps_per_batch
+        if steps is None:
+            steps = changes["steps_per_batch"] = min(int(env.max_steps), MAX_STEPS_PER_BATCH)
+        if self.num_envs is None:
+            wanted = max(1.0, self.target_batch_frames / steps)
+            changes["num_envs"] = int(min(1024, max(8, 2 ** round(math.log2(wanted)))))
+        if self.eval_interval is None:  # an eighth of the budget, at least one batch
+            envs = changes.get("num_envs", self.num_envs)
+            changes["eval_interval"] = max(envs * steps, self.total_frames // 8)
+        return dataclasses.replace(self, **changes) if changes else self
+
+    #: frames per collected batch that :meth:`resolved` aims at when it derives the batch shape.
+    target_batch_frames: ClassVar[int] = 16_384
 
 
 def linear_schedule(start: float, end: float, duration: int, frames: int) -> float:
@@ -223,7 +254,8 @@ class Agent(nn.Module):
     def __init__(self, env: EngineeringEnv, cfg: AlgoConfig, *, device: torch.device) -> None:
         super().__init__()
         self.check_env(env)
-        self.cfg = cfg
+        #: the settings, with those left to the plant derived from ``env`` (:meth:`AlgoConfig.resolved`).
+        self.cfg = cfg.resolved(env)
         self.device = torch.device(device)
 
     @classmethod

@@ -40,6 +40,7 @@ from rl4eng.agents.base import (
     make_adam,
     set_learning_rate,
 )
+from rl4eng.agents.normalize import NormalisedObservation, calibrate, reward_scaling
 from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
 
@@ -51,20 +52,28 @@ class DQNConfig(AlgoConfig):
     """DQN hyperparameters."""
 
     name: str = "dqn"
+    #: frames (plant-steps) to collect in total.
+    total_frames: int = 400_000
+    #: plants side by side in the collector.
+    num_envs: int = 256
+    #: steps per plant in each collected batch.
+    steps_per_batch: int = 4
+    #: frames between two periodic evaluations (``None``: an eighth of ``total_frames``).
+    eval_interval: int | None = None
     #: hidden layer sizes of the Q network.
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
+    hidden: list[int] = dataclasses.field(default_factory=lambda: [128, 128])
     #: Adam learning rate at the start (annealed linearly to ``lr_end`` over ``total_frames``).
     lr: float = 1e-3
     #: learning rate at the end of training.
-    lr_end: float = 1e-3
+    lr_end: float = 1e-4
     #: transitions per gradient step.
-    batch_size: int = 256
+    batch_size: int = 512
     #: replay buffer capacity (transitions).
     buffer_size: int = 100_000
     #: gradient steps after each collected batch.
-    updates_per_batch: int = 1
+    updates_per_batch: int = 8
     #: frames collected before the first gradient step.
-    learning_starts: int = 1_000
+    learning_starts: int = 5_000
     #: ``"soft"`` (Polyak, rate ``tau``) or ``"hard"`` (copy every ``target_update_interval``).
     target_update: str = "soft"
     #: Polyak rate of the soft target update.
@@ -78,9 +87,9 @@ class DQNConfig(AlgoConfig):
     #: exploration rate at the start.
     epsilon: float = 1.0
     #: exploration rate after ``epsilon_decay_frames``.
-    epsilon_end: float = 0.05
-    #: frames over which epsilon decays linearly.
-    epsilon_decay_frames: int = 20_000
+    epsilon_end: float = 0.02
+    #: frames over which epsilon decays linearly (``None``: 40% of ``total_frames``).
+    epsilon_decay_frames: int | None = None
     #: a dueling network (value + advantages on a shared trunk of ``hidden``) instead of an MLP.
     dueling: bool = False
     #: TD targets over this many steps (1: the one-step target).
@@ -108,6 +117,21 @@ class DQNConfig(AlgoConfig):
     #: scaling layer, as the chapter plants' DQN has; not with ``afterstate``, which reads the
     #: observation's physical units).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
+    #: standardise the observation with TorchRL's ``ObservationNorm`` (without ``obs_scale`` or
+    #: ``afterstate``): from the observation spec's bounds, or one episode of random actions
+    #: (:mod:`rl4eng.agents.normalize`), fixed thereafter (and checkpointed).
+    obs_norm: bool = True
+    #: the factor on the rewards the TD targets are made of (the returns reported stay as they
+    #: are; the greedy action does not change with it). ``None``: calibrated, ``1 / rms`` of the
+    #: return-to-go under random actions.
+    reward_scale: float | None = None
+
+    def resolved(self, env: EngineeringEnv) -> DQNConfig:
+        """The exploration schedule derived where left ``None``."""
+        cfg = super().resolved(env)
+        if cfg.epsilon_decay_frames is None:
+            cfg = dataclasses.replace(cfg, epsilon_decay_frames=int(0.4 * cfg.total_frames))
+        return cfg
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -142,6 +166,7 @@ class DQNAgent(Agent):
 
     def __init__(self, env: EngineeringEnv, cfg: DQNConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)
+        cfg = self.cfg
         spec = env.action_spec_unbatched.to(self.device)
         n_obs = env.observation_spec["observation"].shape[-1]
         if cfg.afterstate:
@@ -192,6 +217,16 @@ class DQNAgent(Agent):
             network = torch.nn.Sequential(
                 ObservationScale(cfg.obs_scale, env, self.device), network
             )
+        # Calibrated once from the plant (rl4eng/agents/normalize.py) where the config leaves
+        # the observation's scale or the reward's to it; the afterstate network reads the
+        # observation in its physical units.
+        normalise = cfg.obs_norm and not cfg.obs_scale and not cfg.afterstate
+        if normalise or cfg.reward_scale is None:
+            calibration = calibrate(env, gamma=cfg.gamma)
+            if normalise:
+                network = torch.nn.Sequential(NormalisedObservation(calibration), network)
+        reward_scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
+        self.reward_scaling = reward_scaling(reward_scale) if reward_scale != 1.0 else None
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )
@@ -203,6 +238,8 @@ class DQNAgent(Agent):
             action_space="categorical",
         )
         self.loss.make_value_estimator(gamma=cfg.gamma)
+        if self.reward_scaling is not None:
+            self.loss.set_keys(reward="scaled_reward")
         #: n-step returns of each collected batch (None: one-step targets).
         self.multi_step = MultiStep(cfg.gamma, cfg.n_steps) if cfg.n_steps > 1 else None
         self._stored_keys = list(self.loss.in_keys)
@@ -280,6 +317,8 @@ class DQNAgent(Agent):
             self._remember_pairs(batch)
         if self.multi_step is not None:
             batch = self.multi_step(batch.clone(False))
+        if self.reward_scaling is not None:  # a new entry: the trainer reads the rewards after
+            batch = self.reward_scaling(batch.clone(False))
         self.replay_buffer.extend(batch.reshape(-1).select(*self._stored_keys))
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:

@@ -21,8 +21,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.envs import ObservationNorm
-from torchrl.envs.utils import step_mdp
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -34,9 +32,9 @@ from rl4eng.agents.base import (
     make_adam,
     set_learning_rate,
 )
+from rl4eng.agents.normalize import NormalisedObservation, calibrate, reward_scaling
 from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
-from rl4eng.random_policy import RandomPolicy
 
 __all__ = ["FeedforwardLocation", "PPOAgent", "PPOConfig"]
 
@@ -46,16 +44,25 @@ class PPOConfig(AlgoConfig):
     """PPO hyperparameters."""
 
     name: str = "ppo"
+    #: frames (plant-steps) to collect in total.
+    total_frames: int = 409_600
+    #: plants side by side in the collector (``None``: a batch of about 16k frames, see
+    #: ``steps_per_batch``).
+    num_envs: int | None = None
+    #: steps per plant in each batch (``None``: one whole episode, at most 256 steps).
+    steps_per_batch: int | None = None
+    #: frames between two periodic evaluations (``None``: an eighth of ``total_frames``).
+    eval_interval: int | None = None
     #: hidden layer sizes of the actor and of the critic.
     hidden: list[int] = dataclasses.field(default_factory=lambda: [64, 64])
     #: Adam learning rate at the start (annealed linearly to ``lr_end``).
-    lr: float = 3e-4
+    lr: float = 1e-3
     #: learning rate at the end of training.
-    lr_end: float = 3e-4
+    lr_end: float = 1e-5
     #: passes over each collected batch.
     epochs: int = 10
-    #: transitions per minibatch.
-    minibatch_size: int = 1024
+    #: transitions per minibatch (``None``: an eighth of a batch).
+    minibatch_size: int | None = None
     #: PPO clipping range of the probability ratio.
     clip_epsilon: float = 0.2
     #: GAE lambda.
@@ -66,7 +73,8 @@ class PPOConfig(AlgoConfig):
     critic_coeff: float = 0.5
     #: normalise advantages within each minibatch.
     normalize_advantage: bool = True
-    #: scale applied to the observation before the networks (per feature; empty: none).
+    #: scale applied to the observation before the networks (per feature; empty: none, and
+    #: ``obs_norm`` decides).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
     #: feedforward + feedback actor (continuous actions): the policy's mean action is the env's
     #: steady-state action estimate (``env.steady_state_action_index``) plus a learnt feedback.
@@ -79,10 +87,10 @@ class PPOConfig(AlgoConfig):
     #: feedback always acts against the error (the env's error is measured - setpoint: a positive
     #: error lowers the action) and no weights can turn it into a positive feedback.
     corrective_gain: bool = False
-    #: standardise the observation with TorchRL's ``ObservationNorm`` in place of ``obs_scale``:
-    #: per-feature mean and std of one episode of the training plants under uniformly random
-    #: actions (:func:`observation_statistics`), fixed thereafter (and checkpointed).
-    obs_norm: bool = False
+    #: standardise the observation with TorchRL's ``ObservationNorm`` (without ``obs_scale``):
+    #: from the observation spec's bounds, or one episode of random actions
+    #: (:mod:`rl4eng.agents.normalize`), fixed thereafter (and checkpointed).
+    obs_norm: bool = True
     #: continuous actions: the std of the Gaussian before the squash (pre-tanh units, 1: the
     #: action's half range) at a zero network output, i.e. at the start of training.
     initial_action_std: float = 1.0
@@ -91,48 +99,15 @@ class PPOConfig(AlgoConfig):
     state_independent_std: bool = False
     #: the factor on the rewards the critic learns and GAE sees (the returns it reports stay as
     #: they are); with normalised advantages it changes only the critic's value targets.
-    reward_scale: float = 1.0
+    #: ``None``: calibrated, ``1 / rms`` of the return-to-go under random actions.
+    reward_scale: float | None = None
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.obs_norm and self.obs_scale:
-            raise ConfigError(
-                "algo.obs_norm=true replaces algo.obs_scale: give algo.obs_scale=[] with it"
-            )
-
-
-def observation_statistics(
-    env: EngineeringEnv, *, plants: int = 256, seed: int = 0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-feature mean and std of the observation over one episode of ``plants`` plants.
-
-    Run on a copy of ``env`` (:meth:`~EngineeringEnv.with_batch`, its own ``seed``) under
-    uniformly random actions (:class:`~rl4eng.random_policy.RandomPolicy`, its own generator):
-    the training env and the global random state are untouched, and the same env config always
-    gives the same statistics.
-    """
-    calibration = env.with_batch(plants, seed=seed)
-    policy = RandomPolicy(calibration, seed=seed)
-    td = calibration.reset()
-    seen = []
-    for _ in range(calibration.max_steps):
-        seen.append(td["observation"])
-        td = step_mdp(calibration.step(policy(td)))
-    observations = torch.cat(seen).reshape(-1, seen[0].shape[-1])
-    return observations.mean(0), observations.std(0)
-
-
-class StandardisedObservation(nn.Module):
-    """TorchRL's ``ObservationNorm`` (``(x - mean) / std``) on the observation tensor."""
-
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        super().__init__()
-        self.norm = ObservationNorm(
-            loc=mean, scale=std, in_keys=["observation"], standard_normal=True, eps=1e-6
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm._apply_transform(x)
+    def resolved(self, env: EngineeringEnv) -> PPOConfig:
+        """The batch shape, evaluation interval and minibatch derived where left ``None``."""
+        cfg = super().resolved(env)
+        if cfg.minibatch_size is None:
+            cfg = dataclasses.replace(cfg, minibatch_size=max(64, cfg.frames_per_batch // 8))
+        return cfg
 
 
 class FeedforwardLocation(nn.Module):
@@ -199,6 +174,7 @@ class PPOAgent(Agent):
 
     def __init__(self, env: EngineeringEnv, cfg: PPOConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)
+        cfg = self.cfg
         n_obs = env.observation_spec["observation"].shape[-1]
         spec = env.action_spec_unbatched.to(self.device)
 
@@ -227,9 +203,15 @@ class PPOAgent(Agent):
                 "algo.corrective_gain=true constrains the error gain: give it with "
                 "algo.error_gain_feedback=true algo.feedforward=true, or algo.corrective_gain=false"
             )
-        if cfg.obs_norm:
-            mean, std = observation_statistics(env)
-            standardise = StandardisedObservation(mean.to(self.device), std.to(self.device))
+        # Calibrated once from the plant (rl4eng/agents/normalize.py) where the config leaves
+        # the observation's scale or the reward's to it.
+        standardise = None
+        if (cfg.obs_norm and not cfg.obs_scale) or cfg.reward_scale is None:
+            calibration = calibrate(env, gamma=cfg.gamma)
+            if cfg.obs_norm and not cfg.obs_scale:
+                standardise = NormalisedObservation(calibration).to(self.device)
+        reward_scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
+        self.reward_scaling = reward_scaling(reward_scale) if reward_scale != 1.0 else None
 
         def mlp(out_features: int) -> nn.Module:
             body = MLP(
@@ -239,7 +221,7 @@ class PPOAgent(Agent):
                 activation_class=nn.Tanh,
                 device=self.device,
             )
-            if cfg.obs_norm:
+            if standardise is not None:
                 return nn.Sequential(standardise, body)
             return nn.Sequential(ObservationScale(cfg.obs_scale, env, self.device), body)
 
@@ -295,7 +277,7 @@ class PPOAgent(Agent):
         self.advantage = GAE(
             gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.critic, average_gae=False
         )
-        if cfg.reward_scale != 1.0:
+        if self.reward_scaling is not None:
             self.advantage.set_keys(reward="scaled_reward")
         self.loss = ClipPPOLoss(
             self.eval_policy,
@@ -316,8 +298,8 @@ class PPOAgent(Agent):
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         cfg = self.cfg
         lr = set_learning_rate(self.optimizer, cfg.lr, cfg.lr_end, cfg.total_frames, frames)
-        if cfg.reward_scale != 1.0:  # a new entry: the trainer reads the rewards afterwards
-            batch.set(("next", "scaled_reward"), batch["next", "reward"] * cfg.reward_scale)
+        if self.reward_scaling is not None:  # a new entry: the trainer reads the rewards after
+            self.reward_scaling(batch)
         with torch.no_grad():
             self.advantage(batch)
         # Only the entries the loss reads; each epoch gathers them once in a shuffled order and

@@ -76,6 +76,7 @@ class QLearningAgent(Agent):
 
     def __init__(self, env: EngineeringEnv, cfg: QLearningConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)
+        cfg = self.cfg
         self.table = QTable(env.n_states, env.n_actions, cfg.initial_value, self.device)
         spec = env.action_spec_unbatched.to(self.device)
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(

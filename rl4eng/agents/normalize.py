@@ -1,0 +1,144 @@
+"""What lets the default agents learn on a plant they never saw: inputs and rewards of order one.
+
+A network learns fastest when its inputs are of order one and a critic when the values it must
+fit are; a plant's physical units give neither (a room at 20 °C, a cost of 1e4 per episode).
+Rather than a scale typed per observation entry for each plant, the agents calibrate both from
+the plant itself, once, before training:
+
+* **the observation** is standardised by TorchRL's ``ObservationNorm``: from the observation
+  spec's bounds where the plant declares finite ones (``Bounded``: mapped onto ``[-1, 1]``), else
+  from the per-feature mean and standard deviation of one episode of ``plants`` training plants
+  under uniformly random actions (a feature that does not vary, such as a fixed setpoint, is
+  centred and left at unit scale, so a changed plant still shows the change);
+* **the reward** the critic and the value targets see is multiplied (TorchRL's ``RewardScaling``)
+  by ``1 / rms(G)``, the root mean square of the discounted return-to-go of every step of the same
+  calibration episodes, so that the values a critic fits are of order one. The returns the run
+  reports are the plant's own: only the learning signal is scaled. With normalised advantages the
+  scale changes the critic's targets alone (PPO); for DQN it scales the Q values, which leaves
+  the greedy action unchanged.
+
+The calibration runs on a copy of the training env (:meth:`EngineeringEnv.with_batch`, its own
+seed) with the project's :class:`~rl4eng.random_policy.RandomPolicy` (its own generator): the
+training env and the global random state are untouched, the same plant always gives the same
+statistics, and the statistics are buffers of the agent's modules, so they are checkpointed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs import ObservationNorm, RewardScaling
+from torchrl.envs.utils import step_mdp
+
+from rl4eng.plants.env import EngineeringEnv
+from rl4eng.random_policy import RandomPolicy
+
+__all__ = ["Calibration", "NormalisedObservation", "calibrate", "reward_scaling"]
+
+#: a standard deviation below this fraction of a feature's magnitude (+1) counts as constant.
+_CONSTANT = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """What one calibration of a plant found.
+
+    Attributes:
+        loc: per-feature centre of the observation, ``(n_obs,)``.
+        scale: per-feature scale (``(x - loc) / scale`` is of order one), ``(n_obs,)``.
+        reward_scale: the factor on the rewards the learning sees (``1 / rms`` of the discounted
+            return-to-go under random actions).
+        source: ``"bounds"`` (the observation spec's) or ``"random actions"``.
+    """
+
+    loc: torch.Tensor
+    scale: torch.Tensor
+    reward_scale: float
+    source: str
+
+
+def _finite_bounds(env: EngineeringEnv) -> tuple[torch.Tensor, torch.Tensor] | None:
+    spec = env.observation_spec["observation"]
+    if not isinstance(spec, Bounded):
+        return None
+    n_obs = spec.shape[-1]
+    low = spec.space.low.reshape(-1, n_obs)[0].float()
+    high = spec.space.high.reshape(-1, n_obs)[0].float()
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all() and (high > low).all()):
+        return None
+    return low, high
+
+
+@torch.no_grad()
+def calibrate(
+    env: EngineeringEnv, *, gamma: float, plants: int = 256, seed: int = 0
+) -> Calibration:
+    """Calibrate the observation and reward scales of ``env`` (see the module docstring).
+
+    Args:
+        env: the training env (any batch size; a copy of ``plants`` plants is simulated).
+        gamma: the discount of the return-to-go whose size sets the reward scale.
+        plants: plants of the calibration episode.
+        seed: seed of the copy and of the random policy.
+    """
+    calibration = env.with_batch(plants, seed=seed)
+    policy = RandomPolicy(calibration, seed=seed)
+    td = calibration.reset()
+    seen, rewards, alive = [], [], []
+    running = torch.ones(calibration.batch_size, dtype=torch.bool, device=calibration.device)
+    for _ in range(calibration.max_steps):
+        seen.append(td["observation"][running])
+        td = calibration.step(policy(td))
+        rewards.append(td["next", "reward"].reshape(calibration.batch_size).double())
+        alive.append(running.clone())
+        running = running & ~td["next", "done"].reshape(calibration.batch_size)
+        td = step_mdp(td)
+        if not running.any():
+            break
+    observations = torch.cat(seen).reshape(-1, seen[0].shape[-1]).double()
+    bounds = _finite_bounds(env)
+    if bounds is not None:
+        low, high = bounds
+        loc, scale, source = (high + low) / 2, (high - low) / 2, "bounds"
+    else:
+        loc, std = observations.mean(0), observations.std(0)
+        constant = std <= _CONSTANT * (loc.abs() + 1.0)
+        scale = torch.where(constant, torch.ones_like(std), std).float()
+        loc, source = loc.float(), "random actions"
+    # The discounted return-to-go of every step of the first episode of each plant.
+    to_go, returns = torch.zeros_like(rewards[0]), []
+    for reward, live in zip(reversed(rewards), reversed(alive), strict=True):
+        to_go = torch.where(live, reward + gamma * to_go, torch.zeros_like(to_go))
+        returns.append(to_go[live])
+    rms = float(torch.cat(returns).pow(2).mean().sqrt())
+    reward_scale = 1.0 / rms if rms > 1e-12 else 1.0
+    return Calibration(loc.to(env.device), scale.to(env.device), reward_scale, source)
+
+
+class NormalisedObservation(nn.Module):
+    """TorchRL's ``ObservationNorm`` (``(x - loc) / scale``) on the observation tensor."""
+
+    def __init__(self, calibration: Calibration) -> None:
+        super().__init__()
+        self.norm = ObservationNorm(
+            loc=calibration.loc.clone(),
+            scale=calibration.scale.clone(),
+            in_keys=["observation"],
+            standard_normal=True,
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm._apply_transform(x)
+
+
+def reward_scaling(scale: float) -> RewardScaling:
+    """TorchRL's ``RewardScaling`` writing ``("next", "scaled_reward") = scale * reward``."""
+    return RewardScaling(
+        loc=0.0,
+        scale=float(scale),
+        in_keys=[("next", "reward")],
+        out_keys=[("next", "scaled_reward")],
+    )
