@@ -37,6 +37,8 @@ algo:
   minibatch_size: 2048
   max_grad_norm: 0.5
   obs_scale: [0.2, 0.4, 0.2, 2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.4, 2.0, 1.0]
-  # Tuned on the rewards in the plant's own units (the defaults calibrate their scale).
+  # Tuned on the rewards in the plant's own units (the defaults calibrate their scale) and a
+  # squashed Gaussian (the default is a clipped one).
   reward_scale: 1.0
+  action_distribution: tanh_normal
   eval_interval: 256000

@@ -73,7 +73,11 @@ SETTING_RANGES = {
     ),
 }
 #: string settings and the values they accept.
-SETTING_CHOICES = {"loss_function": ("l2", "l1", "smooth_l1"), "target_update": ("soft", "hard")}
+SETTING_CHOICES = {
+    "loss_function": ("l2", "l1", "smooth_l1"),
+    "target_update": ("soft", "hard"),
+    "action_distribution": ("normal", "tanh_normal"),
+}
 
 
 @dataclasses.dataclass

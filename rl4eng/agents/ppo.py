@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -83,6 +83,12 @@ class PPOConfig(AlgoConfig):
     #: state-dependent gain (``env.tracking_error_index``), zero at the setpoint by construction,
     #: so that the steady state is the feedforward's (offset-free where that estimate is).
     error_gain_feedback: bool = False
+    #: continuous actions: ``"normal"``, a Gaussian in the action's units whose samples (and
+    #: mean, the evaluation's action) the plant clips to its bounds, as Stable-Baselines3's PPO
+    #: does, so a saturating optimum (full power until the setpoint) is one the mean can reach;
+    #: ``"tanh_normal"``, a Gaussian squashed onto the bounds (TorchRL's ``TanhNormal``), which
+    #: reaches a bound only as its location goes to infinity.
+    action_distribution: str = "normal"
     #: with ``error_gain_feedback``: the gain is ``softplus`` of the network's output, so the
     #: feedback always acts against the error (the env's error is measured - setpoint: a positive
     #: error lowers the action) and no weights can turn it into a positive feedback.
@@ -108,6 +114,26 @@ class PPOConfig(AlgoConfig):
         if cfg.minibatch_size is None:
             cfg = dataclasses.replace(cfg, minibatch_size=max(64, cfg.frames_per_batch // 8))
         return cfg
+
+
+class InActionUnits(nn.Module):
+    """A Gaussian's ``(loc, scale)`` from the network's, read in half-ranges of the action.
+
+    ``loc = centre + half_range * loc_net`` and ``scale = half_range * scale_net``: a zero network
+    output acts the middle of the bounds with a spread of half the range, whatever the units
+    (kW, K, m^3/s), as a policy on actions normalised to ``[-1, 1]`` does.
+    """
+
+    def __init__(self, params: nn.Module, low: torch.Tensor, high: torch.Tensor) -> None:
+        super().__init__()
+        self.params = params
+        low, high = torch.as_tensor(low).float(), torch.as_tensor(high).float()
+        self.register_buffer("centre", (high + low) / 2)
+        self.register_buffer("half_range", (high - low) / 2)
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, scale = self.params(observation)
+        return self.centre + self.half_range * loc, self.half_range * scale
 
 
 class FeedforwardLocation(nn.Module):
@@ -198,6 +224,11 @@ class PPOAgent(Agent):
                 f"observes its tracking error, which env={env.name} here does not: use "
                 "env.observer=true with algo.feedforward=true, or algo.error_gain_feedback=false"
             )
+        if cfg.feedforward and cfg.action_distribution != "tanh_normal":
+            raise ConfigError(
+                "algo.feedforward=true adds its feedforward before the squash of a TanhNormal: "
+                "add algo.action_distribution=tanh_normal"
+            )
         if cfg.corrective_gain and not cfg.error_gain_feedback:
             raise ConfigError(
                 "algo.corrective_gain=true constrains the error gain: give it with "
@@ -248,6 +279,8 @@ class PPOAgent(Agent):
             else:
                 head = NormalParamExtractor(scale_mapping=std_mapping)
                 network = nn.Sequential(mlp(2 * n_act), head)
+            if cfg.action_distribution == "normal":
+                network = InActionUnits(network, spec.space.low, spec.space.high)
             if feedforward_index is not None:
                 network = FeedforwardLocation(
                     network,
@@ -262,13 +295,15 @@ class PPOAgent(Agent):
                 in_keys=["observation"],
                 out_keys=["loc", "scale"],
             )
+            if cfg.action_distribution == "normal":
+                distribution: dict[str, Any] = {"distribution_class": IndependentNormal}
+            else:
+                distribution = {
+                    "distribution_class": TanhNormal,
+                    "distribution_kwargs": {"low": spec.space.low, "high": spec.space.high},
+                }
             self.eval_policy = ProbabilisticActor(
-                params,
-                in_keys=["loc", "scale"],
-                spec=spec,
-                distribution_class=TanhNormal,
-                distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
-                return_log_prob=True,
+                params, in_keys=["loc", "scale"], spec=spec, return_log_prob=True, **distribution
             )
         # The same actor explores (samples) in the collector and acts deterministically in
         # evaluation: the harness sets ExplorationType.DETERMINISTIC.
