@@ -10,6 +10,10 @@ algo:
   epochs: 10
   minibatch_size: 2048
   obs_scale: [0.2, 0.4, 0.2]
+  # Tuned on the rewards in the plant's own units (the defaults calibrate their scale) and a
+  # squashed Gaussian (the default is a clipped one).
+  reward_scale: 1.0
+  action_distribution: tanh_normal
   # every 2 batches: 9 points on the learning curve for a few % of the training time
   # (measured: docs/experiments/2026-12-performance.md, "Periodic evaluations of tank PPO")
   eval_interval: 51200

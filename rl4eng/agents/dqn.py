@@ -41,6 +41,7 @@ from rl4eng.agents.base import (
     set_learning_rate,
     setting,
 )
+from rl4eng.agents.normalize import NormalisedObservation, calibrate, reward_scaling
 from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
 
@@ -52,20 +53,28 @@ class DQNConfig(AlgoConfig):
     """DQN hyperparameters."""
 
     name: str = "dqn"
+    #: frames (plant-steps) to collect in total.
+    total_frames: int = setting(400_000, range="> 0")
+    #: plants side by side in the collector.
+    num_envs: int = setting(256, range="> 0")
+    #: steps per plant in each collected batch.
+    steps_per_batch: int = setting(4, range="> 0")
+    #: frames between two periodic evaluations (``None``: an eighth of ``total_frames``).
+    eval_interval: int | None = setting(None, range=">= 0")
     #: hidden layer sizes of the Q network.
-    hidden: list[int] = setting(default_factory=lambda: [64, 64], range="each > 0")
+    hidden: list[int] = setting(default_factory=lambda: [128, 128], range="each > 0")
     #: Adam learning rate at the start (annealed linearly to ``lr_end`` over ``total_frames``).
     lr: float = setting(1e-3, range="> 0")
     #: learning rate at the end of training.
-    lr_end: float = setting(1e-3, range="> 0")
+    lr_end: float = setting(1e-4, range="> 0")
     #: transitions per gradient step.
-    batch_size: int = setting(256, range="> 0")
+    batch_size: int = setting(512, range="> 0")
     #: replay buffer capacity (transitions).
     buffer_size: int = setting(100_000, range="> 0")
     #: gradient steps after each collected batch.
-    updates_per_batch: int = setting(1, range="> 0")
+    updates_per_batch: int = setting(8, range="> 0")
     #: frames collected before the first gradient step.
-    learning_starts: int = setting(1_000, range=">= 0")
+    learning_starts: int = setting(5_000, range=">= 0")
     #: ``"soft"`` (Polyak, rate ``tau``) or ``"hard"`` (copy every ``target_update_interval``).
     target_update: str = setting("soft", choices=("soft", "hard"))
     #: Polyak rate of the soft target update.
@@ -79,9 +88,9 @@ class DQNConfig(AlgoConfig):
     #: exploration rate at the start.
     epsilon: float = setting(1.0, range="in [0, 1]")
     #: exploration rate after ``epsilon_decay_frames``.
-    epsilon_end: float = setting(0.05, range="in [0, 1]")
-    #: frames over which epsilon decays linearly.
-    epsilon_decay_frames: int = setting(20_000, range=">= 0")
+    epsilon_end: float = setting(0.02, range="in [0, 1]")
+    #: frames over which epsilon decays linearly (``None``: 40% of ``total_frames``).
+    epsilon_decay_frames: int | None = setting(None, range=">= 0")
     #: a dueling network (value + advantages on a shared trunk of ``hidden``) instead of an MLP.
     dueling: bool = False
     #: TD targets over this many steps (1: the one-step target).
@@ -109,6 +118,21 @@ class DQNConfig(AlgoConfig):
     #: scaling layer, as the chapter plants' DQN has; not with ``afterstate``, which reads the
     #: observation's physical units).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
+    #: standardise the observation with TorchRL's ``ObservationNorm`` (without ``obs_scale`` or
+    #: ``afterstate``): from the observation spec's bounds, or one episode of random actions
+    #: (:mod:`rl4eng.agents.normalize`), fixed thereafter (and checkpointed).
+    obs_norm: bool = True
+    #: the factor on the rewards the TD targets are made of (the returns reported stay as they
+    #: are; the greedy action does not change with it). ``None``: calibrated, ``1 / rms`` of the
+    #: return-to-go under random actions.
+    reward_scale: float | None = setting(None, range="> 0")
+
+    def resolved(self, env: EngineeringEnv) -> DQNConfig:
+        """The exploration schedule derived where left ``None``."""
+        cfg = super().resolved(env)
+        if cfg.epsilon_decay_frames is None:
+            cfg = dataclasses.replace(cfg, epsilon_decay_frames=int(0.4 * cfg.total_frames))
+        return cfg
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -143,6 +167,7 @@ class DQNAgent(Agent):
 
     def __init__(self, env: EngineeringEnv, cfg: DQNConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)
+        cfg = self.cfg
         spec = env.action_spec_unbatched.to(self.device)
         n_obs = env.observation_spec["observation"].shape[-1]
         if cfg.afterstate:
@@ -193,6 +218,16 @@ class DQNAgent(Agent):
             network = torch.nn.Sequential(
                 ObservationScale(cfg.obs_scale, env, self.device), network
             )
+        # Calibrated once from the plant (rl4eng/agents/normalize.py) where the config leaves
+        # the observation's scale or the reward's to it; the afterstate network reads the
+        # observation in its physical units.
+        normalise = cfg.obs_norm and not cfg.obs_scale and not cfg.afterstate
+        if normalise or cfg.reward_scale is None:
+            calibration = calibrate(env, gamma=cfg.gamma)
+            if normalise:
+                network = torch.nn.Sequential(NormalisedObservation(calibration), network)
+        reward_scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
+        self.reward_scaling = reward_scaling(reward_scale) if reward_scale != 1.0 else None
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )
@@ -204,6 +239,8 @@ class DQNAgent(Agent):
             action_space="categorical",
         )
         self.loss.make_value_estimator(gamma=cfg.gamma)
+        if self.reward_scaling is not None:
+            self.loss.set_keys(reward="scaled_reward")
         #: n-step returns of each collected batch (None: one-step targets).
         self.multi_step = MultiStep(cfg.gamma, cfg.n_steps) if cfg.n_steps > 1 else None
         self._stored_keys = list(self.loss.in_keys)
@@ -281,6 +318,8 @@ class DQNAgent(Agent):
             self._remember_pairs(batch)
         if self.multi_step is not None:
             batch = self.multi_step(batch.clone(False))
+        if self.reward_scaling is not None:  # a new entry: the trainer reads the rewards after
+            batch = self.reward_scaling(batch.clone(False))
         self.replay_buffer.extend(batch.reshape(-1).select(*self._stored_keys))
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:

@@ -21,9 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.envs import ObservationNorm
-from torchrl.envs.utils import step_mdp
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -35,9 +33,9 @@ from rl4eng.agents.base import (
     set_learning_rate,
     setting,
 )
+from rl4eng.agents.normalize import NormalisedObservation, calibrate, reward_scaling
 from rl4eng.errors import ConfigError
 from rl4eng.plants.env import EngineeringEnv
-from rl4eng.random_policy import RandomPolicy
 
 __all__ = ["FeedforwardLocation", "PPOAgent", "PPOConfig"]
 
@@ -47,16 +45,25 @@ class PPOConfig(AlgoConfig):
     """PPO hyperparameters."""
 
     name: str = "ppo"
+    #: frames (plant-steps) to collect in total.
+    total_frames: int = setting(409_600, range="> 0")
+    #: plants side by side in the collector (``None``: a batch of about 16k frames, see
+    #: ``steps_per_batch``).
+    num_envs: int | None = setting(None, range="> 0")
+    #: steps per plant in each batch (``None``: one whole episode, at most 256 steps).
+    steps_per_batch: int | None = setting(None, range="> 0")
+    #: frames between two periodic evaluations (``None``: an eighth of ``total_frames``).
+    eval_interval: int | None = setting(None, range=">= 0")
     #: hidden layer sizes of the actor and of the critic.
     hidden: list[int] = setting(default_factory=lambda: [64, 64], range="each > 0")
     #: Adam learning rate at the start (annealed linearly to ``lr_end``).
-    lr: float = setting(3e-4, range="> 0")
+    lr: float = setting(1e-3, range="> 0")
     #: learning rate at the end of training.
-    lr_end: float = setting(3e-4, range="> 0")
+    lr_end: float = setting(1e-5, range="> 0")
     #: passes over each collected batch.
     epochs: int = setting(10, range="> 0")
-    #: transitions per minibatch.
-    minibatch_size: int = setting(1024, range="> 0")
+    #: transitions per minibatch (``None``: an eighth of a batch).
+    minibatch_size: int | None = setting(None, range="> 0")
     #: PPO clipping range of the probability ratio.
     clip_epsilon: float = setting(0.2, range="> 0")
     #: GAE lambda.
@@ -67,7 +74,8 @@ class PPOConfig(AlgoConfig):
     critic_coeff: float = setting(0.5, range=">= 0")
     #: normalise advantages within each minibatch.
     normalize_advantage: bool = True
-    #: scale applied to the observation before the networks (per feature; empty: none).
+    #: scale applied to the observation before the networks (per feature; empty: none, and
+    #: ``obs_norm`` decides).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
     #: feedforward + feedback actor (continuous actions): the policy's mean action is the env's
     #: steady-state action estimate (``env.steady_state_action_index``) plus a learnt feedback.
@@ -76,14 +84,20 @@ class PPOConfig(AlgoConfig):
     #: state-dependent gain (``env.tracking_error_index``), zero at the setpoint by construction,
     #: so that the steady state is the feedforward's (offset-free where that estimate is).
     error_gain_feedback: bool = False
+    #: continuous actions: ``"normal"``, a Gaussian in the action's units whose samples (and
+    #: mean, the evaluation's action) the plant clips to its bounds, as Stable-Baselines3's PPO
+    #: does, so a saturating optimum (full power until the setpoint) is one the mean can reach;
+    #: ``"tanh_normal"``, a Gaussian squashed onto the bounds (TorchRL's ``TanhNormal``), which
+    #: reaches a bound only as its location goes to infinity.
+    action_distribution: str = setting("normal", choices=("normal", "tanh_normal"))
     #: with ``error_gain_feedback``: the gain is ``softplus`` of the network's output, so the
     #: feedback always acts against the error (the env's error is measured - setpoint: a positive
     #: error lowers the action) and no weights can turn it into a positive feedback.
     corrective_gain: bool = False
-    #: standardise the observation with TorchRL's ``ObservationNorm`` in place of ``obs_scale``:
-    #: per-feature mean and std of one episode of the training plants under uniformly random
-    #: actions (:func:`observation_statistics`), fixed thereafter (and checkpointed).
-    obs_norm: bool = False
+    #: standardise the observation with TorchRL's ``ObservationNorm`` (without ``obs_scale``):
+    #: from the observation spec's bounds, or one episode of random actions
+    #: (:mod:`rl4eng.agents.normalize`), fixed thereafter (and checkpointed).
+    obs_norm: bool = True
     #: continuous actions: the std of the Gaussian before the squash (pre-tanh units, 1: the
     #: action's half range) at a zero network output, i.e. at the start of training.
     initial_action_std: float = setting(1.0, range="> 0")
@@ -92,48 +106,35 @@ class PPOConfig(AlgoConfig):
     state_independent_std: bool = False
     #: the factor on the rewards the critic learns and GAE sees (the returns it reports stay as
     #: they are); with normalised advantages it changes only the critic's value targets.
-    reward_scale: float = setting(1.0, range="> 0")
+    #: ``None``: calibrated, ``1 / rms`` of the return-to-go under random actions.
+    reward_scale: float | None = setting(None, range="> 0")
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.obs_norm and self.obs_scale:
-            raise ConfigError(
-                "algo.obs_norm=true replaces algo.obs_scale: give algo.obs_scale=[] with it"
-            )
+    def resolved(self, env: EngineeringEnv) -> PPOConfig:
+        """The batch shape, evaluation interval and minibatch derived where left ``None``."""
+        cfg = super().resolved(env)
+        if cfg.minibatch_size is None:
+            cfg = dataclasses.replace(cfg, minibatch_size=max(64, cfg.frames_per_batch // 8))
+        return cfg
 
 
-def observation_statistics(
-    env: EngineeringEnv, *, plants: int = 256, seed: int = 0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-feature mean and std of the observation over one episode of ``plants`` plants.
+class InActionUnits(nn.Module):
+    """A Gaussian's ``(loc, scale)`` from the network's, read in half-ranges of the action.
 
-    Run on a copy of ``env`` (:meth:`~EngineeringEnv.with_batch`, its own ``seed``) under
-    uniformly random actions (:class:`~rl4eng.random_policy.RandomPolicy`, its own generator):
-    the training env and the global random state are untouched, and the same env config always
-    gives the same statistics.
+    ``loc = centre + half_range * loc_net`` and ``scale = half_range * scale_net``: a zero network
+    output acts the middle of the bounds with a spread of half the range, whatever the units
+    (kW, K, m^3/s), as a policy on actions normalised to ``[-1, 1]`` does.
     """
-    calibration = env.with_batch(plants, seed=seed)
-    policy = RandomPolicy(calibration, seed=seed)
-    td = calibration.reset()
-    seen = []
-    for _ in range(calibration.max_steps):
-        seen.append(td["observation"])
-        td = step_mdp(calibration.step(policy(td)))
-    observations = torch.cat(seen).reshape(-1, seen[0].shape[-1])
-    return observations.mean(0), observations.std(0)
 
-
-class StandardisedObservation(nn.Module):
-    """TorchRL's ``ObservationNorm`` (``(x - mean) / std``) on the observation tensor."""
-
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+    def __init__(self, params: nn.Module, low: torch.Tensor, high: torch.Tensor) -> None:
         super().__init__()
-        self.norm = ObservationNorm(
-            loc=mean, scale=std, in_keys=["observation"], standard_normal=True, eps=1e-6
-        )
+        self.params = params
+        low, high = torch.as_tensor(low).float(), torch.as_tensor(high).float()
+        self.register_buffer("centre", (high + low) / 2)
+        self.register_buffer("half_range", (high - low) / 2)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm._apply_transform(x)
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, scale = self.params(observation)
+        return self.centre + self.half_range * loc, self.half_range * scale
 
 
 class FeedforwardLocation(nn.Module):
@@ -200,6 +201,7 @@ class PPOAgent(Agent):
 
     def __init__(self, env: EngineeringEnv, cfg: PPOConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)
+        cfg = self.cfg
         n_obs = env.observation_spec["observation"].shape[-1]
         spec = env.action_spec_unbatched.to(self.device)
 
@@ -223,14 +225,25 @@ class PPOAgent(Agent):
                 f"observes its tracking error, which env={env.name} here does not: use "
                 "env.observer=true with algo.feedforward=true, or algo.error_gain_feedback=false"
             )
+        if cfg.feedforward and cfg.action_distribution != "tanh_normal":
+            raise ConfigError(
+                "algo.feedforward=true adds its feedforward before the squash of a TanhNormal: "
+                "add algo.action_distribution=tanh_normal"
+            )
         if cfg.corrective_gain and not cfg.error_gain_feedback:
             raise ConfigError(
                 "algo.corrective_gain=true constrains the error gain: give it with "
                 "algo.error_gain_feedback=true algo.feedforward=true, or algo.corrective_gain=false"
             )
-        if cfg.obs_norm:
-            mean, std = observation_statistics(env)
-            standardise = StandardisedObservation(mean.to(self.device), std.to(self.device))
+        # Calibrated once from the plant (rl4eng/agents/normalize.py) where the config leaves
+        # the observation's scale or the reward's to it.
+        standardise = None
+        if (cfg.obs_norm and not cfg.obs_scale) or cfg.reward_scale is None:
+            calibration = calibrate(env, gamma=cfg.gamma)
+            if cfg.obs_norm and not cfg.obs_scale:
+                standardise = NormalisedObservation(calibration).to(self.device)
+        reward_scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
+        self.reward_scaling = reward_scaling(reward_scale) if reward_scale != 1.0 else None
 
         def mlp(out_features: int) -> nn.Module:
             body = MLP(
@@ -240,7 +253,7 @@ class PPOAgent(Agent):
                 activation_class=nn.Tanh,
                 device=self.device,
             )
-            if cfg.obs_norm:
+            if standardise is not None:
                 return nn.Sequential(standardise, body)
             return nn.Sequential(ObservationScale(cfg.obs_scale, env, self.device), body)
 
@@ -267,6 +280,8 @@ class PPOAgent(Agent):
             else:
                 head = NormalParamExtractor(scale_mapping=std_mapping)
                 network = nn.Sequential(mlp(2 * n_act), head)
+            if cfg.action_distribution == "normal":
+                network = InActionUnits(network, spec.space.low, spec.space.high)
             if feedforward_index is not None:
                 network = FeedforwardLocation(
                     network,
@@ -281,13 +296,15 @@ class PPOAgent(Agent):
                 in_keys=["observation"],
                 out_keys=["loc", "scale"],
             )
+            if cfg.action_distribution == "normal":
+                distribution: dict[str, Any] = {"distribution_class": IndependentNormal}
+            else:
+                distribution = {
+                    "distribution_class": TanhNormal,
+                    "distribution_kwargs": {"low": spec.space.low, "high": spec.space.high},
+                }
             self.eval_policy = ProbabilisticActor(
-                params,
-                in_keys=["loc", "scale"],
-                spec=spec,
-                distribution_class=TanhNormal,
-                distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
-                return_log_prob=True,
+                params, in_keys=["loc", "scale"], spec=spec, return_log_prob=True, **distribution
             )
         # The same actor explores (samples) in the collector and acts deterministically in
         # evaluation: the harness sets ExplorationType.DETERMINISTIC.
@@ -296,7 +313,7 @@ class PPOAgent(Agent):
         self.advantage = GAE(
             gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.critic, average_gae=False
         )
-        if cfg.reward_scale != 1.0:
+        if self.reward_scaling is not None:
             self.advantage.set_keys(reward="scaled_reward")
         self.loss = ClipPPOLoss(
             self.eval_policy,
@@ -317,8 +334,8 @@ class PPOAgent(Agent):
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         cfg = self.cfg
         lr = set_learning_rate(self.optimizer, cfg.lr, cfg.lr_end, cfg.total_frames, frames)
-        if cfg.reward_scale != 1.0:  # a new entry: the trainer reads the rewards afterwards
-            batch.set(("next", "scaled_reward"), batch["next", "reward"] * cfg.reward_scale)
+        if self.reward_scaling is not None:  # a new entry: the trainer reads the rewards after
+            self.reward_scaling(batch)
         with torch.no_grad():
             self.advantage(batch)
         # Only the entries the loss reads; each epoch gathers them once in a shuffled order and
