@@ -22,6 +22,7 @@ import torch
 
 from rl4eng.errors import ConfigError
 from rl4eng.io import atomic_write
+from rl4eng.models.legacy import upgrade_algo_config
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -121,6 +122,10 @@ def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict[str, 
             f"checkpoint {str(path)!r} is refused: its config holds an ${{...}} interpolation, "
             "and a saved config is plain data"
         )
+    # rl4eng 0.1.0 chose the networks by flags on the algorithm: the same networks by name
+    algo = upgrade_algo_config(config["algo"], source=f"checkpoint {str(path)!r}")
+    if algo is not config["algo"]:
+        payload = {**payload, "config": {**config, "algo": algo}}
     return payload
 
 

@@ -113,7 +113,8 @@ def _check_choices(overrides: list[str]) -> None:
 
     Hydra resolves ``env=../env/tank`` as a file path: it drops the tuned ``env_algo`` settings
     and, in a run folder pattern, can point outside ``outputs/``. ``+key=value`` adds a key to
-    a config that no code reads, so the value would be silently ignored.
+    a config that no code reads, so the value would be silently ignored (not so a model's
+    setting, ``+algo.model_kwargs.<key>``: the model's dataclass checks it).
     """
     for text in overrides:
         key, _, value = text.partition("=")
@@ -129,7 +130,11 @@ def _check_choices(overrides: list[str]) -> None:
                         f"{name}={choice} is not a choice of '{name}': give one of "
                         f"{', '.join(choices)} (a name, not a path)"
                     )
-        elif key.startswith("+") and not key.startswith("++") and not name.startswith("hydra"):
+        elif (
+            key.startswith("+")
+            and not key.startswith("++")
+            and not name.startswith(("hydra", "algo.model_kwargs."))  # a model's setting
+        ):
             _error_exit(
                 f"{text} adds a key that rl4eng never reads: drop the '+' to set an existing key "
                 "(`--cfg job` lists every key)"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 
 import numpy as np
@@ -13,8 +12,6 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 
 from rl4eng.agents.dqn import DQNAgent, DQNConfig
-from rl4eng.checkpoint import restore_agent
-from rl4eng.errors import ConfigError
 from rl4eng.evaluate import evaluate, reference_policies
 from rl4eng.plants import get_plant
 from rl4eng.plants.battery.env import battery_dynamics
@@ -26,6 +23,7 @@ from rl4eng.plants.battery_market import (
 )
 from rl4eng.plants.battery_market.afterstate import _Rows
 from rl4eng.plants.battery_market.baselines import MPCPolicy, naive_forecast, published_forecast
+from rl4eng.plants.battery_market.models import afterstate_q_network
 from rl4eng.plants.battery_market.tuning import fit_ridge_forecaster
 
 #: one torch thread per module (tests/conftest.py): the cores are shared.
@@ -240,7 +238,7 @@ def test_forecast_features_are_refused_in_day_ahead_mode():
 )
 def test_afterstate_network_adds_the_envs_own_reward_to_a_learnt_afterstate_value(options):
     env = BatteryMarketEnv(batch_size=32, seed=5, reward="savings", **options)
-    net = env.afterstate_q_network([16])
+    net = afterstate_q_network(env, [16])
     td = env.reset()
     reward, soc_after = net.rewards(td["observation"])
     for action in range(3):
@@ -259,12 +257,12 @@ def test_afterstate_network_adds_the_envs_own_reward_to_a_learnt_afterstate_valu
     level = td["observation"][:, net.level_index] * 0.1
     torch.testing.assert_close(net(td["observation"]), reward + level.unsqueeze(-1))
     with pytest.raises(ValueError, match="env.reward=savings"):
-        BatteryMarketEnv(reward="scaled").afterstate_q_network([16])
+        afterstate_q_network(BatteryMarketEnv(reward="scaled"), [16])
 
 
 def test_segment_afterstate_value_is_piecewise_linear_in_the_charge_after():
     env = BatteryMarketEnv(batch_size=8, seed=0, reward="savings", price_info="day_ahead")
-    net = env.afterstate_q_network([16], segments=10)
+    net = afterstate_q_network(env, [16], segments=10)
     td = env.reset()
     reward, soc_after = net.rewards(td["observation"])
     for p in net.value.parameters():
@@ -280,14 +278,14 @@ def test_segment_afterstate_value_is_piecewise_linear_in_the_charge_after():
     torch.testing.assert_close(net(obs), expected)
     # the charge now enters only through the charge after the action (the basis)
     torch.manual_seed(0)
-    fresh = env.afterstate_q_network([16], segments=10)
+    fresh = afterstate_q_network(env, [16], segments=10)
     moved = obs.clone()
     moved[:, net.charge_index] = 0.3
     assert torch.equal(
         fresh.afterstate_value(obs, soc_after), fresh.afterstate_value(moved, soc_after)
     )
     with pytest.raises(ValueError, match="segments=-1 is invalid"):
-        env.afterstate_q_network([16], segments=-1)
+        afterstate_q_network(env, [16], segments=-1)
 
 
 def _plan_case(options, hours_left):
@@ -307,7 +305,7 @@ def _plan_case(options, hours_left):
 def test_plan_network_is_the_exact_dp_where_the_episode_ends_inside_its_horizon(options):
     # 10 hours left: this one and 9 of the 24 published; the energy left then is worth nothing
     env, obs, charges = _plan_case(options, hours_left=10)
-    net = env.afterstate_q_network([16], plan=True)
+    net = afterstate_q_network(env, [16], plan=True)
     reward, _ = net.rewards(obs)
     level, spread = obs[:, net.level_index] * 0.1, obs[:, net.level_index + 1] * 0.1
     ahead = level[:, None] + spread[:, None] * obs[:, net.ahead_index : net.ahead_index + 24]
@@ -331,7 +329,7 @@ def test_plan_network_is_the_exact_dp_where_the_episode_ends_inside_its_horizon(
 
 def test_plan_network_learns_the_terminal_value_of_the_charge_left_after_its_horizon():
     env, obs, charges = _plan_case({}, hours_left=100)
-    net = env.afterstate_q_network([16], plan=True, segments=10, discount=0.9)
+    net = afterstate_q_network(env, [16], plan=True, segments=10, discount=0.9)
     for p in net.value.parameters():
         torch.nn.init.zeros_(p)
     net.value[-1].bias.data[1:11] = 1.0  # every 1 kWh segment is worth the price level m
@@ -360,7 +358,7 @@ def test_plan_network_learns_the_terminal_value_of_the_charge_left_after_its_hor
     torch.testing.assert_close(shortcut, net.value[-1].bias.grad)
     # an episode that ends exactly at the horizon's end (25 hours left) leaves energy worthless
     _, obs, _ = _plan_case({}, hours_left=25)
-    zero = env.afterstate_q_network([16], plan=True, segments=10, discount=0.9)
+    zero = afterstate_q_network(env, [16], plan=True, segments=10, discount=0.9)
     for p in zero.value.parameters():
         torch.nn.init.zeros_(p)
     torch.testing.assert_close(net(obs), zero(obs))
@@ -372,61 +370,12 @@ def test_plan_network_learns_the_terminal_value_of_the_charge_left_after_its_hor
 def test_plan_network_in_past_mode_plans_on_the_ridge_forecast_with_or_without_its_features():
     shown = BatteryMarketEnv(reward="savings", forecast_features=True, batch_size=4, seed=2)
     hidden = BatteryMarketEnv(reward="savings", batch_size=4, seed=2)
-    a = shown.afterstate_q_network([16], plan=True)
-    b = hidden.afterstate_q_network([16], plan=True)
+    a = afterstate_q_network(shown, [16], plan=True)
+    b = afterstate_q_network(hidden, [16], plan=True)
     assert a.ahead_hours == 23 and b.ahead_hours == 23
     obs_a, obs_b = shown.reset()["observation"], hidden.reset()["observation"]
     torch.testing.assert_close(a.plan_value(obs_a), b.plan_value(obs_b))
     assert a(obs_a).shape == (4, 3)
-
-
-def test_plan_correction_starts_at_zero_so_the_untrained_network_is_the_plan():
-    env, obs, _ = _plan_case({}, hours_left=100)
-    plan = env.afterstate_q_network([16], plan=True)
-    corrected = env.afterstate_q_network([16], plan=True, correction=True)
-    for p in plan.value.parameters():  # a learnt terminal value, not the zero start
-        torch.nn.init.normal_(p, std=0.3)
-    missing, unexpected = corrected.load_state_dict(plan.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith("correction.") for k in missing)
-    torch.testing.assert_close(corrected(obs), plan(obs), rtol=0.0, atol=0.0)
-    assert "correction.0.weight" not in plan.state_dict()  # the plan alone keeps its checkpoints
-    # once learnt, the correction moves each action's value by m * A_a + s * B_a
-    torch.nn.init.normal_(corrected.correction[-1].weight, std=0.1)
-    shift = corrected(obs) - plan(obs)
-    assert shift.abs().min() > 0
-    torch.testing.assert_close(shift, corrected.correction_value(obs, plan(obs)))
-    # and its gradient reaches the correction, none of it through the plan's action values
-    corrected.correction_value(obs, plan(obs).detach().requires_grad_()).sum().backward()
-    assert corrected.correction[-1].weight.grad.abs().sum() > 0
-
-
-def test_plan_correction_agent_round_trips_through_a_checkpoint(tmp_path):
-    env = BatteryMarketEnv(batch_size=4, seed=5, reward="savings", price_info="day_ahead")
-    cfg = DQNConfig(
-        hidden=[16],
-        buffer_size=64,
-        afterstate=True,
-        afterstate_plan=True,
-        gamma=1.0,
-        afterstate_plan_correction=True,
-    )
-    agent = DQNAgent(env, cfg, device="cpu")
-    network = agent.eval_policy.module[0].module
-    torch.nn.init.normal_(network.correction[-1].weight, std=0.1)
-    torch.save(
-        {"algo": "dqn", "agent": agent.state_dict(), "extra": agent.extra_state()},
-        tmp_path / "agent.pt",
-    )
-    payload = torch.load(tmp_path / "agent.pt", weights_only=True)
-    fresh = DQNAgent(env, cfg, device="cpu")
-    obs = env.reset()["observation"]
-    assert not torch.equal(fresh.eval_policy.module[0].module(obs), network(obs))
-    restore_agent(fresh, payload)
-    torch.testing.assert_close(fresh.eval_policy.module[0].module(obs), network(obs))
-    # a plan-only agent has no correction to load it into
-    plain = DQNAgent(env, dataclasses.replace(cfg, afterstate_plan_correction=False), device="cpu")
-    with pytest.raises(ConfigError, match="does not fit algo=dqn"):
-        restore_agent(plain, payload)
 
 
 # ------------------------------------------------------------------ the exact optimum
@@ -698,7 +647,7 @@ def test_checkpoint_judged_out_of_region_on_its_test_year(tiny_run, tmp_path, ru
 
 def test_plan_state_values_are_one_more_hour_of_the_exact_dp_for_every_charge():
     env, obs, _ = _plan_case({"wear_cost": 0.02}, hours_left=100)
-    net = env.afterstate_q_network([16], plan=True, discount=0.95)
+    net = afterstate_q_network(env, [16], plan=True, discount=0.95)
     torch.nn.init.normal_(net.value[-1].weight, std=0.3)  # a learnt terminal value, not zero
     level, spread = obs[:, net.level_index] * 0.1, obs[:, net.level_index + 1] * 0.1
     ahead = level[:, None] + spread[:, None] * obs[:, net.ahead_index : net.ahead_index + 24]
@@ -715,7 +664,7 @@ def test_plan_state_values_are_one_more_hour_of_the_exact_dp_for_every_charge():
 
 def test_plan_hours_plans_fewer_hours_and_refuses_more_than_the_observation_holds():
     env, obs, _ = _plan_case({}, hours_left=100)
-    short = env.afterstate_q_network([16], plan=True, hours=23)
+    short = afterstate_q_network(env, [16], plan=True, hours=23)
     assert short.ahead_hours == 23 and short.horizon_gap == 24
     level, spread = obs[:, short.level_index] * 0.1, obs[:, short.level_index + 1] * 0.1
     ahead = level[:, None] + spread[:, None] * obs[:, short.ahead_index : short.ahead_index + 23]
@@ -723,16 +672,16 @@ def test_plan_hours_plans_fewer_hours_and_refuses_more_than_the_observation_hold
     values, _ = backward_induction(_Rows(short, 6), prices, grid_offset=1.0)
     with torch.no_grad():  # the untrained network: the plain 24 h DP, energy left worth nothing
         torch.testing.assert_close(short.state_values(obs), values)
-    with pytest.raises(ValueError, match="afterstate_plan_hours=25 is more than the 24 hours"):
-        env.afterstate_q_network([16], plan=True, hours=25)
+    with pytest.raises(ValueError, match="algo.model_kwargs.hours=25 is more than the 24 hours"):
+        afterstate_q_network(env, [16], plan=True, hours=25)
     past = BatteryMarketEnv(reward="savings", batch_size=2, seed=1)
     with pytest.raises(ValueError, match="more than the 23 hours ahead"):
-        past.afterstate_q_network([16], plan=True, hours=24)
+        afterstate_q_network(past, [16], plan=True, hours=24)
 
 
 def test_terminal_td_reaches_every_charge_where_the_dqn_loss_reaches_only_path_ends():
     env, obs, _ = _plan_case({}, hours_left=100)
-    net = env.afterstate_q_network([16], plan=True)
+    net = afterstate_q_network(env, [16], plan=True)
     # the untrained plan empties the battery by its horizon's end: the DQN loss's gradient
     # reaches the terminal value of an empty battery only, not what a kWh left is worth
     net(obs).sum().backward()
@@ -753,10 +702,8 @@ def _terminal_td_agent(**overrides):
         hidden=[16],
         buffer_size=256,
         batch_size=8,
-        afterstate=True,
-        afterstate_plan=True,
-        afterstate_plan_terminal_td=True,
-        afterstate_plan_hours=3,
+        model="afterstate_plan",
+        model_kwargs={"terminal_td": True, "hours": 3},
         gamma=1.0,
         **overrides,
     )
@@ -776,26 +723,27 @@ def _steps(first, count, envs=3, traj=None):
 
 def test_terminal_td_pairs_each_step_with_the_one_its_horizon_ends_at_across_batches(tmp_path):
     _, agent = _terminal_td_agent()
-    gap = agent.terminal_network.horizon_gap
+    terminal_td = agent.auxiliary
+    gap = terminal_td.network.horizon_gap
     assert gap == 4
-    agent._remember_pairs(_steps(0, 3))  # too short for a pair yet
-    assert len(agent.pair_buffer) == 0
+    terminal_td.remember(_steps(0, 3))  # too short for a pair yet
+    assert len(terminal_td.buffer) == 0
     traj = torch.zeros(3, 6, dtype=torch.int64)
     traj[2, 2:] = 7  # env 2 starts a new episode at step 5
-    agent._remember_pairs(_steps(3, 6, traj=traj))
-    pairs = agent.pair_buffer[: len(agent.pair_buffer)]
+    terminal_td.remember(_steps(3, 6, traj=traj))
+    pairs = terminal_td.buffer[: len(terminal_td.buffer)]
     early, later = pairs["observation"], pairs["later"]
     torch.testing.assert_close(later[:, 0] - early[:, 0], torch.full_like(later[:, 0], gap))
     torch.testing.assert_close(later[:, 1], early[:, 1])  # the same env
     # envs 0 and 1: steps 0..4 pair with 4..8; env 2 only step 0 (1..4 -> 5..8 cross its reset)
     assert early[early[:, 1] == 2, 0].tolist() == [0.0]
-    assert len(agent.pair_buffer) == 11
+    assert len(terminal_td.buffer) == 11
     # the pairs and the waiting steps go into a checkpoint (weights_only) and come back
     torch.save(agent.extra_state(), tmp_path / "extra.pt")
     fresh = _terminal_td_agent()[1]
     fresh.load_extra_state(torch.load(tmp_path / "extra.pt", weights_only=True))
-    assert len(fresh.pair_buffer) == 11
-    assert torch.equal(fresh._recent["observation"], agent._recent["observation"])
+    assert len(fresh.auxiliary.buffer) == 11
+    assert torch.equal(fresh.auxiliary.recent["observation"], terminal_td.recent["observation"])
 
 
 def test_terminal_td_agent_trains_and_reports_its_loss():
@@ -808,6 +756,6 @@ def test_terminal_td_agent_trains_and_reports_its_loss():
         agent.remember(batch)
         out = agent.update(batch, 24 * frames)
     collector.shutdown()
-    assert out["loss_terminal_td"] > 0 and len(agent.pair_buffer) > 0
+    assert out["loss_terminal_td"] > 0 and len(agent.auxiliary.buffer) > 0
     after = list(agent.loss.value_network_params.values(True, True))
     assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))

@@ -1,4 +1,4 @@
-"""DQN's opt-in options (dueling network, n-step returns): off by default, TorchRL's pieces."""
+"""DQN's opt-in options (the dueling model, n-step returns) and its models by name."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def test_defaults_are_the_plain_mlp_and_one_step_targets():
 
 def test_dueling_network_gives_one_value_per_action():
     env = BatteryEnv(batch_size=4, seed=0)
-    cfg = DQNConfig(hidden=[16, 8], buffer_size=100, dueling=True)
+    cfg = DQNConfig(hidden=[16, 8], buffer_size=100, model="dueling")
     agent = DQNAgent(env, cfg, device="cpu")
     network = agent.eval_policy.module[0].module
     assert isinstance(network, DuelingMlpDQNet)
@@ -74,31 +74,25 @@ def test_n_step_targets_sum_the_discounted_rewards_and_bootstrap_with_gamma_to_t
 
 
 def test_afterstate_network_is_refused_where_the_plant_has_none():
-    with pytest.raises(IncompatibleEnv, match="algo.afterstate=true needs a plant"):
-        DQNAgent(BatteryEnv(batch_size=1), DQNConfig(afterstate=True), device="cpu")
-
-
-def test_afterstate_plan_without_the_afterstate_network_is_refused():
-    with pytest.raises(ValueError, match="algo.afterstate_plan=true needs algo.afterstate=true"):
-        DQNAgent(BatteryEnv(batch_size=1), DQNConfig(afterstate_plan=True), device="cpu")
-
-
-def test_plan_correction_without_the_plan_network_is_refused():
-    with pytest.raises(ConfigError, match="needs algo.afterstate_plan=true: add it"):
-        DQNConfig(afterstate=True, afterstate_plan_correction=True)
+    with pytest.raises(IncompatibleEnv, match="algo.model=afterstate needs a plant"):
+        DQNAgent(BatteryEnv(batch_size=1), DQNConfig(model="afterstate"), device="cpu")
 
 
 @pytest.mark.parametrize(
-    ("options", "named"),
+    ("model", "settings", "named"),
     [
-        ({"afterstate_plan_terminal_td": True}, "algo.afterstate_plan_terminal_td=true needs"),
-        ({"afterstate_plan_hours": 12}, "algo.afterstate_plan_hours needs algo.afterstate_plan"),
-        ({"afterstate_plan": True, "afterstate_plan_hours": -1}, "afterstate_plan_hours=-1"),
+        ("afterstate", {"terminal_td": True}, "algo.model_kwargs.terminal_td is not a setting"),
+        ("afterstate", {"hours": 12}, "algo.model_kwargs.hours is not a setting"),
+        ("afterstate_plan", {"hours": -1}, "algo.model_kwargs.hours=-1 is invalid"),
+        ("afterstate_plan", {"segments": -2}, "algo.model_kwargs.segments=-2 is invalid"),
+        ("afterstate_plan", {"terminal_td": "often"}, "algo.model_kwargs.terminal_td of"),
+        ("mlp", {"hours": 1}, "it has no settings"),
+        ("resnet", {}, "algo.model=resnet is not a q_network model: choose one of afterstate"),
     ],
 )
-def test_plan_options_without_the_plan_or_out_of_range_are_refused(options, named):
+def test_a_model_or_setting_it_does_not_have_is_refused_with_the_config(model, settings, named):
     with pytest.raises(ConfigError, match=named):
-        DQNConfig(afterstate=True, **options)
+        DQNConfig(model=model, model_kwargs=settings)
 
 
 def test_n_steps_below_one_is_refused():

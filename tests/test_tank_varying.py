@@ -369,6 +369,12 @@ def test_an_observation_scale_of_the_wrong_length_is_a_config_error(algo):
 
 
 # ------------------------------------------------------------------ PPO's feedforward actor
+def _free_feedback():
+    from rl4eng.agents.ppo import PPOConfig
+
+    return PPOConfig(model="feedforward", model_kwargs={"feedback": "free"})
+
+
 def test_the_tank_says_where_its_steady_state_inflow_is_only_with_the_observer():
     env = TankVaryingEnv(batch_size=3, seed=2, observer=True)
     index = env.steady_state_action_index
@@ -390,7 +396,7 @@ def test_ppos_feedforward_actor_acts_the_feedforward_when_its_feedback_is_zero()
     env = TankVaryingEnv(batch_size=6, seed=5, observer=True)
     plain = make_agent("ppo", env, PPOConfig())
     assert not any("low" in key for key in plain.state_dict())  # off: the network unchanged
-    agent = make_agent("ppo", env, PPOConfig(feedforward=True))
+    agent = make_agent("ppo", env, _free_feedback())
     network = agent.eval_policy.module[0].module.params[0][1]  # the MLP after the scale
     with torch.no_grad():
         network[-1].weight.zero_()
@@ -423,55 +429,8 @@ def test_ppos_feedforward_without_a_steady_state_feature_is_a_config_error(env_k
     from rl4eng.errors import ConfigError
 
     env = TankVaryingEnv(batch_size=2, seed=0, **env_kwargs)
-    with pytest.raises(ConfigError, match="algo.feedforward=true needs an env that observes"):
-        make_agent("ppo", env, PPOConfig(feedforward=True))
-
-
-def test_ppos_observation_norm_is_torchrls_observationnorm_with_reproducible_statistics():
-    from rl4eng.agents import make_agent
-    from rl4eng.agents.ppo import PPOConfig, observation_statistics
-
-    env = TankVaryingEnv(batch_size=4, seed=3, observer=True)
-    rng = torch.get_rng_state()
-    mean, std = observation_statistics(env)
-    assert torch.equal(torch.get_rng_state(), rng)  # the global random state untouched
-    again, again_std = observation_statistics(TankVaryingEnv(batch_size=9, seed=8, observer=True))
-    assert torch.equal(mean, again) and torch.equal(std, again_std)  # the config, not the seed
-    assert mean.shape == (env.n_observations,) and (std > 0).all()
-    agent = make_agent("ppo", env, PPOConfig(obs_norm=True))
-    state = agent.state_dict()
-    torch.testing.assert_close(state["critic.module.0.norm.loc"], mean)  # checkpointed
-    td = env.reset()
-    with torch.no_grad():
-        value = agent.critic(td.clone())["state_value"]
-        expected = agent.critic.module[1]((td["observation"] - mean) / std)
-    torch.testing.assert_close(value, expected)
-
-
-def test_ppos_observation_norm_replaces_the_fixed_scale():
-    from rl4eng.agents.ppo import PPOConfig
-    from rl4eng.errors import ConfigError
-
-    with pytest.raises(ConfigError, match=r"algo.obs_norm=true replaces algo.obs_scale"):
-        PPOConfig(obs_norm=True, obs_scale=[1.0])
-
-
-@pytest.mark.parametrize("state_independent", [False, True])
-def test_ppos_initial_action_std_is_the_std_at_a_zero_network_output(state_independent):
-    from rl4eng.agents import make_agent
-    from rl4eng.agents.ppo import PPOConfig
-
-    env = TankVaryingEnv(batch_size=3, seed=1, observer=True)
-    cfg = PPOConfig(initial_action_std=0.3, state_independent_std=state_independent)
-    agent = make_agent("ppo", env, cfg)
-    network = agent.eval_policy.module[0].module[0][1]  # the MLP after the scale
-    with torch.no_grad():
-        network[-1].weight.zero_()
-        network[-1].bias.zero_()
-        std = agent.eval_policy.module[0](env.reset())["scale"]
-    torch.testing.assert_close(std, torch.full((3, 1), 0.3))
-    learnt = [key for key in agent.state_dict() if "state_independent_scale" in key]
-    assert bool(learnt) == state_independent
+    with pytest.raises(ConfigError, match="algo.model=feedforward needs an env that observes"):
+        make_agent("ppo", env, PPOConfig(model="feedforward"))
 
 
 def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_its_weights():
@@ -485,7 +444,8 @@ def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_
     error = env.tracking_error_index
     level, _ = env.observer_state.unbind(-1)
     torch.testing.assert_close(td["observation"][..., error], level - td["setpoint"][..., 0])
-    agent = make_agent("ppo", env, PPOConfig(feedforward=True, error_gain_feedback=True))
+    cfg = PPOConfig(model="feedforward", model_kwargs={"feedback": "error_gain"})
+    agent = make_agent("ppo", env, cfg)
     feedforward = torch.tensor([0.2, 0.7, 1.0, 1.3, 1.8])
     td["observation"][:, env.steady_state_action_index] = feedforward
     td["observation"][:, error] = 0.0  # at the setpoint: no feedback, the untrained weights
@@ -498,14 +458,21 @@ def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_
     assert TankVaryingEnv(batch_size=2, seed=0).tracking_error_index is None
 
 
-def test_ppos_error_gain_feedback_needs_the_feedforward():
+def test_ppos_gain_feedback_needs_an_observed_tracking_error_and_a_known_feedback(monkeypatch):
     from rl4eng.agents import make_agent
     from rl4eng.agents.ppo import PPOConfig
     from rl4eng.errors import ConfigError
 
+    with pytest.raises(ConfigError, match="feedback='integral' is invalid: it must be one of"):
+        PPOConfig(model="feedforward", model_kwargs={"feedback": "integral"})
+    # an env that observes its steady-state action but not its tracking error
+    monkeypatch.setattr(TankVaryingEnv, "tracking_error_index", property(lambda self: None))
     env = TankVaryingEnv(batch_size=2, seed=0, observer=True)
-    with pytest.raises(ConfigError, match="algo.error_gain_feedback=true needs algo.feedforward"):
-        make_agent("ppo", env, PPOConfig(error_gain_feedback=True))
+    with pytest.raises(ConfigError, match="feedback=error_gain needs an env that observes its"):
+        make_agent(
+            "ppo", env, PPOConfig(model="feedforward", model_kwargs={"feedback": "error_gain"})
+        )
+    make_agent("ppo", env, _free_feedback())  # the free feedback needs no error
 
 
 def test_ppos_corrective_gain_acts_against_the_error_whatever_its_weights():
@@ -517,7 +484,7 @@ def test_ppos_corrective_gain_acts_against_the_error_whatever_its_weights():
     env = TankVaryingEnv(batch_size=6, seed=4, observer=True)
     td = env.reset()
     error = env.tracking_error_index
-    cfg = PPOConfig(feedforward=True, error_gain_feedback=True, corrective_gain=True)
+    cfg = PPOConfig(model="feedforward", model_kwargs={"feedback": "corrective_gain"})
     torch.manual_seed(3)
     agent = make_agent("ppo", env, cfg)
     with torch.no_grad():  # large random weights: a free gain would take either sign
@@ -534,39 +501,14 @@ def test_ppos_corrective_gain_acts_against_the_error_whatever_its_weights():
     torch.testing.assert_close(at_setpoint, torch.ones(6))
 
 
-def test_ppos_corrective_gain_needs_the_error_gain_feedback():
-    from rl4eng.agents import make_agent
-    from rl4eng.agents.ppo import PPOConfig
-    from rl4eng.errors import ConfigError
-
-    env = TankVaryingEnv(batch_size=2, seed=0, observer=True)
-    with pytest.raises(ConfigError, match="algo.corrective_gain=true constrains the error gain"):
-        make_agent("ppo", env, PPOConfig(feedforward=True, corrective_gain=True))
-
-
-def test_ppos_reward_scale_feeds_gae_a_scaled_copy_and_leaves_the_rewards_alone():
-    from rl4eng.agents import make_agent
-    from rl4eng.agents.ppo import PPOConfig
-
-    env = TankVaryingEnv(batch_size=4, seed=6, observer=True)
-    cfg = PPOConfig(reward_scale=0.1, epochs=1, minibatch_size=8, total_frames=16)
-    agent = make_agent("ppo", env, cfg)
-    assert agent.advantage.tensor_keys.reward == "scaled_reward"
-    with torch.no_grad():
-        batch = env.rollout(4, agent.collection_policy)
-    reward = batch["next", "reward"].clone()
-    agent.update(batch, 16)
-    assert torch.equal(batch["next", "reward"], reward)  # what the trainer's returns read
-    torch.testing.assert_close(batch["next", "scaled_reward"], 0.1 * reward)
-    assert make_agent("ppo", env, PPOConfig()).advantage.tensor_keys.reward == "reward"
-
-
 def test_ppos_feedforward_agent_restored_from_its_state_learns_exactly_as_the_original():
     from rl4eng.agents import make_agent
     from rl4eng.agents.ppo import PPOConfig
 
     env = TankVaryingEnv(batch_size=4, seed=9, observer=True)
-    cfg = PPOConfig(feedforward=True, error_gain_feedback=True, epochs=2, minibatch_size=8)
+    cfg = PPOConfig(
+        model="feedforward", model_kwargs={"feedback": "error_gain"}, epochs=2, minibatch_size=8
+    )
     torch.manual_seed(0)
     original = make_agent("ppo", env, cfg)
     with torch.no_grad():

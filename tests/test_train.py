@@ -326,23 +326,24 @@ def in_process_cli(run_main):
         (["eval.episodes=0"], "eval.episodes"),
         (["env=tank", "algo=dqn", "env.action_mode=continuous"], "env.action_mode"),
         (["env=tank", "algo=ppo", "eval.start={level:11}"], "level=11 is out of range"),
-        (["env=tank", "algo=ppo", "algo.feedforward=true"], "algo.feedforward"),
-        (  # the observer-based actor's three options, named at once
+        (["env=tank", "algo=ppo", "algo.model=feedforward"], "algo.model=feedforward"),
+        (  # the observer-based actor: the fix names the generic model
             ["env=tank_varying", "algo=ppo", "env.observer=false"],
-            "algo.feedforward=false algo.error_gain_feedback=false algo.corrective_gain=false",
+            "or algo.model=mlp",
         ),
+        (["env=battery", "algo=dqn", "algo.model=resnet"], "algo.model=resnet is not a"),
         (
-            ["env=battery_market", "algo=dqn", "algo.afterstate_plan_correction=true"],
-            "algo.afterstate_plan_correction=true needs algo.afterstate_plan=true",
+            ["env=battery_market", "algo=dqn", "+algo.model_kwargs.hourz=3"],
+            "algo.model_kwargs.hourz is not a setting of algo.model=afterstate",
         ),
         (
             [
                 "env=battery_market",
                 "algo=dqn",
-                "algo.afterstate_plan=true",
-                "algo.afterstate_plan_hours=30",
+                "algo.model=afterstate_plan",
+                "+algo.model_kwargs.hours=30",
             ],
-            "algo.afterstate_plan_hours=30 is more than the 23 hours ahead",
+            "algo.model_kwargs.hours=30 is more than the 23 hours ahead",
         ),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,

@@ -1,21 +1,21 @@
 # @package _global_
 # DQN on the battery with real day-ahead prices: chosen on the validation split (2023), never on
 # the test split (why each value and what else was tried: docs/tuning.md, battery_market).
-# The afterstate network (rl4eng/plants/battery_market/afterstate.py) computes the hour's
-# savings from the observation, so the reward is the savings in $ (reward=savings).
+# The afterstate network (algo.model=afterstate: rl4eng/plants/battery_market/models.py) computes
+# the hour's savings from the observation, so the reward is the savings in $ (reward=savings).
 # Not the default, on purpose: DQN planning over the prices the observation holds with a learnt
-# terminal value (algo.afterstate_plan=true) starts as an MPC, and what its learning adds is
+# terminal value (algo.model=afterstate_plan) starts as an MPC, and what its learning adds is
 # small: in past mode it lowers the score below that start; in day_ahead mode, the preset
 # env_algo=battery_market_dqn_plan (conf/env_algo/battery_market_dqn_plan.yaml) is the agent
 # (README "Real markets" reports it, and what of it is learnt, as its own rows).
-# A learnt per-action correction on top (algo.afterstate_plan_correction=true) gained less on
-# validation than the seeds' spread: docs/tuning.md, battery_market.
 env:
   reward: savings
 # the replay buffer is most of a checkpoint (150 MB): one at the end, not one per evaluation
 checkpoint_interval: 153600
 algo:
-  afterstate: true
+  model: afterstate
+  model_kwargs:
+    segments: 0
   total_frames: 153600
   num_envs: 256
   steps_per_batch: 4

@@ -4,20 +4,22 @@
 # env.price_info=day_ahead env_algo=battery_market_dqn_plan` (selecting this file in place of
 # conf/env_algo/battery_market_dqn.yaml). Chosen on the validation split (2023, DE-LU, seeds 0-4),
 # never on the test split: docs/tuning.md, battery_market.
-# The Q-network (PlanAfterstateQNet, rl4eng/plants/battery_market/afterstate.py) is the exact DP
-# over the 24 published hours plus a terminal value of the charge left at the horizon's end,
-# learnt by TD twice over: through DQN's loss, and by its own target for every charge (the
-# network's value of the state 25 hours later in the same episode; afterstate_plan_terminal_td).
-# Untrained it is a 25 h MPC; what the learning adds is measured with afterstate_plan_hours=23
+# The Q-network (algo.model=afterstate_plan: PlanAfterstateQNet, rl4eng/plants/battery_market/)
+# is the exact DP over the 24 published hours plus a terminal value of the charge left at the
+# horizon's end, learnt by TD twice over: through DQN's loss, and by its own target for every
+# charge (the network's value of the state 25 hours later in the same episode; terminal_td).
+# Untrained it is a 25 h MPC; what the learning adds is measured with algo.model_kwargs.hours=23
 # (then the untrained network is exactly the 24 h `mpc`). In past mode its learning lowers the
 # score below its untrained start (the ridge-forecast MPC): there the plain default is the agent.
 env:
   reward: savings
 checkpoint_interval: 51200
 algo:
-  afterstate: true
-  afterstate_plan: true
-  afterstate_plan_terminal_td: true
+  model: afterstate_plan
+  model_kwargs:
+    segments: 0
+    hours: 0
+    terminal_td: true
   total_frames: 51200
   num_envs: 256
   steps_per_batch: 4

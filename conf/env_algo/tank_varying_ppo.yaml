@@ -11,22 +11,23 @@
 #   without the observer, 1,024,000 frames, no gradient clipping 0.827 (0.818-0.839);
 #   observer 0.835 (0.787-0.853); observer + max_grad_norm 0.5 0.839 (0.827-0.851);
 #   observer + max_grad_norm 0.5, 768,000 frames 0.833 (0.811-0.857), a quarter less time;
-#   + the feedforward actor (algo.feedforward: mean inflow = the observer's steady-state inflow +
-#     a learnt feedback) 0.840 (0.800-0.854); + that feedback as the filtered error x a learnt
-#     gain (algo.error_gain_feedback: offset-free by construction) 0.868 (0.864-0.870);
-#   + that gain constrained to act against the error (algo.corrective_gain: softplus of the
+#   + the feedforward actor (algo.model=feedforward, rl4eng/plants/tank_varying/models.py: mean
+#     inflow = the observer's steady-state inflow + a learnt feedback; feedback=free) 0.840
+#     (0.800-0.854); + that feedback as the filtered error x a learnt gain (feedback=error_gain:
+#     offset-free by construction) 0.868 (0.864-0.870);
+#   + that gain constrained to act against the error (feedback=corrective_gain: softplus of the
 #     network's output; this) 0.870 (0.867-0.871); 512,000 frames 0.869 (0.866-0.871).
 # On the noise-free draws (mpc 0.997): error gain 0.989 (0.979-0.993), + corrective gain (this)
 # 0.993 (0.991-0.993); the free gain of seed 0 eased the inflow in early on large falling
 # starts, and at 1,024,000 frames turned positive there (the tank filled to the rim: -6.38).
-# The actor needs the observer (env.observer=false: also give algo.feedforward=false
-# algo.error_gain_feedback=false algo.corrective_gain=false and an algo.obs_scale of 11 entries).
+# The actor needs the observer (env.observer=false: also give algo.model=mlp and an
+# algo.obs_scale of 11 entries).
 env:
   observer: true
 algo:
-  feedforward: true
-  error_gain_feedback: true
-  corrective_gain: true
+  model: feedforward
+  model_kwargs:
+    feedback: corrective_gain
   total_frames: 768000
   num_envs: 256
   steps_per_batch: 100

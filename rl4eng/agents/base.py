@@ -28,6 +28,7 @@ from torch import nn
 from torchrl.modules import EGreedyModule, QValueActor
 
 from rl4eng.errors import ConfigError
+from rl4eng.models.mlp import ObservationScale
 from rl4eng.plants.env import EngineeringEnv
 
 __all__ = [
@@ -157,29 +158,6 @@ def anneal_epsilon(exploration: EGreedyModule, cfg, frames: int) -> float:
     eps = linear_schedule(cfg.epsilon, cfg.epsilon_end, cfg.epsilon_decay_frames, frames)
     exploration.eps.fill_(eps)
     return eps
-
-
-class ObservationScale(nn.Module):
-    """Multiply the observation by a fixed per-feature scale (``algo.obs_scale``) before a network.
-
-    Args:
-        scale: one factor per observation feature (empty: 1, no scaling).
-        env: the env observed; a scale of another length is a :class:`ConfigError`.
-        device: where the scale lives.
-    """
-
-    def __init__(self, scale: list[float], env: EngineeringEnv, device) -> None:
-        super().__init__()
-        n_obs = env.observation_spec["observation"].shape[-1]
-        if scale and len(scale) != n_obs:
-            raise ConfigError(
-                f"algo.obs_scale has {len(scale)} entries but env={env.name} observes {n_obs}: "
-                f"give {n_obs} factors, one per observation feature, or algo.obs_scale=[] for none"
-            )
-        self.register_buffer("scale", torch.tensor(list(scale) or [1.0], device=device))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.scale
 
 
 def make_adam(parameters, lr: float) -> torch.optim.Adam:

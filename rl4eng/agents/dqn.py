@@ -1,20 +1,17 @@
 """Deep Q-learning with TorchRL's pieces: ``DQNLoss``, a replay buffer, a target network.
 
-An MLP maps the ``observation`` to one value per discrete action (``QValueActor``); the collector
-explores with TorchRL's annealed ``EGreedyModule``; transitions go to a
+The Q-network is the model ``algo.model`` names (:mod:`rl4eng.models`; default ``mlp``: an MLP
+from the ``observation`` to one value per discrete action), wrapped in a ``QValueActor``; the
+collector explores with TorchRL's annealed ``EGreedyModule``; transitions go to a
 ``TensorDictReplayBuffer`` over a ``LazyTensorStorage``; ``DQNLoss`` (double DQN optional) makes
 the TD loss against a target network that ``SoftUpdate`` (Polyak averaging) or ``HardUpdate``
-(periodic copy) keeps behind the online one.
+(periodic copy) keeps behind the online one. A model may bring a loss of its own
+(:class:`~rl4eng.models.AuxiliaryLoss`), added to each gradient step's TD loss.
 
-Opt-in, off by default (the chapter plants' settings do not use them): ``dueling`` (TorchRL's
-``DuelingMlpDQNet``: a shared trunk, then a state value and per-action advantages),
-``afterstate`` (a network the plant builds, e.g. the market battery's hour's reward plus a
-learnt afterstate value) and ``n_steps`` (TorchRL's ``MultiStep`` on each collected batch:
-n-step returns, bootstrapped with ``gamma ** n``; transitions near the end of a batch look ahead
-fewer steps) and ``obs_scale`` (a fixed per-feature scale of the observation, as PPO's). With
-the plant's planning network (``afterstate_plan``), ``afterstate_plan_terminal_td`` adds a
-second TD loss for its terminal value: pairs of an observation and the one where its plan's
-horizon ends, kept from the collected batches in a replay buffer of their own.
+Opt-in, off by default (the chapter plants' settings do not use them): ``n_steps`` (TorchRL's
+``MultiStep`` on each collected batch: n-step returns, bootstrapped with ``gamma ** n``;
+transitions near the end of a batch look ahead fewer steps) and ``obs_scale`` (a fixed
+per-feature scale of the observation, as PPO's).
 """
 
 from __future__ import annotations
@@ -23,24 +20,20 @@ import dataclasses
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
-from torchrl.modules import MLP
-from torchrl.modules.models.models import DuelingMlpDQNet
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from rl4eng.agents.base import (
     Agent,
     AlgoConfig,
-    IncompatibleEnv,
-    ObservationScale,
     anneal_epsilon,
     epsilon_greedy_policies,
     make_adam,
     set_learning_rate,
 )
-from rl4eng.errors import ConfigError
+from rl4eng.models import QNetworkModel, get_model
 from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["DQNAgent", "DQNConfig"]
@@ -81,56 +74,24 @@ class DQNConfig(AlgoConfig):
     epsilon_end: float = 0.05
     #: frames over which epsilon decays linearly.
     epsilon_decay_frames: int = 20_000
-    #: a dueling network (value + advantages on a shared trunk of ``hidden``) instead of an MLP.
-    dueling: bool = False
     #: TD targets over this many steps (1: the one-step target).
     n_steps: int = 1
-    #: the plant's physics-aware network instead (``env.afterstate_q_network``): the hour's
-    #: reward computed from the observation plus a learnt value of the state after the action.
-    afterstate: bool = False
-    #: with ``afterstate``: 0, the value of the state after the action is an MLP of it; K > 0,
-    #: it is piecewise linear in the charge over K segments (the plant's network decides how).
-    afterstate_segments: int = 0
-    #: with ``afterstate``: the value after the action is the exact DP over the next hours'
-    #: prices the observation holds plus a learnt terminal value (the plant's network).
-    afterstate_plan: bool = False
-    #: with ``afterstate_plan``: add a learnt per-action correction to the plan's action values
-    #: (an MLP of the observation and the plan's action values, zero at the start).
-    afterstate_plan_correction: bool = False
-    #: with ``afterstate_plan``: plan over this many of the hours after this one (0: all the
-    #: observation holds; 23 in ``day_ahead`` mode plans the same 24 h as the 24 h ``mpc``).
-    afterstate_plan_hours: int = 0
-    #: with ``afterstate_plan``: also learn the plan's terminal value by its own TD target: for
-    #: every charge, the network's value of the state where the plan's horizon ends (its hours
-    #: + 1 later, same episode; pairs kept from the collected batches, their own replay buffer).
-    afterstate_plan_terminal_td: bool = False
     #: scale applied to the observation before the network (per feature; empty: none, and no
-    #: scaling layer, as the chapter plants' DQN has; not with ``afterstate``, which reads the
-    #: observation's physical units).
+    #: scaling layer, as the chapter plants' DQN has; a plant's model may refuse it).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
+    #: the Q-network: a ``q_network`` model of :mod:`rl4eng.models` (``mlp``, ``dueling``, or a
+    #: plant's own, e.g. the market battery's ``afterstate`` and ``afterstate_plan``).
+    model: str = "mlp"
+    #: the model's own settings (the fields of its dataclass; ``{}``: its defaults).
+    model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.afterstate_plan and not self.afterstate:
-            raise ConfigError("algo.afterstate_plan=true needs algo.afterstate=true: add it")
-        if self.afterstate_plan_correction and not self.afterstate_plan:
-            raise ConfigError(
-                "algo.afterstate_plan_correction=true needs algo.afterstate_plan=true: add it"
-            )
-        if self.afterstate_plan_hours and not self.afterstate_plan:
-            raise ConfigError(
-                "algo.afterstate_plan_hours needs algo.afterstate_plan=true: add it, or drop "
-                "algo.afterstate_plan_hours"
-            )
-        if self.afterstate_plan_terminal_td and not self.afterstate_plan:
-            raise ConfigError(
-                "algo.afterstate_plan_terminal_td=true needs algo.afterstate_plan=true: add it"
-            )
-        if self.afterstate_plan_hours < 0:
-            raise ConfigError(
-                f"algo.afterstate_plan_hours={self.afterstate_plan_hours} is invalid: give 0 "
-                "(all the hours the observation holds) or a positive number of hours"
-            )
+        self.network_model()  # an unknown model or setting is refused with the config
+
+    def network_model(self) -> QNetworkModel:
+        """The model ``model`` names, with ``model_kwargs``."""
+        return get_model(QNetworkModel.kind, self.model, self.model_kwargs)
 
 
 class DQNAgent(Agent):
@@ -143,55 +104,8 @@ class DQNAgent(Agent):
     def __init__(self, env: EngineeringEnv, cfg: DQNConfig, *, device) -> None:
         super().__init__(env, cfg, device=device)
         spec = env.action_spec_unbatched.to(self.device)
-        n_obs = env.observation_spec["observation"].shape[-1]
-        if cfg.afterstate:
-            build = getattr(env, "afterstate_q_network", None)
-            if build is None:
-                raise IncompatibleEnv(
-                    f"algo.afterstate=true needs a plant that builds an afterstate network "
-                    f"(battery_market does); env {env.name!r} does not: drop algo.afterstate"
-                )
-            plan = {}
-            if cfg.afterstate_plan:
-                plan = {"plan": True, "discount": cfg.gamma}
-                # passed only when set: a builder without the option need not know it
-                if cfg.afterstate_plan_correction:
-                    plan["correction"] = True
-                if cfg.afterstate_plan_hours:
-                    plan["hours"] = cfg.afterstate_plan_hours
-            network = build(
-                list(cfg.hidden), segments=cfg.afterstate_segments, device=self.device, **plan
-            )
-        elif cfg.dueling:
-            hidden = list(cfg.hidden)
-            network = DuelingMlpDQNet(
-                env.n_actions,
-                mlp_kwargs_feature={
-                    "in_features": n_obs,
-                    "num_cells": hidden[:-1],
-                    "out_features": hidden[-1],
-                    "activation_class": torch.nn.ReLU,
-                },
-                mlp_kwargs_output={"in_features": hidden[-1], "depth": 0},
-                device=self.device,
-            )
-        else:
-            network = MLP(
-                in_features=n_obs,
-                out_features=env.n_actions,
-                num_cells=list(cfg.hidden),
-                activation_class=torch.nn.ReLU,
-                device=self.device,
-            )
-        if cfg.obs_scale:
-            if cfg.afterstate:
-                raise IncompatibleEnv(
-                    "algo.obs_scale and algo.afterstate=true cannot be combined: the afterstate "
-                    "network reads the observation in its physical units; drop algo.obs_scale"
-                )
-            network = torch.nn.Sequential(
-                ObservationScale(cfg.obs_scale, env, self.device), network
-            )
+        model = cfg.network_model()
+        network = model.build(env, cfg, device=self.device)
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )
@@ -225,50 +139,11 @@ class DQNAgent(Agent):
             batch_size=cfg.updates_per_batch * cfg.batch_size,
         )
         self.gradient_steps = 0
-        #: the plan's terminal-value TD (``afterstate_plan_terminal_td``): the network, the pairs
-        #: (observation, the observation ``horizon_gap`` hours later) and each env's last steps.
-        self.terminal_network = network if cfg.afterstate_plan_terminal_td else None
-        self.pair_buffer = None
-        self._recent: TensorDictBase | None = None
-        if self.terminal_network is not None:
-            self.pair_buffer = TensorDictReplayBuffer(
-                storage=LazyTensorStorage(cfg.buffer_size, device=self.device),
-                batch_size=cfg.updates_per_batch * cfg.batch_size,
-            )
-
-    def _remember_pairs(self, batch: TensorDictBase) -> None:
-        """Keep (observation, the one ``horizon_gap`` steps later in the same episode) pairs.
-
-        ``batch`` is ``(envs, steps)``; the last ``horizon_gap`` steps of each env wait for the
-        next batch, so pairs across batches are kept too.
-        """
-        gap = self.terminal_network.horizon_gap
-        recent = batch.select("observation", ("collector", "traj_ids"))
-        if self._recent is not None:
-            recent = torch.cat([self._recent, recent], dim=-1)
-        if recent.shape[-1] > gap:
-            early, late = recent[..., :-gap], recent[..., gap:]
-            same = early["collector", "traj_ids"] == late["collector", "traj_ids"]
-            pairs = TensorDict(
-                {"observation": early["observation"][same], "later": late["observation"][same]},
-                batch_size=[int(same.sum())],
-                device=self.device,
-            )
-            if pairs.numel():
-                self.pair_buffer.extend(pairs)
-        self._recent = recent[..., -gap:].clone()
-
-    def _terminal_td_loss(self, pairs: TensorDictBase) -> torch.Tensor:
-        """The terminal value's TD loss on ``pairs``; the target from the target network."""
-        network = self.terminal_network
-        with (
-            torch.no_grad(),
-            self.loss.target_value_network_params.to_module(
-                self.loss.value_network, preserve_module_state=False
-            ),
-        ):
-            target = network.state_values(pairs["later"])
-        return network.terminal_td_loss(pairs["observation"], target)
+        #: the model's own loss beside the TD loss (None: the TD loss alone).
+        self.auxiliary = model.auxiliary_loss(network, cfg, device=self.device)
+        # Checkpoints before the model registry held the network a second time, under the
+        # name of the plan model's terminal-value TD; its weights are those of eval_policy.
+        self._register_load_state_dict_pre_hook(_drop_alias_keys)
 
     def remember(self, batch: TensorDictBase) -> None:
         """Store the batch's transitions, only the entries ``DQNLoss`` reads.
@@ -276,8 +151,8 @@ class DQNAgent(Agent):
         6 of the collector's 26 entries on the battery: the buffer is 4x smaller and a draw of
         4096 transitions gathers 4x less (1.4 s of 15.6 s training with every entry stored).
         """
-        if self.pair_buffer is not None:
-            self._remember_pairs(batch)
+        if self.auxiliary is not None:
+            self.auxiliary.remember(batch)
         if self.multi_step is not None:
             batch = self.multi_step(batch.clone(False))
         self.replay_buffer.extend(batch.reshape(-1).select(*self._stored_keys))
@@ -295,17 +170,15 @@ class DQNAgent(Agent):
         # k * batch_size are k independent minibatches, for one sampling call instead of k.
         steps, size = self.cfg.updates_per_batch, self.cfg.batch_size
         samples = self.replay_buffer.sample()
-        pairs = None
-        if self.pair_buffer is not None and len(self.pair_buffer):
-            pairs = self.pair_buffer.sample()
-        losses, terminal_losses = [], []
+        extra = self.auxiliary.sample() if self.auxiliary is not None else None
+        losses, extra_losses = [], []
         for step in range(steps):
             loss = self.loss(samples[step * size : (step + 1) * size])["loss"]
             losses.append(loss.detach())
-            if pairs is not None:
-                terminal = self._terminal_td_loss(pairs[step * size : (step + 1) * size])
-                terminal_losses.append(terminal.detach())
-                loss = loss + terminal
+            if extra is not None:
+                more = self.auxiliary.loss(extra[step * size : (step + 1) * size], self.loss)
+                extra_losses.append(more.detach())
+                loss = loss + more
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.cfg.max_grad_norm > 0:
@@ -314,8 +187,8 @@ class DQNAgent(Agent):
             self.target_updater.step()
             self.gradient_steps += 1
         out["loss_td"] = float(torch.stack(losses).mean())
-        if terminal_losses:
-            out["loss_terminal_td"] = float(torch.stack(terminal_losses).mean())
+        if extra_losses:
+            out[self.auxiliary.metric] = float(torch.stack(extra_losses).mean())
         return out
 
     def extra_state(self) -> dict[str, Any]:
@@ -325,10 +198,8 @@ class DQNAgent(Agent):
         counter = getattr(self.target_updater, "counter", None)
         if counter is not None:
             state["target_updater_counter"] = int(counter)
-        if self.pair_buffer is not None:  # the terminal TD's pairs and the steps waiting for theirs
-            state["pair_buffer"] = self.pair_buffer.state_dict()
-            if self._recent is not None:
-                state["recent"] = {"shape": list(self._recent.shape), **self._recent.to_dict()}
+        if self.auxiliary is not None:
+            state.update(self.auxiliary.state_dict())
         return state
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
@@ -336,10 +207,10 @@ class DQNAgent(Agent):
         self.gradient_steps = int(state["gradient_steps"])
         if "target_updater_counter" in state:
             self.target_updater.counter = int(state["target_updater_counter"])
-        if self.pair_buffer is not None and "pair_buffer" in state:
-            self.pair_buffer.load_state_dict(state["pair_buffer"])
-            recent = state.get("recent")
-            if recent is not None:
-                recent = dict(recent)
-                shape = recent.pop("shape")
-                self._recent = TensorDict(recent, batch_size=shape, device=self.device)
+        if self.auxiliary is not None:
+            self.auxiliary.load_state_dict(state)
+
+
+def _drop_alias_keys(state_dict, prefix, *args, **kwargs) -> None:
+    for key in [k for k in state_dict if k.startswith(f"{prefix}terminal_network.")]:
+        del state_dict[key]

@@ -22,6 +22,7 @@ import numpy as np
 
 from rl4eng.plants.battery import HoldPolicy, RulePolicy, savings_metrics
 from rl4eng.plants.battery.baselines import CHAPTER_THRESHOLDS
+from rl4eng.plants.battery_market import models  # noqa: F401  (registers its networks)
 from rl4eng.plants.battery_market.baselines import (
     MPCPolicy,
     RankingRule,

@@ -9,10 +9,10 @@ learns only ``W``, one MLP applied to the three afterstates, whose two outputs a
 recent price level and spread (``W = m * A + s * B``: prices twice as high, values twice as
 high); the network then has to learn how much a kWh left in the battery is worth given the
 prices it sees, in units of the prices, not the price term itself.
-DQN uses it with ``algo.afterstate=true`` (the plant builds it:
-``BatteryMarketEnv.afterstate_q_network``); everything else is TorchRL's DQN.
+DQN uses it with ``algo.model=afterstate`` (:mod:`rl4eng.plants.battery_market.models` builds
+it); everything else is TorchRL's DQN.
 
-:class:`PlanAfterstateQNet` (``algo.afterstate_plan=true``) is **DQN learning the terminal value
+:class:`PlanAfterstateQNet` (``algo.model=afterstate_plan``) is **DQN learning the terminal value
 of a 24 h plan**: an MPC with a learnt terminal value, trained by TD. ``W`` is the exact DP value
 (:func:`~rl4eng.plants.battery_market.optimal.backward_induction`, batched over the samples, on
 the plant's charge lattice) over the prices the observation holds for the hours after this one
@@ -23,15 +23,8 @@ an MLP of the observation, in units of the recent price level and spread). The D
 are the same; what RL adds is the worth of the energy left when the horizon ends, which the MPC
 counts as nothing. DQN's loss reaches that value only at the charges the plan's optimal paths
 end at (for the untrained plan: an empty battery); :meth:`PlanAfterstateQNet.terminal_td_loss`
-(``algo.afterstate_plan_terminal_td=true``) trains it at every charge, against
+(``algo.model_kwargs.terminal_td=true``) trains it at every charge, against
 :meth:`PlanAfterstateQNet.state_values` of the observation where the horizon ends.
-
-``correction=True`` (``algo.afterstate_plan_correction=true``) adds a learnt per-action
-correction to the plan: ``Q(s, a) = Q_plan(s, a) + C(s, a)``, ``C`` an MLP of the observation
-and of the plan's own action values (each action's gap to the plan's best, in units of the
-recent spread), in units of the recent price level and spread. What a point forecast gets wrong
-inside the horizon (its uncertainty) the terminal value cannot learn; ``C`` may. Its last layer
-starts at zero, so the untrained network is the plan.
 """
 
 from __future__ import annotations
@@ -41,7 +34,6 @@ from torch import nn
 from torchrl.modules import MLP
 
 from rl4eng.plants.battery.env import battery_dynamics
-from rl4eng.plants.battery_market.forecast import MIN_SPREAD
 from rl4eng.plants.battery_market.optimal import ChargeLattice, backward_induction
 
 __all__ = ["AfterstateQNet", "PlanAfterstateQNet"]
@@ -207,8 +199,6 @@ class PlanAfterstateQNet(AfterstateQNet):
         episode_hours: hours per episode.
         segments: segments of the learnt terminal value (> 0).
         discount: DQN's gamma.
-        correction: add the learnt per-action correction ``C(s, a)`` (an MLP of ``hidden``
-            on the observation and the plan's action-value gaps; zero at the start).
     """
 
     def __init__(
@@ -223,7 +213,6 @@ class PlanAfterstateQNet(AfterstateQNet):
         segments: int = 10,
         discount: float = 1.0,
         forecaster=None,
-        correction: bool = False,
         device=None,
         **kwargs,
     ) -> None:
@@ -258,20 +247,6 @@ class PlanAfterstateQNet(AfterstateQNet):
         # The untrained network is the MPC over the horizon (energy left at its end worth 0).
         nn.init.zeros_(self.value[-1].weight)
         nn.init.zeros_(self.value[-1].bias)
-        #: the learnt per-action correction of the plan (None: the plan alone, and a state_dict
-        #: without it, as before the option).
-        self.correction: nn.Module | None = None
-        if correction:
-            self.correction = MLP(
-                in_features=n_observations + 3,
-                out_features=2 * 3,
-                num_cells=list(hidden),
-                activation_class=nn.ReLU,
-                device=device,
-            )
-            # zero at the start: the untrained network is the plan
-            nn.init.zeros_(self.correction[-1].weight)
-            nn.init.zeros_(self.correction[-1].bias)
 
     def terminal_value(self, observation: torch.Tensor) -> torch.Tensor:
         """The learnt value ($) of each lattice charge at the horizon's end, ``(..., S)``."""
@@ -331,7 +306,7 @@ class PlanAfterstateQNet(AfterstateQNet):
 
     def state_values(self, observation: torch.Tensor) -> torch.Tensor:
         """The network's value ($, float64) of each lattice charge at the start of this hour,
-        ``(..., S)``: the best action's reward plus the plan's value after it (no correction).
+        ``(..., S)``: the best action's reward plus the plan's value after it.
 
         What the energy stored at that hour is worth to this network, for every charge at once
         (the prices do not depend on the charge): the target of the terminal value learnt for the
@@ -375,22 +350,3 @@ class PlanAfterstateQNet(AfterstateQNet):
         share = ((after - c0) / (c1 - c0)).clamp(0.0, 1.0)
         v0, v1 = value.gather(-1, left), value.gather(-1, right)
         return self.discount * torch.lerp(v0, v1, share)
-
-    def correction_value(self, observation: torch.Tensor, plan_q: torch.Tensor) -> torch.Tensor:
-        """``C(s, a)`` ($) for the three actions: ``m * A_a + s * B_a``, ``(..., 3)``.
-
-        ``A`` and ``B`` are the correction MLP's outputs on the observation and the plan's gap of
-        each action to its best action over the spread ``s`` (how sure the plan is; no gradient
-        flows into the plan through them); ``m`` and ``s`` ($/kWh) scale them like ``W``.
-        """
-        level = self.level_and_spread(observation)
-        spread = level[..., 1:].clamp(min=MIN_SPREAD)
-        gap = ((plan_q - plan_q.amax(-1, keepdim=True)) / spread).detach().clamp(-10.0, 10.0)
-        out = self.correction(torch.cat([observation, gap], dim=-1)).unflatten(-1, (2, 3))
-        return (out * level.unsqueeze(-1)).sum(-2)
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        plan_q = super().forward(observation)
-        if self.correction is None:
-            return plan_q
-        return plan_q + self.correction_value(observation, plan_q)

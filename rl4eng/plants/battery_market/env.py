@@ -91,7 +91,6 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.errors import ConfigError
 from rl4eng.plants.battery.env import CHARGE, DISCHARGE, HOLD, BatteryPhysics
-from rl4eng.plants.battery_market.afterstate import AfterstateQNet, PlanAfterstateQNet
 from rl4eng.plants.battery_market.forecast import (
     FORECAST_HOURS,
     MIN_SPREAD,
@@ -423,78 +422,6 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
                 _FORECASTERS.pop(next(iter(_FORECASTERS)))
             _FORECASTERS[key] = fit_ridge(train)
         return _FORECASTERS[key]
-
-    def afterstate_q_network(
-        self,
-        hidden: list[int],
-        *,
-        segments: int = 0,
-        plan: bool = False,
-        discount: float = 1.0,
-        correction: bool = False,
-        hours: int = 0,
-        device=None,
-    ) -> AfterstateQNet:
-        """DQN's ``algo.afterstate=true`` network on this observation (``reward=savings`` only:
-        the hour's reward must follow from what the observation shows).
-
-        ``plan`` (``algo.afterstate_plan=true``): :class:`PlanAfterstateQNet`, the exact DP over
-        the prices the observation holds for the next hours (``day_ahead``: the published 24 h;
-        ``past``: the ridge forecast of 23 h that ``mpc_forecast`` plans on, read from the
-        observation with ``forecast_features=true``, else computed from it) plus a
-        learnt terminal value over ``segments`` (0: 10) parts of the capacity, discounted by
-        ``discount`` (DQN's gamma) per hour; ``correction`` (``algo.afterstate_plan_correction
-        =true``): plus a learnt per-action correction of the plan, zero at the start; ``hours``
-        (``algo.afterstate_plan_hours``): plan over only the first ``hours`` of them (0: all).
-        """
-        if self.reward != "savings":
-            raise ValueError(
-                f"algo.afterstate=true computes the hour's savings from the observation, but "
-                f"env.reward={self.reward}: use env.reward=savings"
-            )
-        level = 1 + self.price_history + (DAY_AHEAD_HOURS if self.day_ahead else 0)
-        physics = {
-            "price_index": 0,
-            "level_index": level,
-            "charge_index": self.n_base_features,
-            "price_scale": PRICE_SCALE,
-            "capacity": self.capacity,
-            "charge_rate": self.charge_rate,
-            "efficiency": self.efficiency,
-            "base_load": self.base_load,
-            "export": self.export,
-            "wear_cost": self.wear_cost,
-            "device": device,
-        }
-        if not plan:
-            return AfterstateQNet(self.n_observations, hidden, segments=segments, **physics)
-        forecaster = None
-        if self.day_ahead:
-            ahead_index, ahead_hours = 1 + self.price_history, DAY_AHEAD_HOURS
-        elif self.forecast_features:
-            ahead_index, ahead_hours = self.n_base_features + 2, FORECAST_HOURS
-        else:  # the same forecast, computed from the observation by the network
-            ahead_index, ahead_hours, forecaster = 0, FORECAST_HOURS, self.train_forecaster()
-        if hours > ahead_hours:
-            raise ConfigError(
-                f"algo.afterstate_plan_hours={hours} is more than the {ahead_hours} hours ahead "
-                f"the observation holds (env.price_info={self.price_info}): give at most "
-                f"{ahead_hours}, or 0 for all"
-            )
-        ahead_hours = hours or ahead_hours
-        return PlanAfterstateQNet(
-            self.n_observations,
-            hidden,
-            ahead_index=ahead_index,
-            ahead_hours=ahead_hours,
-            left_index=self.n_base_features + 1,
-            episode_hours=self.hours,
-            segments=segments or 10,
-            discount=discount,
-            forecaster=forecaster,
-            correction=correction,
-            **physics,
-        )
 
     # ------------------------------------------------------------------ specs
     @property

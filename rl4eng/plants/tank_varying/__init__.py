@@ -20,6 +20,7 @@ from rl4eng.plants.tank import TankPlant
 from rl4eng.plants.tank.baselines import chapter_pid
 from rl4eng.plants.tank.mpc import tuned_mpc
 from rl4eng.plants.tank.tuning import tuned_pid
+from rl4eng.plants.tank_varying import models  # noqa: F401  (registers its actor)
 from rl4eng.plants.tank_varying.env import TRAINING_DISTRIBUTION, TankVaryingEnv
 from rl4eng.random_policy import RandomPolicy
 
