@@ -16,7 +16,7 @@ from torchrl.modules import MLP
 from torchrl.modules.models.models import DuelingMlpDQNet
 
 from rl4eng.errors import ConfigError
-from rl4eng.models import ActorCriticModel, QNetworkModel, register_model
+from rl4eng.models.base import ActorCriticModel, QNetworkModel, register_model
 
 if TYPE_CHECKING:
     from rl4eng.plants.env import EngineeringEnv
