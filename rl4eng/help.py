@@ -166,6 +166,26 @@ def _fields(
     return lines + nested
 
 
+def _model_fields(algo_cls: type, cfg: Any) -> list[str]:
+    """The help lines of the settings of the model ``algo.model`` names (none: no lines)."""
+    from omegaconf import OmegaConf
+
+    from rl4eng.models import MODELS
+
+    models = MODELS.get(getattr(algo_cls, "model_kind", ""), {})
+    model_cls = models.get(OmegaConf.select(cfg, "algo.model", default=None))
+    if model_cls is None or not dataclasses.fields(model_cls):
+        return []
+    # a setting the yaml files leave out has the dataclass default
+    given = OmegaConf.to_container(cfg.algo.get("model_kwargs") or {}, resolve=True)
+    settings = {"algo": {"model_kwargs": {**dataclasses.asdict(model_cls()), **given}}}
+    title = (inspect.getdoc(model_cls) or "").splitlines()[0]
+    head = ["", f"algo.model_kwargs.* (algo.model={model_cls.name}: {title})"]
+    return head + _fields(
+        "algo.model_kwargs.", model_cls, OmegaConf.create(settings), dataclass_docs(model_cls)
+    )
+
+
 def _compose(config_name: str, overrides: Sequence[str]):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -246,6 +266,7 @@ def help_text(config_name: str, overrides: Sequence[str] = ()) -> str:
         algo_cls = AGENTS[cfg.algo.name][1]
         out += ["", f"algo.* (algo={cfg.algo.name}: {inspect.getdoc(algo_cls).splitlines()[0]})"]
         out += _fields("algo.", algo_cls, cfg, dataclass_docs(algo_cls))
+        out += _model_fields(algo_cls, cfg)
     plant = PLANTS.get(env_name)
     if plant is not None:
         docs = docstring_args(plant.env_cls)

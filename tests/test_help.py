@@ -43,6 +43,18 @@ def test_help_follows_the_overrides(run_main, capsys):
     assert "env.capacity" not in out
 
 
+def test_help_lists_the_chosen_models_settings(run_main, capsys):
+    args = ["env=tank_varying", "algo=ppo", "--help"]
+    out = _help(run_main, capsys, train_cli.main, "rl4eng.train", args)
+    assert "algo.model_kwargs.* (algo.model=feedforward: PPO's actor as the observed" in out
+    assert "  algo.model_kwargs.feedback: str = corrective_gain\n      the feedback added" in out
+    args = ["env=battery_market", "algo=dqn", "algo.model=afterstate_plan", "--help"]
+    out = _help(run_main, capsys, train_cli.main, "rl4eng.train", args)
+    assert "  algo.model_kwargs.hours: int = 0\n      plan over this many" in out
+    out = _help(run_main, capsys, train_cli.main, "rl4eng.train", ["--help"])
+    assert "algo.model_kwargs.*" not in out  # the plain MLP has no settings
+
+
 def test_evaluate_help_lists_only_what_evaluate_composes(run_main, capsys):
     out = _help(run_main, capsys, ev_cli.main, "rl4eng.evaluate", ["--help"])
     assert "  env             " + ENV_CHOICES.replace("tank,", "tank*,") in out

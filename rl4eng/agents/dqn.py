@@ -17,7 +17,7 @@ per-feature scale of the observation, as PPO's).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
@@ -84,6 +84,8 @@ class DQNConfig(AlgoConfig):
     model: str = "mlp"
     #: the model's own settings (the fields of its dataclass; ``{}``: its defaults).
     model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    #: the kind of model ``model`` names (:data:`rl4eng.models.MODELS`).
+    model_kind: ClassVar[str] = QNetworkModel.kind
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -91,7 +93,7 @@ class DQNConfig(AlgoConfig):
 
     def network_model(self) -> QNetworkModel:
         """The model ``model`` names, with ``model_kwargs``."""
-        return get_model(QNetworkModel.kind, self.model, self.model_kwargs)
+        return get_model(self.model_kind, self.model, self.model_kwargs)
 
 
 class DQNAgent(Agent):

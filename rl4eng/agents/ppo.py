@@ -14,7 +14,7 @@ mode).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDictBase
@@ -62,6 +62,8 @@ class PPOConfig(AlgoConfig):
     model: str = "mlp"
     #: the model's own settings (the fields of its dataclass; ``{}``: its defaults).
     model_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    #: the kind of model ``model`` names (:data:`rl4eng.models.MODELS`).
+    model_kind: ClassVar[str] = ActorCriticModel.kind
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -69,7 +71,7 @@ class PPOConfig(AlgoConfig):
 
     def network_model(self) -> ActorCriticModel:
         """The model ``model`` names, with ``model_kwargs``."""
-        return get_model(ActorCriticModel.kind, self.model, self.model_kwargs)
+        return get_model(self.model_kind, self.model, self.model_kwargs)
 
 
 class PPOAgent(Agent):

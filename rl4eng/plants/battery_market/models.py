@@ -121,7 +121,7 @@ def _check_segments(segments: int) -> None:
 @register_model
 @dataclasses.dataclass
 class AfterstateModel(QNetworkModel):
-    """``Q = the hour's savings + a learnt value of the afterstate`` (:class:`AfterstateQNet`)."""
+    """The hour's savings plus a learnt value of the afterstate (:class:`AfterstateQNet`)."""
 
     name: ClassVar[str] = "afterstate"
     #: 0: the value of the state after the action is an MLP of it; K > 0: it is piecewise linear
@@ -140,9 +140,11 @@ class AfterstateModel(QNetworkModel):
 @register_model
 @dataclasses.dataclass
 class AfterstatePlanModel(QNetworkModel):
-    """``Q = the hour's savings + the exact DP over the prices ahead + a learnt terminal value``
-    (:class:`PlanAfterstateQNet`: an MPC whose terminal value DQN learns; discounted by
-    ``algo.gamma``)."""
+    """An MPC whose terminal value DQN learns (:class:`PlanAfterstateQNet`).
+
+    ``Q = the hour's savings + the exact DP over the prices ahead + a learnt terminal value``,
+    discounted by ``algo.gamma`` per hour.
+    """
 
     name: ClassVar[str] = "afterstate_plan"
     #: segments of the piecewise-linear terminal value over the capacity (0: 10).
