@@ -62,8 +62,6 @@ SETTING_RANGES = {
     **dict.fromkeys(("clip_epsilon", "target_update_interval", "lr", "lr_end"), "> 0"),
     **dict.fromkeys(("alpha", "alpha_end", "batch_size", "buffer_size"), "> 0"),
     **dict.fromkeys(("minibatch_size", "epochs", "updates_per_batch", "n_steps"), "> 0"),
-    "afterstate_segments": ">= 0",
-    **dict.fromkeys(("initial_action_std", "reward_scale"), "> 0"),
     **dict.fromkeys(
         ("entropy_coeff", "critic_coeff", "learning_starts", "epsilon_decay_frames"), ">= 0"
     ),

@@ -138,8 +138,9 @@ class EngineeringEnv(EnvBase):
     def steady_state_action_index(self) -> int | None:
         """Where in ``observation`` the env puts the action that holds the plant at its target.
 
-        The feedforward an agent's ``feedforward`` option adds its learnt feedback to (in the
-        action's units); ``None`` (this default): the env observes no such estimate.
+        The feedforward the ``feedforward`` model (``algo.model=feedforward``) adds its learnt
+        feedback to (in the action's units); ``None`` (this default): the env observes no such
+        estimate.
         """
         return None
 
