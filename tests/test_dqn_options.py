@@ -87,7 +87,11 @@ def test_afterstate_network_is_refused_where_the_plant_has_none():
         ("afterstate_plan", {"segments": -2}, "algo.model_kwargs.segments=-2 is invalid"),
         ("afterstate_plan", {"terminal_td": "often"}, "algo.model_kwargs.terminal_td of"),
         ("mlp", {"hours": 1}, "it has no settings"),
-        ("resnet", {}, "algo.model=resnet is not a q_network model: choose one of afterstate"),
+        (
+            "resnet",
+            {},
+            "algo.model=resnet is not one of the q_network models: choose one of afterstate",
+        ),
     ],
 )
 def test_a_model_or_setting_it_does_not_have_is_refused_with_the_config(model, settings, named):

@@ -80,7 +80,9 @@ def test_a_model_registered_from_outside_is_the_network_dqn_and_ppo_learn_with(o
     with pytest.raises(ConfigError, match="its settings are bias"):
         DQNConfig(model="test_linear", model_kwargs={"weight": 1.0})
     # the kinds are apart: a Q-network is no actor-critic
-    with pytest.raises(ConfigError, match="algo.model=test_linear is not a actor_critic model"):
+    with pytest.raises(
+        ConfigError, match="algo.model=test_linear is not one of the actor_critic models"
+    ):
         PPOConfig(model="test_linear")
     ppo = make_agent("ppo", env, PPOConfig(model="test_zero_critic"))
     assert isinstance(ppo.critic.module, nn.Linear)

@@ -331,7 +331,10 @@ def in_process_cli(run_main):
             ["env=tank_varying", "algo=ppo", "env.observer=false"],
             "or algo.model=mlp",
         ),
-        (["env=battery", "algo=dqn", "algo.model=resnet"], "algo.model=resnet is not a"),
+        (
+            ["env=battery", "algo=dqn", "algo.model=resnet"],
+            "algo.model=resnet is not one of the q_network models",
+        ),
         (
             ["env=battery_market", "algo=dqn", "+algo.model_kwargs.hourz=3"],
             "algo.model_kwargs.hourz is not a setting of algo.model=afterstate",

@@ -137,7 +137,8 @@ def get_model(kind: str, name: str, settings: Mapping[str, Any] | None = None) -
     models = MODELS[kind]
     if name not in models:
         raise ConfigError(
-            f"algo.model={name} is not a {kind} model: choose one of {', '.join(sorted(models))}"
+            f"algo.model={name} is not one of the {kind} models: choose one of "
+            f"{', '.join(sorted(models))}"
         )
     cls = models[name]
     settings = dict(settings or {})
