@@ -371,6 +371,12 @@ def test_an_observation_scale_of_the_wrong_length_is_a_config_error(algo):
 
 
 # ------------------------------------------------------------------ PPO's feedforward actor
+def _free_feedback():
+    from rl4eng.agents.ppo import PPOConfig
+
+    return PPOConfig(model="feedforward", model_kwargs={"feedback": "free"})
+
+
 def test_the_tank_says_where_its_steady_state_inflow_is_only_with_the_observer():
     env = TankVaryingEnv(batch_size=3, seed=2, observer=True)
     index = env.steady_state_action_index
@@ -392,7 +398,7 @@ def test_ppos_feedforward_actor_acts_the_feedforward_when_its_feedback_is_zero()
     env = TankVaryingEnv(batch_size=6, seed=5, observer=True)
     plain = make_agent("ppo", env, PPOConfig())
     assert not any("low" in key for key in plain.state_dict())  # off: the network unchanged
-    agent = make_agent("ppo", env, PPOConfig(feedforward=True))
+    agent = make_agent("ppo", env, _free_feedback())
     network = agent.eval_policy.module[0].module.params[0][1]  # the MLP after the scale
     with torch.no_grad():
         network[-1].weight.zero_()
@@ -425,26 +431,8 @@ def test_ppos_feedforward_without_a_steady_state_feature_is_a_config_error(env_k
     from rl4eng.errors import ConfigError
 
     env = TankVaryingEnv(batch_size=2, seed=0, **env_kwargs)
-    with pytest.raises(ConfigError, match="algo.feedforward=true needs an env that observes"):
-        make_agent("ppo", env, PPOConfig(feedforward=True))
-
-
-@pytest.mark.parametrize("state_independent", [False, True])
-def test_ppos_initial_action_std_is_the_std_at_a_zero_network_output(state_independent):
-    from rl4eng.agents import make_agent
-    from rl4eng.agents.ppo import PPOConfig
-
-    env = TankVaryingEnv(batch_size=3, seed=1, observer=True)
-    cfg = PPOConfig(initial_action_std=0.3, state_independent_std=state_independent)
-    agent = make_agent("ppo", env, cfg)
-    network = agent.eval_policy.module[0].module[0][1]  # the MLP after the scale
-    with torch.no_grad():
-        network[-1].weight.zero_()
-        network[-1].bias.zero_()
-        std = agent.eval_policy.module[0](env.reset())["scale"]
-    torch.testing.assert_close(std, torch.full((3, 1), 0.3))
-    learnt = [key for key in agent.state_dict() if "state_independent_scale" in key]
-    assert bool(learnt) == state_independent
+    with pytest.raises(ConfigError, match="algo.model=feedforward needs an env that observes"):
+        make_agent("ppo", env, PPOConfig(model="feedforward"))
 
 
 def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_its_weights():
@@ -458,7 +446,8 @@ def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_
     error = env.tracking_error_index
     level, _ = env.observer_state.unbind(-1)
     torch.testing.assert_close(td["observation"][..., error], level - td["setpoint"][..., 0])
-    agent = make_agent("ppo", env, PPOConfig(feedforward=True, error_gain_feedback=True))
+    cfg = PPOConfig(model="feedforward", model_kwargs={"feedback": "error_gain"})
+    agent = make_agent("ppo", env, cfg)
     feedforward = torch.tensor([0.2, 0.7, 1.0, 1.3, 1.8])
     td["observation"][:, env.steady_state_action_index] = feedforward
     td["observation"][:, error] = 0.0  # at the setpoint: no feedback, the untrained weights
@@ -471,14 +460,21 @@ def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_
     assert TankVaryingEnv(batch_size=2, seed=0).tracking_error_index is None
 
 
-def test_ppos_error_gain_feedback_needs_the_feedforward():
+def test_ppos_gain_feedback_needs_an_observed_tracking_error_and_a_known_feedback(monkeypatch):
     from rl4eng.agents import make_agent
     from rl4eng.agents.ppo import PPOConfig
     from rl4eng.errors import ConfigError
 
+    with pytest.raises(ConfigError, match="feedback='integral' is invalid: it must be one of"):
+        PPOConfig(model="feedforward", model_kwargs={"feedback": "integral"})
+    # an env that observes its steady-state action but not its tracking error
+    monkeypatch.setattr(TankVaryingEnv, "tracking_error_index", property(lambda self: None))
     env = TankVaryingEnv(batch_size=2, seed=0, observer=True)
-    with pytest.raises(ConfigError, match="algo.error_gain_feedback=true needs algo.feedforward"):
-        make_agent("ppo", env, PPOConfig(error_gain_feedback=True))
+    with pytest.raises(ConfigError, match="feedback=error_gain needs an env that observes its"):
+        make_agent(
+            "ppo", env, PPOConfig(model="feedforward", model_kwargs={"feedback": "error_gain"})
+        )
+    make_agent("ppo", env, _free_feedback())  # the free feedback needs no error
 
 
 def test_ppos_corrective_gain_acts_against_the_error_whatever_its_weights():
@@ -490,7 +486,7 @@ def test_ppos_corrective_gain_acts_against_the_error_whatever_its_weights():
     env = TankVaryingEnv(batch_size=6, seed=4, observer=True)
     td = env.reset()
     error = env.tracking_error_index
-    cfg = PPOConfig(feedforward=True, error_gain_feedback=True, corrective_gain=True)
+    cfg = PPOConfig(model="feedforward", model_kwargs={"feedback": "corrective_gain"})
     torch.manual_seed(3)
     agent = make_agent("ppo", env, cfg)
     with torch.no_grad():  # large random weights: a free gain would take either sign
@@ -505,16 +501,6 @@ def test_ppos_corrective_gain_acts_against_the_error_whatever_its_weights():
         at_setpoint = agent.eval_policy(td.clone())["action"].squeeze(-1)
     assert (action[errors < 0] >= 1.0).all() and (action[errors > 0] <= 1.0).all()
     torch.testing.assert_close(at_setpoint, torch.ones(6))
-
-
-def test_ppos_corrective_gain_needs_the_error_gain_feedback():
-    from rl4eng.agents import make_agent
-    from rl4eng.agents.ppo import PPOConfig
-    from rl4eng.errors import ConfigError
-
-    env = TankVaryingEnv(batch_size=2, seed=0, observer=True)
-    with pytest.raises(ConfigError, match="algo.corrective_gain=true constrains the error gain"):
-        make_agent("ppo", env, PPOConfig(feedforward=True, corrective_gain=True))
 
 
 def test_ppos_reward_scale_feeds_gae_a_scaled_copy_and_leaves_the_rewards_alone():
@@ -540,7 +526,9 @@ def test_ppos_feedforward_agent_restored_from_its_state_learns_exactly_as_the_or
     from rl4eng.agents.ppo import PPOConfig
 
     env = TankVaryingEnv(batch_size=4, seed=9, observer=True)
-    cfg = PPOConfig(feedforward=True, error_gain_feedback=True, epochs=2, minibatch_size=8)
+    cfg = PPOConfig(
+        model="feedforward", model_kwargs={"feedback": "error_gain"}, epochs=2, minibatch_size=8
+    )
     torch.manual_seed(0)
     original = make_agent("ppo", env, cfg)
     with torch.no_grad():
