@@ -23,6 +23,7 @@ import inspect
 import json
 import re
 import textwrap
+import types
 import typing
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -103,7 +104,7 @@ def _type_name(annotation: Any) -> str:
     if isinstance(annotation, str):
         return annotation
     origin = typing.get_origin(annotation)
-    if origin is typing.Union:
+    if origin is typing.Union or origin is types.UnionType:  # Optional[X] and X | None
         inner = [a for a in typing.get_args(annotation) if a is not type(None)]
         return f"{_type_name(inner[0])} | None"
     if origin is not None:

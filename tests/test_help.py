@@ -29,7 +29,11 @@ def test_train_help_lists_groups_choices_and_documented_fields(run_main, capsys)
     assert "+search" in out and "conf/env_algo/battery_dqn.yaml" in out
     # key: type = value (the composed one, with the dataclass default where they differ), doc
     assert "  seed: int = 0\n      seed of everything random in training" in out
-    assert "  algo.total_frames: int = 400000   (dataclass default: 100000)" in out
+    assert "  algo.learning_starts: int = 5000\n" in out  # conf/env_algo/battery_dqn.yaml
+    assert "  algo.lr_end: float = 0.0001\n" in out
+    assert "  algo.num_envs: int = 256\n" in out
+    # a yaml value beside its dataclass default; a setting derived from the plant when null
+    assert "  algo.eval_interval: int | None = 50000   (dataclass default: null)" in out
     assert "  algo.lr: float = 0.001\n      Adam learning rate at the start" in out
     assert "  eval.policy_view: bool = false" in out
     assert "  env.capacity: float = 10.0\n      battery capacity in kWh (> 0)." in out
@@ -38,7 +42,7 @@ def test_train_help_lists_groups_choices_and_documented_fields(run_main, capsys)
 def test_help_follows_the_overrides(run_main, capsys):
     out = _help(run_main, capsys, train_cli.main, "rl4eng.train", ["env=tank", "algo=ppo", "-h"])
     assert "  env             " + ENV_CHOICES.replace("tank,", "tank*,") in out
-    assert "  algo.eval_interval: int = 51200" in out  # conf/env_algo/tank_ppo.yaml
+    assert "  algo.eval_interval: int | None = 51200" in out  # conf/env_algo/tank_ppo.yaml
     assert "  env.setpoint: float = 5.0\n      target level in m" in out
     assert "env.capacity" not in out
 

@@ -74,7 +74,8 @@ def test_a_model_registered_from_outside_is_the_network_dqn_and_ppo_learn_with(o
     env = BatteryEnv(batch_size=4, seed=0)
     cfg = DQNConfig(model="test_linear", model_kwargs={"bias": 2.5}, buffer_size=16)
     agent = make_agent("dqn", env, cfg)
-    assert isinstance(agent.eval_policy.module[0].module, nn.Linear)
+    # behind the observation's calibrated standardisation (rl4eng/agents/normalize.py)
+    assert isinstance(agent.eval_policy.module[0].module[-1], nn.Linear)
     values = agent.eval_policy(env.reset())["action_value"]
     torch.testing.assert_close(values, torch.full((4, 3), 2.5))
     with pytest.raises(ConfigError, match="its settings are bias"):
@@ -85,7 +86,7 @@ def test_a_model_registered_from_outside_is_the_network_dqn_and_ppo_learn_with(o
     ):
         PPOConfig(model="test_linear")
     ppo = make_agent("ppo", env, PPOConfig(model="test_zero_critic"))
-    assert isinstance(ppo.critic.module, nn.Linear)
+    assert isinstance(ppo.critic.module[-1], nn.Linear)
     assert ppo.critic(env.reset())["state_value"].abs().max() == 0
 
 
@@ -136,7 +137,15 @@ def test_a_models_settings_are_typed_and_checked_with_the_config():
 )
 def test_old_network_flags_become_the_model_they_chose(old, model, settings):
     new = upgrade_algo_config({"name": "dqn", "gamma": 0.9, **old})
-    assert new == {"name": "dqn", "gamma": 0.9, "model": model, "model_kwargs": settings}
+    # and what 0.1.0 did where today's defaults calibrate: no standardisation, no reward scale
+    assert new == {
+        "name": "dqn",
+        "gamma": 0.9,
+        "model": model,
+        "model_kwargs": settings,
+        "obs_norm": False,
+        "reward_scale": 1.0,
+    }
     assert upgrade_algo_config(new) is new  # today's config is left as it is
 
 
@@ -198,7 +207,10 @@ def test_a_checkpoint_of_rl4eng_0_1_0_loads_into_the_model_its_flags_chose(
 ):
     algo_name = "dqn" if "afterstate" in flags else "ppo"
     schema = DQNConfig if algo_name == "dqn" else PPOConfig
-    cfg = schema(hidden=[8], model=model, model_kwargs=settings, num_envs=2)
+    # as 0.1.0 trained: the observation and rewards in the plant's units
+    cfg = schema(
+        hidden=[8], model=model, model_kwargs=settings, num_envs=2, obs_norm=False, reward_scale=1.0
+    )
     env = build_env(env_cfg, batch_size=2, seed=0)
     torch.manual_seed(0)
     trained = make_agent(algo_name, env, cfg)

@@ -85,8 +85,9 @@ class PPOConfig(AlgoConfig):
     #: mean, the evaluation's action) the plant clips to its bounds, as Stable-Baselines3's PPO
     #: does, so a saturating optimum (full power until the setpoint) is one the mean can reach;
     #: ``"tanh_normal"``, a Gaussian squashed onto the bounds (TorchRL's ``TanhNormal``), which
-    #: reaches a bound only as its location goes to infinity.
-    action_distribution: str = setting("normal", choices=("normal", "tanh_normal"))
+    #: reaches a bound only as its location goes to infinity. ``None``: the model's first
+    #: choice (``normal`` for ``mlp``).
+    action_distribution: str | None = setting(None, choices=("normal", "tanh_normal"))
     #: the actor and critic: an ``actor_critic`` model of :mod:`rl4eng.models` (``mlp``, or a
     #: plant's own, e.g. the varying tank's ``feedforward`` actor).
     model: str = "mlp"
@@ -100,10 +101,13 @@ class PPOConfig(AlgoConfig):
         self.network_model()  # an unknown model or setting is refused with the config
 
     def resolved(self, env: EngineeringEnv) -> PPOConfig:
-        """The batch shape, evaluation interval and minibatch derived where left ``None``."""
+        """The batch shape, evaluation interval, minibatch and distribution where left ``None``."""
         cfg = super().resolved(env)
         if cfg.minibatch_size is None:
             cfg = dataclasses.replace(cfg, minibatch_size=max(64, cfg.frames_per_batch // 8))
+        if cfg.action_distribution is None:
+            distribution = cfg.network_model().action_distributions[0]
+            cfg = dataclasses.replace(cfg, action_distribution=distribution)
         return cfg
 
     def network_model(self) -> ActorCriticModel:

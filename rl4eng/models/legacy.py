@@ -26,6 +26,8 @@ _REMOVED = {
     "state_independent_std": False,
     "reward_scale": 1.0,
 }
+# (``obs_norm`` and ``reward_scale`` are options again, with other meanings: the calibrated
+# defaults of rl4eng/agents/normalize.py; 0.1.0's ``obs_norm=true`` standardised otherwise.)
 #: the flags that chose a network, now ``algo.model`` and ``algo.model_kwargs``.
 _FLAGS = (
     "dueling",
@@ -78,4 +80,9 @@ def upgrade_algo_config(algo: dict[str, Any], *, source: str = "the checkpoint")
             feedback = "corrective_gain" if old.get("corrective_gain") else "error_gain"
         model, settings = "feedforward", {"feedback": feedback}
     new["model"], new["model_kwargs"] = model, settings
+    # What 0.1.0 did where today's defaults calibrate to the plant: the observation and the
+    # rewards in the plant's units, and PPO's squashed Gaussian.
+    new.update(obs_norm=False, reward_scale=float(old.get("reward_scale", 1.0)))
+    if new.get("name") == "ppo":
+        new["action_distribution"] = "tanh_normal"
     return new
