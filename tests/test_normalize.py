@@ -95,5 +95,11 @@ def test_the_batch_shape_is_derived_from_the_episode_where_left_to_the_plant():
     assert tank.eval_interval == 409_600 // 8
     battery = PPOConfig().resolved(BatteryEnv(batch_size=1))  # 24 steps
     assert (battery.steps_per_batch, battery.num_envs) == (24, 512)
-    given = PPOConfig(num_envs=16, steps_per_batch=3, minibatch_size=4, eval_interval=7)
+    given = PPOConfig(
+        num_envs=16,
+        steps_per_batch=3,
+        minibatch_size=4,
+        eval_interval=7,
+        action_distribution="normal",
+    )
     assert given.resolved(BatteryEnv(batch_size=1)) == given

@@ -50,7 +50,7 @@ def test_a_plants_config_dir_is_on_the_search_path_without_hydra_searchpath(shel
     text = help_text("config", ["env=shelf", "algo=ppo"])
     own = shelf.ShelfPlant.config_dir / "env_algo" / "shelf_ppo.yaml"
     assert f"tuned settings apply by themselves: {own.resolve()}" in text
-    assert "algo.steps_per_batch: int = 16" in text  # the plant's file applied
+    assert "algo.steps_per_batch: int | None = 16" in text  # the plant's file applied
 
 
 def test_constructor_docs_written_in_init_reach_help(shelf):
