@@ -36,7 +36,7 @@ from rl4eng.agents.base import (
     set_learning_rate,
     setting,
 )
-from rl4eng.agents.normalize import NormalisedObservation, calibrate, reward_scaling
+from rl4eng.agents.normalize import NormalisedObservation, plant_scales
 from rl4eng.models import QNetworkModel, get_model
 from rl4eng.plants.env import EngineeringEnv
 
@@ -136,17 +136,13 @@ class DQNAgent(Agent):
         spec = env.action_spec_unbatched.to(self.device)
         model = cfg.network_model()
         network = model.build(env, cfg, device=self.device)
-        # Calibrated once from the plant (rl4eng/agents/normalize.py) where the config leaves
-        # the observation's scale or the reward's to it; a model that reads the observation in
-        # its physical units (the afterstate networks) is never given a standardised one.
-        normalise = cfg.obs_norm and not cfg.obs_scale and model.scaled_observation
-        calibration = None
-        if normalise or cfg.reward_scale is None:
-            calibration = calibrate(env, gamma=cfg.gamma)
-        if normalise:
+        # Calibrated once from the plant where the config leaves the observation's scale or the
+        # reward's to it (a model that reads physical units, the afterstate's, is never scaled).
+        calibration, self.reward_scaling = plant_scales(
+            env, cfg, scaled_observation=model.scaled_observation
+        )
+        if calibration is not None:
             network = torch.nn.Sequential(NormalisedObservation(calibration), network)
-        reward_scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
-        self.reward_scaling = reward_scaling(reward_scale) if reward_scale != 1.0 else None
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )
@@ -167,13 +163,9 @@ class DQNAgent(Agent):
             self._stored_keys.append("steps_to_next_obs")
         if cfg.target_update == "soft":
             self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
-        elif cfg.target_update == "hard":
+        else:  # "hard" (the setting's choices)
             self.target_updater = HardUpdate(
                 self.loss, value_network_update_interval=cfg.target_update_interval
-            )
-        else:
-            raise ValueError(
-                f"algo.target_update={cfg.target_update!r} is invalid: choose 'soft' or 'hard'"
             )
         self.optimizer = make_adam(self.loss.parameters(), cfg.lr)
         self.replay_buffer = TensorDictReplayBuffer(
@@ -189,11 +181,8 @@ class DQNAgent(Agent):
         self._register_load_state_dict_pre_hook(_drop_alias_keys)
 
     def remember(self, batch: TensorDictBase) -> None:
-        """Store the batch's transitions, only the entries ``DQNLoss`` reads.
-
-        6 of the collector's 26 entries on the battery: the buffer is 4x smaller and a draw of
-        4096 transitions gathers 4x less (1.4 s of 15.6 s training with every entry stored).
-        """
+        """Store the batch's transitions, only the entries ``DQNLoss`` reads (a smaller buffer
+        and faster draws: docs/experiments/2026-12-performance.md)."""
         if self.auxiliary is not None:
             self.auxiliary.remember(batch)
         if self.multi_step is not None:

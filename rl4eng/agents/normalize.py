@@ -21,6 +21,10 @@ The calibration runs on a copy of the training env (:meth:`EngineeringEnv.with_b
 seed) with the project's :class:`~rl4eng.random_policy.RandomPolicy` (its own generator): the
 training env and the global random state are untouched, the same plant always gives the same
 statistics, and the statistics are buffers of the agent's modules, so they are checkpointed.
+
+The action side: :class:`InActionUnits` reads a Gaussian policy's network output in half-ranges
+of the action around its centre, so a zero output acts mid-range with a spread of half the range
+in any units.
 """
 
 from __future__ import annotations
@@ -36,7 +40,14 @@ from torchrl.envs.utils import step_mdp
 from rl4eng.plants.env import EngineeringEnv
 from rl4eng.random_policy import RandomPolicy
 
-__all__ = ["Calibration", "NormalisedObservation", "calibrate", "reward_scaling"]
+__all__ = [
+    "Calibration",
+    "InActionUnits",
+    "NormalisedObservation",
+    "calibrate",
+    "plant_scales",
+    "reward_scaling",
+]
 
 #: a standard deviation below this fraction of a feature's magnitude (+1) counts as constant.
 _CONSTANT = 1e-6
@@ -134,6 +145,24 @@ class NormalisedObservation(nn.Module):
         return self.norm._apply_transform(x)
 
 
+def plant_scales(
+    env: EngineeringEnv, cfg, *, scaled_observation: bool = True
+) -> tuple[Calibration | None, RewardScaling | None]:
+    """What an agent's config ``cfg`` leaves to the plant: ``(observation, reward scaling)``.
+
+    The calibration whose observation statistics the networks read (``None``: ``cfg.obs_scale``
+    is given, ``cfg.obs_norm`` is off, or the model reads physical units,
+    ``scaled_observation=False``), and the ``RewardScaling`` of the learning signal (``None``:
+    a factor of 1). ``cfg.reward_scale=None`` takes the calibrated factor.
+    """
+    normalise = cfg.obs_norm and not cfg.obs_scale and scaled_observation
+    calibration = None
+    if normalise or cfg.reward_scale is None:
+        calibration = calibrate(env, gamma=cfg.gamma)
+    scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
+    return (calibration if normalise else None), (reward_scaling(scale) if scale != 1.0 else None)
+
+
 def reward_scaling(scale: float) -> RewardScaling:
     """TorchRL's ``RewardScaling`` writing ``("next", "scaled_reward") = scale * reward``."""
     return RewardScaling(
@@ -142,3 +171,23 @@ def reward_scaling(scale: float) -> RewardScaling:
         in_keys=[("next", "reward")],
         out_keys=[("next", "scaled_reward")],
     )
+
+
+class InActionUnits(nn.Module):
+    """A Gaussian's ``(loc, scale)`` from the network's, read in half-ranges of the action.
+
+    ``loc = centre + half_range * loc_net`` and ``scale = half_range * scale_net``: a zero network
+    output acts the middle of the bounds with a spread of half the range, whatever the units
+    (kW, K, m^3/s), as a policy on actions normalised to ``[-1, 1]`` does.
+    """
+
+    def __init__(self, params: nn.Module, low: torch.Tensor, high: torch.Tensor) -> None:
+        super().__init__()
+        self.params = params
+        low, high = torch.as_tensor(low).float(), torch.as_tensor(high).float()
+        self.register_buffer("centre", (high + low) / 2)
+        self.register_buffer("half_range", (high - low) / 2)
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, scale = self.params(observation)
+        return self.centre + self.half_range * loc, self.half_range * scale

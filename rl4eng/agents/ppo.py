@@ -28,7 +28,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from rl4eng.agents.base import Agent, AlgoConfig, make_adam, set_learning_rate, setting
-from rl4eng.agents.normalize import NormalisedObservation, calibrate, reward_scaling
+from rl4eng.agents.normalize import InActionUnits, NormalisedObservation, plant_scales
 from rl4eng.errors import ConfigError
 from rl4eng.models import ActorCriticModel, get_model
 from rl4eng.plants.env import EngineeringEnv
@@ -115,26 +115,6 @@ class PPOConfig(AlgoConfig):
         return get_model(self.model_kind, self.model, self.model_kwargs)
 
 
-class InActionUnits(nn.Module):
-    """A Gaussian's ``(loc, scale)`` from the network's, read in half-ranges of the action.
-
-    ``loc = centre + half_range * loc_net`` and ``scale = half_range * scale_net``: a zero network
-    output acts the middle of the bounds with a spread of half the range, whatever the units
-    (kW, K, m^3/s), as a policy on actions normalised to ``[-1, 1]`` does.
-    """
-
-    def __init__(self, params: nn.Module, low: torch.Tensor, high: torch.Tensor) -> None:
-        super().__init__()
-        self.params = params
-        low, high = torch.as_tensor(low).float(), torch.as_tensor(high).float()
-        self.register_buffer("centre", (high + low) / 2)
-        self.register_buffer("half_range", (high - low) / 2)
-
-    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc, scale = self.params(observation)
-        return self.centre + self.half_range * loc, self.half_range * scale
-
-
 class PPOAgent(Agent):
     """PPO on the env's ``observation`` (see the module docstring)."""
 
@@ -152,18 +132,14 @@ class PPOAgent(Agent):
                 f"{' or '.join(model.action_distributions)}: add "
                 f"algo.action_distribution={model.action_distributions[0]}"
             )
-        # Calibrated once from the plant (rl4eng/agents/normalize.py) where the config leaves
-        # the observation's scale or the reward's to it; a model that reads the observation in
-        # its physical units (a plant's own) is never given a standardised one.
-        normalise = cfg.obs_norm and not cfg.obs_scale and model.scaled_observation
-        calibration = (
-            calibrate(env, gamma=cfg.gamma) if normalise or cfg.reward_scale is None else None
+        # Calibrated once from the plant where the config leaves the observation's scale or the
+        # reward's to it (a model that reads physical units, a plant's own, is never scaled).
+        calibration, self.reward_scaling = plant_scales(
+            env, cfg, scaled_observation=model.scaled_observation
         )
-        reward_scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
-        self.reward_scaling = reward_scaling(reward_scale) if reward_scale != 1.0 else None
 
         def standardised(network: nn.Module) -> nn.Module:
-            if not normalise:
+            if calibration is None:
                 return network
             return nn.Sequential(NormalisedObservation(calibration).to(self.device), network)
 
