@@ -245,8 +245,10 @@ def validate_config(cfg: Any, schema: type = TrainConfig) -> None:
 
     ``cfg`` (composed by Hydra, or a checkpoint's saved config: plain data) is built as
     ``schema``, with its algorithm's dataclass as ``algo``: each dataclass checks its own fields
-    in ``__post_init__`` (:class:`rl4eng.agents.AlgoConfig` checks the algorithm's). Keys the
-    schema does not have are left alone.
+    in ``__post_init__`` (:class:`rl4eng.agents.AlgoConfig` checks the algorithm's), and the
+    algorithm's settings that contradict each other are refused
+    (:meth:`~rl4eng.agents.AlgoConfig.check_together`). Keys the schema does not have are left
+    alone.
     """
     from rl4eng.agents import AGENTS
 
@@ -257,7 +259,9 @@ def validate_config(cfg: Any, schema: type = TrainConfig) -> None:
     if "algo" in names:
         algo_schema = OmegaConf.structured(AGENTS[cfg.algo.name][1])
         node.algo = OmegaConf.merge(algo_schema, cfg.algo)
-    OmegaConf.to_object(node)
+    checked = OmegaConf.to_object(node)
+    if "algo" in names:
+        checked.algo.check_together()  # settings that contradict each other
 
 
 @functools.cache

@@ -113,6 +113,17 @@ class AlgoConfig:
         """Frames in one collected batch."""
         return self.num_envs * self.steps_per_batch
 
+    def check_together(self) -> None:
+        """Refuse settings that contradict each other (``batch_size`` above ``buffer_size``).
+
+        Each field's own range is checked by ``__post_init__``; pairs are checked here, by the
+        commands' config check (:func:`rl4eng.config.validate_config`), so that code may build
+        a config one field at a time (``DQNConfig(buffer_size=100)`` for a small test agent).
+
+        Raises:
+            ConfigError: the one line naming both settings and the fix.
+        """
+
 
 def linear_schedule(start: float, end: float, duration: int, frames: int) -> float:
     """Linear interpolation from ``start`` to ``end`` over ``duration`` frames, then constant."""

@@ -132,6 +132,16 @@ class DQNConfig(AlgoConfig):
                 "(all the hours the observation holds) or a positive number of hours"
             )
 
+    def check_together(self) -> None:
+        """A gradient step's minibatch is drawn from the replay buffer: it cannot be larger."""
+        super().check_together()
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(
+                f"algo.batch_size={self.batch_size} is more than the replay buffer holds "
+                f"(algo.buffer_size={self.buffer_size} transitions): give algo.buffer_size >= "
+                f"{self.batch_size}, or a smaller algo.batch_size"
+            )
+
 
 class DQNAgent(Agent):
     """DQN on the env's ``observation`` (see the module docstring)."""

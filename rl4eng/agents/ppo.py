@@ -54,8 +54,9 @@ class PPOConfig(AlgoConfig):
     lr_end: float = 3e-4
     #: passes over each collected batch.
     epochs: int = 10
-    #: transitions per minibatch.
-    minibatch_size: int = 1024
+    #: transitions per minibatch, at most the frames of one collected batch (the default: the
+    #: default batch of 64 plants x 1 step, as a whole).
+    minibatch_size: int = 64
     #: PPO clipping range of the probability ratio.
     clip_epsilon: float = 0.2
     #: GAE lambda.
@@ -98,6 +99,17 @@ class PPOConfig(AlgoConfig):
         if self.obs_norm and self.obs_scale:
             raise ConfigError(
                 "algo.obs_norm=true replaces algo.obs_scale: give algo.obs_scale=[] with it"
+            )
+
+    def check_together(self) -> None:
+        """A minibatch is a slice of one collected batch: it cannot be larger."""
+        super().check_together()
+        if self.minibatch_size > self.frames_per_batch:
+            raise ConfigError(
+                f"algo.minibatch_size={self.minibatch_size} is more than the "
+                f"{self.frames_per_batch} frames of one collected batch (algo.num_envs="
+                f"{self.num_envs} x algo.steps_per_batch={self.steps_per_batch}): give "
+                f"algo.minibatch_size <= {self.frames_per_batch}, or collect more per batch"
             )
 
 
