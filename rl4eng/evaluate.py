@@ -693,10 +693,15 @@ def validate(cfg) -> None:
 def prepare_checkpoint(args: list[str]) -> list[str]:
     """``rl4eng.evaluate checkpoint=PATH``: the command line Hydra runs.
 
-    The plant is the checkpoint's: ``env=`` is added (``env.<param>=...`` overrides then compose
+    A ``hydra.run.dir`` that holds a run is refused (the evaluation would overwrite its
+    ``results.json`` and ``comparison.md``). The plant is the checkpoint's: ``env=`` is added (``env.<param>=...`` overrides then compose
     against that plant), and must name it if given. The run folder is named after the agent's
     plant and algorithm, ``outputs/evaluate/<env>_<algo>/<date>_<time>``, unless given.
     """
+    from rl4eng.folders import refuse_a_used_folder
+
+    # A folder holding a run (or another evaluation) is refused: its results would be replaced.
+    refuse_a_used_folder(args, command="evaluate")
     overrides = [a for a in args if not a.startswith("-") and "=" in a]
 
     def values(key: str) -> list[str]:
@@ -802,11 +807,22 @@ def main() -> None:
 
 
 def _evaluate_job(cfg) -> float | None:
-    from omegaconf import OmegaConf
+    import contextlib
 
     from rl4eng.cli import run_dir
+    from rl4eng.folders import FolderClaim, claim_folder
 
     out_dir = run_dir()
+    with contextlib.ExitStack() as stack:
+        # The folder is this evaluation's alone: never a run's (checked again under the lock:
+        # the command line may not name it in advance), never written by two processes.
+        claim_folder(out_dir, stack, FolderClaim(), resuming=False, command="evaluate")
+        return _evaluate(cfg, out_dir)
+
+
+def _evaluate(cfg, out_dir: Path) -> float | None:
+    from omegaconf import OmegaConf
+
     torch.set_num_threads(cfg.threads)
     if cfg.get("conditions") is not None:
         results = evaluate_conditions(cfg, out_dir)

@@ -63,11 +63,22 @@ def _folder_key() -> str:
     return "hydra.sweep.dir" if multirun else "hydra.run.dir"
 
 
-def used_folder_error(folder: Path, key: str = "hydra.run.dir") -> ConfigError | None:
-    """The error for a fresh run into ``folder`` when it holds another run's files (else None)."""
+def used_folder_error(
+    folder: Path, key: str = "hydra.run.dir", *, command: str = "train"
+) -> ConfigError | None:
+    """The error for a fresh run into ``folder`` when it holds another run's files (else None).
+
+    ``command`` is the one refused: ``train`` (a new run would mix with the old one) or
+    ``evaluate`` (its results.json and comparison.md would replace the run's).
+    """
     found = [name for name in RUN_FILES if (folder / name).exists()]
     if not found:
         return None
+    if command == "evaluate":
+        return ConfigError(
+            f"{key}={folder} holds a run ({', '.join(found)}); an evaluation would overwrite its "
+            f"results: give a fresh {key} (drop it: evaluate makes one under outputs/evaluate/)"
+        )
     if (folder / CHECKPOINT_NAME).is_file():
         ways = (
             f"continue that run with `python -m rl4eng.train resume={folder}`, or give a fresh "
@@ -101,17 +112,23 @@ def check_not_in_use(out_dir: Path) -> None:
 
 
 def claim_folder(
-    out_dir: Path, stack: contextlib.ExitStack, folder: FolderClaim, *, resuming: bool
+    out_dir: Path,
+    stack: contextlib.ExitStack,
+    folder: FolderClaim,
+    *,
+    resuming: bool,
+    command: str = "train",
 ) -> None:
     """Lock ``out_dir`` for this process (until ``stack`` closes); a fresh run wants it unused.
 
-    Taking the lock changes nothing in the folder.
+    Taking the lock changes nothing in the folder. ``command`` names the command claiming it
+    (:func:`used_folder_error`).
 
     Raises:
         ConfigError: another process holds the lock (two runs writing one folder), or a fresh
             run's folder holds another run's files.
     """
-    error = None if resuming else used_folder_error(out_dir, _folder_key())
+    error = None if resuming else used_folder_error(out_dir, _folder_key(), command=command)
     if error is None:
         lock = open(out_dir / LOCK_NAME, "ab")  # noqa: SIM115 (held until the stack closes)
         stack.callback(lock.close)
@@ -122,7 +139,7 @@ def claim_folder(
                 folder.held_a_run = True
                 raise _in_use_error(out_dir) from None
         # Checked again under the lock: a run that finished into it meanwhile is refused too.
-        error = None if resuming else used_folder_error(out_dir, _folder_key())
+        error = None if resuming else used_folder_error(out_dir, _folder_key(), command=command)
     folder.held_a_run = resuming or error is not None
     if error is not None:
         raise error
@@ -144,14 +161,20 @@ def _literal_dir(args: list[str], key: str) -> Path | None:
     return Path(value)
 
 
-def refuse_a_used_folder(args: list[str]) -> None:
+def refuse_a_used_folder(args: list[str], *, command: str = "train") -> None:
     """A fresh run (or sweep) into a folder that holds another one: refused before Hydra starts.
 
     Hydra writes ``.hydra/`` into the run folder before the run itself can look, so a folder
     named on the command line is checked here; :func:`claim_folder` checks again (and locks).
+    ``command``: ``train`` or ``evaluate`` (:func:`used_folder_error`).
     """
     if any(a in ("-m", "--multirun") for a in args):
         sweep = _literal_dir(args, "hydra.sweep.dir")
+        if sweep is not None and (sweep / "multirun.yaml").is_file() and command == "evaluate":
+            raise ConfigError(
+                f"hydra.sweep.dir={sweep} holds a sweep (multirun.yaml); evaluations would mix "
+                "with its runs: give a fresh hydra.sweep.dir"
+            )
         if sweep is not None and (sweep / "multirun.yaml").is_file():
             raise ConfigError(
                 f"hydra.sweep.dir={sweep} holds another sweep (multirun.yaml); a new one would mix "
@@ -161,7 +184,7 @@ def refuse_a_used_folder(args: list[str]) -> None:
         return
     folder = _literal_dir(args, "hydra.run.dir")
     if folder is not None:
-        error = used_folder_error(folder)
+        error = used_folder_error(folder, command=command)
         if error is not None:
             raise error
         check_not_in_use(folder)

@@ -28,9 +28,11 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "checkpoint_payload",
     "drop_after_checkpoint",
+    "finished_results",
     "is_sweep_folder",
     "prepare_resume",
     "prepare_sweep_resume",
+    "refuse_a_finished_run",
     "restore_run",
     "resumed_config",
     "sweep_job",
@@ -98,6 +100,10 @@ def resumed_config(
     takes its value from ``cfg``, the config Hydra composed (and type-checked) from that same
     command line. The group choices ``env=``/``algo=`` must name the checkpoint's own (checked by
     :func:`prepare_resume`) and ``hydra...`` overrides configure Hydra, so neither is applied.
+
+    What the run was trained with cannot change: the seed, the plant (``env.*``: judge the agent
+    on another plant with ``rl4eng.evaluate checkpoint=``) and the algorithm's settings
+    (``algo.*``), but for ``algo.total_frames``, which may grow to train for longer.
     """
     resumed = OmegaConf.create(payload["config"])
     applied = []
@@ -124,10 +130,89 @@ def resumed_config(
                 f"identity and this run is seed {resumed.get('seed')} (drop seed=, or train seed "
                 f"{value} in a fresh run folder)"
             )
+        if key.startswith(("env.", "algo.")):
+            saved = OmegaConf.select(resumed, key, default=missing)
+            _check_unchanged(key, value, saved, payload, _run_folder(cfg.get("resume")))
         OmegaConf.update(resumed, key, value, merge=False, force_add=True)
         applied.append(override)
     resumed.resume = cfg.get("resume")
     return resumed, applied
+
+
+def _check_unchanged(
+    key: str, value: Any, saved: Any, payload: dict[str, Any], run: str | Path | None
+) -> None:
+    """Refuse an override of ``env.*`` or ``algo.*`` that changes what the run was trained with.
+
+    A resume goes on with the agent as it was trained: the config it records must be the one
+    that trained it. ``algo.total_frames`` may grow (a run goes on for longer), never below the
+    frames already trained.
+    """
+    if OmegaConf.is_config(saved):
+        saved = OmegaConf.to_container(saved, resolve=True)
+    if value == saved:
+        return
+    frames = int(payload["train"]["frames"])
+    algo = payload["config"]["algo"]["name"]
+    if key == "algo.total_frames":
+        if value >= frames:
+            return
+        raise ConfigError(
+            f"algo.total_frames={value} cannot be applied when resuming: the run has trained "
+            f"{frames:,} frames already (give algo.total_frames >= {frames}, or train a fresh run)"
+        )
+    if key.startswith("env."):
+        raise ConfigError(
+            f"{key}={value} cannot be applied when resuming: the run trains on {key}={saved}, "
+            "and a resume goes on with the plant it trained on; judge its agent on the changed "
+            f"plant with `python -m rl4eng.evaluate checkpoint={run or 'RUN'} {key}={value}`, or "
+            "train a "
+            "fresh run"
+        )
+    raise ConfigError(
+        f"{key}={value} does not fit algo={algo}'s checkpoint, trained with {key}={saved}: a "
+        f"resume goes on with what was trained (drop {key}=, or train a fresh run)"
+    )
+
+
+def _run_folder(resume: str | None) -> Path | None:
+    if resume is None:
+        return None
+    path = Path(resume)
+    return path.parent if path.suffix == ".pt" else path
+
+
+def finished_results(folder: str | Path) -> dict[str, Any] | None:
+    """The results of the finished run in ``folder``, or ``None`` if it did not finish.
+
+    A run finished when its ``results.json`` is whole (JSON holding the policies' results) and
+    no failure record is beside it; an unreadable one (a corrupt copy, a hand edit) is not a
+    result: the run's final evaluation can be made again from its complete checkpoint.
+    """
+    folder = Path(folder)
+    path = folder / "results.json"
+    if not path.is_file() or (folder / "failed.json").exists():
+        return None
+    try:
+        results = json.loads(path.read_text())
+    except (ValueError, OSError):  # JSONDecodeError, a bad encoding, unreadable
+        return None
+    if not isinstance(results, dict) or not isinstance(results.get("policies"), dict):
+        return None
+    return results
+
+
+def refuse_a_finished_run(resume: str | Path) -> None:
+    """Raise :class:`ConfigError` if the run ``resume=`` names finished: it is never rewritten."""
+    checkpoint = resolve_checkpoint(resume)
+    folder = checkpoint.parent
+    if finished_results(folder) is None:
+        return
+    raise ConfigError(
+        f"resume={resume}: the run of {checkpoint} is finished (its results.json is written), "
+        "and a finished run is never rewritten: judge its agent on a changed plant with "
+        f"`python -m rl4eng.evaluate checkpoint={folder} env.<param>=...`, or train a fresh run"
+    )
 
 
 def prepare_resume(args: list[str]) -> list[str]:
@@ -244,10 +329,13 @@ def sweep_job(cfg: DictConfig) -> tuple[DictConfig, dict[str, Any] | None]:
     """
     folder = run_dir()
     cfg = cfg.copy()
-    if (folder / "results.json").is_file() and not (folder / "failed.json").exists():
+    finished = finished_results(folder)
+    if finished is not None:
         print(f"resume: {folder} finished before: skipped")
-        return cfg, json.loads((folder / "results.json").read_text())
+        return cfg, finished
     if (folder / CHECKPOINT_NAME).is_file():
+        # Stopped at a checkpoint, or finished with a results.json that cannot be read: the
+        # checkpoint is complete, so its resume makes the final evaluation and write again.
         cfg.resume = str(folder)
         return cfg, None
     # Started but killed before its first checkpoint (or never started): start it afresh, and

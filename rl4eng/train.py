@@ -80,6 +80,7 @@ from rl4eng.resume import (
     drop_after_checkpoint,
     is_sweep_folder,
     prepare_resume,
+    refuse_a_finished_run,
     restore_run,
     resumed_config,
     sweep_job,
@@ -130,6 +131,7 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
             return finished
     if cfg.get("resume") is not None:
         payload = load_checkpoint(cfg.resume)
+        folder.held_a_run = True  # a refusal from here on leaves no failure record in it
         cfg, applied = resumed_config(payload, cfg, task_overrides())
         print(
             f"resume: continuing {resolve_checkpoint(cfg.resume)} from frame "
@@ -185,6 +187,7 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
         state = None
         if payload is not None:
             state = restore_run(agent, payload, eval_env.name)
+            refuse_a_finished_run(cfg.resume)  # a finished run is never rewritten
 
         # Everything is checked: only now does this run change anything in its folder. Whatever
         # an earlier attempt left goes: results only exist for a finished run, a failure record
@@ -405,6 +408,8 @@ def validate(cfg: DictConfig) -> None:
         with checkpoint_in_use(resolve_checkpoint(cfg.resume)):
             agent, train_env = build_agent(cfg, env_cfg, device=cfg.device)
             restore_run(agent, payload, train_env.name, quiet=True)
+        # Last: a checkpoint that is broken or does not fit says so first.
+        refuse_a_finished_run(cfg.resume)
 
 
 def _exit_interrupted(exc: TrainingInterrupted, sweep: Path | None = None) -> None:

@@ -362,6 +362,7 @@ def test_a_resumed_tensorboard_log_shows_each_step_once(tmp_path, monkeypatch, i
     train_in_process(args, run)
     monkeypatch.setattr(train_cli, "save_checkpoint", save)
     (run / CHECKPOINT_NAME).write_bytes(first[0])
+    (run / "results.json").unlink()  # as after a SIGKILL: the attempt never finished
     saved = load_checkpoint(run)["train"]["frames"]
     ends = [steps[-1][0] for steps in tensorboard_scalars(run).values()]
     assert saved < min(ends)  # the "stopped" attempt logged past its checkpoint
@@ -384,6 +385,7 @@ def test_resume_applies_command_line_overrides_on_top_and_lists_them(tmp_path, i
         "train", ["env=gridworld", "algo=qlearning", *TINY, f"hydra.run.dir={run}"]
     )
     assert code == 0, err
+    (run / "results.json").unlink()  # stopped before its final write: a finished run is refused
     code, out, err = in_process_cli(
         "train", [f"resume={run}", "algo.total_frames=1024", "eval.episodes=7"]
     )

@@ -9,9 +9,16 @@ results.json is corrupt, settings that contradict each other. Most run ``main()`
 
 from __future__ import annotations
 
+import json
+import shutil
+from pathlib import Path
+
 import pytest
 from conftest import assert_one_line_error
-from test_faults import TINY
+from test_faults import TINY, train_in_process
+
+from rl4eng import cli as cli_module
+from rl4eng import evaluate as ev_cli
 
 
 @pytest.fixture
@@ -56,3 +63,142 @@ def test_the_ppo_default_minibatch_fits_the_default_batch():
     cfg = PPOConfig()
     assert cfg.minibatch_size <= cfg.frames_per_batch
     cfg.check_together()
+
+
+# ------------------------------------------------------------ evaluate into a run's folder
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A finished grid world Q-learning run (seed 3), never modified by the tests."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    train_in_process(["env=gridworld", "algo=qlearning", "seed=3", *TINY], out)
+    return out
+
+
+def copy_of(run: Path, where: Path) -> Path:
+    shutil.copytree(run, where)
+    return where
+
+
+def snapshot(folder: Path, *, leave_out: tuple[str, ...] = ()) -> list[tuple[str, int, bytes]]:
+    """Every file below ``folder`` with its modification time and content."""
+    return sorted(
+        (str(p), p.stat().st_mtime_ns, p.read_bytes())
+        for p in folder.rglob("*")
+        if p.is_file() and not any(part in leave_out for part in p.relative_to(folder).parts)
+    )
+
+
+EVALUATE_INTO = {
+    "checkpoint": lambda run: [f"checkpoint={run}"],
+    "baselines": lambda run: ["env=gridworld"],
+}
+
+
+@pytest.mark.parametrize("what", EVALUATE_INTO)
+def test_evaluate_refuses_a_folder_holding_a_run(tmp_path, finished, cli, what):
+    run = copy_of(finished, tmp_path / "run")
+    before = snapshot(run)
+    args = [*EVALUATE_INTO[what](run), "eval.episodes=5", "eval.plots=false"]
+    code, _, err = cli("evaluate", [*args, f"hydra.run.dir={run}"])
+    assert code == 2, err
+    assert_one_line_error(err, f"hydra.run.dir={run} holds a run", "results.json", "fresh")
+    assert snapshot(run) == before  # not even Hydra's .hydra/ was rewritten
+
+
+def test_evaluate_refuses_a_run_folder_it_could_not_see_coming(
+    tmp_path, finished, cli, monkeypatch
+):
+    # The command line may not name the folder in advance (an interpolated hydra.run.dir): the
+    # evaluation itself refuses it, under its lock, before it writes a result.
+    run = copy_of(finished, tmp_path / "run")
+    before = snapshot(run, leave_out=(".hydra", "evaluate.log"))
+    monkeypatch.setattr(ev_cli, "prepare_checkpoint", lambda args: args)
+    code, _, err = cli("evaluate", ["env=gridworld", "eval.episodes=5", f"hydra.run.dir={run}"])
+    assert code == 2, err
+    assert_one_line_error(err, "holds a run")
+    assert snapshot(run, leave_out=(".hydra", "evaluate.log")) == before
+
+
+# ------------------------------------------------------- a finished run is never rewritten
+def unfinished_copy(run: Path, where: Path) -> Path:
+    """A copy of ``run`` as a run stopped after training, before its final write."""
+    copy_of(run, where)
+    (where / "results.json").unlink()
+    return where
+
+
+@pytest.mark.parametrize("preflight", [True, False], ids=["preflight", "in-the-run"])
+def test_resuming_a_finished_run_says_it_is_finished_and_changes_nothing(
+    tmp_path, finished, cli, monkeypatch, preflight
+):
+    run = copy_of(finished, tmp_path / "run")
+    if not preflight:  # the run's own check, should a refusal ever get past the pre-flight
+        monkeypatch.setitem(cli_module._VALIDATORS, "config", lambda cfg: None)
+    leave_out = () if preflight else ("resume", "train.log")  # Hydra's records of the attempt
+    before = snapshot(run, leave_out=leave_out)
+    code, _, err = cli("train", [f"resume={run}"])
+    assert code == 2, err
+    assert_one_line_error(err, "is finished", f"python -m rl4eng.evaluate checkpoint={run}")
+    assert snapshot(run, leave_out=leave_out) == before
+    assert not (run / "failed.json").exists()
+
+
+RESUME_CHANGES = [
+    (["env.size=6"], ["env.size=6", "trains on env.size=4", "rl4eng.evaluate checkpoint="]),
+    (["env.max_steps=9"], ["env.max_steps=9", "rl4eng.evaluate checkpoint="]),
+    (["algo.alpha=0.5"], ["algo.alpha=0.5", "does not fit algo=qlearning", "algo.alpha=0.1"]),
+    (["algo.eval_interval=64"], ["algo.eval_interval=64", "trained with algo.eval_interval=0"]),
+    (["algo.total_frames=128"], ["algo.total_frames=128", "512 frames already"]),
+]
+
+
+@pytest.mark.parametrize(
+    ("args", "named"), RESUME_CHANGES, ids=[" ".join(a) for a, _ in RESUME_CHANGES]
+)
+@pytest.mark.parametrize("finished_before", [True, False], ids=["finished", "stopped"])
+def test_a_resume_cannot_change_what_was_trained(
+    tmp_path, finished, cli, args, named, finished_before
+):
+    make = copy_of if finished_before else unfinished_copy
+    run = make(finished, tmp_path / "run")
+    before = snapshot(run)
+    code, _, err = cli("train", [f"resume={run}", *args])
+    assert code == 2, err
+    assert_one_line_error(err, *named)
+    assert snapshot(run) == before
+
+
+def test_a_stopped_run_may_train_for_longer_and_repeats_its_own_result(tmp_path, finished, cli):
+    run = unfinished_copy(finished, tmp_path / "run")
+    code, out, err = cli("train", [f"resume={run}"])  # the same budget: the final write again
+    assert code == 0, err
+    again, first = (json.loads((f / "results.json").read_text()) for f in (run, finished))
+    assert again["policies"]["qlearning"]["returns"] == first["policies"]["qlearning"]["returns"]
+    assert again["history"] == first["history"]
+    longer = unfinished_copy(finished, tmp_path / "longer")
+    code, out, err = cli("train", [f"resume={longer}", "algo.total_frames=1024"])
+    assert code == 0, err
+    assert json.loads((longer / "results.json").read_text())["train"]["frames"] == 1024
+
+
+# ------------------------------------------------ a sweep job whose results.json is corrupt
+@pytest.mark.slow
+def test_one_sweep_resume_recovers_a_job_whose_results_json_is_corrupt(tmp_path, cli):
+    sweep = tmp_path / "sweep"
+    grid = ["env=gridworld", "algo=qlearning", *TINY]
+    code, _, err = cli("train", ["-m", *grid, "seed=0,1", f"hydra.sweep.dir={sweep}"])
+    assert code == 0, err
+    jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert len(jobs) == 2
+    first = json.loads((jobs[0] / "results.json").read_text())
+    other = snapshot(jobs[1], leave_out=("train.log",))
+    (jobs[0] / "results.json").write_text('{"env": "gridworld", "policies": {"qlear')
+    code, out, err = cli("train", ["-m", f"resume={sweep}"])
+    assert code == 0, err
+    recovered = json.loads((jobs[0] / "results.json").read_text())
+    assert (
+        recovered["policies"]["qlearning"]["returns"] == (first["policies"]["qlearning"]["returns"])
+    )
+    assert recovered["history"] == first["history"]
+    assert f"resume: {jobs[1]} finished before: skipped" in out
+    assert snapshot(jobs[1], leave_out=("resume", "train.log")) == other

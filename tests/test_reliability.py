@@ -171,6 +171,7 @@ def snapshot(folder: Path) -> list[tuple[str, int, bytes]]:
 def test_the_seed_cannot_change_on_resume(tmp_path, finished, cli):
     run = tmp_path / "run"
     shutil.copytree(finished, run)
+    (run / "results.json").unlink()  # stopped before its final write: a finished run is refused
     before = snapshot(run)
     code, _, err = cli("train", [f"resume={run}", "seed=9"])
     assert code == 2
@@ -186,6 +187,7 @@ def test_each_command_reads_its_checkpoint_once(tmp_path, finished, cli, monkeyp
     # checkpoint=: the preparer, the pre-flight and the evaluation likewise.
     run = tmp_path / "run"
     shutil.copytree(finished, run)
+    (run / "results.json").unlink()  # stopped before its final write: a finished run is refused
     checkpoint = (run / CHECKPOINT_NAME).resolve()
     reads = []
     load = torch.load
@@ -301,6 +303,7 @@ LOCK_NAME = ".rl4eng.lock"  # rl4eng.folders.LOCK_NAME
 def test_two_processes_never_write_one_run_folder(tmp_path, finished, cli):
     run = tmp_path / "run"
     shutil.copytree(finished, run)
+    (run / "results.json").unlink()  # stopped before its final write: a finished run is refused
     before = snapshot(run)
     # Another process writing into the folder holds its lock (flock: a second open file of the
     # same lock conflicts as a second process would, so this is the same event, without timing).
