@@ -27,6 +27,7 @@ __all__ = [
     "CHECKPOINT_NAME",
     "checkpoint_in_use",
     "load_checkpoint",
+    "non_finite_weights",
     "resolve_checkpoint",
     "restore_agent",
     "save_checkpoint",
@@ -193,6 +194,24 @@ def _reason(exc: BaseException) -> str:
     return (first or type(exc).__name__)[:160]
 
 
+def non_finite_weights(state: Any, prefix: str = "") -> list[str]:
+    """The names of the floating-point tensors in ``state`` (an agent's ``state_dict``, nested
+    dicts and lists) that hold a NaN or an infinity."""
+    if isinstance(state, torch.Tensor):
+        finite = not state.is_floating_point() or bool(torch.isfinite(state).all())
+        return [] if finite else [prefix or "a tensor"]
+    if isinstance(state, dict):
+        items = state.items()
+    elif isinstance(state, (list, tuple)):
+        items = enumerate(state)
+    else:
+        return []
+    found = []
+    for key, value in items:
+        found += non_finite_weights(value, f"{prefix}.{key}" if prefix else str(key))
+    return found
+
+
 def restore_agent(agent, payload: dict[str, Any]) -> None:
     """Load a checkpoint's weights and extra state into a freshly built ``agent``.
 
@@ -203,6 +222,14 @@ def restore_agent(agent, payload: dict[str, Any]) -> None:
     if payload.get("algo") != agent.name:
         raise ConfigError(
             f"the checkpoint is a run of algo={payload.get('algo')}, not algo={agent.name}"
+        )
+    broken = non_finite_weights(payload.get("agent"))
+    if broken:
+        # Valid checksums say the file is as written, not that what was written is a result.
+        raise ConfigError(
+            f"the checkpoint holds non-finite weights (NaN or inf in {', '.join(broken[:3])}"
+            f"{', ...' if len(broken) > 3 else ''}): its agent cannot be judged or trained on; "
+            "use another checkpoint, or train again"
         )
     try:
         agent.load_state_dict(payload["agent"])

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from rl4eng.config import conf_dir
-from rl4eng.errors import ConfigError
+from rl4eng.errors import ConfigError, NonFiniteError
 from rl4eng.logs import logged
 
 __all__ = [
@@ -420,6 +420,9 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             return task(cfg)
         except ConfigError as exc:
             _error_exit(str(exc))
+        except NonFiniteError as exc:  # a broken result: one line, exit 1, nothing written
+            print(f"rl4eng: error: {_one_line(str(exc))}", file=sys.stderr)
+            sys.exit(1)
         except KeyboardInterrupt:
             print("rl4eng: interrupted", file=sys.stderr)
             sys.exit(130)

@@ -44,7 +44,7 @@ from rl4eng.checkpoint import (
     resolve_checkpoint,
     restore_agent,
 )
-from rl4eng.errors import ConfigError
+from rl4eng.errors import ConfigError, NonFiniteError
 from rl4eng.io import write_json
 from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
 from rl4eng.provenance import provenance
@@ -94,6 +94,25 @@ class Evaluation:
         ref = float(self.results[self.reference].returns.double().mean())
         opt = float(self.results["optimal"].returns.double().mean())
         return score(float(np.mean(np.asarray(returns, dtype=np.float64))), ref, opt)
+
+    def check_finite(self) -> None:
+        """Raise :class:`NonFiniteError` if a policy's return is NaN or infinite.
+
+        A table of NaN is no result: a plant whose reward is NaN, or a policy that drives it
+        where its physics breaks down, is named instead of being written up.
+        """
+        bad = []
+        for name, result in self.results.items():
+            returns = torch.as_tensor(result.returns).double()
+            broken = int((~torch.isfinite(returns)).sum())
+            if broken:
+                bad.append(f"{name} on {broken} of {returns.numel()}")
+        if bad:
+            raise NonFiniteError(
+                f"the returns on env={self.env_name} are not finite (NaN or inf: "
+                f"{', '.join(bad)} episodes), so there is no result to write; check the plant's "
+                "parameters (a NaN or an infinite value) and its reward"
+            )
 
     def summary(self) -> dict[str, dict[str, Any]]:
         """JSON-ready statistics per policy: means, 95% bootstrap intervals, score, metrics."""
@@ -342,6 +361,7 @@ def write_outputs(
     """
     plant = plant_of(env)
     out_dir = Path(out_dir)
+    evaluation.check_finite()  # before anything is written: no table of NaN
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = evaluation.summary()
     results = dict(header)
@@ -546,6 +566,10 @@ def evaluate_conditions(cfg, out_dir: Path) -> dict[str, Any]:
         evaluation = evaluate(
             policies, env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=keep
         )
+        try:
+            evaluation.check_finite()
+        except NonFiniteError as exc:
+            raise NonFiniteError(f"condition {name!r}: {exc}") from None
         summary = evaluation.summary()
         if agent_key is not None:
             mine = summary[agent_key]["returns"]

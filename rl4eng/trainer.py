@@ -50,6 +50,7 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from rl4eng.agents import Agent
+from rl4eng.errors import NonFiniteError
 from rl4eng.evaluate import evaluate, score_against
 from rl4eng.plants import plant_of
 from rl4eng.plants.env import EngineeringEnv
@@ -92,10 +93,6 @@ class TrainState:
             episode_returns=[float(r) for r in data.get("episode_returns", [])],
             loop=loop,
         )
-
-
-class NonFiniteError(RuntimeError):
-    """A loss, gradient or parameter became NaN or infinite during training."""
 
 
 class TrainingInterrupted(Exception):

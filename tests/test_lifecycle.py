@@ -14,11 +14,14 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import assert_one_line_error
 from test_faults import TINY, train_in_process
 
 from rl4eng import cli as cli_module
 from rl4eng import evaluate as ev_cli
+from rl4eng.checkpoint import CHECKPOINT_NAME
+from rl4eng.trainer import NonFiniteError
 
 
 @pytest.fixture
@@ -202,3 +205,52 @@ def test_one_sweep_resume_recovers_a_job_whose_results_json_is_corrupt(tmp_path,
     assert recovered["history"] == first["history"]
     assert f"resume: {jobs[1]} finished before: skipped" in out
     assert snapshot(jobs[1], leave_out=("resume", "train.log")) == other
+
+
+# ------------------------------------------------------ a broken result never looks finished
+NAN_PLANT = ["env=gridworld", "env.step_reward=nan"]
+
+
+def test_non_finite_returns_are_an_error_and_no_result(tmp_path, cli):
+    out = tmp_path / "e"
+    code, _, err = cli("evaluate", [*NAN_PLANT, "eval.episodes=5", f"hydra.run.dir={out}"])
+    assert code == 1, err
+    assert_one_line_error(err, "returns on env=gridworld are not finite", "optimal on 5 of 5")
+    assert not (out / "results.json").exists() and not (out / "comparison.md").exists()
+
+    run = tmp_path / "run"
+    code, _, err = cli("train", [*NAN_PLANT, "algo=qlearning", *TINY, f"hydra.run.dir={run}"])
+    assert code == 1, err
+    assert_one_line_error(err, "NonFiniteError", "nan")
+    assert not (run / "results.json").exists() and (run / "failed.json").is_file()
+
+
+def test_an_evaluation_with_a_nan_return_writes_nothing(tmp_path):
+    from rl4eng.plants import build_env
+
+    env = build_env({"name": "gridworld"}, batch_size=1)
+    evaluation = ev_cli.evaluate(ev_cli.reference_policies(env, tune_seed=0), env, 4, 0)
+    evaluation.results["random"].returns[2] = float("inf")
+    with pytest.raises(NonFiniteError, match="random on 1 of 4"):
+        ev_cli.write_outputs(tmp_path / "out", env, evaluation, {"env": "gridworld"})
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path, finished, cli):
+    run = unfinished_copy(finished, tmp_path / "run")
+    payload = torch.load(run / CHECKPOINT_NAME, weights_only=True)
+    name = "table.values"  # the Q-table, all NaN (the policies' views of it too)
+    for key, tensor in payload["agent"].items():
+        if key.endswith("values"):
+            tensor.fill_(float("nan"))
+    torch.save(payload, run / CHECKPOINT_NAME)  # a valid archive: its checksums match
+    out = tmp_path / "e"
+    code, _, err = cli("evaluate", [f"checkpoint={run}", "eval.episodes=5", f"hydra.run.dir={out}"])
+    assert code == 2, err
+    assert_one_line_error(err, "non-finite weights", name, str(run / CHECKPOINT_NAME))
+    assert not out.exists()
+    before = snapshot(run)
+    code, _, err = cli("train", [f"resume={run}"])
+    assert code == 2, err
+    assert_one_line_error(err, "non-finite weights", str(run / CHECKPOINT_NAME))
+    assert snapshot(run) == before
