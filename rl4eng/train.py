@@ -34,6 +34,7 @@ import signal
 import sys
 import time
 import traceback
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -174,14 +175,10 @@ def _run(cfg: DictConfig, out_dir, stack: contextlib.ExitStack, folder: FolderCl
                 f"env.action_mode=discrete (flow rates {list(env_cfg.flow_rates)})"
             )
         agent, train_env = build_agent(cfg, env_cfg, device=device)
-        # The plant may judge on other draws than it trains on (a held-out split of its data).
         plant = plant_of(train_env)
         train_params = OmegaConf.to_container(env_cfg, resolve=True)
-        eval_env = build_env(
-            plant.eval_params(train_params, "periodic"), batch_size=1, device=device
-        )
+        eval_env, final_env = evaluation_envs(train_env, env_cfg, device=device)
         final_params = plant.eval_params(train_params, "final")
-        final_env = build_env(final_params, batch_size=1, device=device)
         resolved = OmegaConf.to_container(cfg, resolve=True)
         resolved["env"] = OmegaConf.to_container(env_cfg, resolve=True)
         state = None
@@ -346,6 +343,18 @@ def env_config_for(cfg: DictConfig) -> DictConfig:
     return env_cfg
 
 
+def evaluation_envs(train_env, env_cfg: DictConfig, *, device: str = "cpu") -> tuple[Any, Any]:
+    """The plants of the periodic and of the final evaluation (one plant each).
+
+    The plant may judge on other draws than it trains on (a held-out split of its data).
+    """
+    plant = plant_of(train_env)
+    train_params = OmegaConf.to_container(env_cfg, resolve=True)
+    periodic = build_env(plant.eval_params(train_params, "periodic"), batch_size=1, device=device)
+    final = build_env(plant.eval_params(train_params, "final"), batch_size=1, device=device)
+    return periodic, final
+
+
 def _checked_env_config(cfg: DictConfig) -> DictConfig:
     """The env config of ``cfg`` (:func:`env_config_for`), once ``cfg``'s values are checked.
 
@@ -397,17 +406,25 @@ def validate(cfg: DictConfig) -> None:
         with checkpoint_in_use(resolve_checkpoint(cfg.resume)):  # a hand-edited saved config
             cfg, _ = resumed_config(payload, cfg, task_overrides())
             env_cfg = _checked_env_config(cfg)
-    if not any(a in ("-m", "--multirun") for a in sys.argv[1:]):
-        # A bad env parameter of a single run fails here, before Hydra makes the run folder. In
-        # a sweep it is the failure of the jobs with that value (each records it), and the
-        # other jobs go on.
-        build_env(env_cfg, batch_size=1)
-    if payload is not None:
+    single = not any(a in ("-m", "--multirun") for a in sys.argv[1:])
+    if single or payload is not None:
+        # A single run builds here what it will build first (the agent, its training plants and
+        # the plants it is judged on: a data file's held-out years), so that a bad env parameter
+        # or a setting the agent refuses fails before Hydra makes the run folder. In a sweep it
+        # is the failure of the jobs with that value (each records it), and the other jobs go on.
         # A checkpoint that does not fit the config (resume=RUN 'algo.hidden=[64,64]'), or was
         # edited by hand, is refused here: before Hydra or the run change anything in its folder.
-        with checkpoint_in_use(resolve_checkpoint(cfg.resume)):
+        with (
+            checkpoint_in_use(resolve_checkpoint(cfg.resume))
+            if payload is not None
+            else nullcontext()
+        ):
             agent, train_env = build_agent(cfg, env_cfg, device=cfg.device)
-            restore_run(agent, payload, train_env.name, quiet=True)
+            if payload is not None:
+                restore_run(agent, payload, train_env.name, quiet=True)
+            if single:
+                evaluation_envs(train_env, env_cfg, device=cfg.device)
+    if payload is not None:
         # Last: a checkpoint that is broken or does not fit says so first.
         refuse_a_finished_run(cfg.resume)
 

@@ -254,3 +254,45 @@ def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path, finished, cli
     assert code == 2, err
     assert_one_line_error(err, "non-finite weights", str(run / CHECKPOINT_NAME))
     assert snapshot(run) == before
+
+
+# ------------------------------------------------------- refused before any folder is made
+def train_years_only(tmp_path: Path) -> Path:
+    """A price file with 40 days of 2020 only: no validation (2023) or test (2024) year."""
+    from test_prices import hourly, write
+
+    return write(tmp_path, ["timestamp,price", *hourly(24 * 40, start_day="2020-01-01")])
+
+
+LATE_CHECKS = {
+    "a price file without held-out years": (
+        lambda tmp: [
+            "env=battery_market",
+            "algo=qlearning",
+            f"env.prices_csv={train_years_only(tmp)}",
+        ],
+        ["split='validation'"],
+    ),
+    "obs_scale of the wrong length": (
+        lambda tmp: ["env=battery", "algo=dqn", "algo.obs_scale=[1,1,1,1,1]"],
+        ["algo.obs_scale", "observes 6"],
+    ),
+    "obs_scale of zeros": (
+        lambda tmp: ["env=battery", "algo=dqn", "algo.obs_scale=[0,0,0,0,0,0]"],
+        ["algo.obs_scale=[0.0, 0.0", "other than 0"],
+    ),
+    "minibatch above the batch": (
+        lambda tmp: ["env=tank", "algo=ppo", "algo.minibatch_size=1000000"],
+        ["algo.minibatch_size=1000000"],
+    ),
+}
+
+
+@pytest.mark.parametrize("case", LATE_CHECKS)
+def test_checks_from_the_config_run_before_any_folder_is_made(tmp_path, cli, case):
+    make, named = LATE_CHECKS[case]
+    out = tmp_path / "out"
+    code, _, err = cli("train", [*make(tmp_path), *TINY, f"hydra.run.dir={out}"])
+    assert code == 2, err
+    assert_one_line_error(err, *named)
+    assert not out.exists()  # no .hydra/, train.log, failed.json or lock either

@@ -19,6 +19,7 @@ target network, exploration schedule, buffer), so a checkpoint restores the agen
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, ClassVar
 
 import torch
@@ -106,6 +107,12 @@ class AlgoConfig:
             elif key == "hidden" and not all(size > 0 for size in value):
                 raise ConfigError(
                     f"algo.hidden={list(value)} is invalid: it must be a list of layer sizes > 0"
+                )
+            elif key == "obs_scale" and not all(math.isfinite(f) and f != 0 for f in value):
+                # A zero factor hides its feature from the network; NaN or inf poisons it.
+                raise ConfigError(
+                    f"algo.obs_scale={list(value)} is invalid: every factor must be a finite "
+                    "number other than 0 (or algo.obs_scale=[] for no scaling)"
                 )
 
     @property
