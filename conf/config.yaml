@@ -18,6 +18,11 @@ hydra:
     subdir: ${hydra.job.num}_${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}_seed${seed}
   job:
     chdir: false
+  job_logging:
+    handlers:
+      file:
+        # The job log (train.log) is appended to, never through a symbolic link at its name.
+        class: rl4eng.logs.NoFollowFileHandler
   callbacks:
     # A multirun whose jobs failed ends with one line naming them and exit status 1.
     sweep_failures:

@@ -12,3 +12,8 @@ hydra:
     dir: outputs/evaluate/${hydra:runtime.choices.env}/${now:%Y-%m-%d_%H-%M-%S}
   job:
     chdir: false
+  job_logging:
+    handlers:
+      file:
+        # The job log (train.log) is appended to, never through a symbolic link at its name.
+        class: rl4eng.logs.NoFollowFileHandler

@@ -45,7 +45,7 @@ from rl4eng.checkpoint import (
     restore_agent,
 )
 from rl4eng.errors import ConfigError, NonFiniteError
-from rl4eng.io import write_json
+from rl4eng.io import atomic_write, write_json
 from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
 from rl4eng.provenance import provenance
 from rl4eng.seeding import derive_seed
@@ -387,7 +387,7 @@ def write_outputs(
     changed = results.get("env_changed")
     if changed:
         note += changed_plant_line(changed) + "\n\n"
-    (out_dir / "comparison.md").write_text(title + note + table)
+    atomic_write(out_dir / "comparison.md", title + note + table)
     written = []
     if plots:
         shown = evaluation
@@ -640,7 +640,7 @@ def evaluate_conditions(cfg, out_dir: Path) -> dict[str, Any]:
             lead=lead,
         )
         results["plots"] = [Path(p).name for p in written]
-    (out_dir / "comparison.md").write_text(title + note + table)
+    atomic_write(out_dir / "comparison.md", title + note + table)
     write_json(out_dir / "results.json", results)
     print(table, end="")
     for line in notes:

@@ -3,12 +3,14 @@
 A fresh run refuses a folder that holds another run's files (it would append to its logs and
 replace its checkpoint and results), and no two processes write one folder: the process writing a
 run holds ``fcntl.flock`` on the folder's :data:`LOCK_NAME`, which the kernel releases when the
-process ends, however it ends.
+process ends, however it ends. A folder holding a symbolic link where a command writes
+(:func:`linked_outputs`) is refused before Hydra writes its records there.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 
 try:
@@ -19,14 +21,18 @@ except ImportError:  # Windows: no advisory locks; the used-folder check still a
 from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import override_key
 from rl4eng.errors import ConfigError
+from rl4eng.io import link_error, open_no_follow
 
 __all__ = [
     "LOCK_NAME",
     "RUN_FILES",
+    "WRITTEN_FILES",
     "FolderClaim",
     "check_not_in_use",
     "claim_folder",
+    "linked_outputs",
     "refuse_a_used_folder",
+    "refuse_links",
     "used_folder_error",
 ]
 
@@ -99,11 +105,72 @@ def _in_use_error(out_dir: Path) -> ConfigError:
     )
 
 
+#: what the commands write at the top of a run folder besides :data:`RUN_FILES` (and figures,
+#: ``*.png``): Hydra's records and job log, the lock, a sweep's record, a report.
+WRITTEN_FILES = (
+    *RUN_FILES,
+    LOCK_NAME,
+    ".hydra",
+    "train.log",
+    "evaluate.log",
+    "multirun.yaml",
+    "report.md",
+    "report.csv",
+)
+
+
+def linked_outputs(folder: Path) -> list[Path]:
+    """The symbolic links in ``folder`` at a name a command writes (a write would follow them).
+
+    That is every name of :data:`WRITTEN_FILES` and every figure (``*.png``) at the top, and
+    everything below ``.hydra/`` and ``logs/`` but the exclusively created temporary files of
+    :func:`rl4eng.io.atomic_write` (``.NAME.*.tmp``), which no write follows.
+    """
+    if not folder.is_dir():
+        return []
+    found = [
+        entry
+        for entry in sorted(folder.iterdir())
+        if entry.is_symlink() and (entry.name in WRITTEN_FILES or entry.suffix == ".png")
+    ]
+    for below in (".hydra", "logs"):
+        root = folder / below
+        if root.is_symlink() or not root.is_dir():
+            continue
+        for parent, dirs, files in os.walk(root):  # never into a linked folder
+            for name in sorted(dirs + files):
+                path = Path(parent) / name
+                temporary = name.startswith(".") and name.endswith(".tmp")
+                if path.is_symlink() and not temporary:
+                    found.append(path)
+    return found
+
+
+def refuse_links(folder: Path, *, jobs: bool = False) -> None:
+    """Raise the one-line error of :func:`rl4eng.io.link_error` for the first planted link.
+
+    Args:
+        folder: a run folder (or a sweep's, with ``jobs``: its job folders are checked too).
+        jobs: check the folders one level below as well.
+    """
+    folders = [folder]
+    if jobs and folder.is_dir():
+        folders += [p for p in sorted(folder.iterdir()) if p.is_dir() and not p.is_symlink()]
+    for each in folders:
+        found = linked_outputs(each)
+        if found:
+            raise link_error(found[0])
+
+
+def _open_lock(out_dir: Path, mode: str):
+    return open_no_follow(out_dir / LOCK_NAME, mode)
+
+
 def check_not_in_use(out_dir: Path) -> None:
     """Raise the error of :func:`claim_folder` if a process holds ``out_dir``'s lock now."""
     if fcntl is None or not (out_dir / LOCK_NAME).is_file():
         return
-    with open(out_dir / LOCK_NAME, "rb") as lock:
+    with _open_lock(out_dir, "rb") as lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -128,9 +195,10 @@ def claim_folder(
         ConfigError: another process holds the lock (two runs writing one folder), or a fresh
             run's folder holds another run's files.
     """
+    refuse_links(out_dir)
     error = None if resuming else used_folder_error(out_dir, _folder_key(), command=command)
     if error is None:
-        lock = open(out_dir / LOCK_NAME, "ab")  # noqa: SIM115 (held until the stack closes)
+        lock = _open_lock(out_dir, "ab")  # held until the stack closes
         stack.callback(lock.close)
         if fcntl is not None:
             try:
@@ -170,6 +238,8 @@ def refuse_a_used_folder(args: list[str], *, command: str = "train") -> None:
     """
     if any(a in ("-m", "--multirun") for a in args):
         sweep = _literal_dir(args, "hydra.sweep.dir")
+        if sweep is not None:
+            refuse_links(sweep, jobs=True)
         if sweep is not None and (sweep / "multirun.yaml").is_file() and command == "evaluate":
             raise ConfigError(
                 f"hydra.sweep.dir={sweep} holds a sweep (multirun.yaml); evaluations would mix "
@@ -184,6 +254,7 @@ def refuse_a_used_folder(args: list[str], *, command: str = "train") -> None:
         return
     folder = _literal_dir(args, "hydra.run.dir")
     if folder is not None:
+        refuse_links(folder)
         error = used_folder_error(folder, command=command)
         if error is not None:
             raise error

@@ -22,10 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from rl4eng.errors import ConfigError
-from rl4eng.io import atomic_write
+from rl4eng.io import atomic_write, open_no_follow
 
 __all__ = [
     "CSV_HEADER",
+    "NoFollowFileHandler",
     "csv_logger",
     "logged",
     "make_logger",
@@ -152,7 +153,8 @@ def csv_logger(out_dir: str | os.PathLike, exp_name: str = "logs"):
 
     Workaround: TorchRL 0.15's ``CSVExperiment`` writes bare ``step,value`` rows. Here a file that
     is new (or empty) gets :data:`CSV_HEADER` first; one that already has rows (a resumed run
-    appending to it) is left as it is.
+    appending to it) is left as it is. Each file is opened by
+    :func:`rl4eng.io.open_no_follow`: a symbolic link planted at its name is refused.
     """
     from torchrl.record.loggers import CSVLogger
     from torchrl.record.loggers.csv import CSVExperiment
@@ -160,10 +162,12 @@ def csv_logger(out_dir: str | os.PathLike, exp_name: str = "logs"):
     class HeaderCSVExperiment(CSVExperiment):
         def add_scalar(self, name: str, value: float, global_step: int | None = None) -> None:
             path = os.path.join(self.log_dir, "scalars", f"{name}.csv")
-            if path not in self.files and (not os.path.exists(path) or not os.path.getsize(path)):
+            if path not in self.files:
+                # Opened here, never through a link (CSVExperiment's own open would follow one).
                 os.makedirs(os.path.dirname(path), exist_ok=True)
-                self.files[path] = open(path, "a+")  # noqa: SIM115 (CSVExperiment closes it)
-                self.files[path].write(CSV_HEADER + "\n")
+                self.files[path] = open_no_follow(path, "a+")  # CSVExperiment closes it
+                if not os.fstat(self.files[path].fileno()).st_size:
+                    self.files[path].write(CSV_HEADER + "\n")
             super().add_scalar(name, value, global_step)
 
     class HeaderCSVLogger(CSVLogger):
@@ -205,6 +209,19 @@ def truncate_csv_logs(out_dir: Path, frames: int) -> None:
                 kept.append(line)
         if len(kept) != len(lines):
             atomic_write(path, "".join(kept))
+
+
+class NoFollowFileHandler(logging.FileHandler):
+    """Hydra's job log handler (``train.log``), opening its file by :func:`rl4eng.io.open_no_follow`.
+
+    ``conf/config.yaml`` and ``conf/evaluate.yaml`` name it as ``hydra.job_logging``'s file
+    handler: the log is appended to, and a symbolic link planted at its name is refused rather
+    than followed (``logging.FileHandler`` would append to the link's target).
+    """
+
+    def _open(self):
+        mode = self.mode if self.mode in ("a", "w") else "a"
+        return open_no_follow(self.baseFilename, mode, encoding=self.encoding, errors=self.errors)
 
 
 def make_logger(cfg: Any, out_dir: Path, run_name: str, *, resumed_at: int | None = None):

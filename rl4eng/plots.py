@@ -34,6 +34,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import EngFormatter, MaxNLocator  # noqa: E402
 
+from rl4eng.io import atomic_write  # noqa: E402
+
 # torch, tensordict and torchrl load only where a plot needs them, so that the sweep report
 # (which draws from results.json alone) starts in a fraction of a second.
 if TYPE_CHECKING:
@@ -113,10 +115,16 @@ def policy_style(name: str) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------- helpers
 def save_figure(fig: plt.Figure, path: str | Path) -> Path:
+    """Save ``fig`` to ``path`` (its format from the suffix) atomically, then close it.
+
+    Through :func:`rl4eng.io.atomic_write`: a kill leaves the old figure, a symbolic link at
+    ``path`` is refused rather than written into.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    kind = path.suffix.lstrip(".") or None
     try:
-        fig.savefig(path, dpi=DPI, bbox_inches="tight")
+        atomic_write(path, lambda f: fig.savefig(f, format=kind, dpi=DPI, bbox_inches="tight"))
     finally:
         # Close even when saving fails: the harness draws many figures in one process.
         plt.close(fig)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import csv
 import glob
+import io
 import json
 import math
 import os
@@ -39,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from rl4eng.errors import ConfigError
+from rl4eng.io import atomic_write, refuse_link
 from rl4eng.stats import bootstrap_ci, interquartile_mean, score, win_outcomes
 
 __all__ = [
@@ -830,13 +833,22 @@ def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
     return lines
 
 
+#: the files :func:`write_report` writes into its folder.
+REPORT_FILES = ("report.md", "report.csv", "learning_curves.png", "gap_bars.png")
+
+
 def write_report(report: Report, out_dir: str | Path, *, plots: bool = True) -> list[Path]:
     """Write ``report.md``, ``report.csv`` and (with ``plots``) the two PNGs into ``out_dir``.
 
     Returns:
         The paths written.
+
+    Raises:
+        ConfigError: one of :data:`REPORT_FILES` is a symbolic link (nothing is written).
     """
     out_dir = Path(out_dir)
+    for name in REPORT_FILES:  # before any is written: a planted link leaves no half report
+        refuse_link(out_dir / name)
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     pictures: dict[str, tuple[Path, str]] = {}
@@ -865,7 +877,7 @@ def write_report(report: Report, out_dir: str | Path, *, plots: bool = True) -> 
         parts += [f"- `{_rel(s.path, out_dir)}`: {s.reason}" for s in report.skipped]
         parts.append("")
     md = out_dir / "report.md"
-    md.write_text("\n".join(parts))
+    atomic_write(md, "\n".join(parts))
     written.insert(0, md)
     csv_path = out_dir / "report.csv"
     _write_csv(report, csv_path)
@@ -907,31 +919,32 @@ def _write_csv(report: Report, path: Path) -> None:
     def num(value: float | None) -> str:
         return "" if value is None or not math.isfinite(value) else repr(float(value))
 
-    with path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(header)
-        for group in report.groups:
-            for row in group.rows:
-                ci = row.score_ci or (None, None)
-                cells = [
-                    group.label,
-                    group.env,
-                    group.action_mode or "",
-                    row.policy,
-                    row.kind,
-                    "" if row.seeds is None else row.seeds,
-                    num(row.score),
-                    num(ci[0]),
-                    num(ci[1]),
-                    num(row.score_iqm),
-                    num(row.return_mean),
-                    *[num(row.metrics.get(k)) for k in metric_keys],
-                    num(row.wall_s),
-                ]
-                for b in baselines:
-                    win = row.wins.get(b)
-                    cells += [num(v) for v in win] if win else ["", "", ""]
-                writer.writerow(cells)
+    rows = io.StringIO(newline="")  # written whole, by the atomic writer
+    writer = csv.writer(rows)
+    writer.writerow(header)
+    for group in report.groups:
+        for row in group.rows:
+            ci = row.score_ci or (None, None)
+            cells = [
+                group.label,
+                group.env,
+                group.action_mode or "",
+                row.policy,
+                row.kind,
+                "" if row.seeds is None else row.seeds,
+                num(row.score),
+                num(ci[0]),
+                num(ci[1]),
+                num(row.score_iqm),
+                num(row.return_mean),
+                *[num(row.metrics.get(k)) for k in metric_keys],
+                num(row.wall_s),
+            ]
+            for b in baselines:
+                win = row.wins.get(b)
+                cells += [num(v) for v in win] if win else ["", "", ""]
+            writer.writerow(cells)
+    atomic_write(path, rows.getvalue())
 
 
 def _write_plots(report: Report, out_dir: Path) -> dict[str, tuple[Path, str]]:
@@ -1016,7 +1029,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rl4eng: error: {exc}", file=sys.stderr)
         return 2
     out_dir = args.out if args.out is not None else _default_out(args.paths)
-    written = write_report(report, out_dir, plots=not args.no_plots)
+    try:
+        written = write_report(report, out_dir, plots=not args.no_plots)
+    except ConfigError as exc:  # a planted symbolic link at one of the report's files
+        print(f"rl4eng: error: {exc}", file=sys.stderr)
+        return 2
     for skip in report.skipped:
         print(f"skipped {skip.path}: {skip.reason}")
     if not args.quiet:

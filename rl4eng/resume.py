@@ -20,7 +20,7 @@ from rl4eng.agents import Agent
 from rl4eng.checkpoint import CHECKPOINT_NAME, load_checkpoint, resolve_checkpoint, restore_agent
 from rl4eng.cli import override_key, run_dir
 from rl4eng.errors import ConfigError
-from rl4eng.folders import RUN_FILES, check_not_in_use, refuse_a_used_folder
+from rl4eng.folders import RUN_FILES, check_not_in_use, refuse_a_used_folder, refuse_links
 from rl4eng.logs import truncate_csv_logs
 from rl4eng.trainer import TrainState
 
@@ -238,6 +238,7 @@ def prepare_resume(args: list[str]) -> list[str]:
             f"job of it with `python -m rl4eng.train -m resume={values[-1]}`"
         )
     path = resolve_checkpoint(values[-1])
+    refuse_links(path.parent)  # before Hydra writes .hydra/resume/ and train.log there
     check_not_in_use(path.parent)
     payload = load_checkpoint(path)
     saved = payload["config"]
@@ -285,6 +286,7 @@ def prepare_sweep_resume(value: str, overrides: list[str]) -> list[str]:
             f"-m resume={value} continues a sweep, but {value} holds no multirun.yaml: give the "
             "sweep's folder (outputs/multirun/<date>_<time>), or resume one run without -m"
         )
+    refuse_links(sweep, jobs=True)
     saved = OmegaConf.load(sweep / "multirun.yaml")
     sweeper = OmegaConf.select(saved, "hydra.runtime.choices", default={}).get("hydra/sweeper")
     if sweeper not in (None, "basic"):

@@ -20,7 +20,9 @@ from test_faults import TINY, train_in_process
 
 from rl4eng import cli as cli_module
 from rl4eng import evaluate as ev_cli
+from rl4eng import report as rep
 from rl4eng.checkpoint import CHECKPOINT_NAME
+from rl4eng.errors import ConfigError
 from rl4eng.trainer import NonFiniteError
 
 
@@ -296,3 +298,140 @@ def test_checks_from_the_config_run_before_any_folder_is_made(tmp_path, cli, cas
     assert code == 2, err
     assert_one_line_error(err, *named)
     assert not out.exists()  # no .hydra/, train.log, failed.json or lock either
+
+
+# ------------------------------------------------- no write follows a planted symbolic link
+def plant(link: Path, outside: Path, *, dangling: bool) -> Path:
+    """A symbolic link at ``link`` to a file outside the folder (or to none, ``dangling``)."""
+    link.parent.mkdir(parents=True, exist_ok=True)
+    if link.is_dir():
+        shutil.rmtree(link)
+    link.unlink(missing_ok=True)  # a resumed run's own file at that name
+    target = outside / f"target-of-{link.name}"
+    if not dangling:
+        target.write_text("precious\n")
+    link.symlink_to(target)
+    return target
+
+
+def assert_untouched(target: Path, *, dangling: bool) -> None:
+    if dangling:
+        assert not target.exists(), f"{target} was made through the link"
+    else:
+        assert target.read_text() == "precious\n", f"{target} was written through the link"
+
+
+TRAIN_OUTPUTS = [
+    "results.json",
+    "comparison.md",
+    "config.yaml",
+    "checkpoint.pt",
+    "failed.json",
+    "learning_curve.png",
+    "trajectories.png",
+    "policy_view.png",
+    "train.log",
+    ".rl4eng.lock",
+    ".hydra/config.yaml",
+    "logs",
+]
+EVALUATE_OUTPUTS = [
+    "results.json",
+    "comparison.md",
+    "trajectories.png",
+    "policy_view.png",
+    "evaluate.log",
+    ".rl4eng.lock",
+    ".hydra/overrides.yaml",
+]
+RESUME_OUTPUTS = [
+    "train.log",
+    ".rl4eng.lock",
+    "results.json",
+    "learning_curve.png",
+    "trajectories.png",
+    ".hydra/resume/overrides.yaml",
+    "logs/scalars/train/reward.csv",
+]
+COMMAND_OUTPUTS = (
+    [("train", name) for name in TRAIN_OUTPUTS]
+    + [("evaluate", name) for name in EVALUATE_OUTPUTS]
+    + [("resume", name) for name in RESUME_OUTPUTS]
+)
+
+
+@pytest.mark.parametrize("dangling", [False, True], ids=["to-a-file", "dangling"])
+@pytest.mark.parametrize(
+    ("command", "name"), COMMAND_OUTPUTS, ids=[f"{c}:{n}" for c, n in COMMAND_OUTPUTS]
+)
+def test_a_link_planted_at_any_output_of_a_command_is_refused(
+    tmp_path, finished, cli, command, name, dangling
+):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    figures = ["eval.plots=true", "eval.policy_view=true"]
+    if command == "resume":
+        run = unfinished_copy(finished, tmp_path / "run")
+        args = ["train", [f"resume={run}"]]
+    else:
+        run = tmp_path / "run"
+        run.mkdir()
+        if command == "train":
+            args = ["train", ["env=gridworld", "algo=qlearning", *TINY, *figures]]
+        else:
+            args = ["evaluate", [f"checkpoint={finished}", "eval.episodes=5", *figures]]
+        args[1].append(f"hydra.run.dir={run}")
+    target = plant(run / name, outside, dangling=dangling)
+    code, _, err = cli(*args)
+    assert code == 2, err
+    assert_one_line_error(err, str(run / name), "symbolic link")
+    assert_untouched(target, dangling=dangling)
+    assert (run / name).is_symlink()
+
+
+REPORT_OUTPUTS = ["report.md", "report.csv", "gap_bars.png", "learning_curves.png"]
+
+
+@pytest.mark.parametrize("name", REPORT_OUTPUTS)
+def test_a_link_planted_at_a_report_output_is_refused(tmp_path, finished, capsys, name):
+    out = tmp_path / "report"
+    target = plant(out / name, tmp_path, dangling=False)
+    assert rep.main([str(finished), "--quiet", "--out", str(out)]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(out / name), "symbolic link")
+    assert_untouched(target, dangling=False)
+    assert [p.name for p in out.iterdir()] == [name]  # nothing else written either
+
+
+def test_a_run_in_code_refuses_a_planted_link_too(tmp_path):
+    # No pre-flight for a plain run(cfg, out_dir): the run's claim of its folder refuses it.
+    run = tmp_path / "run"
+    target = plant(run / "learning_curve.png", tmp_path, dangling=False)
+    with pytest.raises(ConfigError, match="symbolic link"):
+        train_in_process(["env=gridworld", "algo=qlearning", *TINY, "eval.plots=true"], run)
+    assert_untouched(target, dangling=False)
+    assert sorted(p.name for p in run.iterdir()) == ["learning_curve.png"]
+
+
+def test_every_way_of_writing_refuses_a_link_planted_after_the_checks(tmp_path):
+    # A link planted while a command runs, after its folder was checked: each writer refuses
+    # it at the write itself.
+    import matplotlib.pyplot as plt
+
+    from rl4eng.io import atomic_write, open_no_follow, write_json
+    from rl4eng.logs import NoFollowFileHandler, csv_logger
+    from rl4eng.plots import save_figure
+
+    writers = {
+        "atomic.txt": lambda p: atomic_write(p, "x"),
+        "results.json": lambda p: write_json(p, {"a": 1}),
+        "figure.png": lambda p: save_figure(plt.figure(), p),
+        "append.log": lambda p: open_no_follow(p, "a").close(),
+        "truncate.log": lambda p: open_no_follow(p, "wb").close(),
+        "train.log": lambda p: NoFollowFileHandler(str(p)).close(),
+        "logs/scalars/reward.csv": lambda p: csv_logger(tmp_path).log_scalar("reward", 1.0, 1),
+    }
+    for name, write in writers.items():
+        target = plant(tmp_path / name, tmp_path, dangling=False)
+        with pytest.raises(ConfigError, match="symbolic link"):
+            write(tmp_path / name)
+        assert_untouched(target, dangling=False)

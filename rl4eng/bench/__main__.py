@@ -29,8 +29,14 @@ def main(argv: list[str] | None = None) -> int:
         given = f"unknown benchmark {argv[0]!r}" if argv else "no benchmark given"
         print(f"rl4eng: error: {given}: {USAGE} (--help lists them)", file=sys.stderr)
         return 2
+    from rl4eng.errors import ConfigError
+
     module = importlib.import_module(BENCHMARKS[argv[0]][0])
-    return int(module.main(argv[1:]) or 0)
+    try:
+        return int(module.main(argv[1:]) or 0)
+    except ConfigError as exc:  # e.g. a symbolic link planted at one of its outputs
+        print(f"rl4eng: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from rl4eng.bench.quality import _cores, _joblib_installed, _quote
+from rl4eng.io import atomic_write, open_no_follow
 
 __all__ = ["TargetResult", "aggregate", "check_targets", "main"]
 
@@ -281,7 +282,7 @@ def _train(out: Path, args, jobs: int) -> int:
     if args.tiny:
         cmd += list(TINY_TRAIN)
     print("$ python " + " ".join(cmd[1:]), flush=True)
-    with (out / "train.log").open("w") as log:
+    with open_no_follow(out / "train.log", "w") as log:
         return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
 
 
@@ -302,7 +303,7 @@ def _judge(run: Path, args) -> tuple[Path, int, float]:
     if args.tiny:
         cmd += list(TINY_EVAL)
     began = time.perf_counter()
-    with (run / f"{args.conditions}.log").open("w") as log:
+    with open_no_follow(run / f"{args.conditions}.log", "w") as log:
         code = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
     return dest, code, time.perf_counter() - began
 
@@ -360,9 +361,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         text.append(table(summary))
         text.append("\n" + targets_table(algo, checks))
-        (out / f"{algo}_summary.json").write_text(json.dumps(summary, indent=1))
+        atomic_write(out / f"{algo}_summary.json", json.dumps(summary, indent=1))
     report = "".join(text)
-    (out / "conditions.md").write_text(report)
+    atomic_write(out / "conditions.md", report)
     print(report)
     print(f"wrote {out / 'conditions.md'}")
     if args.tiny:

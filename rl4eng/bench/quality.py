@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
+from rl4eng.io import atomic_write, open_no_follow
 from rl4eng.report import GroupReport, Report, ReportError, group_table, load_report, write_report
 
 __all__ = ["ALGOS", "ENVS", "TARGETS", "Target", "check_targets", "main", "sweep_command"]
@@ -265,7 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     start = time.perf_counter()
     env = dict(os.environ, RL_WARNINGS="False")
     rcs = []
-    with log_path.open("w") as log:
+    with open_no_follow(log_path, "w") as log:
         for folder, cmd, _ in sweeps:
             folder.mkdir(parents=True, exist_ok=True)
             print("$ python " + " ".join(cmd[1:]), flush=True)
@@ -308,14 +309,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         all_pass &= passed
     report_s = time.perf_counter() - start
     targets = "".join(tables)
-    (out_dir / "targets.md").write_text(
+    atomic_write(
+        out_dir / "targets.md",
         "# Quality targets\n\n"
         + (
             "Tiny budgets (smoke test): the targets are not expected to pass.\n\n"
             if args.tiny
             else ""
         )
-        + targets
+        + targets,
     )
     print(f"\n## Targets{' (tiny budgets: not expected to pass)' if args.tiny else ''}\n")
     print(targets, end="")

@@ -43,6 +43,7 @@ from rl4eng.evaluate import (
     score_against,
     write_outputs,
 )
+from rl4eng.io import atomic_write
 from rl4eng.plants import EngineeringEnv, make_env, plant_of
 from rl4eng.policy import FixedPolicy
 
@@ -535,7 +536,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     summary = "# SB3 agents in the paired comparison\n\n" + "\n".join(tables)
     summary += f"\nwhole benchmark: {total:.1f} s\n"
     out_root.mkdir(parents=True, exist_ok=True)
-    (out_root / "summary.md").write_text(summary)
+    atomic_write(out_root / "summary.md", summary)
     print(f"whole benchmark: {total:.1f} s; summary: {out_root / 'summary.md'}")
     return 0
 

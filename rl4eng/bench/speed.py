@@ -60,6 +60,7 @@ import numpy as np
 
 from rl4eng import chapter
 from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
+from rl4eng.io import atomic_write, open_no_follow
 from rl4eng.plants import get_plant
 
 __all__ = [
@@ -339,7 +340,7 @@ def train_pair(
     ]
     row: dict[str, Any] = {"env": env, "algo": algo, "command": " ".join(["python", *cmd[1:]])}
     log_path = run_dir / "train.log"
-    with log_path.open("wb") as log:
+    with open_no_follow(log_path, "wb") as log:
         start = time.perf_counter()
         proc = subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, RL_WARNINGS="False")
@@ -820,7 +821,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(table)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=2) + "\n")
+        atomic_write(args.out, json.dumps(report, indent=2) + "\n")
         print(f"wrote {args.out}")
     if any(r.get("status") == "failed" for r in report["training"]):
         return 2
