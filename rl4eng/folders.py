@@ -195,7 +195,11 @@ def claim_folder(
         ConfigError: another process holds the lock (two runs writing one folder), or a fresh
             run's folder holds another run's files.
     """
-    refuse_links(out_dir)
+    try:
+        refuse_links(out_dir)
+    except ConfigError:
+        folder.held_a_run = True  # a failure record would go through the link too
+        raise
     error = None if resuming else used_folder_error(out_dir, _folder_key(), command=command)
     if error is None:
         lock = _open_lock(out_dir, "ab")  # held until the stack closes

@@ -435,3 +435,18 @@ def test_every_way_of_writing_refuses_a_link_planted_after_the_checks(tmp_path):
         with pytest.raises(ConfigError, match="symbolic link"):
             write(tmp_path / name)
         assert_untouched(target, dangling=False)
+
+
+def test_a_job_refusing_a_planted_link_writes_no_failure_record_through_it(
+    tmp_path, cli, monkeypatch
+):
+    # The folder could not be checked before Hydra (as with an interpolated hydra.run.dir): the
+    # job's own claim refuses it, and its failure record is not written through the link either.
+    run = tmp_path / "run"
+    run.mkdir()
+    target = plant(run / "failed.json", tmp_path, dangling=False)
+    monkeypatch.setitem(cli_module._PREPARERS, "config", lambda args: args)
+    code, _, err = cli("train", ["env=gridworld", "algo=qlearning", *TINY, f"hydra.run.dir={run}"])
+    assert code == 2, err
+    assert_one_line_error(err, str(run / "failed.json"), "symbolic link")
+    assert_untouched(target, dangling=False)
