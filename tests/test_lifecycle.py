@@ -16,12 +16,13 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import assert_one_line_error
-from test_faults import TINY, train_in_process
+from test_faults import TINY, compose_cfg, train_in_process
 
 from rl4eng import cli as cli_module
 from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
 from rl4eng.checkpoint import CHECKPOINT_NAME
+from rl4eng.config import validate_config
 from rl4eng.errors import ConfigError
 from rl4eng.trainer import NonFiniteError
 
@@ -39,8 +40,14 @@ CONTRADICTIONS = [
         ["algo.batch_size=512", "algo.buffer_size=10", "replay buffer"],
     ),
     (
-        ["env=tank", "algo=ppo", "algo.num_envs=4", "algo.steps_per_batch=8"],
-        ["algo.minibatch_size=2048", "32 frames", "algo.num_envs=4", "algo.steps_per_batch=8"],
+        [
+            "env=tank",
+            "algo=ppo",
+            "algo.num_envs=4",
+            "algo.steps_per_batch=8",
+            "algo.minibatch_size=64",
+        ],
+        ["algo.minibatch_size=64", "32 frames", "algo.num_envs=4", "algo.steps_per_batch=8"],
     ),
     (
         ["env=gridworld", "algo=ppo", "algo.minibatch_size=4096"],
@@ -62,12 +69,16 @@ def test_settings_that_contradict_each_other_are_refused_before_any_folder(
     assert not out.exists()
 
 
-def test_the_ppo_default_minibatch_fits_the_default_batch():
+def test_a_presets_minibatch_met_by_a_smaller_batch_asked_for_is_the_whole_batch(tmp_path):
+    # tank's preset: minibatches of 2048; a quick run of 8 plants x 100 steps has 800 frames.
+    cfg = compose_cfg(["env=tank", "algo=ppo", "algo.num_envs=8"])
+    validate_config(cfg)  # not refused: only a minibatch_size given on the command line is
     from rl4eng.agents.ppo import PPOConfig
 
-    cfg = PPOConfig()
-    assert cfg.minibatch_size <= cfg.frames_per_batch
-    cfg.check_together()
+    with pytest.raises(ConfigError, match="algo.minibatch_size=2048 is more than the 800"):
+        PPOConfig(num_envs=8, steps_per_batch=100, minibatch_size=2048).check_together(
+            frozenset({"minibatch_size"})
+        )
 
 
 # ------------------------------------------------------------ evaluate into a run's folder

@@ -120,12 +120,15 @@ class AlgoConfig:
         """Frames in one collected batch."""
         return self.num_envs * self.steps_per_batch
 
-    def check_together(self) -> None:
+    def check_together(self, given: frozenset[str] = frozenset()) -> None:
         """Refuse settings that contradict each other (``batch_size`` above ``buffer_size``).
 
         Each field's own range is checked by ``__post_init__``; pairs are checked here, by the
         commands' config check (:func:`rl4eng.config.validate_config`), so that code may build
         a config one field at a time (``DQNConfig(buffer_size=100)`` for a small test agent).
+
+        Args:
+            given: the settings the command line sets (``algo.`` dropped).
 
         Raises:
             ConfigError: the one line naming both settings and the fix.

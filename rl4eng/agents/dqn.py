@@ -132,9 +132,9 @@ class DQNConfig(AlgoConfig):
                 "(all the hours the observation holds) or a positive number of hours"
             )
 
-    def check_together(self) -> None:
+    def check_together(self, given: frozenset[str] = frozenset()) -> None:
         """A gradient step's minibatch is drawn from the replay buffer: it cannot be larger."""
-        super().check_together()
+        super().check_together(given)
         if self.batch_size > self.buffer_size:
             raise ConfigError(
                 f"algo.batch_size={self.batch_size} is more than the replay buffer holds "

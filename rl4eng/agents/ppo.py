@@ -54,9 +54,9 @@ class PPOConfig(AlgoConfig):
     lr_end: float = 3e-4
     #: passes over each collected batch.
     epochs: int = 10
-    #: transitions per minibatch, at most the frames of one collected batch (the default: the
-    #: default batch of 64 plants x 1 step, as a whole).
-    minibatch_size: int = 64
+    #: transitions per minibatch (a larger value than one collected batch's frames, from a
+    #: preset the command line shrinks the batch of, is the whole batch).
+    minibatch_size: int = 1024
     #: PPO clipping range of the probability ratio.
     clip_epsilon: float = 0.2
     #: GAE lambda.
@@ -101,10 +101,15 @@ class PPOConfig(AlgoConfig):
                 "algo.obs_norm=true replaces algo.obs_scale: give algo.obs_scale=[] with it"
             )
 
-    def check_together(self) -> None:
-        """A minibatch is a slice of one collected batch: it cannot be larger."""
-        super().check_together()
-        if self.minibatch_size > self.frames_per_batch:
+    def check_together(self, given: frozenset[str] = frozenset()) -> None:
+        """A minibatch is a slice of one collected batch: asking for a larger one is refused.
+
+        Only when ``algo.minibatch_size`` is ``given`` (on the command line): a preset's (or the
+        default's) minibatch met by a smaller batch the command line asks for (a quick run's
+        ``algo.num_envs=8``) is the whole batch, as it always was.
+        """
+        super().check_together(given)
+        if "minibatch_size" in given and self.minibatch_size > self.frames_per_batch:
             raise ConfigError(
                 f"algo.minibatch_size={self.minibatch_size} is more than the "
                 f"{self.frames_per_batch} frames of one collected batch (algo.num_envs="
