@@ -19,7 +19,6 @@ target network, exploration schedule, buffer), so a checkpoint restores the agen
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, ClassVar
 
 import torch
@@ -108,11 +107,11 @@ class AlgoConfig:
                 raise ConfigError(
                     f"algo.hidden={list(value)} is invalid: it must be a list of layer sizes > 0"
                 )
-            elif key == "obs_scale" and not all(math.isfinite(f) and f != 0 for f in value):
-                # A zero factor hides its feature from the network; NaN or inf poisons it.
+            elif key == "obs_scale" and not all(factor != 0 for factor in value):
+                # A zero factor hides its feature from the network.
                 raise ConfigError(
-                    f"algo.obs_scale={list(value)} is invalid: every factor must be a finite "
-                    "number other than 0 (or algo.obs_scale=[] for no scaling)"
+                    f"algo.obs_scale={list(value)} is invalid: every factor must be other than 0 "
+                    "(or algo.obs_scale=[] for no scaling)"
                 )
 
     @property
