@@ -44,8 +44,8 @@ from rl4eng.checkpoint import (
     resolve_checkpoint,
     restore_agent,
 )
-from rl4eng.errors import ConfigError
-from rl4eng.io import write_json
+from rl4eng.errors import ConfigError, NonFiniteError
+from rl4eng.io import atomic_write, write_json
 from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
 from rl4eng.provenance import provenance
 from rl4eng.seeding import derive_seed
@@ -94,6 +94,25 @@ class Evaluation:
         ref = float(self.results[self.reference].returns.double().mean())
         opt = float(self.results["optimal"].returns.double().mean())
         return score(float(np.mean(np.asarray(returns, dtype=np.float64))), ref, opt)
+
+    def check_finite(self) -> None:
+        """Raise :class:`NonFiniteError` if a policy's return is NaN or infinite.
+
+        A table of NaN is no result: a plant whose reward is NaN, or a policy that drives it
+        where its physics breaks down, is named instead of being written up.
+        """
+        bad = []
+        for name, result in self.results.items():
+            returns = torch.as_tensor(result.returns).double()
+            broken = int((~torch.isfinite(returns)).sum())
+            if broken:
+                bad.append(f"{name} on {broken} of {returns.numel()}")
+        if bad:
+            raise NonFiniteError(
+                f"the returns on env={self.env_name} are not finite (NaN or inf: "
+                f"{', '.join(bad)} episodes), so there is no result to write; check the plant's "
+                "parameters (a NaN or an infinite value) and its reward"
+            )
 
     def summary(self) -> dict[str, dict[str, Any]]:
         """JSON-ready statistics per policy: means, 95% bootstrap intervals, score, metrics."""
@@ -342,6 +361,7 @@ def write_outputs(
     """
     plant = plant_of(env)
     out_dir = Path(out_dir)
+    evaluation.check_finite()  # before anything is written: no table of NaN
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = evaluation.summary()
     results = dict(header)
@@ -367,7 +387,7 @@ def write_outputs(
     changed = results.get("env_changed")
     if changed:
         note += changed_plant_line(changed) + "\n\n"
-    (out_dir / "comparison.md").write_text(title + note + table)
+    atomic_write(out_dir / "comparison.md", title + note + table)
     written = []
     if plots:
         shown = evaluation
@@ -546,6 +566,10 @@ def evaluate_conditions(cfg, out_dir: Path) -> dict[str, Any]:
         evaluation = evaluate(
             policies, env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=keep
         )
+        try:
+            evaluation.check_finite()
+        except NonFiniteError as exc:
+            raise NonFiniteError(f"condition {name!r}: {exc}") from None
         summary = evaluation.summary()
         if agent_key is not None:
             mine = summary[agent_key]["returns"]
@@ -616,7 +640,7 @@ def evaluate_conditions(cfg, out_dir: Path) -> dict[str, Any]:
             lead=lead,
         )
         results["plots"] = [Path(p).name for p in written]
-    (out_dir / "comparison.md").write_text(title + note + table)
+    atomic_write(out_dir / "comparison.md", title + note + table)
     write_json(out_dir / "results.json", results)
     print(table, end="")
     for line in notes:
@@ -693,10 +717,15 @@ def validate(cfg) -> None:
 def prepare_checkpoint(args: list[str]) -> list[str]:
     """``rl4eng.evaluate checkpoint=PATH``: the command line Hydra runs.
 
-    The plant is the checkpoint's: ``env=`` is added (``env.<param>=...`` overrides then compose
+    A ``hydra.run.dir`` that holds a run is refused (the evaluation would overwrite its
+    ``results.json`` and ``comparison.md``). The plant is the checkpoint's: ``env=`` is added (``env.<param>=...`` overrides then compose
     against that plant), and must name it if given. The run folder is named after the agent's
     plant and algorithm, ``outputs/evaluate/<env>_<algo>/<date>_<time>``, unless given.
     """
+    from rl4eng.folders import refuse_a_used_folder
+
+    # A folder holding a run (or another evaluation) is refused: its results would be replaced.
+    refuse_a_used_folder(args, command="evaluate")
     overrides = [a for a in args if not a.startswith("-") and "=" in a]
 
     def values(key: str) -> list[str]:
@@ -827,11 +856,22 @@ def main() -> None:
 
 
 def _evaluate_job(cfg) -> float | None:
-    from omegaconf import OmegaConf
+    import contextlib
 
     from rl4eng.cli import run_dir
+    from rl4eng.folders import FolderClaim, claim_folder
 
     out_dir = run_dir()
+    with contextlib.ExitStack() as stack:
+        # The folder is this evaluation's alone: never a run's (checked again under the lock:
+        # the command line may not name it in advance), never written by two processes.
+        claim_folder(out_dir, stack, FolderClaim(), resuming=False, command="evaluate")
+        return _evaluate(cfg, out_dir)
+
+
+def _evaluate(cfg, out_dir: Path) -> float | None:
+    from omegaconf import OmegaConf
+
     torch.set_num_threads(cfg.threads)
     if cfg.get("conditions") is not None:
         results = evaluate_conditions(cfg, out_dir)

@@ -125,6 +125,12 @@ class AlgoConfig:
                 raise ConfigError(
                     f"algo.{key}={value!r} is invalid: it must be one of {', '.join(choices)}"
                 )
+            elif key == "obs_scale" and not all(factor != 0 for factor in value):
+                # A zero factor hides its feature from the network.
+                raise ConfigError(
+                    f"algo.obs_scale={list(value)} is invalid: every factor must be other than 0 "
+                    "(or algo.obs_scale=[] for no scaling)"
+                )
 
     @property
     def frames_per_batch(self) -> int:
@@ -154,6 +160,20 @@ class AlgoConfig:
 
     #: frames per collected batch that :meth:`resolved` aims at when it derives the batch shape.
     target_batch_frames: ClassVar[int] = 16_384
+
+    def check_together(self, given: frozenset[str] = frozenset()) -> None:
+        """Refuse settings that contradict each other (``batch_size`` above ``buffer_size``).
+
+        Each field's own range is checked by ``__post_init__``; pairs are checked here, by the
+        commands' config check (:func:`rl4eng.config.validate_config`), so that code may build
+        a config one field at a time (``DQNConfig(buffer_size=100)`` for a small test agent).
+
+        Args:
+            given: the settings the command line sets (``algo.`` dropped).
+
+        Raises:
+            ConfigError: the one line naming both settings and the fix.
+        """
 
 
 def linear_schedule(start: float, end: float, duration: int, frames: int) -> float:

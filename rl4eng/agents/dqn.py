@@ -37,6 +37,7 @@ from rl4eng.agents.base import (
     setting,
 )
 from rl4eng.agents.normalize import NormalisedObservation, plant_scales
+from rl4eng.errors import ConfigError
 from rl4eng.models import QNetworkModel, get_model
 from rl4eng.plants.env import EngineeringEnv
 
@@ -121,6 +122,16 @@ class DQNConfig(AlgoConfig):
     def network_model(self) -> QNetworkModel:
         """The model ``model`` names, with ``model_kwargs``."""
         return get_model(self.model_kind, self.model, self.model_kwargs)
+
+    def check_together(self, given: frozenset[str] = frozenset()) -> None:
+        """A gradient step's minibatch is drawn from the replay buffer: it cannot be larger."""
+        super().check_together(given)
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(
+                f"algo.batch_size={self.batch_size} is more than the replay buffer holds "
+                f"(algo.buffer_size={self.buffer_size} transitions): give algo.buffer_size >= "
+                f"{self.batch_size}, or a smaller algo.batch_size"
+            )
 
 
 class DQNAgent(Agent):

@@ -110,6 +110,28 @@ class PPOConfig(AlgoConfig):
             cfg = dataclasses.replace(cfg, action_distribution=distribution)
         return cfg
 
+    def check_together(self, given: frozenset[str] = frozenset()) -> None:
+        """A minibatch is a slice of one collected batch: asking for a larger one is refused.
+
+        Only when ``algo.minibatch_size`` is ``given`` (on the command line): a preset's (or the
+        default's) minibatch met by a smaller batch the command line asks for (a quick run's
+        ``algo.num_envs=8``) is the whole batch, as it always was; so is one above a batch whose
+        shape is derived from the plant (:meth:`resolved`).
+        """
+        super().check_together(given)
+        derived = None in (self.num_envs, self.steps_per_batch)  # the plant sizes the batch
+        if (
+            "minibatch_size" in given
+            and not derived
+            and self.minibatch_size > self.frames_per_batch
+        ):
+            raise ConfigError(
+                f"algo.minibatch_size={self.minibatch_size} is more than the "
+                f"{self.frames_per_batch} frames of one collected batch (algo.num_envs="
+                f"{self.num_envs} x algo.steps_per_batch={self.steps_per_batch}): give "
+                f"algo.minibatch_size <= {self.frames_per_batch}, or collect more per batch"
+            )
+
     def network_model(self) -> ActorCriticModel:
         """The model ``model`` names, with ``model_kwargs``."""
         return get_model(self.model_kind, self.model, self.model_kwargs)

@@ -33,6 +33,7 @@ from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
 
+from rl4eng.io import atomic_write, open_no_follow
 from rl4eng.report import Report, ReportError, group_table, load_report, write_report
 
 __all__ = ["ALGOS", "DEFAULT_PLANTS", "check_plants", "main", "run_command"]
@@ -75,7 +76,7 @@ def run_command(
 def _run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[int, float]:
     """Run one command to its end; ``(exit status, whole-command seconds)``."""
     start = time.perf_counter()
-    with log.open("w") as out:
+    with open_no_follow(log, "w") as out:
         rc = subprocess.run(
             cmd, stdout=out, stderr=subprocess.STDOUT, env=env, check=False
         ).returncode
@@ -192,8 +193,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if rc == 0:
             seconds.setdefault((plant, algo), []).append(wall)
     finished = [job[3] for job, rc, _ in done if rc == 0]
-    (out_dir / "timings.json").write_text(
-        json.dumps({job[3].name: {"exit": rc, "seconds": wall} for job, rc, wall in done}, indent=1)
+    atomic_write(
+        out_dir / "timings.json",
+        json.dumps(
+            {job[3].name: {"exit": rc, "seconds": wall} for job, rc, wall in done}, indent=1
+        ),
     )
     if not finished:
         print(f"rl4eng: error: no run finished (see the logs in {out_dir})", file=sys.stderr)
@@ -211,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     note = (
         "Tiny budgets (smoke test): the targets are not expected to pass.\n\n" if args.tiny else ""
     )
-    (out_dir / "targets.md").write_text(f"# Plants declared from their physics\n\n{note}{table}")
+    atomic_write(out_dir / "targets.md", f"# Plants declared from their physics\n\n{note}{table}")
     print(f"\n## Targets{' (tiny budgets: not expected to pass)' if args.tiny else ''}\n\n{table}")
     print(
         f"{len(finished)}/{len(jobs)} runs finished in {time.perf_counter() - start:.1f} s; wrote "

@@ -42,6 +42,7 @@ from datetime import datetime
 from pathlib import Path
 
 from rl4eng.bench import docs
+from rl4eng.io import atomic_write, open_no_follow
 from rl4eng.report import (
     GroupReport,
     Report,
@@ -332,7 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     start = time.perf_counter()
     env = dict(os.environ, RL_WARNINGS="False")
     rcs = []
-    with log_path.open("w") as log:
+    with open_no_follow(log_path, "w") as log:
         for folder, cmd, _ in sweeps:
             folder.mkdir(parents=True, exist_ok=True)
             print("$ python " + " ".join(cmd[1:]), flush=True)
@@ -372,14 +373,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         all_pass &= passed
     report_s = time.perf_counter() - start
     targets = "".join(tables)
-    (out_dir / "targets.md").write_text(
+    atomic_write(
+        out_dir / "targets.md",
         "# Quality targets\n\n"
         + (
             "Tiny budgets (smoke test): the targets are not expected to pass.\n\n"
             if args.tiny
             else ""
         )
-        + targets
+        + targets,
     )
     # What made the numbers, for the docs (and for `--from` later): the command and its time.
     command = ["python -m rl4eng.bench quality", f"--seeds {args.seeds}"]
@@ -392,7 +394,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "tiny": args.tiny,
         "date": datetime.now().strftime("%Y-%m-%d"),
     }
-    (out_dir / "bench.json").write_text(json.dumps(meta, indent=1) + "\n")
+    atomic_write(out_dir / "bench.json", json.dumps(meta, indent=1) + "\n")
     print(f"\n## Targets{' (tiny budgets: not expected to pass)' if args.tiny else ''}\n")
     print(targets, end="")
     print(
