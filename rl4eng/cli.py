@@ -34,6 +34,7 @@ from typing import Any
 from rl4eng.config import conf_dir
 from rl4eng.errors import ConfigError, NonFiniteError
 from rl4eng.logs import logged
+from rl4eng.overrides import _preflight_overrides, override_key, task_overrides
 
 __all__ = [
     "ConfigError",
@@ -97,11 +98,6 @@ def _error_exit(message: str, hint: str = "") -> None:
         line = f"{line} ({hint})"
     print(f"rl4eng: error: {line}", file=sys.stderr)
     sys.exit(2)
-
-
-def override_key(override: str) -> str:
-    """The key of a command-line override (``+a.b=1`` -> ``a.b``)."""
-    return override.split("=", 1)[0].lstrip("+~")
 
 
 def _user_overrides(args: list[str]) -> list[str]:
@@ -283,24 +279,6 @@ def _check_hydra_choices(config_name: str, args: list[str], candidate: list[str]
     finally:
         GlobalHydra.instance().clear()
     _check_output_dir(cfg.hydra, _multirun(args))
-
-
-#: the overrides of the config being checked by the pre-flight (see :func:`task_overrides`).
-_preflight_overrides: list[str] = []
-
-
-def task_overrides() -> list[str]:
-    """The command line's overrides of the current job (or of the pre-flight's current check).
-
-    Under Hydra: ``hydra.overrides.task``; during the pre-flight: the overrides being checked;
-    otherwise (a plain import): none.
-    """
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        return list(HydraConfig.get().overrides.task)
-    except ValueError:  # not running under Hydra
-        return list(_preflight_overrides)
 
 
 def _preflight(config_name: str, args: list[str]) -> None:

@@ -260,7 +260,7 @@ def validate_config(cfg: Any, schema: type = TrainConfig) -> None:
         node.algo = OmegaConf.merge(algo_schema, cfg.algo)
     checked = OmegaConf.to_object(node)
     if "algo" in names:
-        from rl4eng.cli import override_key, task_overrides
+        from rl4eng.overrides import override_key, task_overrides
 
         keys = (override_key(o) for o in task_overrides())
         given = frozenset(k.removeprefix("algo.") for k in keys if k.startswith("algo."))
