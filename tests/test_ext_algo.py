@@ -38,6 +38,12 @@ def ext_algo():
     yield module
     AGENTS.clear()
     AGENTS.update(known)
+    # Its config group entries too: a later test's `algo=` choices are the package's again.
+    from hydra.core.config_store import ConfigStore
+
+    group = ConfigStore.instance().repo.get("algo", {})
+    for entry in ("linear_gaussian.yaml", "linear_gaussian_schema.yaml"):
+        group.pop(entry, None)
 
 
 def test_one_call_registers_it_and_pairing_reads_its_action_space(ext_algo):
