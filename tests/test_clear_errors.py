@@ -214,8 +214,9 @@ def test_a_killed_resource_tracker_leaves_the_sweep_quiet(tmp_path):
         "-m",
         "env=gridworld",
         "algo=qlearning",
-        "seed=0,1,2,3",
-        "algo.total_frames=512",
+        # long enough that the tracker is still there when the first job folders appear
+        "seed=0,1,2,3,4,5,6,7",
+        "algo.total_frames=20000",
         "algo.eval_interval=0",
         "eval.episodes=5",
         "periodic_eval_episodes=2",
@@ -230,7 +231,7 @@ def test_a_killed_resource_tracker_leaves_the_sweep_quiet(tmp_path):
     killed = False
     deadline = time.monotonic() + 240
     while not killed and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.1)
+        time.sleep(0.05)
         if not sweep.is_dir() or not any(p.name[0].isdigit() for p in sweep.iterdir()):
             continue  # the workers run their first jobs
         listing = subprocess.run(["ps", "-eo", "pid=,ppid=,args="], capture_output=True, text=True)
@@ -243,6 +244,6 @@ def test_a_killed_resource_tracker_leaves_the_sweep_quiet(tmp_path):
     err = err.decode()
     assert killed, "the sweep's resource tracker was never seen"
     assert proc.returncode == 0, err
-    assert len(list(sweep.glob("*/results.json"))) == 4
+    assert len(list(sweep.glob("*/results.json"))) == 8
     assert "Traceback" not in err and "UserWarning" not in err, err
     assert len([line for line in err.splitlines() if "resource tracker" in line]) <= 1, err
