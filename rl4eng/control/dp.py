@@ -324,14 +324,7 @@ class DPPolicy(FixedPolicy):
     def __init__(self, solution: DPSolution, env) -> None:
         super().__init__(in_keys=[*solution.model.state_names, "step_count"])
         self.solution = solution
-        self.discrete = solution.model.action_values is not None
-        spec_discrete = not env.action_spec.dtype.is_floating_point
-        if spec_discrete != self.discrete:
-            raise ValueError(
-                f"the model's actions are {'discrete' if self.discrete else 'continuous'} but the "
-                f"env's action spec is {'discrete' if spec_discrete else 'continuous'}: build the "
-                "StepModel from this env"
-            )
+        self.discrete = solution.model.discrete_for(env)
         self.action_dtype = env.action_spec.dtype
 
     def _state(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:

@@ -100,3 +100,19 @@ class StepModel:
     def discrete(self) -> bool:
         """Whether the actions are a discrete set (:attr:`action_values`)."""
         return self.action_values is not None
+
+    def discrete_for(self, env) -> bool:
+        """Whether the actions are discrete, checked against ``env``'s action spec.
+
+        Raises:
+            ValueError: the model's and the env's actions are not of the same kind.
+        """
+        discrete = self.discrete
+        spec_discrete = not env.action_spec.dtype.is_floating_point
+        if spec_discrete != discrete:
+            raise ValueError(
+                f"the model's actions are {'discrete' if discrete else 'continuous'} but the "
+                f"env's action spec is {'discrete' if spec_discrete else 'continuous'}: build the "
+                "StepModel from this env"
+            )
+        return discrete

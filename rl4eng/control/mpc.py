@@ -170,14 +170,7 @@ class MPC(FixedPolicy):
         self.planner = (
             "dp" if planner == "auto" and small else ("cem" if planner == "auto" else planner)
         )
-        self.discrete = model.action_values is not None
-        spec_discrete = not env.action_spec.dtype.is_floating_point
-        if spec_discrete != self.discrete:
-            raise ValueError(
-                f"the model's actions are {'discrete' if self.discrete else 'continuous'} but the "
-                f"env's action spec is {'discrete' if spec_discrete else 'continuous'}: build the "
-                "StepModel from this env"
-            )
+        self.discrete = model.discrete_for(env)
         self.action_dtype = env.action_spec.dtype
         self._dp_options = {
             "points": points,
