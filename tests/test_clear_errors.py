@@ -7,10 +7,8 @@ from __future__ import annotations
 
 import os
 import pickle
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -203,47 +201,64 @@ def test_a_continuous_tank_takes_a_max_inflow_below_the_unused_flow_rates():
 
 
 # ------------------------------------------------------------------ a killed resource tracker
-@pytest.mark.slow
-def test_a_killed_resource_tracker_leaves_the_sweep_quiet(tmp_path):
-    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
-    sweep = tmp_path / "sweep"
-    command = [
-        sys.executable,
-        "-m",
-        "rl4eng.train",
-        "-m",
-        "env=gridworld",
-        "algo=qlearning",
-        # long enough that the tracker is still there when the first job folders appear
-        "seed=0,1,2,3,4,5,6,7",
-        "algo.total_frames=20000",
-        "algo.eval_interval=0",
-        "eval.episodes=5",
-        "periodic_eval_episodes=2",
-        "eval.plots=false",
-        "hydra/launcher=joblib",
-        "hydra.launcher.n_jobs=2",
-        f"hydra.sweep.dir={sweep}",
-    ]
-    proc = subprocess.Popen(
-        command, cwd=tmp_path, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE
+#: kills this process's resource tracker, then needs it again (what a sweep's next job does).
+_KILL_THE_TRACKER = """
+import multiprocessing, os, signal, sys, time
+from multiprocessing import resource_tracker
+if sys.argv[1] == "quiet":
+    from rl4eng.launcher import _quiet_resource_tracker
+    _quiet_resource_tracker()
+resource_tracker.ensure_running()
+os.kill(resource_tracker._resource_tracker._pid, signal.SIGKILL)
+time.sleep(0.5)
+semaphore = multiprocessing.get_context("spawn").Semaphore()
+del semaphore
+print("done")
+"""
+
+
+@pytest.mark.parametrize("mode", ["loud", "quiet"])
+def test_a_killed_resource_tracker_leaves_the_sweep_quiet(tmp_path, mode):
+    """The launcher and its workers restart a killed tracker without a word (Python warns)."""
+    script = tmp_path / "kill_tracker.py"
+    script.write_text(_KILL_THE_TRACKER)
+    proc = subprocess.run(
+        [sys.executable, str(script), mode],
+        env=subprocess_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
-    killed = False
-    deadline = time.monotonic() + 240
-    while not killed and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-        if not sweep.is_dir() or not any(p.name[0].isdigit() for p in sweep.iterdir()):
-            continue  # the workers run their first jobs
-        listing = subprocess.run(["ps", "-eo", "pid=,ppid=,args="], capture_output=True, text=True)
-        for line in listing.stdout.splitlines():
-            pid, ppid, args = line.split(None, 2)
-            if int(ppid) == proc.pid and "resource_tracker" in args:
-                os.kill(int(pid), signal.SIGKILL)
-                killed = True
-    _, err = proc.communicate(timeout=300)
-    err = err.decode()
-    assert killed, "the sweep's resource tracker was never seen"
-    assert proc.returncode == 0, err
-    assert len(list(sweep.glob("*/results.json"))) == 8
-    assert "Traceback" not in err and "UserWarning" not in err, err
-    assert len([line for line in err.splitlines() if "resource tracker" in line]) <= 1, err
+    assert proc.returncode == 0 and proc.stdout.strip() == "done", proc.stderr
+    if mode == "loud":  # the control: without the launcher's hook Python does warn
+        assert "process died unexpectedly" in proc.stderr, proc.stderr
+    else:
+        assert proc.stderr == "", proc.stderr
+
+
+_THE_LAUNCHER_RESTARTS_IT = """
+import os, signal, time
+from multiprocessing import resource_tracker
+from pathlib import Path
+from rl4eng.launcher import _Pool
+resource_tracker.ensure_running()
+os.kill(resource_tracker._resource_tracker._pid, signal.SIGKILL)
+time.sleep(0.5)
+pool = _Pool(launcher=None, size=1, sweep_dir=Path("."))
+assert pool._tracker_checked(lambda: "started") == "started"
+print("restarted" if pool.tracker_restarted else "not noted")
+"""
+
+
+def test_the_launcher_restarts_a_killed_tracker_and_notes_it(tmp_path):
+    script = tmp_path / "restart_tracker.py"
+    script.write_text(_THE_LAUNCHER_RESTARTS_IT)
+    proc = subprocess.run(
+        [sys.executable, str(script)],
+        env=subprocess_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == "restarted", proc.stderr
+    assert proc.stderr == "", proc.stderr
