@@ -22,7 +22,7 @@ hydra:
     handlers:
       file:
         # The job log (train.log) is appended to, never through a symbolic link at its name.
-        class: rl4eng.logs.NoFollowFileHandler
+        class: rl4eng.run.logs.NoFollowFileHandler
   callbacks:
     # A multirun whose jobs failed ends with one line naming them and exit status 1.
     sweep_failures:

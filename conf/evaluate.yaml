@@ -16,4 +16,4 @@ hydra:
     handlers:
       file:
         # The job log (train.log) is appended to, never through a symbolic link at its name.
-        class: rl4eng.logs.NoFollowFileHandler
+        class: rl4eng.run.logs.NoFollowFileHandler

@@ -33,8 +33,8 @@ from typing import Any
 
 from rl4eng.config import conf_dir
 from rl4eng.errors import ConfigError, NonFiniteError
-from rl4eng.logs import logged
 from rl4eng.overrides import _preflight_overrides, override_key, task_overrides
+from rl4eng.run.logs import logged
 
 __all__ = [
     "ConfigError",

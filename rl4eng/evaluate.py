@@ -38,16 +38,16 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from rl4eng.checkpoint import (
+from rl4eng.errors import ConfigError, NonFiniteError
+from rl4eng.io import atomic_write, write_json
+from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
+from rl4eng.provenance import provenance
+from rl4eng.run.checkpoint import (
     checkpoint_in_use,
     load_checkpoint,
     resolve_checkpoint,
     restore_agent,
 )
-from rl4eng.errors import ConfigError, NonFiniteError
-from rl4eng.io import atomic_write, write_json
-from rl4eng.plants import EngineeringEnv, Plant, build_env, get_plant, plant_of
-from rl4eng.provenance import provenance
 from rl4eng.seeding import derive_seed
 from rl4eng.stats import bootstrap_ci, paired_win_probability, score
 
@@ -722,7 +722,7 @@ def prepare_checkpoint(args: list[str]) -> list[str]:
     against that plant), and must name it if given. The run folder is named after the agent's
     plant and algorithm, ``outputs/evaluate/<env>_<algo>/<date>_<time>``, unless given.
     """
-    from rl4eng.folders import refuse_a_used_folder
+    from rl4eng.run.folder import refuse_a_used_folder
 
     # A folder holding a run (or another evaluation) is refused: its results would be replaced.
     refuse_a_used_folder(args, command="evaluate")
@@ -859,7 +859,7 @@ def _evaluate_job(cfg) -> float | None:
     import contextlib
 
     from rl4eng.cli import run_dir
-    from rl4eng.folders import FolderClaim, claim_folder
+    from rl4eng.run.folder import FolderClaim, claim_folder
 
     out_dir = run_dir()
     with contextlib.ExitStack() as stack:

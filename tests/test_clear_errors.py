@@ -17,9 +17,9 @@ from helpers import subprocess_env
 
 from rl4eng import report as rep
 from rl4eng.bench import speed
-from rl4eng.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from rl4eng.errors import ConfigError, PluginError
 from rl4eng.plants import make_env, registry
+from rl4eng.run.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 
 #: a folder no process can write into, root included (mkdir there fails).
 READ_ONLY = Path("/proc/rl4eng-test")

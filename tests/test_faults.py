@@ -38,11 +38,12 @@ from hydra.core.global_hydra import GlobalHydra
 
 from rl4eng import report as rep
 from rl4eng import train as train_cli
-from rl4eng.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from rl4eng.cli import CONF_DIR, ConfigError
 from rl4eng.config import conf_dir, register_configs
-from rl4eng.logs import CSV_HEADER
-from rl4eng.trainer import NonFiniteError, _check_finite
+from rl4eng.run import run as run_module
+from rl4eng.run.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from rl4eng.run.logs import CSV_HEADER
+from rl4eng.run.loop import NonFiniteError, _check_finite
 
 QUIET = ["progress=false", "eval.plots=false"]
 SMALL_EVAL = ["eval.episodes=10", "periodic_eval_episodes=3"]
@@ -350,17 +351,17 @@ def test_a_resumed_tensorboard_log_shows_each_step_once(tmp_path, monkeypatch, i
     train_in_process(args, reference)
 
     first: list[bytes] = []
-    save = train_cli.save_checkpoint
+    save = run_module.save_checkpoint
 
     def keep_first(path, payload):
         save(path, payload)
         if not first:
             first.append(Path(path).read_bytes())
 
-    monkeypatch.setattr(train_cli, "save_checkpoint", keep_first)
+    monkeypatch.setattr(run_module, "save_checkpoint", keep_first)
     run = tmp_path / "run"
     train_in_process(args, run)
-    monkeypatch.setattr(train_cli, "save_checkpoint", save)
+    monkeypatch.setattr(run_module, "save_checkpoint", save)
     (run / CHECKPOINT_NAME).write_bytes(first[0])
     (run / "results.json").unlink()  # as after a SIGKILL: the attempt never finished
     saved = load_checkpoint(run)["train"]["frames"]

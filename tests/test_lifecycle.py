@@ -21,10 +21,10 @@ from test_faults import TINY, compose_cfg, train_in_process
 from rl4eng import cli as cli_module
 from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
-from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.config import validate_config
 from rl4eng.errors import ConfigError
-from rl4eng.trainer import NonFiniteError
+from rl4eng.run.checkpoint import CHECKPOINT_NAME
+from rl4eng.run.loop import NonFiniteError
 
 
 @pytest.fixture
@@ -429,8 +429,8 @@ def test_every_way_of_writing_refuses_a_link_planted_after_the_checks(tmp_path):
     import matplotlib.pyplot as plt
 
     from rl4eng.io import atomic_write, open_no_follow, write_json
-    from rl4eng.logs import NoFollowFileHandler, csv_logger
     from rl4eng.plots import save_figure
+    from rl4eng.run.logs import NoFollowFileHandler, csv_logger
 
     writers = {
         "atomic.txt": lambda p: atomic_write(p, "x"),

@@ -1,11 +1,11 @@
-"""What a run's log file and CSV logs hold: rl4eng.logs."""
+"""What a run's log file and CSV logs hold: rl4eng.run.logs."""
 
 from __future__ import annotations
 
 import io
 import logging
 
-from rl4eng.logs import CSV_HEADER, _LineTee, csv_logger, quiet_torchrl
+from rl4eng.run.logs import CSV_HEADER, _LineTee, csv_logger, quiet_torchrl
 
 
 class Records(logging.Handler):
@@ -35,7 +35,7 @@ def test_the_tee_writes_everything_and_logs_each_line_once():
 
 
 def test_csv_logs_have_a_header_and_resume_keeps_it(tmp_path):
-    from rl4eng.logs import truncate_csv_logs
+    from rl4eng.run.logs import truncate_csv_logs
 
     logger = csv_logger(tmp_path)
     for frames in (0, 100, 200):

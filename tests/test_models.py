@@ -13,7 +13,6 @@ from torch import nn
 from rl4eng.agents import build_agent, make_agent
 from rl4eng.agents.dqn import DQNConfig
 from rl4eng.agents.ppo import PPOConfig
-from rl4eng.checkpoint import load_checkpoint, restore_agent
 from rl4eng.errors import ConfigError
 from rl4eng.models import (
     MODELS,
@@ -27,6 +26,7 @@ from rl4eng.plants import build_env
 from rl4eng.plants.battery.env import BatteryEnv
 from rl4eng.plants.battery_market.models import TerminalValueTD
 from rl4eng.plants.tank_varying.models import FeedforwardLocation
+from rl4eng.run.checkpoint import load_checkpoint, restore_agent
 
 #: one torch thread per module (tests/conftest.py): the cores are shared.
 pytestmark = pytest.mark.usefixtures("one_thread")

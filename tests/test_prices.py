@@ -470,26 +470,26 @@ def strict_json(path):
 def test_a_run_records_its_files_hash_resume_refuses_and_evaluate_names_a_change(
     tmp_path, in_process_cli, monkeypatch
 ):
-    from rl4eng import train as train_cli
-    from rl4eng.checkpoint import CHECKPOINT_NAME
+    from rl4eng.run import run as run_module
+    from rl4eng.run.checkpoint import CHECKPOINT_NAME
 
     path = market_file(tmp_path)
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     run = tmp_path / "run"
     first: list[bytes] = []
-    save = train_cli.save_checkpoint
+    save = run_module.save_checkpoint
 
     def keep_first(target, payload):
         save(target, payload)
         if not first:
             first.append(Path(target).read_bytes())
 
-    monkeypatch.setattr(train_cli, "save_checkpoint", keep_first)
+    monkeypatch.setattr(run_module, "save_checkpoint", keep_first)
     args = [*SMALL_ENV, f"env.prices_csv={path}", "algo=dqn", *QUICK]
     frames = ["algo.total_frames=2048", "algo.eval_interval=1024"]
     code, _, err = in_process_cli("train", [*args, *frames, f"hydra.run.dir={run}"])
     assert code == 0, err
-    monkeypatch.setattr(train_cli, "save_checkpoint", save)
+    monkeypatch.setattr(run_module, "save_checkpoint", save)
     results = strict_json(run / "results.json")
     assert results["env_params"]["prices_sha256"] == digest
     assert results["eval_env_params"]["prices_sha256"] == digest

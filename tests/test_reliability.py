@@ -30,15 +30,15 @@ import torch
 from conftest import assert_one_line_error
 from test_faults import NAN_PPO, TINY, compose_cfg, nan_gradients_after, train_in_process
 
-from rl4eng import checkpoint as checkpoint_module
 from rl4eng import cli as cli_module
 from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
 from rl4eng import train as train_cli
-from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import ConfigError
-from rl4eng.logs import CSV_HEADER, truncate_csv_logs
 from rl4eng.plants import build_env
+from rl4eng.run import checkpoint as checkpoint_module
+from rl4eng.run.checkpoint import CHECKPOINT_NAME
+from rl4eng.run.logs import CSV_HEADER, truncate_csv_logs
 
 
 @pytest.fixture
@@ -297,7 +297,7 @@ def test_a_new_run_refuses_a_folder_holding_another_run(tmp_path, finished, cli)
     assert snapshot(run) == before
 
 
-LOCK_NAME = ".rl4eng.lock"  # rl4eng.folders.LOCK_NAME
+LOCK_NAME = ".rl4eng.lock"  # rl4eng.run.folder.LOCK_NAME
 
 
 def test_two_processes_never_write_one_run_folder(tmp_path, finished, cli):

@@ -26,11 +26,11 @@ from omegaconf import OmegaConf
 
 from rl4eng import train as train_cli
 from rl4eng.agents import AGENTS, fits
-from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import CONF_DIR
 from rl4eng.config import register_configs
 from rl4eng.evaluate import evaluate_checkpoint
 from rl4eng.plants import PLANTS, make_env
+from rl4eng.run.checkpoint import CHECKPOINT_NAME
 
 #: the smoke budget: a few batches of training, a small final evaluation, no plots.
 TINY = [

@@ -22,6 +22,7 @@ __all__ = [
     "IncompatibleEnv",
     "algo_config",
     "build_agent",
+    "env_config_for",
     "make_agent",
     "register_agent",
     "action_modes",
@@ -132,3 +133,30 @@ def build_agent(cfg, env_cfg, *, device="cpu"):
     except IncompatibleEnv as exc:
         raise ConfigError(str(exc)) from None
     return agent, train_env
+
+
+def env_config_for(cfg):
+    """The env config the algorithm of ``cfg`` trains on (discrete actions for DQN/Q-learning).
+
+    An algorithm that needs discrete actions on a plant with an ``action_mode`` gets the discrete
+    mode automatically (the run prints the switch and saves it with its config). If the user
+    asked for the other mode explicitly, that cannot work, and is an error.
+    """
+    from rl4eng.errors import ConfigError
+    from rl4eng.overrides import override_key, task_overrides
+
+    agent_cls, _ = AGENTS[cfg.algo.name]
+    env_cfg = cfg.env
+    mode = env_cfg.get("action_mode")
+    if mode not in ("continuous", "discrete") or agent_cls.supports(discrete=mode == "discrete"):
+        return env_cfg
+    other = "discrete" if mode == "continuous" else "continuous"
+    if any(override_key(o) == "env.action_mode" for o in task_overrides()):
+        fit = sorted(a for a, (c, _) in AGENTS.items() if c.supports(discrete=mode == "discrete"))
+        raise ConfigError(
+            f"algo={cfg.algo.name} needs {other} actions but env.action_mode={mode} was "
+            f"asked for: use env.action_mode={other} or algo={' or algo='.join(fit)}"
+        )
+    env_cfg = env_cfg.copy()
+    env_cfg.action_mode = other
+    return env_cfg

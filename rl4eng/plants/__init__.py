@@ -27,6 +27,7 @@ from rl4eng.plants.plant import Metric, Plant, QualityTarget
 from rl4eng.plants.registry import (
     PLANTS,
     build_env,
+    evaluation_envs,
     get_plant,
     load_plugins,
     make_env,
@@ -58,6 +59,7 @@ __all__ = [
     "TankVaryingEnv",
     "TankVaryingPlant",
     "build_env",
+    "evaluation_envs",
     "get_plant",
     "load_plugins",
     "make_env",

@@ -26,6 +26,7 @@ __all__ = [
     "PLUGIN_HINT",
     "PluginError",
     "build_env",
+    "evaluation_envs",
     "get_plant",
     "load_plugins",
     "make_env",
@@ -192,3 +193,18 @@ def load_plugins() -> None:
         None, (m.strip() for m in os.environ.get("RL4ENG_PLUGINS", "").split(","))
     ):
         _load_plugin_module(module)
+
+
+def evaluation_envs(train_env: EngineeringEnv, env_cfg, *, device: str = "cpu"):
+    """The plants of a run's periodic and of its final evaluation (one plant each).
+
+    The plant may judge on other draws than it trains on (a held-out split of its data:
+    :meth:`Plant.eval_params`).
+    """
+    from omegaconf import OmegaConf
+
+    plant = plant_of(train_env)
+    train_params = OmegaConf.to_container(env_cfg, resolve=True)
+    periodic = build_env(plant.eval_params(train_params, "periodic"), batch_size=1, device=device)
+    final = build_env(plant.eval_params(train_params, "final"), batch_size=1, device=device)
+    return periodic, final

@@ -18,10 +18,10 @@ try:
 except ImportError:  # Windows: no advisory locks; the used-folder check still applies
     fcntl = None
 
-from rl4eng.checkpoint import CHECKPOINT_NAME
 from rl4eng.cli import override_key
 from rl4eng.errors import ConfigError
 from rl4eng.io import link_error, open_no_follow
+from rl4eng.run.checkpoint import CHECKPOINT_NAME
 
 __all__ = [
     "LOCK_NAME",

@@ -3,7 +3,7 @@
 A checkpoint holds the agent's ``state_dict`` (weights or table, target network, exploration
 state), its extra state (optimiser, counters), the training progress, the loop state of an exact
 resume (collector counters and carrier, plant state, RNGs, replay buffer: see
-:func:`rl4eng.trainer.loop_state`), the resolved config as plain data, and the env and algo
+:func:`rl4eng.run.loop.loop_state`), the resolved config as plain data, and the env and algo
 names. It is read back with ``torch.load(..., weights_only=True)`` only: a checkpoint from
 elsewhere can hold tensors and plain containers, never code.
 """

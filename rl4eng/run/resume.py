@@ -17,12 +17,17 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from rl4eng.agents import Agent
-from rl4eng.checkpoint import CHECKPOINT_NAME, load_checkpoint, resolve_checkpoint, restore_agent
 from rl4eng.cli import override_key, run_dir
 from rl4eng.errors import ConfigError
-from rl4eng.folders import RUN_FILES, check_not_in_use, refuse_a_used_folder, refuse_links
-from rl4eng.logs import truncate_csv_logs
-from rl4eng.trainer import TrainState
+from rl4eng.run.checkpoint import (
+    CHECKPOINT_NAME,
+    load_checkpoint,
+    resolve_checkpoint,
+    restore_agent,
+)
+from rl4eng.run.folder import RUN_FILES, check_not_in_use, refuse_a_used_folder, refuse_links
+from rl4eng.run.logs import truncate_csv_logs
+from rl4eng.run.loop import TrainState
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -83,7 +88,7 @@ def drop_after_checkpoint(out_dir: Path, frames: int) -> None:
     """Remove what a stopped attempt wrote after its checkpoint at ``frames``: a resume appends.
 
     That is a checkpoint save killed mid-write (its temporary file) and the CSV metric rows past
-    the checkpoint (TensorBoard's are hidden by the logger: :func:`rl4eng.logs.make_logger`).
+    the checkpoint (TensorBoard's are hidden by the logger: :func:`rl4eng.run.logs.make_logger`).
     """
     for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):
         stale.unlink(missing_ok=True)
