@@ -8,12 +8,10 @@ the TD loss against a target network that ``SoftUpdate`` (Polyak averaging) or `
 (periodic copy) keeps behind the online one. A model may bring a loss of its own
 (:class:`~rl4eng.models.AuxiliaryLoss`), added to each gradient step's TD loss.
 
-Unless ``obs_scale`` is given, the network reads the observation standardised from the plant
-itself and the TD targets are made of rewards scaled to returns of order one
-(:mod:`rl4eng.agents.normalize`). Opt-in, off by default: ``n_steps`` (TorchRL's ``MultiStep``
-on each collected batch: n-step returns, bootstrapped with ``gamma ** n``; transitions near the
-end of a batch look ahead fewer steps) and ``obs_scale`` (a fixed per-feature scale of the
-observation, as PPO's).
+Unless ``obs_scale`` (a fixed per-feature scale) is given, the network reads the observation
+standardised from the plant itself and the TD targets are made of rewards scaled to returns of
+order one (:mod:`rl4eng.agents.normalize`). ``n_steps > 1``: TorchRL's ``MultiStep`` n-step
+returns on each collected batch, bootstrapped with ``gamma ** n``.
 """
 
 from __future__ import annotations
@@ -39,6 +37,7 @@ from rl4eng.agents.base import (
 from rl4eng.agents.normalize import NormalisedObservation, plant_scales
 from rl4eng.errors import ConfigError
 from rl4eng.models import QNetworkModel, get_model
+from rl4eng.models.legacy import drop_alias_keys
 from rl4eng.plants.env import EngineeringEnv
 
 __all__ = ["DQNAgent", "DQNConfig"]
@@ -93,12 +92,10 @@ class DQNConfig(AlgoConfig):
     #: ``obs_norm`` decides; a plant's model may refuse it).
     obs_scale: list[float] = dataclasses.field(default_factory=list)
     #: standardise the observation with TorchRL's ``ObservationNorm`` (without ``obs_scale``,
-    #: and for models that take it): from the observation spec's bounds, or one episode of
-    #: random actions (:mod:`rl4eng.agents.normalize`), fixed thereafter (and checkpointed).
+    #: for models that take it), calibrated once from the plant (:mod:`rl4eng.agents.normalize`).
     obs_norm: bool = True
-    #: the factor on the rewards the TD targets are made of (the returns reported stay as they
-    #: are; the greedy action does not change with it). ``None``: calibrated, ``1 / rms`` of the
-    #: return-to-go under random actions.
+    #: the factor on the rewards of the TD targets (the reported returns stay as they are).
+    #: ``None``: calibrated, ``1 / rms`` of the return-to-go under random actions.
     reward_scale: float | None = setting(None, range="> 0")
     #: the Q-network: a ``q_network`` model of :mod:`rl4eng.models` (``mlp``, ``dueling``, or a
     #: plant's own, e.g. the market battery's ``afterstate`` and ``afterstate_plan``).
@@ -187,9 +184,7 @@ class DQNAgent(Agent):
         self.gradient_steps = 0
         #: the model's own loss beside the TD loss (None: the TD loss alone).
         self.auxiliary = model.auxiliary_loss(network, cfg, device=self.device)
-        # Checkpoints before the model registry held the network a second time, under the
-        # name of the plan model's terminal-value TD; its weights are those of eval_policy.
-        self._register_load_state_dict_pre_hook(_drop_alias_keys)
+        self._register_load_state_dict_pre_hook(drop_alias_keys)  # checkpoints of rl4eng 0.1
 
     def remember(self, batch: TensorDictBase) -> None:
         """Store the batch's transitions, only the entries ``DQNLoss`` reads (a smaller buffer
@@ -210,9 +205,8 @@ class DQNAgent(Agent):
         out = {"epsilon": float(self.exploration.eps), "lr": lr}
         if frames < self.cfg.learning_starts:
             return out
-        # One draw for all the gradient steps of this batch: the buffer samples uniformly with
-        # replacement and does not change between the steps, so k slices of one draw of
-        # k * batch_size are k independent minibatches, for one sampling call instead of k.
+        # One draw for all the gradient steps: the buffer samples uniformly with replacement and
+        # does not change between them, so k slices of one draw are k independent minibatches.
         steps, size = self.cfg.updates_per_batch, self.cfg.batch_size
         samples = self.replay_buffer.sample()
         extra = self.auxiliary.sample() if self.auxiliary is not None else None
@@ -254,8 +248,3 @@ class DQNAgent(Agent):
             self.target_updater.counter = int(state["target_updater_counter"])
         if self.auxiliary is not None:
             self.auxiliary.load_state_dict(state)
-
-
-def _drop_alias_keys(state_dict, prefix, *args, **kwargs) -> None:
-    for key in [k for k in state_dict if k.startswith(f"{prefix}terminal_network.")]:
-        del state_dict[key]

@@ -6,8 +6,8 @@ as Stable-Baselines3's PPO: the mean reaches a saturating optimum's bound) or on
 the bounds (``tanh_normal``, TorchRL's ``TanhNormal``); for discrete actions a categorical
 distribution over the action index. Unless ``obs_scale`` is given, the networks read the
 observation standardised from the plant itself and the critic learns rewards scaled to returns
-of order one (:mod:`rl4eng.agents.normalize`). The critic is a ``ValueOperator`` on the same observation. Both networks are the model
-``algo.model`` names (:mod:`rl4eng.models`; default ``mlp``: two MLPs on the scaled
+of order one (:mod:`rl4eng.agents.normalize`). The critic is a ``ValueOperator`` on the same
+observation. Both networks are the model ``algo.model`` names (:mod:`rl4eng.models`; default ``mlp``: two MLPs on the scaled
 observation; the varying tank's ``feedforward`` actor lives with that plant). Each collected batch
 is turned into advantages by ``GAE`` once, then the clipped surrogate is optimised for ``epochs``
 passes of shuffled minibatches. Evaluation uses the distribution's deterministic action (the
@@ -81,12 +81,9 @@ class PPOConfig(AlgoConfig):
     #: they are); with normalised advantages it changes only the critic's value targets.
     #: ``None``: calibrated, ``1 / rms`` of the return-to-go under random actions.
     reward_scale: float | None = setting(None, range="> 0")
-    #: continuous actions: ``"normal"``, a Gaussian in the action's units whose samples (and
-    #: mean, the evaluation's action) the plant clips to its bounds, as Stable-Baselines3's PPO
-    #: does, so a saturating optimum (full power until the setpoint) is one the mean can reach;
-    #: ``"tanh_normal"``, a Gaussian squashed onto the bounds (TorchRL's ``TanhNormal``), which
-    #: reaches a bound only as its location goes to infinity. ``None``: the model's first
-    #: choice (``normal`` for ``mlp``).
+    #: continuous actions: ``"normal"``, a Gaussian in the action's units clipped by the plant
+    #: (as SB3's PPO: a saturating optimum is one the mean reaches), or ``"tanh_normal"``, one
+    #: squashed onto the bounds. ``None``: the model's first choice (``normal`` for ``mlp``).
     action_distribution: str | None = setting(None, choices=("normal", "tanh_normal"))
     #: the actor and critic: an ``actor_critic`` model of :mod:`rl4eng.models` (``mlp``, or a
     #: plant's own, e.g. the varying tank's ``feedforward`` actor).
@@ -111,12 +108,8 @@ class PPOConfig(AlgoConfig):
         return cfg
 
     def check_together(self, given: frozenset[str] = frozenset()) -> None:
-        """A minibatch is a slice of one collected batch: asking for a larger one is refused.
-
-        Only when ``algo.minibatch_size`` is ``given`` (on the command line): a preset's (or the
-        default's) minibatch met by a smaller batch the command line asks for (a quick run's
-        ``algo.num_envs=8``) is the whole batch, as it always was; so is one above a batch whose
-        shape is derived from the plant (:meth:`resolved`).
+        """A minibatch is a slice of one batch: a larger ``algo.minibatch_size`` given on the
+        command line is refused (a preset's, or one above a batch the plant sizes, is the batch).
         """
         super().check_together(given)
         derived = None in (self.num_envs, self.steps_per_batch)  # the plant sizes the batch
@@ -154,8 +147,8 @@ class PPOAgent(Agent):
                 f"{' or '.join(model.action_distributions)}: add "
                 f"algo.action_distribution={model.action_distributions[0]}"
             )
-        # Calibrated once from the plant where the config leaves the observation's scale or the
-        # reward's to it (a model that reads physical units, a plant's own, is never scaled).
+        # Calibrated once from the plant where the config leaves the scales to it (a model that
+        # reads physical units is never scaled).
         calibration, self.reward_scaling = plant_scales(
             env, cfg, scaled_observation=model.scaled_observation
         )
@@ -188,8 +181,7 @@ class PPOAgent(Agent):
             self.eval_policy = ProbabilisticActor(
                 params, in_keys=["loc", "scale"], spec=spec, return_log_prob=True, **distribution
             )
-        # The same actor explores (samples) in the collector and acts deterministically in
-        # evaluation: the harness sets ExplorationType.DETERMINISTIC.
+        # The same actor samples in the collector and acts by its mode in evaluation.
         self.collection_policy = self.eval_policy
         self.critic = ValueOperator(
             standardised(model.critic(env, cfg, device=self.device)), in_keys=["observation"]
@@ -212,8 +204,7 @@ class PPOAgent(Agent):
         self.optimizer = make_adam(self.loss.parameters(), cfg.lr)
         keys = self.loss.tensor_keys
         self._loss_keys = [*self.loss.in_keys, keys.advantage, keys.value_target]
-        self.generator = torch.Generator(device="cpu")
-        self.generator.manual_seed(0)
+        self.generator = torch.Generator(device="cpu").manual_seed(0)  # minibatch order
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         cfg = self.cfg
@@ -222,11 +213,9 @@ class PPOAgent(Agent):
             self.reward_scaling(batch)
         with torch.no_grad():
             self.advantage(batch)
-        # Only the entries the loss reads; each epoch gathers them once in a shuffled order and
-        # its minibatches are contiguous slices (views) of that: the same minibatches as
-        # indexing the whole batch per minibatch, without copying the collector's other entries.
-        # Not TorchRL's SamplerWithoutReplacement: it draws from the global generator, and this
-        # permutation comes from the agent's own (checkpointed) one, which exact resume needs.
+        # Only the entries the loss reads, shuffled once per epoch; minibatches are slices of it.
+        # Not TorchRL's SamplerWithoutReplacement: it draws from the global generator, and exact
+        # resume needs the agent's own (checkpointed) one.
         keys = self._loss_keys
         flat = batch.reshape(-1).select(*keys, strict=False)
         n = flat.shape[0]

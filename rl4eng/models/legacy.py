@@ -13,7 +13,7 @@ from typing import Any
 
 from rl4eng.errors import ConfigError
 
-__all__ = ["LEGACY_VERSION", "upgrade_algo_config"]
+__all__ = ["LEGACY_VERSION", "drop_alias_keys", "upgrade_algo_config"]
 
 #: the last rl4eng whose algorithm configs carried the network flags.
 LEGACY_VERSION = "0.1.0"
@@ -86,3 +86,11 @@ def upgrade_algo_config(algo: dict[str, Any], *, source: str = "the checkpoint")
     if new.get("name") == "ppo":
         new["action_distribution"] = "tanh_normal"
     return new
+
+
+def drop_alias_keys(state_dict, prefix, *args, **kwargs) -> None:
+    """A ``load_state_dict`` pre-hook of DQN: checkpoints before the model registry held the
+    network a second time, under the name of the plan model's terminal-value TD (its weights
+    are those of ``eval_policy``); that copy is dropped."""
+    for key in [k for k in state_dict if k.startswith(f"{prefix}terminal_network.")]:
+        del state_dict[key]
