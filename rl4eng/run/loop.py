@@ -154,13 +154,18 @@ class Loop:
         self.done = False  #: the budget is reached (set after each batch)
         self.batch_frames = 0  #: frames of the last batch
         self.collector: Collector | None = None
+        self._stopping: bool | None = None
         # The running return of each plant's episode (not TorchRL's RewardSum transform: a
         # transform around the env would change the keys the collector hands the agents).
         self.episode_sum = torch.zeros(train_env.batch_size, device=agent.device)
 
-    @property
     def stopping(self) -> bool:
-        return self.stop is not None and bool(self.stop.requested)
+        """Whether the loop is asked to stop at this batch's end: read once per batch (by the
+        first hook that asks, else by the loop), so a request that arrives while the hooks
+        checkpoint is the next batch's."""
+        if self._stopping is None:
+            self._stopping = self.stop is not None and bool(self.stop.requested)
+        return self._stopping
 
     def run(self) -> TrainState:
         """The loop; returns the final progress.
@@ -197,11 +202,12 @@ class Loop:
                     state.wall_s = time.perf_counter() - start
                     log["time/fps"] = state.frames / max(state.wall_s, 1e-9)
                     self.done = state.frames >= self.total_frames
+                    self._stopping = None
                     for hook in self.hooks:
                         hook.after_batch(self, log)
                     if self.done:
                         break
-                    if self.stopping:
+                    if self.stopping():
                         name = getattr(self.stop, "signal_name", None) or "stop"
                         raise TrainingInterrupted(name, state.frames, self.total_frames)
             state.wall_s = time.perf_counter() - start
@@ -474,8 +480,8 @@ class Checkpointing(_Scheduled):
     def after_batch(self, loop: Loop, log: dict[str, float]) -> None:
         if loop.done:
             return  # the end checkpoints
-        due = self.due(loop)
-        if due or loop.stopping:
+        stopping = loop.stopping()
+        if self.due(loop) or stopping:
             self._save(loop)
 
     def end(self, loop: Loop) -> None:
