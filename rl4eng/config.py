@@ -208,6 +208,9 @@ class TrainConfig:
     logger: LoggerConfig = dataclasses.field(default_factory=LoggerConfig)
     #: seed of everything random in training (network init, exploration, training starts).
     seed: int = 0
+    #: several seeds in one process (``seeds=[0,1,2,3,4]``), each a run of its own in
+    #: ``RUN/seed<s>/`` (:mod:`rl4eng.run.seeds`); ``None``: the one run of ``seed``.
+    seeds: Optional[list[int]] = None  # noqa: UP045
     #: torch device of the whole loop: ``cpu`` or ``cuda``.
     device: str = "cpu"
     #: the final evaluation set (the standard one: 200 paired starts).
@@ -235,6 +238,15 @@ class TrainConfig:
         check_range(interval >= 0, "checkpoint_interval", interval, ">= 0")
         check_range(self.threads > 0, "threads", self.threads, "> 0")
         check_range(self.seed >= 0, "seed", self.seed, ">= 0")
+        if self.seeds is not None:
+            seeds = list(self.seeds)
+            fine = bool(seeds) and len(set(seeds)) == len(seeds) and min(seeds) >= 0
+            check_range(fine, "seeds", seeds, "distinct seeds >= 0, at least one")
+            if self.resume is not None:
+                raise ConfigError(
+                    f"seeds={seeds} and resume={self.resume} are both given: a seeds run "
+                    "continues with resume=RUN alone (its folder records the seeds)"
+                )
         check_range(self.tune_seed >= 0, "tune_seed", self.tune_seed, ">= 0")
         check_device(self.device)
 

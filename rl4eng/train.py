@@ -29,10 +29,10 @@ from omegaconf import DictConfig
 
 from rl4eng.agents import build_agent
 from rl4eng.cli import register_preparer, register_validator, run_hydra
-from rl4eng.evaluate import agent_result_name, evaluate, reference_policies
+from rl4eng.evaluate import agent_result_name
 from rl4eng.overrides import task_overrides
-from rl4eng.plants import evaluation_envs, plant_of
-from rl4eng.run import Run, checked_env_config, hydra_job
+from rl4eng.plants import evaluation_envs
+from rl4eng.run import Run, checked_env_config, hydra_job, shared
 from rl4eng.run.checkpoint import checkpoint_in_use, load_checkpoint, resolve_checkpoint
 from rl4eng.run.resume import (
     is_sweep_folder,
@@ -41,6 +41,7 @@ from rl4eng.run.resume import (
     restore_run,
     resumed_config,
 )
+from rl4eng.run.seeds import run_seeds
 
 __all__ = ["main", "run", "validate"]
 
@@ -50,9 +51,12 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
 
     With ``cfg.resume`` (a checkpoint or its run folder) the run continues from the checkpoint,
     with the checkpoint's config (and, under Hydra, the command line's overrides on top), in the
-    checkpoint's folder unless ``out_dir`` says otherwise. Returns the ``results.json`` content;
+    checkpoint's folder unless ``out_dir`` says otherwise. ``cfg.seeds``: one run per seed
+    (:func:`~rl4eng.run.seeds.run_seeds`: their results by seed). Returns ``results.json``;
     raises what :class:`~rl4eng.run.Run` raises (an interruption, a NaN, a config error).
     """
+    if cfg.get("seeds"):  # several seeds, one after another in this process
+        return run_seeds(run, cfg, out_dir)
     with Run(cfg, out_dir) as job:
         if job.finished is not None:  # a job of a resumed sweep that had finished
             return job.finished
@@ -64,10 +68,10 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         eval_env, final_env = evaluation_envs(train_env, job.env_cfg, device=cfg.device)
         state = job.start(agent, eval_env.name)
 
-        # Baselines and optimum: once, on the periodic evaluation starts
-        references = reference_policies(eval_env, tune_seed=cfg.tune_seed)
-        periodic = evaluate(
-            references, eval_env, cfg.periodic_eval_episodes, cfg.eval.seed, stream="validation"
+        # Baselines and optimum: built and evaluated once per plant in a process
+        starts = {"tune_seed": cfg.tune_seed, "seed": cfg.eval.seed}
+        periodic = shared.evaluated_references(
+            eval_env, episodes=cfg.periodic_eval_episodes, stream="validation", **starts
         )
         reference_returns = {
             n: float(r.returns.double().mean()) for n, r in periodic.results.items()
@@ -76,15 +80,14 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> dict[str, Any]:
         # Train
         state = job.train(agent, train_env, eval_env, reference_returns, state)
 
-        # The final evaluation, on the standard evaluation set
-        plant, params = plant_of(final_env), job.train_params
-        if plant.eval_params(params, "final") != plant.eval_params(params, "periodic"):
-            references = reference_policies(final_env, tune_seed=cfg.tune_seed)
-        # Named as evaluate names it: `ppo_oracle` where it observed the hidden parameters.
-        name = agent_result_name(agent.name, params)
-        policies = {**references, name: agent.eval_policy}
-        evaluation = evaluate(
-            policies, final_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
+        # The final evaluation on the standard evaluation set (`ppo_oracle` where it saw more)
+        name = agent_result_name(agent.name, job.train_params)
+        evaluation, policies = shared.evaluate_with_references(
+            {name: agent.eval_policy},
+            final_env,
+            episodes=cfg.eval.episodes,
+            keep_trajectories=cfg.eval.plots,
+            **starts,
         )
 
         # Write

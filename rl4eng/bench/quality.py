@@ -201,6 +201,7 @@ def sweep_command(
     jobs: int | None,
     tiny: bool,
     joblib: bool,
+    separate: bool = False,
     overrides: Sequence[str] = (),
     envs: Sequence[str] = ENVS,
     algos: Sequence[str] = ALGOS,
@@ -213,7 +214,11 @@ def sweep_command(
         "-m",
         f"env={','.join(envs)}",
         f"algo={','.join(algos)}",
-        f"seed={','.join(str(s) for s in range(seeds))}",
+        # The seeds of a pair in one process (rl4eng.run.seeds: each is the run it would be in
+        # a process of its own); --separate-processes for one process per seed.
+        f"seed={','.join(str(s) for s in range(seeds))}"
+        if separate
+        else f"seeds=[{','.join(str(s) for s in range(seeds))}]",
         "progress=false",
         f"hydra.sweep.dir={_quote(str(out_dir.resolve()))}",
     ]
@@ -243,6 +248,11 @@ def _parser() -> argparse.ArgumentParser:
         "--jobs",
         type=int,
         help="parallel runs with the joblib launcher (default: every core of this machine)",
+    )
+    parser.add_argument(
+        "--separate-processes",
+        action="store_true",
+        help="one process per seed (default: the seeds of a pair in one process, seeds=[...])",
     )
     parser.add_argument(
         "overrides", nargs="*", help="extra Hydra overrides for every run, e.g. device=cuda"
@@ -311,7 +321,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if args.jobs is not None and not joblib:
         print("note: --jobs needs the joblib launcher: ignored")
-    common = {"seeds": args.seeds, "jobs": args.jobs, "tiny": args.tiny, "joblib": joblib}
+    common = {
+        "seeds": args.seeds,
+        "jobs": args.jobs,
+        "tiny": args.tiny,
+        "joblib": joblib,
+        "separate": args.separate_processes,
+    }
     # the defaults of every pair, then each variant a target names in a folder of its own
     sweeps = []
     for folder, targets in _sweeps(out_dir):

@@ -46,6 +46,7 @@ RUN_FILES = (
     "logs",
     "tensorboard",
     "wandb",
+    "seeds.json",
 )
 #: the lock file of a run folder (``fcntl.flock``: held by the process writing into it).
 LOCK_NAME = ".rl4eng.lock"

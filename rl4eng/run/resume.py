@@ -237,6 +237,12 @@ def prepare_resume(args: list[str]) -> list[str]:
         return args
     if any(a in ("-m", "--multirun") for a in args):
         return prepare_sweep_resume(values[-1], overrides)
+    from rl4eng.run.seeds import is_seeds_folder, prepare_seeds_resume
+
+    if is_seeds_folder(values[-1]):
+        refuse_links(Path(values[-1]))
+        flags = [a for a in args if a.startswith("-")]
+        return [*flags, *prepare_seeds_resume(values[-1], overrides)]
     if is_sweep_folder(values[-1]):
         raise ConfigError(
             f"resume={values[-1]} is a sweep (it holds multirun.yaml): continue every unfinished "

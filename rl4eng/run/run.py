@@ -434,10 +434,12 @@ def hydra_job(run: Callable[[DictConfig], dict[str, Any]]) -> Callable[[DictConf
                 raise
             return _record_failure(exc, cfg)
         # The objective a Hydra sweeper (Optuna) maximises: the agent's score at the last
-        # periodic evaluation, on validation starts. Never the final table's evaluation starts:
-        # what a search selects on must not be what the result is judged on.
-        history = results.get("history") or [{}]
-        return history[-1].get("eval_score")
+        # periodic evaluation, on validation starts (the mean over a seeds run's seeds). Never
+        # the final table's evaluation starts: what a search selects on must not be what the
+        # result is judged on.
+        runs = list(results["seeds"].values()) if "seeds" in results else [results]
+        scores = [(r.get("history") or [{}])[-1].get("eval_score") for r in runs]
+        return None if None in scores else sum(scores) / len(scores)
 
     return job
 
@@ -531,6 +533,13 @@ def _exit_interrupted(exc: TrainingInterrupted, sweep: Path | None = None) -> No
                 f"rl4eng: resume the sweep with: python -m rl4eng.train -m resume={sweep}",
                 file=sys.stderr,
             )
+    elif getattr(exc, "resume", None) is not None:  # a seeds run: resumed as a whole
+        where = "" if exc.checkpoint is None else f" at frame {exc.frames:,} of a seed"
+        print(
+            f"rl4eng: interrupted by {exc.signal_name}{where}\nrl4eng: resume with: python -m "
+            f"rl4eng.train resume={exc.resume}",
+            file=sys.stderr,
+        )
     elif exc.checkpoint is None:
         print(
             f"rl4eng: interrupted by {exc.signal_name} before training started: nothing to resume",

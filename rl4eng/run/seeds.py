@@ -1,0 +1,127 @@
+"""``seeds=[0,1,2,3,4]``: several seeds trained one after another in one process.
+
+Each seed is a whole run of its own, in ``RUN/seed<s>/`` (the run folder, ``results.json``,
+``checkpoint.pt``, logs and figures in today's format, so ``report``, ``bench`` and ``evaluate
+checkpoint=RUN/seed<s>`` read it as any run), with the results it would have in a process of its
+own. The process pays its imports once, and the plant's baselines, optimum and their evaluations
+once (:mod:`rl4eng.run.shared`). ``RUN/seeds.json`` names the seeds and the command's overrides:
+``python -m rl4eng.train resume=RUN`` continues an interrupted one (finished seeds are kept, a
+stopped one resumes from its checkpoint, the rest start).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig
+
+from rl4eng.cli import run_dir
+from rl4eng.errors import ConfigError
+from rl4eng.io import atomic_write
+from rl4eng.overrides import override_key, task_overrides
+from rl4eng.run.checkpoint import CHECKPOINT_NAME
+from rl4eng.run.folder import RUN_FILES
+from rl4eng.run.loop import TrainingInterrupted
+from rl4eng.run.resume import finished_results
+
+__all__ = ["SEEDS_FILE", "is_seeds_folder", "prepare_seeds_resume", "run_seeds", "seed_folder"]
+
+#: the record of a seeds run in its folder: its seeds and the command's overrides.
+SEEDS_FILE = "seeds.json"
+
+
+def seed_folder(folder: str | Path, seed: int) -> Path:
+    """The run folder of ``seed`` inside a seeds run's folder."""
+    return Path(folder) / f"seed{int(seed)}"
+
+
+def is_seeds_folder(path: str | Path) -> bool:
+    """Whether ``path`` is the folder of a ``seeds=[...]`` run."""
+    return (Path(path) / SEEDS_FILE).is_file()
+
+
+def run_seeds(
+    run: Callable[[DictConfig, Path], dict[str, Any]], cfg: DictConfig, out_dir=None
+) -> dict[str, Any]:
+    """``run(cfg_of_seed, folder)`` for each seed of ``cfg.seeds``; their results by seed.
+
+    A seed whose folder holds a finished run is not run again; one with a checkpoint resumes
+    from it (a seeds run continued with ``resume=RUN``). An interruption says to resume the
+    whole seeds run (``TrainingInterrupted.resume``).
+    """
+    folder = Path(out_dir) if out_dir is not None else run_dir()
+    seeds = [int(s) for s in cfg.seeds]
+    record = {"seeds": seeds, "overrides": [o for o in task_overrides() if _kept(o)]}
+    folder.mkdir(parents=True, exist_ok=True)
+    if not is_seeds_folder(folder):
+        atomic_write(folder / SEEDS_FILE, json.dumps(record, indent=2) + "\n")
+    results: dict[int, dict[str, Any]] = {}
+    for seed in seeds:
+        target = seed_folder(folder, seed)
+        one = cfg.copy()
+        one.seed, one.seeds, one.resume = seed, None, None
+        finished = finished_results(target)
+        if finished is not None:
+            print(f"seeds: seed {seed} finished before ({target}): kept")
+            results[seed] = finished
+            continue
+        if (target / CHECKPOINT_NAME).is_file():
+            one.resume = str(target)
+        elif target.exists():  # stopped before its first checkpoint: it starts again
+            _drop_run_files(target)
+        print(f"seeds: seed {seed} ({seeds.index(seed) + 1} of {len(seeds)}) in {target}")
+        try:
+            results[seed] = run(one, target)
+        except TrainingInterrupted as exc:
+            exc.resume = folder
+            raise
+    _print_summary(results)
+    return {"seeds": results}
+
+
+def _kept(override: str) -> bool:
+    return override_key(override) not in ("resume",) and not override_key(override).startswith(
+        "hydra"
+    )
+
+
+def _drop_run_files(folder: Path) -> None:
+    for name in RUN_FILES:
+        path = folder / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
+def _print_summary(results: dict[int, dict[str, Any]]) -> None:
+    for seed, result in results.items():
+        agent = result.get("algo")
+        entry = result.get("policies", {}).get(agent, {})
+        score = entry.get("score")
+        shown = "no score" if score is None else f"score {score:.3f}"
+        print(f"seeds: seed {seed}: {agent} {shown}")
+
+
+def prepare_seeds_resume(value: str, overrides: list[str]) -> list[str]:
+    """``rl4eng.train resume=RUN`` of a seeds run: its own command line, continued in ``RUN``."""
+    folder = Path(value)
+    record = json.loads((folder / SEEDS_FILE).read_text())
+    others = [o for o in overrides if _kept(o)]
+    if others:
+        raise ConfigError(
+            f"resume={value} continues the seeds run with its own overrides: drop "
+            f"{' '.join(others)} (hydra.* settings may be given)"
+        )
+    given = [o for o in overrides if override_key(o).startswith("hydra")]
+    text = str(folder.resolve()).replace("\\", "\\\\").replace("'", "\\'")
+    return [
+        *record["overrides"],
+        *given,
+        f"hydra.run.dir='{text}'",
+        "hydra.output_subdir=.hydra/resume",
+    ]
