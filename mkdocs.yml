@@ -47,6 +47,7 @@ nav:
   - Home: index.md
   - Guide:
       - Installing and running: guide/running.md
+      - How a run works: guide/architecture.md
       - The plants: guide/plants.md
       - Configuration: guide/configuration.md
       - Sweeps and the report: guide/sweeps.md
