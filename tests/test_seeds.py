@@ -6,9 +6,9 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import assert_one_line_error
 
 from rl4eng.run import shared
-from conftest import assert_one_line_error
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -124,3 +124,16 @@ def test_seeds_and_resume_together_are_refused(tmp_path, in_process_cli):
     code, _, err = in_process_cli("train", [*TANK, "seeds=[0,1]", f"resume={tmp_path}"])
     assert code == 2
     assert "rl4eng: error:" in err and "Traceback" not in err
+
+
+def test_evaluate_of_a_seeds_folder_names_a_seed(tmp_path, in_process_cli, fresh_cache):
+    run = tmp_path / "run"
+    code, _, err = in_process_cli("train", [*TANK, "seeds=[0]", f"hydra.run.dir={run}"])
+    assert code == 0, err
+    code, _, err = in_process_cli("evaluate", [f"checkpoint={run}", "eval.plots=false"])
+    assert code == 2
+    assert_one_line_error(err, "is a seeds run", str(run / "seed0"))
+    judged = tmp_path / "judged"
+    args = [f"checkpoint={run / 'seed0'}", "eval.plots=false", f"hydra.run.dir={judged}"]
+    code, _, err = in_process_cli("evaluate", args)
+    assert code == 0, err

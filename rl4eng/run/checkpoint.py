@@ -58,6 +58,12 @@ def resolve_checkpoint(path: str | Path) -> Path:
     """The checkpoint file of ``path`` (a file, or a run folder holding ``checkpoint.pt``)."""
     path = Path(path)
     if path.is_dir():
+        seeds = sorted(p.name for p in path.glob("seed*") if (p / CHECKPOINT_NAME).is_file())
+        if (path / "seeds.json").is_file() and seeds:
+            raise ConfigError(
+                f"{path} is a seeds run (seeds.json): give one seed's folder, e.g. "
+                f"{path / seeds[0]}"
+            )
         path = path / CHECKPOINT_NAME
     if not path.is_file():
         raise ConfigError(
