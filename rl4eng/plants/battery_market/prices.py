@@ -352,64 +352,9 @@ def read_prices(
                 f"has {columns}: give every row the same columns (a decimal comma in a "
                 "comma-separated file splits a price in two: write 45.3, not 45,3)"
             )
-        stamp = _parse_time(cells[0])
-        if stamp is None:
-            raise ConfigError(
-                f"{source} line {number}: {cells[0]!r} is not a timestamp: write ISO 8601, e.g. "
-                "2024-01-01 00:00:00+00:00 (UTC) or 2024-01-01T01:00+01:00 (local with offset)"
-            )
-        aware = stamp.utcoffset() is not None
-        first_of.setdefault(aware, number)
-        if len(first_of) == 2:
-            has, other = ("has a", "has none") if aware else ("has no", "has one")
-            raise ConfigError(
-                f"{source} line {number}: {cells[0].strip()} {has} UTC offset, line "
-                f"{first_of[not aware]} {other}: timestamps with and without offsets are mixed, "
-                "so the clock of those without cannot be known; write every timestamp with its "
-                "offset (2024-01-01T01:00+01:00), or all in UTC"
-            )
-        if standardized:
-            local = _parse_time(cells[1])
-            if local is None or local.utcoffset() is None:
-                raise ConfigError(
-                    f"{source} line {number}: {cells[1]!r} is not a local time with its UTC "
-                    "offset: write it like 2024-01-01 01:00:00+01:00"
-                )
-            utc = stamp if stamp.utcoffset() is not None else stamp.replace(tzinfo=dt.UTC)
-            if utc != local:
-                raise ConfigError(
-                    f"{source} line {number}: the local time {cells[1]} is not the instant of "
-                    f"the UTC time {cells[0]}: fix one of them"
-                )
-            offset = local.utcoffset()
-        elif stamp.utcoffset() is None:
-            naive = True
-            utc, offset = stamp.replace(tzinfo=dt.UTC), dt.timedelta(0)
-        else:
-            utc, offset = stamp, stamp.utcoffset()
-        if utc.minute or utc.second or utc.microsecond:
-            raise ConfigError(
-                f"{source} line {number}: {cells[0].strip()} is not on the hour: the plant steps "
-                "hourly, so give one price per hour (average the quarter-hours first)"
-            )
-        cell = cells[-1].strip()
-        if cell.lower() in _EMPTY:
-            price = math.nan
-        else:
-            try:
-                price = float(cell)
-            except ValueError:
-                raise ConfigError(
-                    f"{source} line {number}: the price {cell!r} is not a number: write a plain "
-                    "number with a decimal point (45.3), without thousands separators or currency"
-                ) from None
-            if not math.isfinite(price):
-                raise ConfigError(
-                    f"{source} line {number}: the price {cell!r} is infinite: give a finite price "
-                    "or leave the cell empty"
-                )
-        hour = int((utc - _EPOCH).total_seconds()) // 3600
-        rows.append(_Row(hour, int(offset.total_seconds()) // 60, price, number))
+        row, row_naive = _parse_row(cells, number, source, standardized, first_of)
+        naive = naive or row_naive
+        rows.append(row)
     if not rows:
         raise ConfigError(f"{source} has a header but no rows: give one row per hour")
     factor = _unit_factor(header[-1] if header else None)
@@ -421,6 +366,75 @@ def read_prices(
         max_fill_hours=max_fill_hours,
         price_outliers=price_outliers,
     )
+
+
+def _parse_row(
+    cells: list[str], number: int, source: str, standardized: bool, first_of: dict[bool, int]
+) -> tuple[_Row, bool]:
+    """One data line of a price file: its row, and whether its timestamp is naive (no offset).
+
+    ``first_of``: the first line with a UTC offset and the first without (a file must not mix
+    them), updated here.
+    """
+    naive = False
+    stamp = _parse_time(cells[0])
+    if stamp is None:
+        raise ConfigError(
+            f"{source} line {number}: {cells[0]!r} is not a timestamp: write ISO 8601, e.g. "
+            "2024-01-01 00:00:00+00:00 (UTC) or 2024-01-01T01:00+01:00 (local with offset)"
+        )
+    aware = stamp.utcoffset() is not None
+    first_of.setdefault(aware, number)
+    if len(first_of) == 2:
+        has, other = ("has a", "has none") if aware else ("has no", "has one")
+        raise ConfigError(
+            f"{source} line {number}: {cells[0].strip()} {has} UTC offset, line "
+            f"{first_of[not aware]} {other}: timestamps with and without offsets are mixed, "
+            "so the clock of those without cannot be known; write every timestamp with its "
+            "offset (2024-01-01T01:00+01:00), or all in UTC"
+        )
+    if standardized:
+        local = _parse_time(cells[1])
+        if local is None or local.utcoffset() is None:
+            raise ConfigError(
+                f"{source} line {number}: {cells[1]!r} is not a local time with its UTC "
+                "offset: write it like 2024-01-01 01:00:00+01:00"
+            )
+        utc = stamp if stamp.utcoffset() is not None else stamp.replace(tzinfo=dt.UTC)
+        if utc != local:
+            raise ConfigError(
+                f"{source} line {number}: the local time {cells[1]} is not the instant of "
+                f"the UTC time {cells[0]}: fix one of them"
+            )
+        offset = local.utcoffset()
+    elif stamp.utcoffset() is None:
+        naive = True
+        utc, offset = stamp.replace(tzinfo=dt.UTC), dt.timedelta(0)
+    else:
+        utc, offset = stamp, stamp.utcoffset()
+    if utc.minute or utc.second or utc.microsecond:
+        raise ConfigError(
+            f"{source} line {number}: {cells[0].strip()} is not on the hour: the plant steps "
+            "hourly, so give one price per hour (average the quarter-hours first)"
+        )
+    cell = cells[-1].strip()
+    if cell.lower() in _EMPTY:
+        price = math.nan
+    else:
+        try:
+            price = float(cell)
+        except ValueError:
+            raise ConfigError(
+                f"{source} line {number}: the price {cell!r} is not a number: write a plain "
+                "number with a decimal point (45.3), without thousands separators or currency"
+            ) from None
+        if not math.isfinite(price):
+            raise ConfigError(
+                f"{source} line {number}: the price {cell!r} is infinite: give a finite price "
+                "or leave the cell empty"
+            )
+    hour = int((utc - _EPOCH).total_seconds()) // 3600
+    return _Row(hour, int(offset.total_seconds()) // 60, price, number), naive
 
 
 def _looks_like_dst(rows: list[_Row], hour: int, day_rows: int) -> bool:
@@ -486,6 +500,53 @@ def _assemble(
     # Before the duplicates are compared and the gaps filled: an interpolation never spreads
     # an outlier into the hours around it.
     rows, clipped = _outliers(rows, source, factor, price_outliers)
+    kept, dropped = _hourly_rows(rows, source, naive=naive, max_fill_hours=max_fill_hours)
+
+    prices = np.array([r.price for r in kept], dtype=np.float64)
+    offsets = np.array([r.offset for r in kept], dtype=np.int64)
+    hours = np.array([r.hour for r in kept], dtype=np.int64)
+    priced = np.flatnonzero(~np.isnan(prices))
+    if priced.size == 0:
+        raise ConfigError(f"{source} has no prices, only empty cells: give one price per hour")
+    # Empty at the start or the end: dropped (the series is cut to the priced hours).
+    lo, hi = priced[0], priced[-1] + 1
+    prices, offsets, hours = prices[lo:hi], offsets[lo:hi], hours[lo:hi]
+    lines = [r.line for r in kept[lo:hi]]
+    empty = np.isnan(prices)
+    filled = int(empty.sum())
+    if filled:
+        # Runs of empty hours: at most max_fill_hours each, filled by linear interpolation.
+        edges = np.diff(np.concatenate([[0], empty.astype(np.int8), [0]]))
+        for start, stop in zip(
+            np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True
+        ):
+            if stop - start > max_fill_hours:
+                raise ConfigError(
+                    f"{source} line {lines[start]}: {stop - start} consecutive hours have no "
+                    f"price from {_show_hour(int(hours[start]))} UTC; gaps of at most "
+                    f"{max_fill_hours} h are filled: give the prices, or cut the file at the gap"
+                )
+        index = np.arange(len(prices))
+        prices[empty] = np.interp(index[empty], index[~empty], prices[~empty])
+    prices = prices * factor
+    _check_unit(prices, source, factor)
+    first = _EPOCH + dt.timedelta(hours=int(hours[0]))
+    return PriceSeries(
+        source=source,
+        first_hour=first,
+        prices=prices,
+        utc_offset_minutes=offsets,
+        filled_hours=filled,
+        dropped_duplicates=dropped,
+        clipped_outliers=clipped,
+    )
+
+
+def _hourly_rows(
+    rows: list[_Row], source: str, *, naive: bool, max_fill_hours: int
+) -> tuple[list[_Row], int]:
+    """The sorted rows one per hour: a repeat with the same price dropped (counted), a short gap
+    filled with placeholders (empty prices, interpolated later), the rest one-line errors."""
     kept: list[_Row] = [rows[0]]
     dropped = 0
     dst_fix = (
@@ -524,34 +585,11 @@ def _assemble(
         for k in range(gap):  # short gap: placeholders, filled below
             kept.append(_Row(last.hour + 1 + k, last.offset, math.nan, row.line))
         kept.append(row)
+    return kept, dropped
 
-    prices = np.array([r.price for r in kept], dtype=np.float64)
-    offsets = np.array([r.offset for r in kept], dtype=np.int64)
-    hours = np.array([r.hour for r in kept], dtype=np.int64)
-    priced = np.flatnonzero(~np.isnan(prices))
-    if priced.size == 0:
-        raise ConfigError(f"{source} has no prices, only empty cells: give one price per hour")
-    # Empty at the start or the end: dropped (the series is cut to the priced hours).
-    lo, hi = priced[0], priced[-1] + 1
-    prices, offsets, hours = prices[lo:hi], offsets[lo:hi], hours[lo:hi]
-    lines = [r.line for r in kept[lo:hi]]
-    empty = np.isnan(prices)
-    filled = int(empty.sum())
-    if filled:
-        # Runs of empty hours: at most max_fill_hours each, filled by linear interpolation.
-        edges = np.diff(np.concatenate([[0], empty.astype(np.int8), [0]]))
-        for start, stop in zip(
-            np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True
-        ):
-            if stop - start > max_fill_hours:
-                raise ConfigError(
-                    f"{source} line {lines[start]}: {stop - start} consecutive hours have no "
-                    f"price from {_show_hour(int(hours[start]))} UTC; gaps of at most "
-                    f"{max_fill_hours} h are filled: give the prices, or cut the file at the gap"
-                )
-        index = np.arange(len(prices))
-        prices[empty] = np.interp(index[empty], index[~empty], prices[~empty])
-    prices = prices * factor
+
+def _check_unit(prices: np.ndarray, source: str, factor: float) -> None:
+    """A median price outside :data:`PLAUSIBLE_MEDIAN` $/kWh: the unit is plainly off."""
     median = float(np.median(np.abs(prices)))
     low, high = PLAUSIBLE_MEDIAN
     if not low <= median <= high:
@@ -565,13 +603,3 @@ def _assemble(
             f"{source}: the median price is {median:.4g} $/kWh, read as per {unit} "
             f"(plausible: {low} to {high} $/kWh): the unit is plainly off; {hint}"
         )
-    first = _EPOCH + dt.timedelta(hours=int(hours[0]))
-    return PriceSeries(
-        source=source,
-        first_hour=first,
-        prices=prices,
-        utc_offset_minutes=offsets,
-        filled_hours=filled,
-        dropped_duplicates=dropped,
-        clipped_outliers=clipped,
-    )
