@@ -104,7 +104,6 @@ def solve_plants(
     """
     n_plants, n_levels, n_inflows = schedule.shape[0], levels.numel(), inflows.numel()
     horizon = schedule.shape[1] - 1
-    step = level_max / (n_levels - 1)
     disturbed = bool(disturbance_std.gt(0).any())
     nodes, weights = normal_quadrature(quadrature_nodes if disturbed else 1)
     f64 = {"dtype": torch.float64, "device": levels.device}
@@ -120,46 +119,83 @@ def solve_plants(
         def column(x: torch.Tensor, part: slice = part, count: int = count) -> torch.Tensor:
             return x[part].to(torch.float64).reshape(count, 1, 1, 1)
 
-        # (plants, levels, inflows, nodes): the level after one step at each disturbance node.
-        actual = (inflows.reshape(1, 1, -1, 1) + column(disturbance_std) * nodes).clamp(min=0.0)
-        arrival = tank_dynamics(
-            levels.reshape(1, -1, 1, 1),
-            actual,
+        value[part] = _solve_part(
+            value[part],
+            schedule[part],
+            levels,
+            inflows,
+            nodes,
+            weights,
+            penalty,
             area=column(area),
             outlet_coefficient=column(outlet_coefficient),
+            disturbance_std=column(disturbance_std),
             dt=dt,
             level_max=level_max,
         )
-        position = arrival / step
-        lower = position.floor().clamp(0, n_levels - 2)
-        base = (torch.arange(count, device=levels.device) * n_levels).reshape(count, 1, 1, 1)
-        index = (lower.long() + base).reshape(-1)
-        shape = (count, n_levels, n_inflows, n_nodes)
-        # E V(h') = sum_k w_k (V[lo_k] + frac_k (V[lo_k + 1] - V[lo_k])): the quadrature weight
-        # folded into both terms once, so that each step is two gathers and two fused ops.
-        frac = (position - lower) * weights
-        node_weight = weights.expand(shape).contiguous() if n_nodes > 1 else None
-        # E[h'] and E[h'^2]: the expected reward at setpoint s is -(E h'^2 - 2 s E h' + s^2).
-        mean = (arrival * weights).sum(-1)
-        square = (arrival**2 * weights).sum(-1)
-        square += penalty
-        v = value[part]
-        slope = torch.zeros(count * n_levels, **f64)
-        for t in range(horizon - 1, -1, -1):
-            following = v[:, t + 1].reshape(-1)
-            torch.sub(following[1:], following[:-1], out=slope[:-1])
-            expected = following.index_select(0, index).view(shape)
-            if node_weight is not None:
-                expected.mul_(node_weight)
-            expected.addcmul_(frac, slope.index_select(0, index).view(shape))
-            q = expected.sum(-1) if n_nodes > 1 else expected.view(shape[:-1])
-            setpoint = schedule[part, t].to(torch.float64).reshape(count, 1, 1)
-            q.sub_(square)
-            q.addcmul_(mean, 2 * setpoint)
-            q.sub_(setpoint**2)
-            v[:, t] = q.amax(dim=-1)
-        value[part] = v
     return value
+
+
+def _solve_part(
+    v: torch.Tensor,
+    schedule: torch.Tensor,
+    levels: torch.Tensor,
+    inflows: torch.Tensor,
+    nodes: torch.Tensor,
+    weights: torch.Tensor,
+    penalty: torch.Tensor,
+    *,
+    area: torch.Tensor,
+    outlet_coefficient: torch.Tensor,
+    disturbance_std: torch.Tensor,
+    dt: float,
+    level_max: float,
+) -> torch.Tensor:
+    """:func:`solve_plants` for one chunk of ``count`` plants: ``v`` (``(count, T + 1, L)``,
+    zeros) filled backwards; the plants' parameters as ``(count, 1, 1, 1)`` columns."""
+    count, n_levels = v.shape[0], levels.numel()
+    n_inflows, n_nodes = inflows.numel(), nodes.numel()
+    horizon = schedule.shape[1] - 1
+    step = level_max / (n_levels - 1)
+    f64 = {"dtype": torch.float64, "device": levels.device}
+    # (plants, levels, inflows, nodes): the level after one step at each disturbance node.
+    actual = (inflows.reshape(1, 1, -1, 1) + disturbance_std * nodes).clamp(min=0.0)
+    arrival = tank_dynamics(
+        levels.reshape(1, -1, 1, 1),
+        actual,
+        area=area,
+        outlet_coefficient=outlet_coefficient,
+        dt=dt,
+        level_max=level_max,
+    )
+    position = arrival / step
+    lower = position.floor().clamp(0, n_levels - 2)
+    base = (torch.arange(count, device=levels.device) * n_levels).reshape(count, 1, 1, 1)
+    index = (lower.long() + base).reshape(-1)
+    shape = (count, n_levels, n_inflows, n_nodes)
+    # E V(h') = sum_k w_k (V[lo_k] + frac_k (V[lo_k + 1] - V[lo_k])): the quadrature weight
+    # folded into both terms once, so that each step is two gathers and two fused ops.
+    frac = (position - lower) * weights
+    node_weight = weights.expand(shape).contiguous() if n_nodes > 1 else None
+    # E[h'] and E[h'^2]: the expected reward at setpoint s is -(E h'^2 - 2 s E h' + s^2).
+    mean = (arrival * weights).sum(-1)
+    square = (arrival**2 * weights).sum(-1)
+    square += penalty
+    slope = torch.zeros(count * n_levels, **f64)
+    for t in range(horizon - 1, -1, -1):
+        following = v[:, t + 1].reshape(-1)
+        torch.sub(following[1:], following[:-1], out=slope[:-1])
+        expected = following.index_select(0, index).view(shape)
+        if node_weight is not None:
+            expected.mul_(node_weight)
+        expected.addcmul_(frac, slope.index_select(0, index).view(shape))
+        q = expected.sum(-1) if n_nodes > 1 else expected.view(shape[:-1])
+        setpoint = schedule[:, t].to(torch.float64).reshape(count, 1, 1)
+        q.sub_(square)
+        q.addcmul_(mean, 2 * setpoint)
+        q.sub_(setpoint**2)
+        v[:, t] = q.amax(dim=-1)
+    return v
 
 
 class TankOptimal(FixedPolicy):
@@ -207,30 +243,11 @@ class TankOptimal(FixedPolicy):
         quadrature_nodes: int | None = None,
         oracle: bool = False,
     ) -> None:
-        if not isinstance(env, TankLevelEnv):
-            raise ValueError(
-                f"TankOptimal needs a tank env, got {getattr(env, 'name', env)!r}: "
-                "use rl4eng.plants.plant_of(env).optimum(env) to pick the right optimum"
-            )
-        if env.measurement_noisy and not oracle:
-            raise ValueError(
-                "TankOptimal solves the tank that reads its level (the deterministic tank only, "
-                "or one with inflow disturbance), but measurement noise is on: set "
-                "measurement_noise_std to 0, or pass oracle=True for the DP reading the true level"
-            )
+        n_levels, n_inflows, quadrature_nodes = _grid_sizes(
+            env, n_levels, n_inflows, quadrature_nodes, oracle=oracle
+        )
         per_plant = env.varies
         continuous = env.action_mode == "continuous"
-        if n_levels is None:
-            n_levels = (201 if per_plant else 2001) if continuous else (2001 if per_plant else 8001)
-        if n_inflows is None:
-            n_inflows = 21 if per_plant else 201
-        if quadrature_nodes is None:
-            quadrature_nodes = 1 if per_plant else 7
-        if int(n_levels) < 2 or int(n_inflows) < 2 or int(quadrature_nodes) < 1:
-            raise ValueError(
-                f"n_levels={n_levels!r}, n_inflows={n_inflows!r} and quadrature_nodes="
-                f"{quadrature_nodes!r} are invalid: the grids need >= 2 nodes, the quadrature >= 1"
-            )
         in_keys = ["level", "setpoint", "step_count"]
         if per_plant:
             in_keys += list(PLANT_KEYS)
@@ -499,3 +516,34 @@ class TankOptimal(FixedPolicy):
         """
         value, _, _ = self._evaluate(tensordict)
         return value.reshape(tensordict.batch_size)
+
+
+def _grid_sizes(
+    env, n_levels: int | None, n_inflows: int | None, quadrature_nodes: int | None, *, oracle: bool
+) -> tuple[int, int, int]:
+    """:class:`TankOptimal`'s grids for ``env`` (the defaults where ``None``), checked."""
+    if not isinstance(env, TankLevelEnv):
+        raise ValueError(
+            f"TankOptimal needs a tank env, got {getattr(env, 'name', env)!r}: "
+            "use rl4eng.plants.plant_of(env).optimum(env) to pick the right optimum"
+        )
+    if env.measurement_noisy and not oracle:
+        raise ValueError(
+            "TankOptimal solves the tank that reads its level (the deterministic tank only, "
+            "or one with inflow disturbance), but measurement noise is on: set "
+            "measurement_noise_std to 0, or pass oracle=True for the DP reading the true level"
+        )
+    per_plant = env.varies
+    continuous = env.action_mode == "continuous"
+    if n_levels is None:
+        n_levels = (201 if per_plant else 2001) if continuous else (2001 if per_plant else 8001)
+    if n_inflows is None:
+        n_inflows = 21 if per_plant else 201
+    if quadrature_nodes is None:
+        quadrature_nodes = 1 if per_plant else 7
+    if int(n_levels) < 2 or int(n_inflows) < 2 or int(quadrature_nodes) < 1:
+        raise ValueError(
+            f"n_levels={n_levels!r}, n_inflows={n_inflows!r} and quadrature_nodes="
+            f"{quadrature_nodes!r} are invalid: the grids need >= 2 nodes, the quadrature >= 1"
+        )
+    return n_levels, n_inflows, quadrature_nodes
