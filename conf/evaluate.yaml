@@ -11,6 +11,9 @@ hydra:
   run:
     dir: outputs/evaluate/${hydra:runtime.choices.env}/${now:%Y-%m-%d_%H-%M-%S}
   job:
+    # The job (and its log file, evaluate.log) is named here: Hydra would name it after the
+    # module of the task function, rl4eng.evaluate.cli.
+    name: evaluate
     chdir: false
   job_logging:
     handlers:

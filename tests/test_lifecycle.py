@@ -23,6 +23,7 @@ from rl4eng import evaluate as ev_cli
 from rl4eng import report as rep
 from rl4eng.config import validate_config
 from rl4eng.errors import ConfigError
+from rl4eng.evaluate import cli as evaluate_cli
 from rl4eng.run.checkpoint import CHECKPOINT_NAME
 from rl4eng.run.loop import NonFiniteError
 
@@ -128,7 +129,7 @@ def test_evaluate_refuses_a_run_folder_it_could_not_see_coming(
     # evaluation itself refuses it, under its lock, before it writes a result.
     run = copy_of(finished, tmp_path / "run")
     before = snapshot(run, leave_out=(".hydra", "evaluate.log"))
-    monkeypatch.setattr(ev_cli, "prepare_checkpoint", lambda args: args)
+    monkeypatch.setattr(evaluate_cli, "prepare_checkpoint", lambda args: args)
     code, _, err = cli("evaluate", ["env=gridworld", "eval.episodes=5", f"hydra.run.dir={run}"])
     assert code == 2, err
     assert_one_line_error(err, "holds a run")
