@@ -19,6 +19,7 @@ from rl4eng import report as rep
 from rl4eng.bench import speed
 from rl4eng.errors import ConfigError, PluginError
 from rl4eng.plants import make_env, registry
+from rl4eng.report import cli as report_cli
 from rl4eng.run.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 
 #: a folder no process can write into, root included (mkdir there fails).
@@ -49,7 +50,7 @@ def test_bench_speed_refuses_an_unwritable_out_before_measuring(
 
 @pytest.mark.parametrize("where", ["read_only", "a_file"])
 def test_report_refuses_an_unwritable_out_before_reading(tmp_path, monkeypatch, capsys, where):
-    monkeypatch.setattr(rep, "load_report", no_work)
+    monkeypatch.setattr(report_cli, "load_report", no_work)
     (tmp_path / "a_file").write_text("x")
     out = READ_ONLY / "report" if where == "read_only" else tmp_path / "a_file"
     assert rep.main([str(tmp_path), "--out", str(out)]) == 2
