@@ -20,7 +20,20 @@ def unpinned_data(plant: Plant, params: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def judged_envs(cfg, payload: Mapping[str, Any]) -> tuple[Any, dict, dict]:
-    """The saved agent, the training plant's env config and the judged one (``env.*`` on top)."""
+    """The saved agent, the training plant's env config and the judged one (``env.*`` on top).
+
+    Args:
+        cfg: the ``rl4eng.evaluate`` config (its ``checkpoint``, ``device`` and ``env``).
+        payload: the checkpoint, as :func:`~rl4eng.run.checkpoint.load_checkpoint` read it.
+
+    Returns:
+        ``(agent, trained, judged)``: the agent rebuilt with its weights, the env config it was
+        trained on, and the one it is judged on (the run's final evaluation plant with the
+        command line's ``env.*`` overrides).
+
+    Raises:
+        ConfigError: the agent cannot act on the judged plant (it observes or does otherwise).
+    """
     from omegaconf import OmegaConf
 
     from rl4eng.agents import build_agent

@@ -1,9 +1,10 @@
 """The report's statistics: runs grouped by env config, one row per policy, seeds pooled.
 
-Runs are grouped by env config (the plant, its action space and the evaluation set: see
-``_group_key``). Baselines and the optimum do not depend on the training seed, so they count once
-per env config, while each agent is paired with the baselines of its own run. All intervals are
-95% percentile bootstraps with a fixed seed (:mod:`rl4eng.stats`):
+Runs are grouped by env config: the plant, its action space, the evaluation set and the
+per-start returns of the reference baseline and the optimum. Baselines and the optimum do not
+depend on the training seed, so they count once per env config, while each agent is paired with
+the baselines of its own run. All intervals are 95% percentile bootstraps with a fixed seed
+(:mod:`rl4eng.stats`):
 
 * score interval: across seeds (one score per seed, the seed is the unit that is resampled);
 * P(agent > baseline): over the pooled (seed, evaluation start) pairs of the agent's and the
