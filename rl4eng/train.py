@@ -29,7 +29,7 @@ from omegaconf import DictConfig
 
 from rl4eng.agents import build_agent
 from rl4eng.cli import register_preparer, register_validator, run_hydra
-from rl4eng.evaluate import agent_result_name
+from rl4eng.evaluate.harness import agent_result_name
 from rl4eng.overrides import task_overrides
 from rl4eng.plants import evaluation_envs
 from rl4eng.run import Run, checked_env_config, hydra_job, shared

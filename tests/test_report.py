@@ -456,11 +456,15 @@ def test_bench_command_runs_every_pair_through_multirun(tmp_path):
     cmd = sweep_command(tmp_path, seeds=5, jobs=3, tiny=True, joblib=True, overrides=["device=cpu"])
     assert cmd[1:4] == ["-m", "rl4eng.train", "-m"]
     assert "env=tank,battery,gridworld,battery_market" in cmd and "algo=ppo,dqn,qlearning" in cmd
-    assert "seed=0,1,2,3,4" in cmd and "progress=false" in cmd
+    # the seeds of a pair train in one process (each the run it would be alone) ...
+    assert "seeds=[0,1,2,3,4]" in cmd and "progress=false" in cmd
+    # ... or one process each
+    separate = sweep_command(tmp_path, seeds=5, jobs=3, tiny=True, joblib=True, separate=True)
+    assert "seed=0,1,2,3,4" in separate and not any(c.startswith("seeds=") for c in separate)
     assert "hydra/launcher=joblib" in cmd and "hydra.launcher.n_jobs=3" in cmd
     assert any(c.startswith("algo.total_frames=") for c in cmd) and cmd[-1] == "device=cpu"
     basic = sweep_command(tmp_path, seeds=1, jobs=None, tiny=False, joblib=False)
-    assert not any("launcher" in c for c in basic) and "seed=0" in basic
+    assert not any("launcher" in c for c in basic) and "seeds=[0]" in basic
     # a variant: its env and algo only, its settings after the bench's
     variant = sweep_command(
         tmp_path,
@@ -473,4 +477,4 @@ def test_bench_command_runs_every_pair_through_multirun(tmp_path):
         algos=["dqn"],
     )
     assert "env=battery_market" in variant and "algo=dqn" in variant
-    assert variant[-1] == "env_algo=x" and "seed=0,1" in variant
+    assert variant[-1] == "env_algo=x" and "seeds=[0,1]" in variant

@@ -56,7 +56,9 @@ _MODULES = {
     ),
     "write": (
         "changed_plant_line",
+        "check_start",
         "comparison_table",
+        "figure_options",
         "plant_changes",
         "write_json",
         "write_outputs",
@@ -64,9 +66,7 @@ _MODULES = {
     "saved": ("unpinned_data",),
     "conditions": ("condition_params", "conditions_table", "evaluate_conditions"),
     "cli": (
-        "check_start",
         "evaluate_checkpoint",
-        "figure_options",
         "main",
         "prepare_checkpoint",
         "validate",

@@ -11,9 +11,7 @@ writes ``results.json``, ``comparison.md`` and the plots into the run folder.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -21,8 +19,15 @@ from rl4eng.errors import ConfigError
 from rl4eng.evaluate.conditions import condition_envs, evaluate_conditions
 from rl4eng.evaluate.harness import agent_result_name, evaluate, reference_policies
 from rl4eng.evaluate.saved import judged_envs, unpinned_data
-from rl4eng.evaluate.write import changed_plant_line, comparison_table, plant_changes, write_outputs
-from rl4eng.plants import EngineeringEnv, build_env, get_plant, plant_of
+from rl4eng.evaluate.write import (
+    changed_plant_line,
+    check_start,
+    comparison_table,
+    figure_options,
+    plant_changes,
+    write_outputs,
+)
+from rl4eng.plants import build_env, get_plant, plant_of
 from rl4eng.run.checkpoint import checkpoint_in_use, load_checkpoint, resolve_checkpoint
 
 __all__ = [
@@ -33,39 +38,6 @@ __all__ = [
     "prepare_checkpoint",
     "validate",
 ]
-
-
-def figure_options(cfg) -> dict[str, Any]:
-    """``write_outputs``'s figure options from a command's ``eval`` config, as plain data."""
-    from omegaconf import OmegaConf
-
-    # .get: the config of a checkpoint from an older rl4eng may lack the newer options.
-    start = cfg.eval.get("start")
-    if start is not None:
-        if not OmegaConf.is_dict(start):
-            raise ConfigError(
-                f"eval.start={start!r} is invalid: give the state to start from as a dict, "
-                "e.g. 'eval.start={level:2.0}' (tank) or 'eval.start={charge:3.0}' (battery)"
-            )
-        start = OmegaConf.to_container(start, resolve=True) or None
-    return {
-        "plots": cfg.eval.plots,
-        "policy_view": bool(cfg.eval.get("policy_view", False)),
-        "start": start,
-    }
-
-
-def check_start(env: EngineeringEnv, start: Mapping[str, Any] | None) -> None:
-    """Raise ``ConfigError`` unless ``start`` (``eval.start``) is a state ``env`` can be put in."""
-    if not start:
-        return
-    try:
-        env.with_batch(1).place(**start)
-    except (ValueError, TypeError, RuntimeError) as exc:
-        raise ConfigError(
-            f"eval.start is not a start of the {env.name}: {exc} (give "
-            "'eval.start={<state>:VALUE,...}')"
-        ) from None
 
 
 def validate(cfg) -> None:

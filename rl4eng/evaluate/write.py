@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from rl4eng.errors import ConfigError
 from rl4eng.evaluate.harness import Evaluation, evaluate
 from rl4eng.io import atomic_write, write_json
 from rl4eng.plants import EngineeringEnv, Plant, plant_of
@@ -141,3 +142,36 @@ def changed_plant_line(changed: Mapping[str, list[Any]]) -> str:
         f"**The plant differs from training**: {diffs}. `*_frozen` baselines are tuned for the "
         "training plant (the agent's handicap); the others and `optimal` for this one."
     )
+
+
+def figure_options(cfg) -> dict[str, Any]:
+    """``write_outputs``'s figure options from a command's ``eval`` config, as plain data."""
+    from omegaconf import OmegaConf
+
+    # .get: the config of a checkpoint from an older rl4eng may lack the newer options.
+    start = cfg.eval.get("start")
+    if start is not None:
+        if not OmegaConf.is_dict(start):
+            raise ConfigError(
+                f"eval.start={start!r} is invalid: give the state to start from as a dict, "
+                "e.g. 'eval.start={level:2.0}' (tank) or 'eval.start={charge:3.0}' (battery)"
+            )
+        start = OmegaConf.to_container(start, resolve=True) or None
+    return {
+        "plots": cfg.eval.plots,
+        "policy_view": bool(cfg.eval.get("policy_view", False)),
+        "start": start,
+    }
+
+
+def check_start(env: EngineeringEnv, start: Mapping[str, Any] | None) -> None:
+    """Raise ``ConfigError`` unless ``start`` (``eval.start``) is a state ``env`` can be put in."""
+    if not start:
+        return
+    try:
+        env.with_batch(1).place(**start)
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise ConfigError(
+            f"eval.start is not a start of the {env.name}: {exc} (give "
+            "'eval.start={<state>:VALUE,...}')"
+        ) from None

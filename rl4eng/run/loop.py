@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from rl4eng.agents import Agent
 from rl4eng.errors import NonFiniteError
-from rl4eng.evaluate import evaluate, score_against
+from rl4eng.evaluate.harness import evaluate, score_against
 from rl4eng.plants import plant_of
 from rl4eng.plants.env import EngineeringEnv
 

@@ -34,7 +34,11 @@ __all__ = [
     "checkpoint_payload",
     "drop_after_checkpoint",
     "finished_results",
+    "SEEDS_FILE",
+    "is_seeds_folder",
     "is_sweep_folder",
+    "kept_override",
+    "prepare_seeds_resume",
     "prepare_resume",
     "prepare_sweep_resume",
     "refuse_a_finished_run",
@@ -237,8 +241,6 @@ def prepare_resume(args: list[str]) -> list[str]:
         return args
     if any(a in ("-m", "--multirun") for a in args):
         return prepare_sweep_resume(values[-1], overrides)
-    from rl4eng.run.seeds import is_seeds_folder, prepare_seeds_resume
-
     if is_seeds_folder(values[-1]):
         refuse_links(Path(values[-1]))
         flags = [a for a in args if a.startswith("-")]
@@ -361,3 +363,39 @@ def sweep_job(cfg: DictConfig) -> tuple[DictConfig, dict[str, Any] | None]:
             path.unlink(missing_ok=True)
     cfg.resume = None
     return cfg, None
+
+
+#: the record of a seeds run in its folder: its seeds and the command's overrides.
+SEEDS_FILE = "seeds.json"
+
+
+def is_seeds_folder(path: str | Path) -> bool:
+    """Whether ``path`` is the folder of a ``seeds=[...]`` run."""
+    return (Path(path) / SEEDS_FILE).is_file()
+
+
+def kept_override(override: str) -> bool:
+    """Whether a seeds run records ``override`` (not ``resume=`` nor a ``hydra.*`` setting)."""
+    return override_key(override) not in ("resume",) and not override_key(override).startswith(
+        "hydra"
+    )
+
+
+def prepare_seeds_resume(value: str, overrides: list[str]) -> list[str]:
+    """``rl4eng.train resume=RUN`` of a seeds run: its own command line, continued in ``RUN``."""
+    folder = Path(value)
+    record = json.loads((folder / SEEDS_FILE).read_text())
+    others = [o for o in overrides if kept_override(o)]
+    if others:
+        raise ConfigError(
+            f"resume={value} continues the seeds run with its own overrides: drop "
+            f"{' '.join(others)} (hydra.* settings may be given)"
+        )
+    given = [o for o in overrides if override_key(o).startswith("hydra")]
+    text = str(folder.resolve()).replace("\\", "\\\\").replace("'", "\\'")
+    return [
+        *record["overrides"],
+        *given,
+        f"hydra.run.dir='{text}'",
+        "hydra.output_subdir=.hydra/resume",
+    ]

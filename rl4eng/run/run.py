@@ -36,8 +36,8 @@ from rl4eng.agents import env_config_for
 from rl4eng.cli import ConfigError, disk_full_message, run_dir
 from rl4eng.config import validate_config
 from rl4eng.errors import NonFiniteError
-from rl4eng.evaluate import check_start, comparison_table, figure_options, write_json, write_outputs
-from rl4eng.io import atomic_write
+from rl4eng.evaluate.write import check_start, comparison_table, figure_options, write_outputs
+from rl4eng.io import atomic_write, write_json
 from rl4eng.launcher import WORKER_ENV
 from rl4eng.overrides import task_overrides
 from rl4eng.plants import build_env, plant_of

@@ -20,28 +20,19 @@ from typing import Any
 from omegaconf import DictConfig
 
 from rl4eng.cli import run_dir
-from rl4eng.errors import ConfigError
 from rl4eng.io import atomic_write
-from rl4eng.overrides import override_key, task_overrides
+from rl4eng.overrides import task_overrides
 from rl4eng.run.checkpoint import CHECKPOINT_NAME
 from rl4eng.run.folder import RUN_FILES
 from rl4eng.run.loop import TrainingInterrupted
-from rl4eng.run.resume import finished_results
+from rl4eng.run.resume import SEEDS_FILE, finished_results, is_seeds_folder, kept_override
 
-__all__ = ["SEEDS_FILE", "is_seeds_folder", "prepare_seeds_resume", "run_seeds", "seed_folder"]
-
-#: the record of a seeds run in its folder: its seeds and the command's overrides.
-SEEDS_FILE = "seeds.json"
+__all__ = ["run_seeds", "seed_folder"]
 
 
 def seed_folder(folder: str | Path, seed: int) -> Path:
     """The run folder of ``seed`` inside a seeds run's folder."""
     return Path(folder) / f"seed{int(seed)}"
-
-
-def is_seeds_folder(path: str | Path) -> bool:
-    """Whether ``path`` is the folder of a ``seeds=[...]`` run."""
-    return (Path(path) / SEEDS_FILE).is_file()
 
 
 def run_seeds(
@@ -55,7 +46,7 @@ def run_seeds(
     """
     folder = Path(out_dir) if out_dir is not None else run_dir()
     seeds = [int(s) for s in cfg.seeds]
-    record = {"seeds": seeds, "overrides": [o for o in task_overrides() if _kept(o)]}
+    record = {"seeds": seeds, "overrides": [o for o in task_overrides() if kept_override(o)]}
     folder.mkdir(parents=True, exist_ok=True)
     if not is_seeds_folder(folder):
         atomic_write(folder / SEEDS_FILE, json.dumps(record, indent=2) + "\n")
@@ -83,12 +74,6 @@ def run_seeds(
     return {"seeds": results}
 
 
-def _kept(override: str) -> bool:
-    return override_key(override) not in ("resume",) and not override_key(override).startswith(
-        "hydra"
-    )
-
-
 def _drop_run_files(folder: Path) -> None:
     for name in RUN_FILES:
         path = folder / name
@@ -105,23 +90,3 @@ def _print_summary(results: dict[int, dict[str, Any]]) -> None:
         score = entry.get("score")
         shown = "no score" if score is None else f"score {score:.3f}"
         print(f"seeds: seed {seed}: {agent} {shown}")
-
-
-def prepare_seeds_resume(value: str, overrides: list[str]) -> list[str]:
-    """``rl4eng.train resume=RUN`` of a seeds run: its own command line, continued in ``RUN``."""
-    folder = Path(value)
-    record = json.loads((folder / SEEDS_FILE).read_text())
-    others = [o for o in overrides if _kept(o)]
-    if others:
-        raise ConfigError(
-            f"resume={value} continues the seeds run with its own overrides: drop "
-            f"{' '.join(others)} (hydra.* settings may be given)"
-        )
-    given = [o for o in overrides if override_key(o).startswith("hydra")]
-    text = str(folder.resolve()).replace("\\", "\\\\").replace("'", "\\'")
-    return [
-        *record["overrides"],
-        *given,
-        f"hydra.run.dir='{text}'",
-        "hydra.output_subdir=.hydra/resume",
-    ]

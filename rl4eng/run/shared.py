@@ -18,7 +18,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from rl4eng.evaluate import Evaluation, evaluate, reference_policies
+from rl4eng.evaluate.harness import Evaluation, evaluate, reference_policies
 from rl4eng.plants import plant_of
 
 __all__ = ["KEPT", "clear", "evaluated_references", "references"]
