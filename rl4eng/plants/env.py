@@ -19,18 +19,23 @@ plus the env's physical quantities (``level``, ``charge``, ``position``, ...) un
 so that baselines and the exact optimum read physics, not feature vectors.
 
 Subclasses implement four hooks: :meth:`_make_specs`, :meth:`_init_state`, :meth:`_advance` and
-:meth:`_observe`.
+:meth:`_observe`, and declare their physical parameters once in :attr:`EngineeringEnv.parameters`
+(a table of :class:`~rl4eng.plants.params.Param`: doc with the unit, allowed range), which the
+config schema and ``--help`` read too.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import re
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite
 from torchrl.envs import EnvBase
+
+from rl4eng.plants.params import Param, args_section, bind_to_signature, check_values
 
 __all__ = ["EngineeringEnv", "check_positive", "check_range", "training_starts"]
 
@@ -83,7 +88,32 @@ class EngineeringEnv(EnvBase):
     #: names of the tensor attributes holding the plant state besides ``step_count`` (e.g.
     #: ``("level", "measured_level")``): what :meth:`get_plant_state` saves for a checkpoint.
     plant_state_keys: ClassVar[tuple[str, ...]] = ()
+    #: name -> :class:`~rl4eng.plants.params.Param` of each keyword argument of ``__init__``
+    #: (besides the runtime ones): what it is with its unit and its allowed range. The defaults
+    #: and types are the signature's, read into the table when the class is created; the
+    #: docstring's ``Args:``, the ``env=<name>`` config schema and ``--help`` are made from it.
+    #: Empty (this default): the env checks its arguments itself and its docstring's ``Args:``
+    #: documents them.
+    parameters: ClassVar[Mapping[str, Param]] = {}
     batch_locked = True
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "parameters" in vars(cls) and cls.parameters:
+            cls.parameters = bind_to_signature(cls.parameters, cls.__init__, where=cls.__name__)
+            if cls.__doc__ and not re.search(r"^\s*Args:\s*$", cls.__doc__, re.MULTILINE):
+                cls.__doc__ = f"{cls.__doc__.rstrip()}\n\n{args_section(cls.parameters)}\n"
+
+    @classmethod
+    def check_parameters(cls, values: Mapping[str, Any]) -> dict[str, Any]:
+        """Each of :attr:`parameters` from ``values`` (or its default), checked and converted.
+
+        Only the rule of each parameter alone; rules between parameters are the env's own.
+
+        Raises:
+            ValueError: one line naming the parameter, its value and its allowed range.
+        """
+        return check_values(cls.parameters, values)
 
     def __init__(
         self,

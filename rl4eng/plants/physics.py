@@ -60,9 +60,7 @@ tensor of the batch shape).
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
-import math
 import types
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
@@ -72,6 +70,7 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from rl4eng.plants.env import EngineeringEnv
+from rl4eng.plants.params import FROM_SIGNATURE, Param
 from rl4eng.plants.plant import Metric, Plant
 
 if TYPE_CHECKING:
@@ -86,90 +85,6 @@ Tensors = dict[str, torch.Tensor]
 _ENV_ARGS = ("action_mode", "action_levels", "state_bins", "horizon")
 _RUNTIME_ARGS = ("batch_size", "device", "seed", "check_actions", "params")
 _INTEGRATORS = ("rk4", "euler")
-
-
-@dataclasses.dataclass(frozen=True)
-class Param:
-    """A physical parameter of a plant: its default, what it is (with the unit) and its range.
-
-    It becomes a keyword argument of the plant's env (``env.capacity=3.0`` on the command line),
-    is listed with ``doc`` by ``--help``, and a value outside its range is refused with a one-line
-    error naming the parameter, the value and the range.
-
-    Args:
-        default: the value when none is given (its type is the parameter's: float, int, bool
-            or str).
-        doc: what it is, with its unit (``"heat capacity (kWh/K)"``).
-        low: smallest allowed value (inclusive).
-        high: largest allowed value (inclusive).
-        gt: the value must be greater than this (exclusive; e.g. ``gt=0.0`` for a capacity).
-        lt: the value must be less than this (exclusive).
-        choices: the allowed values of a str parameter.
-    """
-
-    default: Any
-    doc: str = ""
-    low: float | None = None
-    high: float | None = None
-    gt: float | None = None
-    lt: float | None = None
-    choices: tuple[Any, ...] | None = None
-
-    @property
-    def type(self) -> type:
-        """The parameter's type (that of its default; an int default of a float range is float)."""
-        kind = type(self.default)
-        if kind is int and any(
-            isinstance(b, float) for b in (self.low, self.high, self.gt, self.lt)
-        ):
-            return float
-        return kind
-
-    def rule(self) -> str:
-        """The allowed range in words (``"> 0"``, ``"in [0, 1]"``), empty when any value goes."""
-        parts = []
-        if self.gt is not None:
-            parts.append(f"> {self.gt:g}")
-        if self.low is not None:
-            parts.append(f">= {self.low:g}")
-        if self.lt is not None:
-            parts.append(f"< {self.lt:g}")
-        if self.high is not None:
-            parts.append(f"<= {self.high:g}")
-        if self.choices is not None:
-            parts.append("one of " + ", ".join(repr(c) for c in self.choices))
-        return " and ".join(parts)
-
-    def check(self, name: str, value: Any) -> Any:
-        """``value`` converted to the parameter's type, or a one-line ``ValueError`` saying why not."""
-        kind = self.type
-        if kind in (int, float):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{name}={value!r} is invalid: it must be a number")
-            if kind is int and float(value) != int(value):
-                raise ValueError(f"{name}={value!r} is invalid: it must be a whole number")
-            value = kind(value)
-            if not math.isfinite(value):
-                raise ValueError(f"{name}={value!r} is invalid: it must be finite")
-        elif kind is bool and not isinstance(value, bool):
-            raise ValueError(f"{name}={value!r} is invalid: it must be true or false")
-        elif kind is str:
-            value = str(value)
-        ok = (
-            (self.gt is None or value > self.gt)
-            and (self.low is None or value >= self.low)
-            and (self.lt is None or value < self.lt)
-            and (self.high is None or value <= self.high)
-            and (self.choices is None or value in self.choices)
-        )
-        if not ok:
-            raise ValueError(f"{name}={value!r} is out of range: it must be {self.rule()}")
-        return value
-
-    def help(self) -> str:
-        """The ``--help`` line: the doc and the range."""
-        rule = self.rule()
-        return f"{self.doc} ({rule})" if rule else self.doc
 
 
 class Params(types.SimpleNamespace):
@@ -501,6 +416,8 @@ class PhysicsPlant(Plant):
         for pname in cls.param_table:
             if pname in _ENV_ARGS or pname in _RUNTIME_ARGS or pname == "t":
                 fail(f"Param {pname!r} takes a name the env uses: rename it")
+            if cls.param_table[pname].default is FROM_SIGNATURE:
+                fail(f"Param {pname!r} has no default: give Param(default, doc)")
         if not cls.states:
             fail("declare `states = {name: (low, high)}`")
         if not cls.actions:
