@@ -29,7 +29,8 @@ from collections.abc import Sequence
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
+from rl4eng.plants.env import EngineeringEnv, check_range
+from rl4eng.plants.params import Param
 
 __all__ = [
     "CHARGE",
@@ -122,21 +123,34 @@ class BatteryEnv(BatteryPhysics, EngineeringEnv):
     price next hour]; ``state`` = hour x charge bin; ``charge`` (kWh); ``hour``; ``price``;
     ``step_count``.
 
-    Args:
-        capacity: battery capacity in kWh (> 0).
-        charge_rate: energy moved per hour in kWh (> 0).
-        efficiency: charge and discharge efficiency in (0, 1].
-        base_load: house demand per hour in kWh (>= 0).
-        hours: steps per episode (> 0).
-        prices: one price per hour in $/kWh (``hours`` values); ``None`` = the chapter's profile.
-        init_soc_low: lower end of the uniform initial state of charge (fraction of capacity).
-        init_soc_high: upper end of the uniform initial state of charge.
-        n_charge_bins: tabular charge bins (>= 2).
-        **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions`` (see ``EngineeringEnv``).
+    The keyword arguments, with their units and allowed ranges, are :attr:`parameters` (the
+    ``Args:`` below is made from it); the defaults are the signature's.
     """
 
     name = "battery"
     plant_state_keys = ("charge",)
+    parameters = {
+        "capacity": Param(doc="battery capacity in kWh", gt=0.0),
+        "charge_rate": Param(doc="energy moved per hour in kWh", gt=0.0),
+        "efficiency": Param(doc="charge and discharge efficiency", gt=0.0, high=1.0),
+        "base_load": Param(doc="house demand per hour in kWh", low=0.0),
+        "hours": Param(doc="steps per episode", gt=0),
+        "prices": Param(
+            doc="one price per hour in $/kWh (``hours`` finite values); ``None`` = the chapter's "
+            "profile",
+        ),
+        "init_soc_low": Param(
+            doc="lower end of the uniform initial state of charge (fraction of capacity)",
+            low=0.0,
+            high=1.0,
+        ),
+        "init_soc_high": Param(
+            doc="upper end of the uniform initial state of charge, at least ``init_soc_low``",
+            low=0.0,
+            high=1.0,
+        ),
+        "n_charge_bins": Param(doc="tabular charge bins", low=2),
+    }
 
     def __init__(
         self,
@@ -153,15 +167,9 @@ class BatteryEnv(BatteryPhysics, EngineeringEnv):
         **kwargs,
     ) -> None:
         params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
-        check_positive("capacity", capacity)
-        check_positive("charge_rate", charge_rate)
-        check_range("efficiency", efficiency, 0.0, 1.0, low_open=True)
-        check_positive("base_load", base_load, allow_zero=True)
-        check_positive("hours", hours)
-        check_range("init_soc_low", init_soc_low, 0.0, 1.0)
+        self.check_parameters(params)
+        # Rules between parameters (each one alone is checked by the table).
         check_range("init_soc_high", init_soc_high, init_soc_low, 1.0)
-        if int(n_charge_bins) < 2:
-            raise ValueError(f"n_charge_bins={n_charge_bins!r} is invalid: it must be >= 2")
         if prices is None:
             prices = chapter_prices(int(hours))
         prices = [float(p) for p in prices]

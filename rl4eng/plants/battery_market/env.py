@@ -98,13 +98,13 @@ from rl4eng.plants.battery_market.forecast import (
     fit_ridge,
 )
 from rl4eng.plants.battery_market.prices import (
-    PRICE_OUTLIERS,
     REGIONS,
     PriceSeries,
     load_prices_csv,
     load_region,
 )
-from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
+from rl4eng.plants.env import EngineeringEnv, check_range
+from rl4eng.plants.params import Param
 
 __all__ = [
     "CHARGE",
@@ -171,56 +171,91 @@ def _market_tables(series: PriceSeries, device: str) -> dict[str, torch.Tensor]:
 class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
     """Batched battery arbitrage on real day-ahead prices (see the module docstring).
 
-    Args:
-        region: a shipped market: ``DE-LU`` (Germany-Luxembourg), ``ES`` (Spain),
-            ``US-CAL-CISO`` (California).
-        prices_csv: a CSV file of your own hourly prices instead (see
-            :mod:`~rl4eng.plants.battery_market.prices` for the formats and rules); with a
-            ``region`` other than the default ``DE-LU`` it is an error (which one is meant
-            cannot be known).
-        price_outliers: what is done with an outlier of ``prices_csv``, a price further than
-            1000 median absolute deviations (MAD, at least 0.01 $/kWh) from the file's median:
-            ``error`` (one line naming the row and the value), ``clip`` (to the median +- 1000
-            MAD) or ``keep``. Real spikes and negative prices pass: the shipped markets' largest
-            deviation is 72 MAD; a cell of 1e9 $/MWh is caught.
-        prices_sha256: the SHA-256 of ``prices_csv``'s bytes, which a training run records here
-            (results.json ``env_params``, its config and checkpoint); when set, a file with
-            other content is refused, so ``resume=`` never continues on edited prices
-            (``evaluate checkpoint=`` judges the file as it is and names the change in
-            ``env_changed``). ``None``: not checked. The shipped markets are pinned by the
-            rl4eng version.
-        split: which dates the episodes start in: ``train``, ``validation`` or ``test``.
-        days: days per episode (24 hourly steps each, from local midnight).
-        price_info: ``past`` (what a real-time operator knows) or ``day_ahead`` (also the next
-            24 hours of prices).
-        price_history: hours of past prices observed (>= 24).
-        calendar: calendar features as ``sincos`` angles or ``onehot`` indicators.
-        capacity: battery capacity (kWh).
-        charge_rate: energy moved per hour (kWh).
-        efficiency: charge and discharge efficiency in (0, 1].
-        base_load: house demand per hour (kWh).
-        export: sell a discharge's surplus beyond the base load at the price.
-        wear_cost: battery wear, $ per kWh of throughput (charge moved in or out).
-        reward: ``cost`` (minus the cost, the chapter's), ``savings`` (the $ saved against
-            ``hold``) or ``scaled`` (the savings over the episode's price level).
-        init_soc_low: lower end of the uniform initial state of charge (fraction of capacity).
-        init_soc_high: upper end of it.
-        n_charge_bins: charge bins of the tabular ``state`` (>= 2).
-        n_price_bins: price-rank bins of the tabular ``state`` (1 to 24).
-        mpc_horizon: hours the ``mpc`` baselines plan over at every step (>= 1).
-        forecast_features: ``past`` only: also observe the ridge forecast of the next 23 hours
-            (``mpc_forecast``'s forecaster, fitted on the train split from the observation).
-        window_features: also observe, for the last 24 hours and for the next ones (published
-            in ``day_ahead``, forecast with ``forecast_features``), the rank of the price now
-            and the window's min, max and mean relative to it.
-        train_dates: ``[first, last]`` local dates of the training split.
-        validation_dates: those of the validation split (where settings are chosen).
-        test_dates: those of the test split (the final tables; never used to choose anything).
-        **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions``.
+    The keyword arguments, with their units and allowed ranges, are :attr:`parameters` (the
+    ``Args:`` below is made from it); the defaults are the signature's.
     """
 
     name = "battery_market"
     plant_state_keys = ("charge", "start")
+    parameters = {
+        "region": Param(
+            doc="a shipped market: ``DE-LU`` (Germany-Luxembourg), ``ES`` (Spain), "
+            "``US-CAL-CISO`` (California)",
+        ),
+        "prices_csv": Param(
+            doc="a CSV file of your own hourly prices instead (see "
+            ":mod:`~rl4eng.plants.battery_market.prices` for the formats and rules); with a "
+            "``region`` other than the default ``DE-LU`` it is an error (which one is meant "
+            "cannot be known)",
+        ),
+        "price_outliers": Param(
+            doc="what is done with an outlier of ``prices_csv``, a price further than 1000 median"
+            " absolute deviations (MAD, at least 0.01 $/kWh) from the file's median: "
+            "``error`` (one line naming the row and the value), ``clip`` (to the median +- "
+            "1000 MAD) or ``keep``. Real spikes and negative prices pass: the shipped "
+            "markets' largest deviation is 72 MAD; a cell of 1e9 $/MWh is caught",
+        ),
+        "prices_sha256": Param(
+            doc="the SHA-256 of ``prices_csv``'s bytes, which a training run records here "
+            "(results.json ``env_params``, its config and checkpoint); when set, a file with "
+            "other content is refused, so ``resume=`` never continues on edited prices "
+            "(``evaluate checkpoint=`` judges the file as it is and names the change in "
+            "``env_changed``). ``None``: not checked. The shipped markets are pinned by the "
+            "rl4eng version",
+        ),
+        "split": Param(doc="which dates the episodes start in"),
+        "days": Param(
+            doc="days per episode (24 hourly steps each, from local midnight)",
+            low=1,
+            high=366,
+        ),
+        "price_info": Param(
+            doc="``past`` (what a real-time operator knows) or ``day_ahead`` (also the next 24 "
+            "hours of prices)",
+        ),
+        "price_history": Param(doc="hours of past prices observed", low=24, high=24 * 14),
+        "calendar": Param(doc="calendar features as ``sincos`` angles or ``onehot`` indicators"),
+        "capacity": Param(doc="battery capacity (kWh)", gt=0.0),
+        "charge_rate": Param(doc="energy moved per hour (kWh)", gt=0.0),
+        "efficiency": Param(doc="charge and discharge efficiency", gt=0.0, high=1.0),
+        "base_load": Param(doc="house demand per hour (kWh)", low=0.0),
+        "export": Param(doc="sell a discharge's surplus beyond the base load at the price"),
+        "wear_cost": Param(
+            doc="battery wear, $ per kWh of throughput (charge moved in or out)",
+            low=0.0,
+        ),
+        "reward": Param(
+            doc="``cost`` (minus the cost, the chapter's), ``savings`` (the $ saved against "
+            "``hold``) or ``scaled`` (the savings over the episode's price level)",
+        ),
+        "init_soc_low": Param(
+            doc="lower end of the uniform initial state of charge (fraction of capacity)",
+            low=0.0,
+            high=1.0,
+        ),
+        "init_soc_high": Param(doc="upper end of it, at least ``init_soc_low``", low=0.0, high=1.0),
+        "n_charge_bins": Param(doc="charge bins of the tabular ``state``", low=2, high=1001),
+        "n_price_bins": Param(doc="price-rank bins of the tabular ``state``", low=1, high=24),
+        "mpc_horizon": Param(
+            doc="hours the ``mpc`` baselines plan over at every step",
+            low=1,
+            high=24 * 14,
+        ),
+        "forecast_features": Param(
+            doc="``past`` only: also observe the ridge forecast of the next 23 hours "
+            "(``mpc_forecast``'s forecaster, fitted on the train split from the observation)",
+        ),
+        "window_features": Param(
+            doc="also observe, for the last 24 hours and for the next ones (published in "
+            "``day_ahead``, forecast with ``forecast_features``), the rank of the price now "
+            "and the window's min, max and mean relative to it",
+        ),
+        "train_dates": Param(doc="``[first, last]`` local dates of the training split"),
+        "validation_dates": Param(doc="those of the validation split (where settings are chosen)"),
+        "test_dates": Param(
+            doc="those of the test split (the final tables; never used to choose anything)",
+        ),
+    }
 
     def __init__(
         self,
@@ -257,33 +292,9 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         params["train_dates"] = list(train_dates)
         params["validation_dates"] = list(validation_dates)
         params["test_dates"] = list(test_dates)
-        check_positive("capacity", capacity)
-        check_positive("charge_rate", charge_rate)
-        check_range("efficiency", efficiency, 0.0, 1.0, low_open=True)
-        check_positive("base_load", base_load, allow_zero=True)
-        check_positive("wear_cost", wear_cost, allow_zero=True)
-        check_range("init_soc_low", init_soc_low, 0.0, 1.0)
+        self.check_parameters(params)
+        # Rules between parameters (each one alone is checked by the table).
         check_range("init_soc_high", init_soc_high, init_soc_low, 1.0)
-        for key, value, low, high in (
-            ("days", days, 1, 366),
-            ("price_history", price_history, 24, 24 * 14),
-            ("n_charge_bins", n_charge_bins, 2, 1001),
-            ("n_price_bins", n_price_bins, 1, 24),
-            ("mpc_horizon", mpc_horizon, 1, 24 * 14),
-        ):
-            if int(value) != value or not low <= int(value) <= high:
-                raise ValueError(
-                    f"{key}={value!r} is invalid: it must be an integer in [{low}, {high}]"
-                )
-        for key, value, choices in (
-            ("split", split, SPLITS),
-            ("price_info", price_info, ("past", "day_ahead")),
-            ("calendar", calendar, tuple(_CALENDAR_WIDTH)),
-            ("reward", reward, ("cost", "savings", "scaled")),
-            ("price_outliers", price_outliers, PRICE_OUTLIERS),
-        ):
-            if value not in choices:
-                raise ValueError(f"{key}={value!r} is invalid: choose one of {', '.join(choices)}")
         windows = {
             "train": _dates("train_dates", train_dates),
             "validation": _dates("validation_dates", validation_dates),

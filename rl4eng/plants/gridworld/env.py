@@ -17,7 +17,8 @@ from collections.abc import Sequence
 import torch
 from torchrl.data import Categorical, Composite, Unbounded
 
-from rl4eng.plants.env import EngineeringEnv, check_positive
+from rl4eng.plants.env import EngineeringEnv
+from rl4eng.plants.params import Param
 
 __all__ = ["MOVES", "GridWorldEnv", "gridworld_dynamics"]
 
@@ -50,20 +51,22 @@ class GridWorldEnv(EngineeringEnv):
     Keys: ``observation`` = one-hot of the cell (``size * size``); ``state`` = cell index
     ``y * size + x``; ``position`` = ``(x, y)``; ``step_count``.
 
-    Args:
-        size: side of the square grid (>= 2).
-        start: start cell ``(x, y)``.
-        goal: goal cell ``(x, y)``; reaching it ends the episode.
-        pit: pit cell ``(x, y)``; stepping in ends the episode.
-        goal_reward: reward for reaching the goal.
-        pit_reward: reward for falling in the pit.
-        step_reward: reward of every other step.
-        max_steps: step cap after which the episode is truncated (> 0).
-        **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions`` (see ``EngineeringEnv``).
+    The keyword arguments, with their allowed ranges, are :attr:`parameters` (the ``Args:``
+    below is made from it); the defaults are the signature's.
     """
 
     name = "gridworld"
     plant_state_keys = ("position",)
+    parameters = {
+        "size": Param(doc="side of the square grid", low=2),
+        "start": Param(doc="start cell ``(x, y)``, each in ``[0, size)``"),
+        "goal": Param(doc="goal cell ``(x, y)``; reaching it ends the episode"),
+        "pit": Param(doc="pit cell ``(x, y)``; stepping in ends the episode"),
+        "goal_reward": Param(doc="reward for reaching the goal"),
+        "pit_reward": Param(doc="reward for falling in the pit"),
+        "step_reward": Param(doc="reward of every other step"),
+        "max_steps": Param(doc="step cap after which the episode is truncated", gt=0),
+    }
     stochastic = False
 
     def __init__(
@@ -80,9 +83,8 @@ class GridWorldEnv(EngineeringEnv):
         **kwargs,
     ) -> None:
         params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
-        if int(size) < 2:
-            raise ValueError(f"size={size!r} is invalid: it must be >= 2")
-        check_positive("max_steps", max_steps)
+        self.check_parameters(params)
+        # Rules between parameters (each one alone is checked by the table).
         cells = {}
         for label, cell in (("start", start), ("goal", goal), ("pit", pit)):
             cell = tuple(int(c) for c in cell)

@@ -48,7 +48,8 @@ from typing import Literal
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from rl4eng.plants.env import EngineeringEnv, check_positive, check_range
+from rl4eng.plants.env import EngineeringEnv, check_range
+from rl4eng.plants.params import Param
 from rl4eng.plants.tank.estimator import (
     NOMINAL_AREA,
     NOMINAL_OUTLET_COEFFICIENT,
@@ -84,17 +85,14 @@ PLANT_KEYS = (
 )
 
 
-def _check_interval(
-    name: str, value: Sequence[float] | None, low: float, high: float, low_open: bool = False
-) -> tuple[float, float] | None:
-    """``(low, high)`` of a ``*_range`` parameter (``None`` when not given), checked."""
+def _check_interval(name: str, value: Sequence[float] | None) -> tuple[float, float] | None:
+    """``(low, high)`` of a ``*_range`` parameter (``None`` when not given), in order (the
+    table checks each bound)."""
     if value is None:
         return None
     bounds = tuple(float(v) for v in value)
     if len(bounds) != 2 or not bounds[0] <= bounds[1]:
         raise ValueError(f"{name}={list(value)!r} is invalid: give [low, high] with low <= high")
-    for bound in bounds:
-        check_range(name, bound, low, high, low_open=low_open)
     return bounds
 
 
@@ -119,44 +117,92 @@ class TankLevelEnv(EngineeringEnv):
     ``inflow_disturbance_std``, ``setpoint_step_at`` and ``setpoint_after_step`` (shape
     ``(*batch, 1)``) say which plant each one is, for the optimum (agents read ``observation``).
 
-    Args:
-        setpoint: target level in m, in ``(0, level_max]``.
-        area: cross-sectional area A in m^2 (> 0).
-        outlet_coefficient: outlet coefficient k (> 0).
-        dt: integration step in s (> 0).
-        max_steps: episode length in steps (> 0).
-        level_max: tank height in m; the level is clipped to ``[0, level_max]``.
-        init_level_low: lower end of the uniform initial level (m).
-        init_level_high: upper end of the uniform initial level (m).
-        action_mode: ``"continuous"`` inflow or ``"discrete"`` index into ``flow_rates``.
-        flow_rates: the discrete inflows in m^3/s (non-empty; in discrete mode each in
-            ``[0, max_inflow]``; unused in continuous mode).
-        max_inflow: upper bound of the continuous inflow in m^3/s.
-        inflow_penalty: weight of ``F_in^2`` in the reward (>= 0).
-        n_level_bins: number of tabular level bins (>= 2).
-        measurement_noise_std: std of the Gaussian noise on the observed level (m, >= 0).
-        inflow_disturbance_std: std of the Gaussian disturbance on the inflow (m^3/s, >= 0).
-        setpoint_steps: ``[[step, value], ...]``: from ``step`` on, the setpoint is ``value``.
-        setpoint_range: ``[low, high]`` (m): the setpoint drawn per episode (``None``: fixed).
-        outlet_coefficient_range: ``[low, high]``: the outlet coefficient drawn per episode.
-        area_range: ``[low, high]`` (m^2): the area drawn per episode.
-        measurement_noise_std_range: ``[low, high]`` (m): the measurement noise std per episode.
-        inflow_disturbance_std_range: ``[low, high]`` (m^3/s): the disturbance std per episode.
-        setpoint_step_share: share of the episodes (in [0, 1]) with one setpoint step, to a
-            setpoint drawn from ``setpoint_range`` (which it needs).
-        setpoint_step_window: ``[first, last]``: the step at which it happens, uniform.
-        history_length: previous measurements and inflows in the observation (>= 0).
-        observer: also observe the estimate of the offset-free MPC's Kalman filter, run on the
-            measurements and commanded inflows with the nominal model (outlet coefficient 0.5,
-            area 1 m^2) and :data:`~rl4eng.plants.tank.estimator.OBSERVER_COVARIANCES`: not an
-            oracle (it reads nothing a real controller could not).
-        oracle_observation: also observe the hidden plant parameters (an oracle, not a real
-            controller: results of an agent trained so carry ``_oracle`` in its name).
-        **kwargs: ``batch_size``, ``device``, ``seed``, ``check_actions`` (see ``EngineeringEnv``).
+    The keyword arguments, with their units and allowed ranges, are :attr:`parameters` (the
+    ``Args:`` below is made from it); the defaults are the signature's.
     """
 
     name = "tank"
     plant_state_keys = ("level", "measured_level")
+    parameters = {
+        "setpoint": Param(doc="target level in m, at most ``level_max``", gt=0.0),
+        "area": Param(doc="cross-sectional area A in m^2", gt=0.0),
+        "outlet_coefficient": Param(doc="outlet coefficient k in m^2.5/s", gt=0.0),
+        "dt": Param(doc="integration step in s", gt=0.0),
+        "max_steps": Param(doc="episode length in steps", gt=0),
+        "level_max": Param(
+            doc="tank height in m; the level is clipped to ``[0, level_max]``",
+            gt=0.0,
+        ),
+        "init_level_low": Param(
+            doc="lower end of the uniform initial level (m), at most ``level_max``",
+            low=0.0,
+        ),
+        "init_level_high": Param(
+            doc="upper end of the uniform initial level (m), in ``[init_level_low, level_max]``",
+            low=0.0,
+        ),
+        "action_mode": Param(
+            doc='``"continuous"`` inflow or ``"discrete"`` index into ``flow_rates``',
+        ),
+        "flow_rates": Param(
+            doc="the discrete inflows in m^3/s (non-empty; in discrete mode each in ``[0, "
+            "max_inflow]``; unused in continuous mode)",
+        ),
+        "max_inflow": Param(doc="upper bound of the continuous inflow in m^3/s", gt=0.0),
+        "inflow_penalty": Param(doc="weight of ``F_in^2`` in the reward", low=0.0),
+        "n_level_bins": Param(doc="number of tabular level bins", low=2),
+        "measurement_noise_std": Param(
+            doc="std of the Gaussian noise on the observed level in m",
+            low=0.0,
+        ),
+        "inflow_disturbance_std": Param(
+            doc="std of the Gaussian disturbance on the inflow in m^3/s",
+            low=0.0,
+        ),
+        "setpoint_steps": Param(
+            doc="``[[step, value], ...]``: from ``step`` on, the setpoint is ``value`` (m; step "
+            "in ``[0, max_steps]``, value in ``(0, level_max]``)",
+        ),
+        "setpoint_range": Param(
+            doc="``[low, high]`` (m): the setpoint drawn per episode (``None``: fixed), at most "
+            "``level_max``",
+            gt=0.0,
+        ),
+        "outlet_coefficient_range": Param(
+            doc="``[low, high]`` (m^2.5/s): the outlet coefficient drawn per episode",
+            gt=0.0,
+        ),
+        "area_range": Param(doc="``[low, high]`` (m^2): the area drawn per episode", gt=0.0),
+        "measurement_noise_std_range": Param(
+            doc="``[low, high]`` (m): the measurement noise std per episode",
+            low=0.0,
+        ),
+        "inflow_disturbance_std_range": Param(
+            doc="``[low, high]`` (m^3/s): the disturbance std per episode",
+            low=0.0,
+        ),
+        "setpoint_step_share": Param(
+            doc="share of the episodes with one setpoint step, to a setpoint drawn from "
+            "``setpoint_range`` (which it needs)",
+            low=0.0,
+            high=1.0,
+        ),
+        "setpoint_step_window": Param(
+            doc="``[first, last]``: the step at which it happens, uniform (``1 <= first <= last "
+            "<= max_steps``)",
+        ),
+        "history_length": Param(doc="previous measurements and inflows in the observation", low=0),
+        "observer": Param(
+            doc="also observe the estimate of the offset-free MPC's Kalman filter, run on the "
+            "measurements and commanded inflows with the nominal model (outlet coefficient "
+            "0.5, area 1 m^2) and :data:`~rl4eng.plants.tank.estimator.OBSERVER_COVARIANCES`:"
+            " not an oracle (it reads nothing a real controller could not)",
+        ),
+        "oracle_observation": Param(
+            doc="also observe the hidden plant parameters (an oracle, not a real controller: "
+            "results of an agent trained so carry ``_oracle`` in its name)",
+        ),
+    }
 
     def __init__(
         self,
@@ -190,22 +236,11 @@ class TankLevelEnv(EngineeringEnv):
         **kwargs,
     ) -> None:
         params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
-        check_positive("area", area)
-        check_positive("outlet_coefficient", outlet_coefficient)
-        check_positive("dt", dt)
-        check_positive("max_steps", max_steps)
-        check_positive("level_max", level_max)
-        check_positive("max_inflow", max_inflow)
-        check_positive("inflow_penalty", inflow_penalty, allow_zero=True)
-        check_positive("measurement_noise_std", measurement_noise_std, allow_zero=True)
-        check_positive("inflow_disturbance_std", inflow_disturbance_std, allow_zero=True)
+        self.check_parameters(params)
+        # Rules between parameters (each one alone is checked by the table).
         check_range("setpoint", setpoint, 0.0, level_max, low_open=True)
         check_range("init_level_low", init_level_low, 0.0, level_max)
         check_range("init_level_high", init_level_high, init_level_low, level_max)
-        if action_mode not in ("continuous", "discrete"):
-            raise ValueError(
-                f"action_mode={action_mode!r} is invalid: choose 'continuous' or 'discrete'"
-            )
         flow_rates = tuple(float(f) for f in flow_rates)
         if not flow_rates:
             raise ValueError("flow_rates=[] is invalid: give at least one flow rate")
@@ -214,8 +249,6 @@ class TankLevelEnv(EngineeringEnv):
             # alone (so max_inflow=1.8 does not have to drop the default rate 2.0).
             for rate in flow_rates:
                 check_range("flow_rates[i]", rate, 0.0, max_inflow)
-        if int(n_level_bins) < 2:
-            raise ValueError(f"n_level_bins={n_level_bins!r} is invalid: it must be >= 2")
         schedule = [float(setpoint)] * (int(max_steps) + 1)
         for entry in setpoint_steps:
             pair = isinstance(entry, (list, tuple)) and len(entry) == 2
@@ -233,19 +266,17 @@ class TankLevelEnv(EngineeringEnv):
             check_range("setpoint_steps value", value, 0.0, level_max, low_open=True)
             schedule[step:] = [value] * (len(schedule) - step)
         ranges = {
-            "setpoint": _check_interval("setpoint_range", setpoint_range, 0.0, level_max, True),
-            "outlet_coefficient": _check_interval(
-                "outlet_coefficient_range", outlet_coefficient_range, 0.0, math.inf, True
-            ),
-            "area": _check_interval("area_range", area_range, 0.0, math.inf, True),
-            "measurement_noise_std": _check_interval(
-                "measurement_noise_std_range", measurement_noise_std_range, 0.0, math.inf
-            ),
-            "inflow_disturbance_std": _check_interval(
-                "inflow_disturbance_std_range", inflow_disturbance_std_range, 0.0, math.inf
-            ),
+            name: _check_interval(f"{name}_range", params[f"{name}_range"])
+            for name in (
+                "setpoint",
+                "outlet_coefficient",
+                "area",
+                "measurement_noise_std",
+                "inflow_disturbance_std",
+            )
         }
-        check_range("setpoint_step_share", setpoint_step_share, 0.0, 1.0)
+        if ranges["setpoint"] is not None:
+            check_range("setpoint_range", ranges["setpoint"][1], 0.0, level_max, low_open=True)
         window = tuple(int(w) for w in setpoint_step_window)
         if len(window) != 2 or (
             setpoint_step_share > 0 and not 1 <= window[0] <= window[1] <= max_steps
@@ -264,8 +295,6 @@ class TankLevelEnv(EngineeringEnv):
                 f"setpoint_step_share={setpoint_step_share!r} needs setpoint_range (the step's "
                 "new setpoint is drawn from it): give env.setpoint_range=[low,high]"
             )
-        if int(history_length) < 0:
-            raise ValueError(f"history_length={history_length!r} is invalid: it must be >= 0")
 
         self.setpoint = float(setpoint)
         self.area = float(area)

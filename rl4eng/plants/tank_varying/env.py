@@ -39,6 +39,12 @@ class TankVaryingEnv(TankLevelEnv):
     """
 
     name = "tank_varying"
+    parameters = {
+        name: param.replace(default=TRAINING_DISTRIBUTION[name])
+        if name in TRAINING_DISTRIBUTION
+        else param
+        for name, param in TankLevelEnv.parameters.items()
+    }
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**{**TRAINING_DISTRIBUTION, **kwargs})
