@@ -5,9 +5,11 @@ message (see :func:`rl4eng.cli.run_hydra`).
 
 Each value lives in one place:
 
-* **env** parameters: the keyword arguments of the env class (``TankLevelEnv.__init__`` ...). The
-  schema of ``conf/env/<name>.yaml`` is *generated* from that signature, so a default is never
-  written twice; the yaml only names the env and what it changes.
+* **env** parameters: the keyword arguments of the env class (``TankLevelEnv.__init__`` ...),
+  declared in its parameter table (``TankLevelEnv.parameters``: type and default from the
+  signature, doc and range). The schema of ``conf/env/<name>.yaml`` is *generated* from that
+  table (or, for an env without one, the signature), so a default is never written twice; the
+  yaml only names the env and what it changes.
 * everything else: the dataclasses below (and the algorithm dataclasses registered by
   ``rl4eng.agents``).
 """
@@ -28,6 +30,7 @@ from omegaconf import MISSING, OmegaConf
 
 from rl4eng.errors import ConfigError
 from rl4eng.plants import PLANTS, EngineeringEnv
+from rl4eng.plants.params import RUNTIME_ARGS
 from rl4eng.seeding import EVAL_SEED
 
 __all__ = [
@@ -43,10 +46,6 @@ __all__ = [
     "register_configs",
     "validate_config",
 ]
-
-
-# Keyword arguments of EngineeringEnv that are not physical parameters of a plant.
-_RUNTIME_ARGS = {"batch_size", "device", "seed", "check_actions", "params"}
 
 
 def _omegaconf_type(annotation: Any) -> Any:
@@ -86,15 +85,28 @@ def check_device(device: str) -> None:
             )
 
 
+def _env_fields(env_cls: type[EngineeringEnv]) -> list[tuple[str, Any, Any]]:
+    """``(name, annotation, default)`` of each physical parameter of ``env_cls``: its parameter
+    table (:attr:`~rl4eng.plants.env.EngineeringEnv.parameters`), or, for an env without one,
+    its ``__init__`` signature."""
+    if getattr(env_cls, "parameters", None):
+        return [
+            (name, param.annotation or param.type, param.default)
+            for name, param in env_cls.parameters.items()
+        ]
+    hints = typing.get_type_hints(env_cls.__init__)
+    return [
+        (pname, hints.get(pname, Any), param.default)
+        for pname, param in inspect.signature(env_cls.__init__).parameters.items()
+        if pname != "self" and param.kind is not param.VAR_KEYWORD and pname not in RUNTIME_ARGS
+    ]
+
+
 def env_schema(env_cls: type[EngineeringEnv]) -> type:
     """A dataclass whose fields are the physical parameters of ``env_cls`` plus ``name``."""
-    hints = typing.get_type_hints(env_cls.__init__)
     fields: list[tuple[str, Any, Any]] = [("name", str, dataclasses.field(default=env_cls.name))]
-    for pname, param in inspect.signature(env_cls.__init__).parameters.items():
-        if pname == "self" or param.kind is param.VAR_KEYWORD or pname in _RUNTIME_ARGS:
-            continue
-        default = param.default
-        ftype = _omegaconf_type(hints.get(pname, Any))
+    for pname, annotation, default in _env_fields(env_cls):
+        ftype = _omegaconf_type(annotation)
         if isinstance(default, (list, tuple)):
             value = [list(v) if isinstance(v, (list, tuple)) else v for v in default]
             spec = dataclasses.field(default_factory=lambda value=value: list(value))

@@ -9,7 +9,8 @@ choices. This help is built from what the command really composes:
   one in use;
 * every **field**, ``key: type = value`` and its one-line doc: the ``#:`` comment above the field
   in its dataclass (:mod:`rl4eng.config`, the algorithm's config in ``rl4eng/agents/``) or, for
-  ``env.*``, the env class's ``Args:`` docstring. The value is the composed one (with
+  ``env.*``, the env's parameter table (doc and allowed range; the env class's ``Args:``
+  docstring for an env without one). The value is the composed one (with
   ``conf/env_algo/<env>_<algo>.yaml`` and the command line's overrides applied); where it is not
   the dataclass default, that default is shown beside it.
 
@@ -222,9 +223,11 @@ def _env_algo_file(pair: str) -> str:
 
 
 def env_docs(env_cls: type) -> dict[str, str]:
-    """Parameter name -> its doc, wherever the plant's author wrote it: the ``Args:`` section of
-    the env class's docstring or of its ``__init__``'s (the class's wins where both have one),
-    searched up the classes it derives from."""
+    """Parameter name -> its doc and allowed range, wherever the plant's author wrote them: the
+    env's parameter table (:attr:`~rl4eng.plants.env.EngineeringEnv.parameters`) or, for a
+    parameter it does not hold, the ``Args:`` section of the env class's docstring or of its
+    ``__init__``'s (the class's wins where both have one), searched up the classes it derives
+    from."""
     docs: dict[str, str] = {}
     for klass in reversed(env_cls.__mro__):
         if klass is object:
@@ -233,6 +236,8 @@ def env_docs(env_cls: type) -> dict[str, str]:
             docstring_args(klass.__dict__.get("__init__")) if "__init__" in klass.__dict__ else {}
         )
         docs.update(docstring_args(klass) if klass.__doc__ else {})
+    table = getattr(env_cls, "parameters", None) or {}
+    docs.update({name: f"{param.help()}." for name, param in table.items()})
     return docs
 
 
