@@ -83,6 +83,7 @@ def _declare(**overrides):
         ({"step": lambda self, s, a, p: s}, "exactly one of `derivatives"),
         ({"integrator": "rk45"}, "integrator='rk45'"),
         ({"horizon": Param(3, "steps")}, "takes a name the env uses"),
+        ({"gain": Param(doc="a gain")}, "Param 'gain' has no default"),
         ({"starts": {"x": (0.0, 2.0)}}, "must lie within its bounds"),
     ],
 )
