@@ -96,6 +96,29 @@ def _check_interval(name: str, value: Sequence[float] | None) -> tuple[float, fl
     return bounds
 
 
+def _setpoint_schedule(
+    setpoint: float, steps: Sequence[Sequence[float]], max_steps: int, level_max: float
+) -> list[float]:
+    """The setpoint in force at each step ``0..max_steps`` of ``setpoint_steps``, checked."""
+    schedule = [float(setpoint)] * (max_steps + 1)
+    for entry in steps:
+        pair = isinstance(entry, (list, tuple)) and len(entry) == 2
+        numbers = pair and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry
+        )
+        # A step of 50.5 is refused, not cut to 50 without a word.
+        if not numbers or float(entry[0]) != int(entry[0]):
+            raise ValueError(
+                f"setpoint_steps entry {entry!r} is invalid: give [step, value] pairs with a "
+                "whole step number, e.g. env.setpoint_steps=[[50,6.0]]"
+            )
+        step, value = int(entry[0]), float(entry[1])
+        check_range("setpoint_steps step", step, 0, max_steps)
+        check_range("setpoint_steps value", value, 0.0, level_max, low_open=True)
+        schedule[step:] = [value] * (len(schedule) - step)
+    return schedule
+
+
 #: batch size from which the observation is written column by column (see ``_observation``).
 _COLUMNS_MIN_NUMEL = 1024
 #: batch size from which discrete actions are mapped to flow rates with ``index_select``.
@@ -249,22 +272,7 @@ class TankLevelEnv(EngineeringEnv):
             # alone (so max_inflow=1.8 does not have to drop the default rate 2.0).
             for rate in flow_rates:
                 check_range("flow_rates[i]", rate, 0.0, max_inflow)
-        schedule = [float(setpoint)] * (int(max_steps) + 1)
-        for entry in setpoint_steps:
-            pair = isinstance(entry, (list, tuple)) and len(entry) == 2
-            numbers = pair and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry
-            )
-            # A step of 50.5 is refused, not cut to 50 without a word.
-            if not numbers or float(entry[0]) != int(entry[0]):
-                raise ValueError(
-                    f"setpoint_steps entry {entry!r} is invalid: give [step, value] pairs with a "
-                    "whole step number, e.g. env.setpoint_steps=[[50,6.0]]"
-                )
-            step, value = int(entry[0]), float(entry[1])
-            check_range("setpoint_steps step", step, 0, max_steps)
-            check_range("setpoint_steps value", value, 0.0, level_max, low_open=True)
-            schedule[step:] = [value] * (len(schedule) - step)
+        schedule = _setpoint_schedule(setpoint, setpoint_steps, int(max_steps), level_max)
         ranges = {
             name: _check_interval(f"{name}_range", params[f"{name}_range"])
             for name in (
