@@ -96,6 +96,60 @@ def _check_interval(name: str, value: Sequence[float] | None) -> tuple[float, fl
     return bounds
 
 
+def _check_together(params: dict) -> tuple[tuple[float, ...], list[float], dict, tuple[int, ...]]:
+    """The rules between the tank's parameters (each one alone is checked by its table).
+
+    Returns the flow rates, the setpoint at each step, the drawn ranges and the step window.
+    """
+    p = params
+    setpoint, level_max, max_steps = p["setpoint"], p["level_max"], p["max_steps"]
+    setpoint_steps, setpoint_step_share = p["setpoint_steps"], p["setpoint_step_share"]
+    setpoint_step_window = p["setpoint_step_window"]
+    check_range("setpoint", setpoint, 0.0, level_max, low_open=True)
+    check_range("init_level_low", p["init_level_low"], 0.0, level_max)
+    check_range("init_level_high", p["init_level_high"], p["init_level_low"], level_max)
+    flow_rates = tuple(float(f) for f in p["flow_rates"])
+    if not flow_rates:
+        raise ValueError("flow_rates=[] is invalid: give at least one flow rate")
+    if p["action_mode"] == "discrete":
+        # Only the discrete actions are flow_rates; a continuous tank's bound is max_inflow
+        # alone (so max_inflow=1.8 does not have to drop the default rate 2.0).
+        for rate in flow_rates:
+            check_range("flow_rates[i]", rate, 0.0, p["max_inflow"])
+    schedule = _setpoint_schedule(setpoint, setpoint_steps, int(max_steps), level_max)
+    ranges = {
+        name: _check_interval(f"{name}_range", params[f"{name}_range"])
+        for name in (
+            "setpoint",
+            "outlet_coefficient",
+            "area",
+            "measurement_noise_std",
+            "inflow_disturbance_std",
+        )
+    }
+    if ranges["setpoint"] is not None:
+        check_range("setpoint_range", ranges["setpoint"][1], 0.0, level_max, low_open=True)
+    window = tuple(int(w) for w in setpoint_step_window)
+    if len(window) != 2 or (
+        setpoint_step_share > 0 and not 1 <= window[0] <= window[1] <= max_steps
+    ):
+        raise ValueError(
+            f"setpoint_step_window={list(setpoint_step_window)!r} is invalid: give [first, "
+            f"last] steps with 1 <= first <= last <= max_steps={max_steps}"
+        )
+    if ranges["setpoint"] is not None and setpoint_steps:
+        raise ValueError(
+            "setpoint_steps and setpoint_range are both given: a drawn setpoint steps with "
+            "setpoint_step_share; drop one of them"
+        )
+    if setpoint_step_share > 0 and ranges["setpoint"] is None:
+        raise ValueError(
+            f"setpoint_step_share={setpoint_step_share!r} needs setpoint_range (the step's "
+            "new setpoint is drawn from it): give env.setpoint_range=[low,high]"
+        )
+    return flow_rates, schedule, ranges, window
+
+
 def _setpoint_schedule(
     setpoint: float, steps: Sequence[Sequence[float]], max_steps: int, level_max: float
 ) -> list[float]:
@@ -260,49 +314,7 @@ class TankLevelEnv(EngineeringEnv):
     ) -> None:
         params = {k: v for k, v in locals().items() if k not in ("self", "kwargs", "__class__")}
         self.check_parameters(params)
-        # Rules between parameters (each one alone is checked by the table).
-        check_range("setpoint", setpoint, 0.0, level_max, low_open=True)
-        check_range("init_level_low", init_level_low, 0.0, level_max)
-        check_range("init_level_high", init_level_high, init_level_low, level_max)
-        flow_rates = tuple(float(f) for f in flow_rates)
-        if not flow_rates:
-            raise ValueError("flow_rates=[] is invalid: give at least one flow rate")
-        if action_mode == "discrete":
-            # Only the discrete actions are flow_rates; a continuous tank's bound is max_inflow
-            # alone (so max_inflow=1.8 does not have to drop the default rate 2.0).
-            for rate in flow_rates:
-                check_range("flow_rates[i]", rate, 0.0, max_inflow)
-        schedule = _setpoint_schedule(setpoint, setpoint_steps, int(max_steps), level_max)
-        ranges = {
-            name: _check_interval(f"{name}_range", params[f"{name}_range"])
-            for name in (
-                "setpoint",
-                "outlet_coefficient",
-                "area",
-                "measurement_noise_std",
-                "inflow_disturbance_std",
-            )
-        }
-        if ranges["setpoint"] is not None:
-            check_range("setpoint_range", ranges["setpoint"][1], 0.0, level_max, low_open=True)
-        window = tuple(int(w) for w in setpoint_step_window)
-        if len(window) != 2 or (
-            setpoint_step_share > 0 and not 1 <= window[0] <= window[1] <= max_steps
-        ):
-            raise ValueError(
-                f"setpoint_step_window={list(setpoint_step_window)!r} is invalid: give [first, "
-                f"last] steps with 1 <= first <= last <= max_steps={max_steps}"
-            )
-        if ranges["setpoint"] is not None and setpoint_steps:
-            raise ValueError(
-                "setpoint_steps and setpoint_range are both given: a drawn setpoint steps with "
-                "setpoint_step_share; drop one of them"
-            )
-        if setpoint_step_share > 0 and ranges["setpoint"] is None:
-            raise ValueError(
-                f"setpoint_step_share={setpoint_step_share!r} needs setpoint_range (the step's "
-                "new setpoint is drawn from it): give env.setpoint_range=[low,high]"
-            )
+        flow_rates, schedule, ranges, window = _check_together(params)
 
         self.setpoint = float(setpoint)
         self.area = float(area)
@@ -327,6 +339,10 @@ class TankLevelEnv(EngineeringEnv):
         self.observer = bool(observer)
         self.oracle_observation = bool(oracle_observation)
         super().__init__(params=params, **kwargs)
+        self._allocate(schedule, flow_rates)
+
+    def _allocate(self, schedule: list[float], flow_rates: tuple[float, ...]) -> None:
+        """The env's tensors: the setpoint schedule, the flow rates and the plant state."""
         #: setpoint in force at each step, shape ``(max_steps + 1,)``.
         self.setpoint_schedule = torch.tensor(schedule, device=self.device)
         # Without setpoint steps every plant reads the same setpoint: a torch.full of it is the
