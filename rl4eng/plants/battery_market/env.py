@@ -295,20 +295,7 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         self.check_parameters(params)
         # Rules between parameters (each one alone is checked by the table).
         check_range("init_soc_high", init_soc_high, init_soc_low, 1.0)
-        windows = {
-            "train": _dates("train_dates", train_dates),
-            "validation": _dates("validation_dates", validation_dates),
-            "test": _dates("test_dates", test_dates),
-        }
-        names = list(windows)
-        for i, a in enumerate(names):
-            for b in names[i + 1 :]:
-                (a0, a1), (b0, b1) = windows[a], windows[b]
-                if a0 <= b1 and b0 <= a1:
-                    raise ValueError(
-                        f"{a}_dates and {b}_dates overlap ({a0}..{a1}, {b0}..{b1}): held-out "
-                        "splits must not share days; give disjoint date ranges"
-                    )
+        windows = _split_windows(train_dates, validation_dates, test_dates)
         self.region = region
         self.prices_csv = prices_csv
         self.split = split
@@ -339,51 +326,23 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
             )
         self.split_dates = windows
         self.price_outliers = price_outliers
-        if prices_csv and region != DEFAULT_REGION:
-            raise ConfigError(
-                f"prices_csv={prices_csv} and region={region} name two sources of prices: give "
-                f"one (env.prices_csv=null to use the shipped {region}, or drop env.region to "
-                "use the file)"
-            )
-        if prices_csv:
-            try:
-                self.series = load_prices_csv(prices_csv, price_outliers=price_outliers)
-            except ConfigError as exc:
-                raise ConfigError(f"prices_csv: {exc}") from None
-            if prices_sha256 is not None and prices_sha256 != self.series.sha256:
-                raise ConfigError(
-                    f"prices_csv: {self.series.source} has changed: its sha256 is now "
-                    f"{self.series.sha256}, but prices_sha256={prices_sha256} was recorded (by "
-                    "the run that trained on it): put the recorded file back, or train afresh "
-                    "on this one"
-                )
-            # Recorded with the env's parameters: a copy of this env (and a run's record of it)
-            # reads the same bytes or fails.
-            params["prices_sha256"] = self.series.sha256
-        elif prices_sha256 is not None:
-            raise ConfigError(
-                f"prices_sha256={prices_sha256} pins the content of prices_csv, but no "
-                "prices_csv is given: give the file, or drop prices_sha256"
-            )
-        else:
-            if region not in REGIONS:
-                raise ValueError(
-                    f"region={region!r} is not shipped: choose one of {', '.join(REGIONS)}, or "
-                    "give your own file with prices_csv=PATH"
-                )
-            self.series = load_region(region)
+        self.series = _load_series(region, prices_csv, price_outliers, prices_sha256, params)
         #: the SHA-256 of prices_csv's bytes (None: a shipped market).
         self.prices_sha256 = params["prices_sha256"]
         #: where the prices come from, for tables and figures.
         self.market = self.prices_csv or self.region
         super().__init__(params=params, **kwargs)
+        self._allocate()
+
+    def _allocate(self) -> None:
+        """The env's tensors: the market's tables, the split's starts and the plant state."""
         tables = _market_tables(self.series, str(self.device))
         self.series_prices = tables["prices"]
         self.series_prices64 = tables["prices64"]
         self.series_hour = tables["hour"]
         self.series_calendar = tables[self.calendar]
         #: indices into the series of every hour an episode of the split may start at.
-        self.starts = torch.as_tensor(self._valid_starts(split), device=self.device)
+        self.starts = torch.as_tensor(self._valid_starts(self.split), device=self.device)
         past_mean = torch.nn.functional.avg_pool1d(
             self.series_prices.abs().view(1, 1, -1), self.price_history, stride=1
         ).view(-1)
@@ -695,3 +654,69 @@ class BatteryMarketEnv(BatteryPhysics, EngineeringEnv):
         """The split as a phrase: ``test split (2024-01-01..2024-12-31) of DE-LU``."""
         first, last = self.split_dates[self.split]
         return f"{self.split} split ({first}..{last}) of {self.market}"
+
+
+def _split_windows(
+    train_dates: Sequence[str], validation_dates: Sequence[str], test_dates: Sequence[str]
+) -> dict[str, tuple]:
+    """The first and last day of each split, checked to be disjoint."""
+    windows = {
+        "train": _dates("train_dates", train_dates),
+        "validation": _dates("validation_dates", validation_dates),
+        "test": _dates("test_dates", test_dates),
+    }
+    names = list(windows)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            (a0, a1), (b0, b1) = windows[a], windows[b]
+            if a0 <= b1 and b0 <= a1:
+                raise ValueError(
+                    f"{a}_dates and {b}_dates overlap ({a0}..{a1}, {b0}..{b1}): held-out "
+                    "splits must not share days; give disjoint date ranges"
+                )
+    return windows
+
+
+def _load_series(
+    region: str,
+    prices_csv: str | None,
+    price_outliers: str,
+    prices_sha256: str | None,
+    params: dict,
+) -> PriceSeries:
+    """The prices of ``prices_csv`` (its content hash checked against ``prices_sha256`` and put
+    into ``params``) or of the shipped ``region``."""
+    if prices_csv and region != DEFAULT_REGION:
+        raise ConfigError(
+            f"prices_csv={prices_csv} and region={region} name two sources of prices: give "
+            f"one (env.prices_csv=null to use the shipped {region}, or drop env.region to "
+            "use the file)"
+        )
+    if prices_csv:
+        try:
+            series = load_prices_csv(prices_csv, price_outliers=price_outliers)
+        except ConfigError as exc:
+            raise ConfigError(f"prices_csv: {exc}") from None
+        if prices_sha256 is not None and prices_sha256 != series.sha256:
+            raise ConfigError(
+                f"prices_csv: {series.source} has changed: its sha256 is now "
+                f"{series.sha256}, but prices_sha256={prices_sha256} was recorded (by "
+                "the run that trained on it): put the recorded file back, or train afresh "
+                "on this one"
+            )
+        # Recorded with the env's parameters: a copy of this env (and a run's record of it)
+        # reads the same bytes or fails.
+        params["prices_sha256"] = series.sha256
+        return series
+    elif prices_sha256 is not None:
+        raise ConfigError(
+            f"prices_sha256={prices_sha256} pins the content of prices_csv, but no "
+            "prices_csv is given: give the file, or drop prices_sha256"
+        )
+    else:
+        if region not in REGIONS:
+            raise ValueError(
+                f"region={region!r} is not shipped: choose one of {', '.join(REGIONS)}, or "
+                "give your own file with prices_csv=PATH"
+            )
+        return load_region(region)
