@@ -222,7 +222,9 @@ def test_one_sweep_resume_recovers_a_job_whose_results_json_is_corrupt(tmp_path,
 
 
 # ------------------------------------------------------ a broken result never looks finished
-NAN_PLANT = ["env=gridworld", "env.step_reward=nan"]
+# Each step's reward is a float32, two of them overflow: every return is infinite (a NaN
+# parameter itself is refused by the plant's parameter table, before any work).
+NAN_PLANT = ["env=gridworld", "env.step_reward=3e38"]
 
 
 def test_non_finite_returns_are_an_error_and_no_result(tmp_path, cli):
@@ -235,7 +237,7 @@ def test_non_finite_returns_are_an_error_and_no_result(tmp_path, cli):
     run = tmp_path / "run"
     code, _, err = cli("train", [*NAN_PLANT, "algo=qlearning", *TINY, f"hydra.run.dir={run}"])
     assert code == 1, err
-    assert_one_line_error(err, "NonFiniteError", "nan")
+    assert_one_line_error(err, "NonFiniteError", "inf")
     assert not (run / "results.json").exists() and (run / "failed.json").is_file()
 
 

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 import pytest
+from conftest import assert_one_line_error
 
 from rl4eng.config import env_schema
 from rl4eng.errors import ConfigError
@@ -149,3 +150,12 @@ def test_a_table_that_disagrees_with_the_signature_is_refused_when_the_class_is_
     assert _Bound.parameters["mode"].choices == ("a", "b")
     assert _Bound.parameters["rate"].default == 1.0 and _Bound.parameters["rate"].type is float
     assert "Args:" not in (_Bound.__doc__ or "")  # a class without a docstring gets none
+
+
+def test_a_float_beyond_float32_is_a_one_line_error(tmp_path, in_process_cli):
+    code, _, err = in_process_cli(
+        "evaluate", ["env=gridworld", "env.step_reward=1e308", f"hydra.run.dir={tmp_path / 'e'}"]
+    )
+    assert code == 2
+    assert_one_line_error(err, "env.step_reward=1e+308", "float32")
+    assert not (tmp_path / "e").exists()

@@ -38,6 +38,9 @@ __all__ = [
     "check_values",
 ]
 
+#: the largest float32: a plant parameter beyond it cannot be computed with.
+FLOAT32_MAX = 3.4028234663852886e38
+
 
 class _FromSignature:
     """The default of a :class:`Param` whose default is the env signature's."""
@@ -148,6 +151,11 @@ class Param:
             value = kind(value)
             if not math.isfinite(value):
                 raise ValueError(f"{name}={value!r} is invalid: it must be finite")
+            if kind is float and abs(value) > FLOAT32_MAX:
+                raise ValueError(
+                    f"{name}={value!r} is out of range: the plants compute in float32, so its "
+                    f"size must be at most {FLOAT32_MAX:.3g}"
+                )
         elif kind is bool and not isinstance(value, bool):
             raise ValueError(f"{name}={value!r} is invalid: it must be true or false")
         elif kind is str:
