@@ -11,7 +11,7 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import step_mdp
 
 from rl4eng.config import EVAL_SEED
-from rl4eng.control.dp import TooManyStatesError, refine_check, solve
+from rl4eng.control.dp import TooManyStatesError, refine_check, shifted, solve, solve_windows
 from rl4eng.control.model import StepModel
 from rl4eng.control.mpc import MPC
 from rl4eng.control.pid import PID, PIDMemory
@@ -434,6 +434,26 @@ def test_mpc_over_the_whole_episode_is_the_dp_optimum(setpoint_steps):
     acts = _tank_policies_act(env, {"optimal": optimum, "mpc": mpc}, 12)
     assert torch.equal(acts["mpc"], acts["optimal"])
     assert list(mpc.solutions) == ([-1] if not setpoint_steps else list(range(12)))
+
+
+def test_every_window_solved_in_one_pass_is_each_window_solved_alone():
+    """solve_windows shares each step's transitions between the windows: the same tables."""
+    env = TankLevelEnv(max_steps=10, setpoint_steps=[[4, 7.0]])
+    model = tank_model(env)
+    options = {"points": 41, "action_points": 9}
+    windows = solve_windows(model, 3, **options)
+    assert list(windows) == list(range(10))
+    for start, solution in windows.items():
+        alone = solve(shifted(model, start, min(3, 10 - start)), **options)
+        assert solution.horizon == alone.horizon
+        assert torch.equal(solution.values, alone.values)
+    # The MPC of a time-varying model solves them all when it first acts, then reads them.
+    mpc = MPC(model, env, horizon=3, **options)
+    mpc.act(env.reset())
+    assert list(mpc.solutions) == list(range(10))
+    assert all(torch.equal(mpc.solutions[s].values, windows[s].values) for s in windows)
+    with pytest.raises(ValueError, match="length=0 is invalid"):
+        solve_windows(model, 0, **options)
 
 
 def test_mpc_with_a_short_horizon_is_between_the_pid_and_the_optimum():

@@ -55,7 +55,9 @@ __all__ = [
     "Refinement",
     "TooManyStatesError",
     "refine_check",
+    "shifted",
     "solve",
+    "solve_windows",
 ]
 
 #: the largest state the grid DP solves (the grid grows as points ** dims).
@@ -131,6 +133,15 @@ class _Grid:
             int64 ``(2**d, ...)`` flat node indices and float64 ``(2**d, ...)`` weights (summing
             to 1 over the corners).
         """
+        indices, weights = self.corners(state)
+        return torch.stack(indices), torch.stack(weights)
+
+    def corners(self, state: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """:meth:`bracket` as one tensor per corner (``state.shape[:-1]`` each), unstacked.
+
+        The DP's backups read the corners one by one: stacking them would copy every
+        transition's indices and weights once more (a tenth of a 1-D solve's time).
+        """
         d = len(self.counts)
         strides = [math.prod(self.counts[i + 1 :]) for i in range(d)]
         index = torch.zeros(state.shape[:-1], dtype=torch.int64, device=state.device)
@@ -148,7 +159,7 @@ class _Grid:
                 weight = factor if weight is None else weight * factor
             indices.append(index + sum(u * st for u, st in zip(corner, strides, strict=True)))
             weights.append(weight)
-        return torch.stack(indices), torch.stack(weights)
+        return indices, weights
 
     def interpolate(
         self, table: torch.Tensor, state: torch.Tensor, row: torch.Tensor | int = 0
@@ -160,16 +171,24 @@ class _Grid:
             state: ``(..., d)`` float64 states.
             row: which table each state reads (broadcast with ``state[..., 0]``).
         """
-        index, weight = self.bracket(state)
+        index, weight = self.corners(state)
         row = torch.as_tensor(row, dtype=torch.int64, device=state.device)
-        return _combine(table.reshape(-1), index + row * self.size, weight)
+        offset = row * self.size
+        return _combine(table.reshape(-1), [i + offset for i in index], weight)
 
 
-def _combine(table: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """``sum_c weight[c] * table[index[c]]``: one gather and one fused multiply-add per corner."""
-    shape = index.shape[1:]
+def _combine(
+    table: torch.Tensor,
+    index: Sequence[torch.Tensor] | torch.Tensor,
+    weight: Sequence[torch.Tensor] | torch.Tensor,
+) -> torch.Tensor:
+    """``sum_c weight[c] * table[index[c]]``: one gather and one fused multiply-add per corner.
+
+    ``index`` and ``weight`` hold one tensor per corner (a sequence, or stacked on dim 0).
+    """
+    shape = index[0].shape
     total = table.index_select(0, index[0].reshape(-1)).view(shape) * weight[0]
-    for corner in range(1, index.shape[0]):
+    for corner in range(1, len(index)):
         total.addcmul_(weight[corner], table.index_select(0, index[corner].reshape(-1)).view(shape))
     return total
 
@@ -377,40 +396,124 @@ def solve(
     grid = _grid_of(model, points)
     actions = _candidate_actions(model, action_points)
     started = time.perf_counter()
-    nodes = grid.nodes()
-    n, k = nodes.shape[0], actions.shape[0]
-    corners = 2**model.n_state
-    values = torch.zeros(model.horizon + 1, n, dtype=torch.float64)
-    rows = max(1, _CHUNK // k)
-    chunks = [(first, min(first + rows, n)) for first in range(0, n, rows)]
+    transitions = _Transitions(model, grid, actions)
+    values = torch.zeros(model.horizon + 1, grid.size, dtype=torch.float64)
     # A model that does not read t has the same transitions at every step: tabulate their
     # interpolation corners and rewards once (where they fit in memory), as the tank's DP does.
-    cache = model.time_invariant and n * k * corners <= _CACHE_ELEMENTS
+    cache = model.time_invariant and transitions.entries <= _CACHE_ELEMENTS
     cached: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
-
-    def transitions(first: int, last: int, t: int):
-        count = last - first
-        state = nodes[first:last].repeat_interleave(k, dim=0)
-        action = actions.repeat(count, 1)
-        step = torch.full((count * k,), t, dtype=torch.int64)
-        arrival, reward = model.step(state, action, step)
-        index, weight = grid.bracket(arrival.to(torch.float64))
-        return index, weight, reward.to(torch.float64).reshape(-1)
-
     for t in range(model.horizon - 1, -1, -1):
-        following = values[t + 1]
-        for number, (first, last) in enumerate(chunks):
+        for number, (first, last) in enumerate(transitions.chunks):
             if not cache:
-                index, weight, reward = transitions(first, last, t)
+                step = transitions(first, last, t)
             else:
                 if len(cached) <= number:
                     cached.append(transitions(first, last, t))
-                index, weight, reward = cached[number]
-            q = _combine(following, index, weight)
-            q += reward
-            values[t, first:last] = q.view(last - first, k).amax(dim=-1)
+                step = cached[number]
+            transitions.backup(values[t + 1], values[t], first, last, step)
     seconds = time.perf_counter() - started
     return DPSolution(model, grid, actions, values, refine_points, seconds)
+
+
+class _Transitions:
+    """The grid's (state, action) transitions of one step, in chunks, and the Bellman backup."""
+
+    def __init__(self, model: StepModel, grid: _Grid, actions: torch.Tensor) -> None:
+        self.model, self.grid, self.actions = model, grid, actions
+        self.nodes = grid.nodes()
+        n, self.k = self.nodes.shape[0], actions.shape[0]
+        rows = max(1, _CHUNK // self.k)
+        self.chunks = [(first, min(first + rows, n)) for first in range(0, n, rows)]
+        #: (transition, corner) entries of one step's interpolation.
+        self.entries = n * self.k * 2**model.n_state
+
+    def __call__(self, first: int, last: int, t: int):
+        """Interpolation corners, weights and rewards of nodes ``first:last`` at step ``t``."""
+        count, k = last - first, self.k
+        state = self.nodes[first:last].repeat_interleave(k, dim=0)
+        action = self.actions.repeat(count, 1)
+        step = torch.full((count * k,), t, dtype=torch.int64)
+        arrival, reward = self.model.step(state, action, step)
+        index, weight = self.grid.corners(arrival.to(torch.float64))
+        return index, weight, reward.to(torch.float64).reshape(-1)
+
+    def backup(self, following, out, first, last, step) -> None:
+        """``out[first:last] = max_a r + V(x')`` with ``V`` = ``following`` (one step back)."""
+        index, weight, reward = step
+        q = _combine(following, index, weight)
+        q += reward
+        out[first:last] = q.view(last - first, self.k).amax(dim=-1)
+
+
+def shifted(model: StepModel, start: int, length: int) -> StepModel:
+    """The ``length``-step problem of ``model`` that starts at step ``start`` (a window of it)."""
+
+    def step(state, action, t):
+        return model.step(state, action, t + start)
+
+    return dataclasses.replace(model, horizon=length, step=step)
+
+
+def window_table_size(model: StepModel, length: int, points: int | Sequence[int]) -> int:
+    """Float64 entries the value tables of every window of :func:`solve_windows` take."""
+    counts = _points_tuple(points, model.n_state)
+    return sum(min(int(length), model.horizon - s) + 1 for s in range(model.horizon)) * math.prod(
+        counts
+    )
+
+
+def solve_windows(
+    model: StepModel,
+    length: int,
+    points: int | Sequence[int] = 201,
+    *,
+    action_points: int | None = None,
+    refine_points: int = 21,
+) -> dict[int, DPSolution]:
+    """The DP of every window of ``length`` steps of a time-varying ``model``, in one pass.
+
+    Window ``s`` is the problem of steps ``s`` to ``min(s + length, T) - 1`` with no terminal
+    value (:func:`shifted`), for ``s = 0, ..., T - 1``: what a receding-horizon controller solves
+    at each step. Its solution is the one :func:`solve` gives for that window, value for value
+    (the same transitions, the same arithmetic), but the grid's transitions at step ``t`` are
+    computed once for all the windows that contain ``t`` instead of once per window (up to
+    ``length`` times): the model's step is most of a solve's cost.
+
+    Args:
+        model: the plant's one-step model (1 or 2 state dimensions).
+        length: steps per window (>= 1), cut at the episode's end.
+        points, action_points, refine_points: as for :func:`solve`.
+
+    Returns:
+        The solution of each window by its first step ``s`` (ascending).
+
+    Raises:
+        TooManyStatesError: more than :data:`MAX_STATE_DIMS` state dimensions.
+        ValueError: a grid count below 2 or a length below 1.
+    """
+    if int(length) < 1:
+        raise ValueError(f"length={length!r} is invalid: a window holds >= 1 step")
+    grid = _grid_of(model, points)
+    actions = _candidate_actions(model, action_points)
+    started = time.perf_counter()
+    transitions = _Transitions(model, grid, actions)
+    horizon = model.horizon
+    lengths = [min(int(length), horizon - s) for s in range(horizon)]
+    values = [torch.zeros(n + 1, grid.size, dtype=torch.float64) for n in lengths]
+    for t in range(horizon - 1, -1, -1):
+        # The windows that contain step t, at their own step t - s.
+        windows = [s for s in range(max(0, t - int(length) + 1), t + 1) if t < s + lengths[s]]
+        for first, last in transitions.chunks:
+            step = transitions(first, last, t)
+            for s in windows:
+                transitions.backup(values[s][t - s + 1], values[s][t - s], first, last, step)
+    seconds = time.perf_counter() - started
+    return {
+        s: DPSolution(
+            shifted(model, s, lengths[s]), grid, actions, values[s], refine_points, seconds
+        )
+        for s in range(horizon)
+    }
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,8 +12,13 @@ first move is the exact one up to the grids:
 
 * a ``time_invariant`` model is solved **once**: the tables of 1 to ``horizon`` steps to go serve
   every step (a plant at step ``t`` reads the ``min(horizon, T - t)``-steps-to-go table);
-* otherwise the window starting at each step ``t`` is solved when a plant first reaches ``t``, and
-  cached (``T`` solves of ``horizon`` steps at most).
+* otherwise the windows starting at every step are solved when a plant first needs one, in one
+  backward pass (:func:`~rl4eng.control.dp.solve_windows`): the grid's transitions at step ``t``
+  are computed once for every window that holds ``t``, not once per window, with the same
+  tables as ``T`` separate solves, in a quarter of their time (the heated room of
+  ``tests/plants``, 48 windows of 12 steps on 501 x 201 transitions: 1.25 s against 5.6 s on
+  one loaded core). Where those tables would pass 256 MB, the window starting at ``t`` is solved
+  alone when a plant first reaches ``t``, and cached.
 
 With ``horizon >= T`` and a time-invariant model this is the DP optimum itself.
 
@@ -27,7 +32,6 @@ A discrete action set is planned over its range and the nearest value applied. (
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from typing import Literal
 
@@ -37,21 +41,22 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import CEMPlanner
 
-from rl4eng.control.dp import MAX_STATE_DIMS, DPSolution, solve
+from rl4eng.control.dp import (
+    MAX_STATE_DIMS,
+    DPSolution,
+    shifted,
+    solve,
+    solve_windows,
+    window_table_size,
+)
 from rl4eng.control.model import StepModel
 from rl4eng.control.pid import nearest_index
 from rl4eng.policy import FixedPolicy
 
 __all__ = ["MPC", "StepModelEnv"]
 
-
-def _shifted(model: StepModel, start: int, length: int) -> StepModel:
-    """The ``length``-step problem of ``model`` that starts at step ``start``."""
-
-    def step(state, action, t):
-        return model.step(state, action, t + start)
-
-    return dataclasses.replace(model, horizon=length, step=step)
+#: the most float64 entries of the value tables solved at once for every window (256 MB).
+_WINDOW_TABLES = 1 << 25
 
 
 class StepModelEnv(EnvBase):
@@ -198,14 +203,21 @@ class MPC(FixedPolicy):
         if self.model.time_invariant:
             if -1 not in self.solutions:
                 length = min(self.horizon, self.model.horizon)
-                window = _shifted(self.model, 0, length)
+                window = shifted(self.model, 0, length)
                 self.solutions[-1] = solve(window, **self._dp_options)
             solution = self.solutions[-1]
             # The table of min(horizon, T - t) steps to go.
             return solution, solution.horizon - min(solution.horizon, remaining)
         if start not in self.solutions:
-            window = _shifted(self.model, start, min(self.horizon, remaining))
-            self.solutions[start] = solve(window, **self._dp_options)
+            if not self.solutions and (
+                window_table_size(self.model, self.horizon, self._dp_options["points"])
+                <= _WINDOW_TABLES
+            ):
+                # Every window at once: each step's transitions serve all windows holding it.
+                self.solutions.update(solve_windows(self.model, self.horizon, **self._dp_options))
+            else:
+                window = shifted(self.model, start, min(self.horizon, remaining))
+                self.solutions[start] = solve(window, **self._dp_options)
         return self.solutions[start], 0
 
     def _dp_act(self, state: torch.Tensor, step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
