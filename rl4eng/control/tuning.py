@@ -25,6 +25,11 @@ maximises the mean episode return of a policy over a box of its parameters:
   44 generations, 8 s of CPU on one thread (most of it TorchRL's per-step env overhead: 44 x 100
   steps), to a training return of -6.8976 against -6.8977 for the tank's own tuner
   (:mod:`rl4eng.plants.tank.tuning`, 2049 gain sets, 0.4 s: it steps its physics directly).
+  The default is not more than the test plants need: with the same seed, a search of 1000 /
+  1500 / 2000 gain sets reaches a training return of -322.539 / -322.496 / -322.496 on the
+  heated room of ``tests/plants``, -1.42780 / -1.42674 / -1.42666 on the two tanks and
+  -2551.2 / -2451.4 / -2395.1 on the CSTR (still improving): a smaller budget tunes a worse PID
+  on two of the three. At 2000 the search takes 1.4 to 2.0 s of one core per plant there.
 * **Deterministic.** The draws and the search's generator both come from ``seed``.
 """
 
