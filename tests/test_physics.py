@@ -330,6 +330,10 @@ def test_bench_plants_runs_and_judges_against_the_tuned_pid(tmp_path):
     assert "| heated_room | ppo |" in targets and "P(> `pid_tuned`)" in targets
     timings = json.loads((out / "timings.json").read_text())
     assert timings["heated_room_ppo_0"]["exit"] == 0 and timings["heated_room_ppo_0"]["seconds"] > 0
+    # The training loop's own time beside the whole command's (which holds it).
+    train_s = timings["heated_room_ppo_0"]["train_seconds"]
+    assert 0 < train_s < timings["heated_room_ppo_0"]["seconds"]
+    assert "training (s, mean)" in targets and f"| {train_s:.1f} |" in targets
 
 
 @pytest.mark.slow

@@ -8,7 +8,10 @@ a heated room, two tanks in cascade and a CSTR), PPO and DQN with their DEFAULT 
 the time a user waits. Then ``rl4eng.report`` over the runs, and per (plant, algo) PASS/FAIL
 against the target "beats ``pid_tuned``": the mean score above ``pid_tuned``'s, the paired
 P(agent > ``pid_tuned``) of the report above 0.5, and the mean whole-command time within
-``--budget`` seconds (60)::
+``--budget`` seconds (60). The table shows the training loop's own time beside it (from each
+run's ``results.json``): the rest is Python's imports, the baselines (the tuner, the MPC, the
+optimum and its refinement check) and the evaluations, and on a shared machine both grow with
+its load::
 
     python -m rl4eng.bench plants                       # 3 plants x 2 algos x 5 seeds
     python -m rl4eng.bench plants --jobs 2 --out outputs/bench/plants/main
@@ -83,15 +86,34 @@ def _run(cmd: list[str], env: dict[str, str], log: Path) -> tuple[int, float]:
     return rc, time.perf_counter() - start
 
 
+def _training_seconds(folder: Path) -> float | None:
+    """The training loop's wall time of a finished run (its ``results.json``), if it says."""
+    try:
+        return float(json.loads((folder / "results.json").read_text())["train"]["wall_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def check_plants(
-    report: Report, seconds: dict[tuple[str, str], list[float]], budget: float
+    report: Report,
+    seconds: dict[tuple[str, str], list[float]],
+    budget: float,
+    training: dict[tuple[str, str], list[float]] | None = None,
 ) -> tuple[str, bool]:
-    """The PASS/FAIL table: per (plant, algo), the agent against ``pid_tuned`` and the budget."""
+    """The PASS/FAIL table: per (plant, algo), the agent against ``pid_tuned`` and the budget.
+
+    Args:
+        report: the report over the runs.
+        seconds: whole-command seconds of each finished run, per (plant, algo).
+        budget: the most seconds a whole command may take (its mean over the seeds).
+        training: the training loop's seconds of the same runs (shown, not judged).
+    """
+    training = training or {}
     header = (
         f"| env | algo | score (mean over seeds) | `{RIVAL}` score | P(> `{RIVAL}`) | "
-        "whole command (s, mean / max) | seeds | result |"
+        "whole command (s, mean / max) | training (s, mean) | seeds | result |"
     )
-    lines = [header, "|---|---|---|---|---|---|---|---|"]
+    lines = [header, "|---|---|---|---|---|---|---|---|---|"]
     all_pass = True
     for (plant, algo), times in seconds.items():
         # DQN trains on the discrete actions: its table (and pid_tuned's row) is the discrete one.
@@ -100,16 +122,18 @@ def check_plants(
         rival = group.row(RIVAL) if group is not None else None
         row = rows[0] if rows else None
         if not times or row is None or rival is None or row.score is None or RIVAL not in row.wins:
-            lines.append(f"| {plant} | {algo} | – | – | – | – | 0 | **MISSING** |")
+            lines.append(f"| {plant} | {algo} | – | – | – | – | – | 0 | **MISSING** |")
             all_pass = False
             continue
         win = row.wins[RIVAL][0]
         mean_s, max_s = sum(times) / len(times), max(times)
+        trained = training.get((plant, algo), [])
+        train_s = f"{sum(trained) / len(trained):.1f}" if trained else "–"
         ok = row.score > rival.score and win > 0.5 and mean_s <= budget and math.isfinite(win)
         all_pass &= ok
         lines.append(
             f"| {plant} | {algo} | {row.score:.3f} | {rival.score:.3f} | {win:.3f} | "
-            f"{mean_s:.1f} / {max_s:.1f} | {row.seeds} | **{'PASS' if ok else 'FAIL'}** |"
+            f"{mean_s:.1f} / {max_s:.1f} | {train_s} | {row.seeds} | **{'PASS' if ok else 'FAIL'}** |"
         )
     return "\n".join(lines) + "\n", all_pass
 
@@ -189,16 +213,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         done = list(pool.map(one, jobs))
     seconds: dict[tuple[str, str], list[float]] = {}
-    for (plant, algo, _, _), rc, wall in done:
+    training: dict[tuple[str, str], list[float]] = {}
+    timings = {}
+    for (plant, algo, _, folder), rc, wall in done:
+        timings[folder.name] = {"exit": rc, "seconds": wall}
         if rc == 0:
             seconds.setdefault((plant, algo), []).append(wall)
+            train_s = _training_seconds(folder)
+            if train_s is not None:
+                training.setdefault((plant, algo), []).append(train_s)
+                timings[folder.name]["train_seconds"] = train_s
     finished = [job[3] for job, rc, _ in done if rc == 0]
-    atomic_write(
-        out_dir / "timings.json",
-        json.dumps(
-            {job[3].name: {"exit": rc, "seconds": wall} for job, rc, wall in done}, indent=1
-        ),
-    )
+    atomic_write(out_dir / "timings.json", json.dumps(timings, indent=1))
     if not finished:
         print(f"rl4eng: error: no run finished (see the logs in {out_dir})", file=sys.stderr)
         return 2
@@ -211,7 +237,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for group in report.groups:
         print(f"\n## {group.label}\n\n{group_table(group)}", end="")
     seconds = {(p, a): seconds.get((p, a), []) for p in plants for a in algos}
-    table, passed = check_plants(report, seconds, args.budget)
+    table, passed = check_plants(report, seconds, args.budget, training)
     note = (
         "Tiny budgets (smoke test): the targets are not expected to pass.\n\n" if args.tiny else ""
     )
