@@ -185,46 +185,55 @@ def plot_tank_policy_view(
     """
     import torch
 
-    from rl4eng.plants.tank.env import steady_state_inflow
-
     levels = torch.linspace(0.0, env.level_max, 201)
     setpoints = sorted({float(v) for v in env.setpoint_schedule.tolist()})
     steps = f"at step 0 of {env.max_steps}"
     if len(setpoints) == 1:
-        fig, ax = plt.subplots(figsize=(8.0, 4.6))
-        ax.axvline(setpoints[0], color=SETPOINT_COLOR, linewidth=4.0, zorder=1, label="setpoint")
-        hold = steady_state_inflow(setpoints[0], env.outlet_coefficient)
-        ax.axhline(
-            hold,
-            color="0.55",
-            linestyle=":",
-            linewidth=1.2,
-            zorder=1,
-            label=f"inflow that holds it ({hold:.3f} m³/s)",
-        )
-        for name, policy in policies.items():
-            inflow = tank_inflow_map(env, policy, levels).numpy()
-            # The five flow rates jump between levels: steps; a continuous inflow: a line.
-            draw = ax.step if env.discrete_actions else ax.plot
-            draw(
-                levels.numpy(),
-                inflow,
-                **({"where": "mid"} if env.discrete_actions else {}),
-                linewidth=1.8,
-                label=name,
-                zorder=3,
-                **policy_style(name),
-            )
-        ax.set_xlabel("level h (m)")
-        ax.set_ylabel("inflow $F_{in}$ (m$^3$/s)")
-        ax.set_xlim(0.0, env.level_max)
-        ax.set_ylim(-0.05 * env.max_inflow, 1.08 * env.max_inflow)
-        ax.grid(True, alpha=0.3)
-        ax.set_title(f"Tank: the inflow each policy chooses, by level ({steps})", fontsize=10)
-        legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
-        fig.tight_layout()
-        return save_figure(fig, path)
+        return _policy_view_at(env, policies, path, levels, setpoints[0], steps)
+    return _policy_view_over_setpoints(env, policies, path, levels, setpoints, steps, optimum)
 
+
+def _policy_view_at(env, policies, path, levels, setpoint: float, steps: str) -> Path:
+    """:func:`plot_tank_policy_view` of a fixed setpoint: inflow against level, one panel."""
+    from rl4eng.plants.tank.env import steady_state_inflow
+
+    fig, ax = plt.subplots(figsize=(8.0, 4.6))
+    ax.axvline(setpoint, color=SETPOINT_COLOR, linewidth=4.0, zorder=1, label="setpoint")
+    hold = steady_state_inflow(setpoint, env.outlet_coefficient)
+    ax.axhline(
+        hold,
+        color="0.55",
+        linestyle=":",
+        linewidth=1.2,
+        zorder=1,
+        label=f"inflow that holds it ({hold:.3f} m³/s)",
+    )
+    for name, policy in policies.items():
+        inflow = tank_inflow_map(env, policy, levels).numpy()
+        # The five flow rates jump between levels: steps; a continuous inflow: a line.
+        draw = ax.step if env.discrete_actions else ax.plot
+        draw(
+            levels.numpy(),
+            inflow,
+            **({"where": "mid"} if env.discrete_actions else {}),
+            linewidth=1.8,
+            label=name,
+            zorder=3,
+            **policy_style(name),
+        )
+    ax.set_xlabel("level h (m)")
+    ax.set_ylabel("inflow $F_{in}$ (m$^3$/s)")
+    ax.set_xlim(0.0, env.level_max)
+    ax.set_ylim(-0.05 * env.max_inflow, 1.08 * env.max_inflow)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"Tank: the inflow each policy chooses, by level ({steps})", fontsize=10)
+    legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _policy_view_over_setpoints(env, policies, path, levels, setpoints, steps, optimum) -> Path:
+    """:func:`plot_tank_policy_view` of a varying setpoint: one heat map per policy."""
     grid = np.linspace(setpoints[0], setpoints[-1], 11)  # one optimum solved per row
     names = list(policies)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names) + 1.0, 4.2), squeeze=False)
