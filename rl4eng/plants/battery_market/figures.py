@@ -74,6 +74,26 @@ def plot_market_week(
     ax_price.set_ylabel("price ($/MWh)")
     ax_price.grid(True, axis="y", alpha=0.3)
 
+    actions = _charge_lines(ax_soc, env, trajectories, alive, names, episode, hours)
+    finish_charge_axes(ax_soc, float(env.capacity), cost_title="cost ($ per week)")
+    draw_action_cells(ax_act, actions, names)
+    for ax in (ax_price, ax_soc, ax_act):
+        for m in midnights:
+            ax.axvline(m, color="black", linewidth=0.5, alpha=0.35)
+    ax_act.set_xlabel(f"hour of the episode (h; lines at local midnight, from {week_start})")
+    ax_act.set_xticks(range(0, hours + 1, 24))
+    charge0 = float(first["charge"][0, 0])
+    ax_price.set_title(
+        f"{env.market}, {env.split} split, week from {week_start} (episode {episode}); start "
+        f"charge {charge0:.2f} kWh"
+    )
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _charge_lines(ax_soc, env, trajectories, alive, names, episode: int, hours: int) -> np.ndarray:
+    """Each policy's state of charge on ``ax_soc`` (its week's cost in the legend); their actions,
+    one row per policy (NaN past a policy's episode)."""
     actions = np.full((len(names), hours), np.nan)
     for row, name in enumerate(names):
         traj = trajectories[name]
@@ -93,17 +113,4 @@ def plot_market_week(
             **policy_style(name),
         )
         actions[row, :n] = to_numpy(ep["action"].reshape(n))
-    finish_charge_axes(ax_soc, float(env.capacity), cost_title="cost ($ per week)")
-    draw_action_cells(ax_act, actions, names)
-    for ax in (ax_price, ax_soc, ax_act):
-        for m in midnights:
-            ax.axvline(m, color="black", linewidth=0.5, alpha=0.35)
-    ax_act.set_xlabel(f"hour of the episode (h; lines at local midnight, from {week_start})")
-    ax_act.set_xticks(range(0, hours + 1, 24))
-    charge0 = float(first["charge"][0, 0])
-    ax_price.set_title(
-        f"{env.market}, {env.split} split, week from {week_start} (episode {episode}); start "
-        f"charge {charge0:.2f} kWh"
-    )
-    fig.tight_layout()
-    return save_figure(fig, path)
+    return actions
