@@ -211,6 +211,23 @@ class PID(FixedPolicy):
         self.derivative_filter_time = filter_time
         #: the filter's weight of the new derivative: dt / (T_f + dt) (1: unfiltered).
         self.filter_weight = self.dt / (filter_time + self.dt)
+        default_low, default_high = self._actuator(env, action_values)
+        self.low = default_low if low is None else float(low)
+        self.high = default_high if high is None else float(high)
+        if not self.low <= self.high:
+            raise ValueError(f"PID limits low={self.low} > high={self.high}: give low <= high")
+        self.integral_key = f"{memory_prefix}_integral"
+        second = "prev_measurement" if derivative == "measurement" else "prev_error"
+        self.previous_key = f"{memory_prefix}_{second}"
+        self.memory_keys = [self.integral_key, self.previous_key]
+        self.filtered = self.filter_weight != 1.0
+        self.derivative_key = f"{memory_prefix}_derivative"
+        if self.filtered:
+            self.memory_keys.append(self.derivative_key)
+        self.out_keys = ["action", *self.memory_keys]
+
+    def _actuator(self, env, action_values) -> tuple[float, float]:
+        """The action's kind and values from the env's action spec; its default limits."""
         spec = env.action_spec
         self.discrete = not spec.dtype.is_floating_point
         self.action_dtype = spec.dtype
@@ -236,19 +253,7 @@ class PID(FixedPolicy):
             space = spec.space
             default_low = float(space.low.reshape(-1)[0])
             default_high = float(space.high.reshape(-1)[0])
-        self.low = default_low if low is None else float(low)
-        self.high = default_high if high is None else float(high)
-        if not self.low <= self.high:
-            raise ValueError(f"PID limits low={self.low} > high={self.high}: give low <= high")
-        self.integral_key = f"{memory_prefix}_integral"
-        second = "prev_measurement" if derivative == "measurement" else "prev_error"
-        self.previous_key = f"{memory_prefix}_{second}"
-        self.memory_keys = [self.integral_key, self.previous_key]
-        self.filtered = self.filter_weight != 1.0
-        self.derivative_key = f"{memory_prefix}_derivative"
-        if self.filtered:
-            self.memory_keys.append(self.derivative_key)
-        self.out_keys = ["action", *self.memory_keys]
+        return default_low, default_high
 
     # ------------------------------------------------------------------ the law on tensors
     def step_law(

@@ -136,40 +136,14 @@ def step_test(
         ValueError: an unknown measured state, several actuators, or a measurement the action does
             not move.
     """
-    if measured not in model.state_names:
-        raise ValueError(
-            f"measured={measured!r} is not a state of the model: choose from {model.state_names}"
-        )
-    if model.n_action != 1:
-        raise ValueError(f"the SIMC rules are for one actuator, this model has {model.n_action}")
+    _check_step_model(model, measured)
     index = model.state_names.index(measured)
     steps = 4 * model.horizon if settle_steps is None else int(settle_steps)
     low = model.state_low.to(torch.float64)
     high = model.state_high.to(torch.float64)
     start = (low + high) / 2
     start[index] = float(setpoint)
-    if model.action_values is not None:
-        candidates = model.action_values[:, 0].to(torch.float64).sort().values
-    else:
-        candidates = torch.linspace(
-            float(model.action_low[0]),
-            float(model.action_high[0]),
-            _OPERATING_CANDIDATES,
-            dtype=torch.float64,
-        )
-    settled = _run(model, start.expand(candidates.numel(), -1).clone(), candidates[:, None], steps)
-    best = int((settled[-1, :, index] - float(setpoint)).abs().argmin())
-    if model.action_values is None:
-        # A second, finer pass between the neighbours of the best: the operating point within
-        # 1/800 of the actuator range.
-        near = candidates[max(best - 1, 0)], candidates[min(best + 1, candidates.numel() - 1)]
-        candidates = torch.linspace(
-            float(near[0]), float(near[1]), _OPERATING_CANDIDATES, dtype=torch.float64
-        )
-        settled = _run(
-            model, start.expand(candidates.numel(), -1).clone(), candidates[:, None], steps
-        )
-        best = int((settled[-1, :, index] - float(setpoint)).abs().argmin())
+    candidates, best, settled = _operating_point(model, start, index, setpoint, steps)
     u0, operating = float(candidates[best]), settled[-1, best]
     if model.action_values is not None:
         up = best + 1 < candidates.numel()
@@ -215,6 +189,45 @@ def step_test(
         operating_measurement=float(operating[index]),
         step=step,
     )
+
+
+def _check_step_model(model: StepModel, measured: str) -> None:
+    if measured not in model.state_names:
+        raise ValueError(
+            f"measured={measured!r} is not a state of the model: choose from {model.state_names}"
+        )
+    if model.n_action != 1:
+        raise ValueError(f"the SIMC rules are for one actuator, this model has {model.n_action}")
+
+
+def _operating_point(
+    model: StepModel, start: torch.Tensor, index: int, setpoint: float, steps: int
+) -> tuple[torch.Tensor, int, torch.Tensor]:
+    """The constant action that settles the measurement nearest ``setpoint``: the candidates,
+    the best one's index and the settled states of every candidate."""
+    if model.action_values is not None:
+        candidates = model.action_values[:, 0].to(torch.float64).sort().values
+    else:
+        candidates = torch.linspace(
+            float(model.action_low[0]),
+            float(model.action_high[0]),
+            _OPERATING_CANDIDATES,
+            dtype=torch.float64,
+        )
+    settled = _run(model, start.expand(candidates.numel(), -1).clone(), candidates[:, None], steps)
+    best = int((settled[-1, :, index] - float(setpoint)).abs().argmin())
+    if model.action_values is None:
+        # A second, finer pass between the neighbours of the best: the operating point within
+        # 1/800 of the actuator range.
+        near = candidates[max(best - 1, 0)], candidates[min(best + 1, candidates.numel() - 1)]
+        candidates = torch.linspace(
+            float(near[0]), float(near[1]), _OPERATING_CANDIDATES, dtype=torch.float64
+        )
+        settled = _run(
+            model, start.expand(candidates.numel(), -1).clone(), candidates[:, None], steps
+        )
+        best = int((settled[-1, :, index] - float(setpoint)).abs().argmin())
+    return candidates, best, settled
 
 
 def simc_gains(

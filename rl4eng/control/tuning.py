@@ -202,13 +202,7 @@ def tune(
     from scipy.optimize import differential_evolution
 
     names, lows, highs, logs = _ranges(space)
-    population = popsize * len(names)
-    generations = int(budget) // population - 1
-    if generations < 1 or n_starts < 1:
-        raise ConfigError(
-            f"tuning budget={budget} is too small: it must cover two generations of "
-            f"{population} candidates (budget >= {2 * population}), with n_starts >= 1"
-        )
+    generations = _generations(budget, popsize * len(names), n_starts)
     draw_seed = derive_seed(seed, "tune draws") if draw_seed is None else int(draw_seed)
     began = time.perf_counter()
     spent = 0
@@ -227,12 +221,7 @@ def tune(
         # A diverging candidate (NaN) is the worst, not a crash of the search.
         return np.nan_to_num(-returns.numpy(), nan=np.inf)
 
-    start = None
-    if x0 is not None:
-        start = np.array(
-            [math.log10(x0[n]) if log else float(x0[n]) for n, log in zip(names, logs, strict=True)]
-        )
-        start = np.clip(start, lows, highs)
+    start = None if x0 is None else _start_point(x0, names, logs, lows, highs)
     result = differential_evolution(
         cost,
         bounds=list(zip(lows, highs, strict=True)),
@@ -255,6 +244,25 @@ def tune(
         seed=int(seed),
         seconds=time.perf_counter() - began,
     )
+
+
+def _generations(budget: int, population: int, n_starts: int) -> int:
+    """The generations after the first that ``budget`` candidates pay for (at least one)."""
+    generations = int(budget) // population - 1
+    if generations < 1 or n_starts < 1:
+        raise ConfigError(
+            f"tuning budget={budget} is too small: it must cover two generations of "
+            f"{population} candidates (budget >= {2 * population}), with n_starts >= 1"
+        )
+    return generations
+
+
+def _start_point(x0, names, logs, lows, highs) -> np.ndarray:
+    """``x0`` in the search's coordinates (log10 where searched so), inside the box."""
+    start = np.array(
+        [math.log10(x0[n]) if log else float(x0[n]) for n, log in zip(names, logs, strict=True)]
+    )
+    return np.clip(start, lows, highs)
 
 
 def pid_space(span: float, dt: float, *, decades: float = 3.0) -> dict[str, Range]:
