@@ -128,7 +128,7 @@ def test_no_comment_or_config_header_narrates_history():
 
 
 def test_the_generated_parts_have_their_markers():
-    """`python -m rl4eng.bench quality|conditions|speed` write between these markers."""
+    """`python -m rl4eng.bench quality|conditions|speed|plants` write between these markers."""
     from rl4eng.bench.docs import marker
 
     for page, bench, part in (
@@ -136,6 +136,7 @@ def test_the_generated_parts_have_their_markers():
         ("README.md", "quality", "headline"),
         ("docs/results/conditions.md", "conditions", None),
         ("docs/results/speed.md", "speed", None),
+        ("docs/guide/your-plant.md", "plants", None),
     ):
         text = (ROOT / page).read_text()
         for end in (False, True):

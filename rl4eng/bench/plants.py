@@ -15,7 +15,7 @@ its load::
 
     python -m rl4eng.bench plants                       # 3 plants x 2 algos x 5 seeds
     python -m rl4eng.bench plants --jobs 2 --out outputs/bench/plants/main
-    python -m rl4eng.bench plants --tiny --seeds 1      # smoke test: tiny budgets
+    python -m rl4eng.bench plants --tiny --seeds 1      # smoke test: tiny budgets (no docs)
     python -m rl4eng.bench plants --plants-dir my/plants --plants my_plant
 
 Exit status: 0 when every target passes (always with ``--tiny``), 1 when one fails or is
@@ -36,12 +36,15 @@ from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
 
+from rl4eng.bench import docs
 from rl4eng.io import atomic_write, open_no_follow
 from rl4eng.report import Report, ReportError, group_table, load_report, write_report
 
 __all__ = ["ALGOS", "DEFAULT_PLANTS", "check_plants", "main", "run_command"]
 
 ALGOS = ("ppo", "dqn")
+#: the page of the docs folder the targets table goes to (between its markers).
+PAGE = "guide/your-plant.md"
 #: the test plants of a source checkout (modules of ``tests/plants/`` named as their plants).
 DEFAULT_PLANTS = ("heated_room", "two_tanks", "cstr")
 #: the baseline an agent must beat.
@@ -165,6 +168,7 @@ def _parser() -> argparse.ArgumentParser:
         "--jobs", type=int, default=1, help="runs at once (default 1: timings clean)"
     )
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
+    docs.add_arguments(parser, "plants", PAGE)
     return parser
 
 
@@ -184,6 +188,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"no module {missing[0]}.py in {args.plants_dir}: give --plants-dir (the folder of "
             "the plant modules) or --plants"
         )
+    if args.from_dir is not None:
+        parser.error("--from is not supported by bench plants: it renders while it runs")
+    docs_dir = docs.docs_dir(args, PAGE, smoke=args.tiny)
+    try:
+        if docs_dir is not None:
+            docs.check_pages({docs_dir / PAGE: [("plants", None)]})
+    except docs.DocsError as exc:
+        print(f"rl4eng: error: {exc}", file=sys.stderr)
+        return 2
     out_dir = args.out or Path("outputs/bench/plants") / datetime.now().strftime(
         "%Y-%m-%d_%H-%M-%S"
     )
@@ -243,8 +256,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     atomic_write(out_dir / "targets.md", f"# Plants declared from their physics\n\n{note}{table}")
     print(f"\n## Targets{' (tiny budgets: not expected to pass)' if args.tiny else ''}\n\n{table}")
-    print(
-        f"{len(finished)}/{len(jobs)} runs finished in {time.perf_counter() - start:.1f} s; wrote "
-        f"{', '.join(str(p) for p in written)}, {out_dir / 'targets.md'}"
-    )
+    summary = f"{len(finished)}/{len(jobs)} runs finished in {time.perf_counter() - start:.1f} s"
+    print(f"{summary}; wrote {', '.join(str(p) for p in written)}, {out_dir / 'targets.md'}")
+    if docs_dir is not None:
+        command = f"python -m rl4eng.bench plants --seeds {args.seeds} --jobs {args.jobs}"
+        body = (
+            f"{table}\n`{command}`, each run one whole command, on {_machine()}: {summary}. "
+            f"Score: `pid` 0, `optimal` 1; P(> `{RIVAL}`): the paired probability over the "
+            "evaluation starts."
+        )
+        for page in docs.write_blocks({docs_dir / PAGE: [("plants", None, body)]}):
+            print(f"docs: wrote {page}")
     return 0 if passed or args.tiny else 1
+
+
+def _machine() -> str:
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}"
