@@ -482,7 +482,9 @@ def solve_windows(
     Args:
         model: the plant's one-step model (1 or 2 state dimensions).
         length: steps per window (>= 1), cut at the episode's end.
-        points, action_points, refine_points: as for :func:`solve`.
+        points: as for :func:`solve`.
+        action_points: as for :func:`solve`.
+        refine_points: as for :func:`solve`.
 
     Returns:
         The solution of each window by its first step ``s`` (ascending).
