@@ -32,6 +32,7 @@ from rl4eng.run.loop import TrainState
 __all__ = [
     "CHECKPOINT_FORMAT",
     "checkpoint_payload",
+    "continuation",
     "drop_after_checkpoint",
     "finished_results",
     "SEEDS_FILE",
@@ -344,25 +345,34 @@ def sweep_job(cfg: DictConfig) -> tuple[DictConfig, dict[str, Any] | None]:
     """
     folder = run_dir()
     cfg = cfg.copy()
-    finished = finished_results(folder)
+    cfg.resume, finished = continuation(folder)
     if finished is not None:
         print(f"resume: {folder} finished before: skipped")
-        return cfg, finished
+    return cfg, finished
+
+
+def continuation(folder: Path) -> tuple[str | None, dict[str, Any] | None]:
+    """What is left to do in the run folder of a job (of a sweep or a seeds run) continued.
+
+    Returns ``(resume, finished)``: a finished run's results (nothing is run again); else the
+    folder to resume from, when it holds a checkpoint (stopped at one, or finished with a
+    results.json that cannot be read: the checkpoint is complete, so its resume makes the final
+    evaluation and write again); else ``None``: a run started but killed before its first
+    checkpoint (or never started) starts afresh, and what the attempt left is dropped, so that
+    its logs hold this run's rows only.
+    """
+    finished = finished_results(folder)
+    if finished is not None:
+        return None, finished
     if (folder / CHECKPOINT_NAME).is_file():
-        # Stopped at a checkpoint, or finished with a results.json that cannot be read: the
-        # checkpoint is complete, so its resume makes the final evaluation and write again.
-        cfg.resume = str(folder)
-        return cfg, None
-    # Started but killed before its first checkpoint (or never started): start it afresh, and
-    # drop what the attempt left, so that its logs hold this run's rows only.
+        return str(folder), None
     for name in RUN_FILES:
         path = folder / name
         if path.is_dir():
             shutil.rmtree(path)
         else:
             path.unlink(missing_ok=True)
-    cfg.resume = None
-    return cfg, None
+    return None, None
 
 
 #: the record of a seeds run in its folder: its seeds and the command's overrides.
@@ -376,9 +386,8 @@ def is_seeds_folder(path: str | Path) -> bool:
 
 def kept_override(override: str) -> bool:
     """Whether a seeds run records ``override`` (not ``resume=`` nor a ``hydra.*`` setting)."""
-    return override_key(override) not in ("resume",) and not override_key(override).startswith(
-        "hydra"
-    )
+    key = override_key(override)
+    return key != "resume" and not key.startswith("hydra")
 
 
 def prepare_seeds_resume(value: str, overrides: list[str]) -> list[str]:
@@ -392,10 +401,9 @@ def prepare_seeds_resume(value: str, overrides: list[str]) -> list[str]:
             f"{' '.join(others)} (hydra.* settings may be given)"
         )
     given = [o for o in overrides if override_key(o).startswith("hydra")]
-    text = str(folder.resolve()).replace("\\", "\\\\").replace("'", "\\'")
     return [
         *record["overrides"],
         *given,
-        f"hydra.run.dir='{text}'",
+        f"hydra.run.dir={_quote(folder)}",
         "hydra.output_subdir=.hydra/resume",
     ]

@@ -12,7 +12,6 @@ stopped one resumes from its checkpoint, the rest start).
 from __future__ import annotations
 
 import json
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -22,10 +21,8 @@ from omegaconf import DictConfig
 from rl4eng.cli import run_dir
 from rl4eng.io import atomic_write
 from rl4eng.overrides import task_overrides
-from rl4eng.run.checkpoint import CHECKPOINT_NAME
-from rl4eng.run.folder import RUN_FILES
 from rl4eng.run.loop import TrainingInterrupted
-from rl4eng.run.resume import SEEDS_FILE, finished_results, is_seeds_folder, kept_override
+from rl4eng.run.resume import SEEDS_FILE, continuation, is_seeds_folder, kept_override
 
 __all__ = ["run_seeds", "seed_folder"]
 
@@ -54,16 +51,12 @@ def run_seeds(
     for seed in seeds:
         target = seed_folder(folder, seed)
         one = cfg.copy()
-        one.seed, one.seeds, one.resume = seed, None, None
-        finished = finished_results(target)
+        one.seed, one.seeds = seed, None
+        one.resume, finished = continuation(target)
         if finished is not None:
             print(f"seeds: seed {seed} finished before ({target}): kept")
             results[seed] = finished
             continue
-        if (target / CHECKPOINT_NAME).is_file():
-            one.resume = str(target)
-        elif target.exists():  # stopped before its first checkpoint: it starts again
-            _drop_run_files(target)
         print(f"seeds: seed {seed} ({seeds.index(seed) + 1} of {len(seeds)}) in {target}")
         try:
             results[seed] = run(one, target)
@@ -72,15 +65,6 @@ def run_seeds(
             raise
     _print_summary(results)
     return {"seeds": results}
-
-
-def _drop_run_files(folder: Path) -> None:
-    for name in RUN_FILES:
-        path = folder / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        else:
-            path.unlink(missing_ok=True)
 
 
 def _print_summary(results: dict[int, dict[str, Any]]) -> None:

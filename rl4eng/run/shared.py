@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 from rl4eng.evaluate.harness import Evaluation, evaluate, reference_policies
@@ -94,7 +94,6 @@ def evaluate_with_references(
     tune_seed: int,
     episodes: int,
     seed: int,
-    evaluate_fn: Callable[..., Evaluation] = evaluate,
     **options: Any,
 ) -> tuple[Evaluation, dict[str, Any]]:
     """``policies`` and the plant's baselines and optimum on ``episodes`` starts of ``env``; the
@@ -103,7 +102,7 @@ def evaluate_with_references(
     Returns the evaluation and every policy in it (the baselines, the optimum, ``policies``).
     """
     shared = evaluated_references(env, tune_seed=tune_seed, episodes=episodes, seed=seed, **options)
-    evaluation = joined(shared, evaluate_fn(policies, env, episodes, seed, **options))
+    evaluation = joined(shared, evaluate(policies, env, episodes, seed, **options))
     return evaluation, {**references(env, tune_seed=tune_seed), **policies}
 
 
