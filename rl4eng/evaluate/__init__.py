@@ -18,32 +18,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = [
-    "Evaluation",
-    "PolicyResult",
-    "agent_result_name",
-    "changed_plant_line",
-    "check_start",
-    "comparison_table",
-    "condition_params",
-    "conditions_table",
-    "evaluate",
-    "evaluate_checkpoint",
-    "evaluate_conditions",
-    "figure_options",
-    "main",
-    "plant_changes",
-    "prepare_checkpoint",
-    "reference_policies",
-    "rollout_episodes",
-    "score_against",
-    "unpinned_data",
-    "validate",
-    "write_json",
-    "write_outputs",
-]
-
-#: where each name of ``__all__`` lives.
+#: the names importable from ``rl4eng.evaluate``, by the module each lives in.
 _MODULES = {
     "harness": (
         "Evaluation",
@@ -73,6 +48,7 @@ _MODULES = {
     ),
 }
 _HOME = {name: module for module, names in _MODULES.items() for name in names}
+__all__ = sorted(_HOME)  # each name is listed once, in _MODULES
 
 
 def __getattr__(name: str) -> Any:
