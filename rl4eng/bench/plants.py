@@ -38,7 +38,14 @@ from pathlib import Path
 
 from rl4eng.bench import docs
 from rl4eng.io import atomic_write, open_no_follow
-from rl4eng.report import Report, ReportError, group_table, load_report, write_report
+from rl4eng.report import (
+    Report,
+    ReportError,
+    group_table,
+    load_report,
+    provenance_lines,
+    write_report,
+)
 
 __all__ = ["ALGOS", "DEFAULT_PLANTS", "check_plants", "main", "run_command"]
 
@@ -260,18 +267,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{summary}; wrote {', '.join(str(p) for p in written)}, {out_dir / 'targets.md'}")
     if docs_dir is not None:
         command = f"python -m rl4eng.bench plants --seeds {args.seeds} --jobs {args.jobs}"
+        made = " ".join(f"_{line}_" for line in provenance_lines(report.runs))
         body = (
-            f"{table}\n`{command}`, each run one whole command, on {_machine()}: {summary}. "
-            f"Score: `pid` 0, `optimal` 1; P(> `{RIVAL}`): the paired probability over the "
-            "evaluation starts."
+            f"{table}\n`{command}`, each run one whole command: {summary}. Score: `pid` 0, "
+            f"`optimal` 1; P(> `{RIVAL}`): the paired probability over the evaluation starts.\n\n"
+            f"{made}"
         )
         for page in docs.write_blocks({docs_dir / PAGE: [("plants", None, body)]}):
             print(f"docs: wrote {page}")
     return 0 if passed or args.tiny else 1
-
-
-def _machine() -> str:
-    import platform
-
-    cpu = platform.processor() or platform.machine()
-    return f"{cpu}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}"
