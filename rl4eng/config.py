@@ -223,6 +223,10 @@ class TrainConfig:
     #: several seeds in one process (``seeds=[0,1,2,3,4]``), each a run of its own in
     #: ``RUN/seed<s>/`` (:mod:`rl4eng.run.seeds`); ``None``: the one run of ``seed``.
     seeds: Optional[list[int]] = None  # noqa: UP045
+    #: ``seeds=[...]`` of an agent that stacks (PPO): train the seeds together, parameters
+    #: stacked, one update for all (:mod:`rl4eng.run.stacked`); ``false``: one after another,
+    #: each to the results it has in a process of its own.
+    stack_seeds: bool = True
     #: torch device of the whole loop: ``cpu`` or ``cuda``.
     device: str = "cpu"
     #: the final evaluation set (the standard one: 200 paired starts).

@@ -46,7 +46,8 @@ def test_each_seed_is_the_run_it_would_be_in_a_process_of_its_own(
     tmp_path, in_process_cli, fresh_cache
 ):
     both = tmp_path / "both"
-    code, out, err = in_process_cli("train", [*TANK, "seeds=[3,4]", f"hydra.run.dir={both}"])
+    args = [*TANK, "seeds=[3,4]", "stack_seeds=false", f"hydra.run.dir={both}"]
+    code, out, err = in_process_cli("train", args)
     assert code == 0, err
     assert "seeds: seed 4: ppo score" in out
     alone = tmp_path / "alone"

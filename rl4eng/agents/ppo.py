@@ -29,6 +29,12 @@ from torchrl.objectives.value import GAE
 
 from rl4eng.agents.base import Agent, AlgoConfig, make_adam, set_learning_rate, setting
 from rl4eng.agents.normalize import InActionUnits, NormalisedObservation, plant_scales
+from rl4eng.agents.stack import (
+    Stacked,
+    clip_grad_norm_per_copy,
+    split_optimizer_state,
+    stack_optimizer_states,
+)
 from rl4eng.errors import ConfigError
 from rl4eng.models import ActorCriticModel, get_model
 from rl4eng.plants.env import EngineeringEnv
@@ -136,10 +142,79 @@ class PPOAgent(Agent):
     name = "ppo"
     on_policy = True
 
-    def __init__(self, env: EngineeringEnv, cfg: PPOConfig, *, device) -> None:
+    def __init__(
+        self,
+        env: EngineeringEnv,
+        cfg: PPOConfig,
+        *,
+        device,
+        networks: tuple[nn.Module, nn.Module] | None = None,
+        copies: int = 0,
+    ) -> None:
+        """``networks`` and ``copies``: see :meth:`stack` (by default the agent builds its own)."""
         super().__init__(env, cfg, device=device)
         cfg = self.cfg
         spec = env.action_spec_unbatched.to(self.device)
+        #: 0: one agent; n: a stack of n independent copies (:meth:`stack`).
+        self.copies = copies
+        if networks is None:
+            networks = self._build_networks(env)
+        else:
+            self.reward_scaling = None
+        # The actor's network (observation -> the distribution's parameters) and the critic's:
+        # held in a tuple, not as submodules of their own (the policy and critic register them,
+        # and a checkpoint's keys stay those of the policy and critic).
+        self._networks_ = tuple(networks)
+        if env.discrete_actions:
+            logits = TensorDictModule(self.actor_net, in_keys=["observation"], out_keys=["logits"])
+            self.eval_policy = ProbabilisticActor(
+                logits,
+                in_keys=["logits"],
+                spec=spec,
+                distribution_class=torch.distributions.Categorical,
+                return_log_prob=True,
+            )
+        else:
+            if cfg.action_distribution == "normal":
+                distribution: dict[str, Any] = {"distribution_class": IndependentNormal}
+            else:
+                distribution = {
+                    "distribution_class": TanhNormal,
+                    "distribution_kwargs": {"low": spec.space.low, "high": spec.space.high},
+                }
+            params = TensorDictModule(
+                self.actor_net, in_keys=["observation"], out_keys=["loc", "scale"]
+            )
+            self.eval_policy = ProbabilisticActor(
+                params, in_keys=["loc", "scale"], spec=spec, return_log_prob=True, **distribution
+            )
+        # The same actor samples in the collector and acts by its mode in evaluation.
+        self.collection_policy = self.eval_policy
+        self.critic = ValueOperator(self.critic_net, in_keys=["observation"])
+        self.advantage = GAE(
+            gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.critic, average_gae=False
+        )
+        self.loss = ClipPPOLoss(
+            self.eval_policy,
+            self.critic,
+            clip_epsilon=cfg.clip_epsilon,
+            entropy_bonus=cfg.entropy_coeff > 0,
+            entropy_coeff=cfg.entropy_coeff,
+            critic_coeff=cfg.critic_coeff,
+            normalize_advantage=cfg.normalize_advantage,
+            # a stack's minibatch is (copies, size): each copy's advantages on their own
+            normalize_advantage_exclude_dims=(0,) if copies else (),
+            reduction="none" if copies else "mean",
+            loss_critic_type="smooth_l1",
+        )
+        self.optimizer = make_adam(self.loss.parameters(), cfg.lr)
+        keys = self.loss.tensor_keys
+        self._loss_keys = [*self.loss.in_keys, keys.advantage, keys.value_target]
+        self.generator = torch.Generator(device="cpu").manual_seed(0)  # minibatch order
+
+    def _build_networks(self, env: EngineeringEnv) -> tuple[nn.Module, nn.Module]:
+        """The actor's and the critic's networks of the config's model, on the scaled plant."""
+        cfg = self.cfg
         model = cfg.network_model()
         if not env.discrete_actions and cfg.action_distribution not in model.action_distributions:
             raise ConfigError(
@@ -159,52 +234,10 @@ class PPOAgent(Agent):
             return nn.Sequential(NormalisedObservation(calibration).to(self.device), network)
 
         actor = standardised(model.actor(env, cfg, device=self.device))
-        if env.discrete_actions:
-            logits = TensorDictModule(actor, in_keys=["observation"], out_keys=["logits"])
-            self.eval_policy = ProbabilisticActor(
-                logits,
-                in_keys=["logits"],
-                spec=spec,
-                distribution_class=torch.distributions.Categorical,
-                return_log_prob=True,
-            )
-        else:
-            if cfg.action_distribution == "normal":
-                actor = InActionUnits(actor, spec.space.low, spec.space.high)
-                distribution: dict[str, Any] = {"distribution_class": IndependentNormal}
-            else:
-                distribution = {
-                    "distribution_class": TanhNormal,
-                    "distribution_kwargs": {"low": spec.space.low, "high": spec.space.high},
-                }
-            params = TensorDictModule(actor, in_keys=["observation"], out_keys=["loc", "scale"])
-            self.eval_policy = ProbabilisticActor(
-                params, in_keys=["loc", "scale"], spec=spec, return_log_prob=True, **distribution
-            )
-        # The same actor samples in the collector and acts by its mode in evaluation.
-        self.collection_policy = self.eval_policy
-        self.critic = ValueOperator(
-            standardised(model.critic(env, cfg, device=self.device)), in_keys=["observation"]
-        )
-        self.advantage = GAE(
-            gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.critic, average_gae=False
-        )
-        if self.reward_scaling is not None:
-            self.advantage.set_keys(reward="scaled_reward")
-        self.loss = ClipPPOLoss(
-            self.eval_policy,
-            self.critic,
-            clip_epsilon=cfg.clip_epsilon,
-            entropy_bonus=cfg.entropy_coeff > 0,
-            entropy_coeff=cfg.entropy_coeff,
-            critic_coeff=cfg.critic_coeff,
-            normalize_advantage=cfg.normalize_advantage,
-            loss_critic_type="smooth_l1",
-        )
-        self.optimizer = make_adam(self.loss.parameters(), cfg.lr)
-        keys = self.loss.tensor_keys
-        self._loss_keys = [*self.loss.in_keys, keys.advantage, keys.value_target]
-        self.generator = torch.Generator(device="cpu").manual_seed(0)  # minibatch order
+        if not env.discrete_actions and cfg.action_distribution == "normal":
+            spec = env.action_spec_unbatched.to(self.device)
+            actor = InActionUnits(actor, spec.space.low, spec.space.high)
+        return actor, standardised(model.critic(env, cfg, device=self.device))
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         cfg = self.cfg
@@ -217,30 +250,111 @@ class PPOAgent(Agent):
         # Not TorchRL's SamplerWithoutReplacement: it draws from the global generator, and exact
         # resume needs the agent's own (checkpointed) one.
         keys = self._loss_keys
-        flat = batch.reshape(-1).select(*keys, strict=False)
-        n = flat.shape[0]
+        copies = self.copies
+        # A stack's batch is (copies, plants, steps): each copy's minibatches are its own frames
+        # (in the order a copy alone would take them).
+        flat = batch.reshape(copies or 1, -1).select(*keys, strict=False)
+        if not copies:
+            flat = flat[0]
+        n = flat.shape[-1] if copies else flat.shape[0]
         size = min(cfg.minibatch_size, n)
         totals: dict[str, list[torch.Tensor]] = {}
         for _ in range(cfg.epochs):
             order = torch.randperm(n, generator=self.generator).to(flat.device)
-            shuffled = flat[order]
+            shuffled = flat[:, order] if copies else flat[order]
             for start in range(0, n - size + 1, size):
-                minibatch = shuffled[start : start + size]
-                losses = self.loss(minibatch)
+                if copies:
+                    losses = self._stack_losses(shuffled[:, start : start + size])
+                else:
+                    losses = self.loss(shuffled[start : start + size])
                 loss = losses["loss_objective"] + losses["loss_critic"]
                 if "loss_entropy" in losses:
                     loss = loss + losses["loss_entropy"]
                 self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.max_grad_norm > 0:
+                # a stack's loss is the sum of its copies' (each copy's gradient is its own)
+                (loss.sum() if copies else loss).backward()
+                if cfg.max_grad_norm > 0 and copies:
+                    clip_grad_norm_per_copy(self.networks(), cfg.max_grad_norm)
+                elif cfg.max_grad_norm > 0:
                     torch.nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
                 for key in ("loss_objective", "loss_critic", "entropy"):
                     if key in losses:
                         totals.setdefault(key, []).append(losses[key].detach())
+        if copies:  # per copy
+            out = {k: torch.stack(v).mean(0).tolist() for k, v in totals.items()}
+            out["lr"] = [lr] * copies
+            return out
         out = {k: float(torch.stack(v).mean()) for k, v in totals.items()}
         out["lr"] = lr
         return out
+
+    def _stack_losses(self, minibatch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """A stack's losses on its ``(copies, size)`` minibatch: each term's mean per copy."""
+        losses = self.loss(minibatch)
+        return {
+            key: value.reshape(self.copies, -1).mean(1)
+            for key, value in losses.items()
+            if key in ("loss_objective", "loss_critic", "loss_entropy", "entropy")
+        }
+
+    @property
+    def actor_net(self) -> nn.Module:
+        """The actor's network: observation -> the distribution's parameters (or logits)."""
+        return self._networks_[0]
+
+    @property
+    def critic_net(self) -> nn.Module:
+        """The critic's network: observation -> value."""
+        return self._networks_[1]
+
+    def networks(self) -> list[nn.Module]:
+        """The networks the agent trains: the actor's and the critic's."""
+        return list(self._networks_)
+
+    @classmethod
+    def stack(cls, agents: list[PPOAgent], env: EngineeringEnv) -> PPOAgent:
+        """One agent training ``agents``' copies side by side (:mod:`rl4eng.agents.stack`).
+
+        ``env`` is one copy's training env (the stack's batches are ``(len(agents), plants,
+        steps)``: copy ``i`` acts on, and learns from, the plants ``[i]``). The copies keep their own weights, optimiser
+        state and calibration; :meth:`unstack` writes them back into ``agents``.
+        """
+        first = agents[0]
+        scales = {
+            None if a.reward_scaling is None else a.reward_scaling.scale.item() for a in agents
+        }
+        if len(scales) > 1:
+            raise ValueError(f"the copies' reward scales differ ({sorted(map(str, scales))})")
+        networks = (Stacked([a.actor_net for a in agents]), Stacked([a.critic_net for a in agents]))
+        stacked = cls(env, first.cfg, device=first.device, networks=networks, copies=len(agents))
+        stacked.reward_scaling = first.reward_scaling
+        order = stacked._optimizer_order(first)
+        stacked.optimizer = make_adam(order, first.cfg.lr)
+        states = [a.optimizer.state_dict() for a in agents]
+        if any(s["state"] for s in states):  # resumed copies: their Adam moments, stacked
+            stacked.optimizer.load_state_dict(stack_optimizer_states(states))
+        stacked.generator.set_state(first.generator.get_state())
+        return stacked
+
+    def _optimizer_order(self, single: PPOAgent) -> list[nn.Parameter]:
+        """The stack's parameters in the order of ``single``'s optimiser (so that its state
+        splits into, and stacks from, the copies' optimisers slot by slot)."""
+        names = {}
+        for prefix, net in (("actor", single.actor_net), ("critic", single.critic_net)):
+            names |= {id(p): (prefix, n) for n, p in net.named_parameters()}
+        stacks = {"actor": self.actor_net, "critic": self.critic_net}
+        params = [p for g in single.optimizer.param_groups for p in g["params"]]
+        return [stacks[names[id(p)][0]].stacked(names[id(p)][1]) for p in params]
+
+    def unstack(self, agents: list[PPOAgent]) -> None:
+        """Write each copy's weights, optimiser state and minibatch generator into ``agents``."""
+        self.actor_net.copy_into([a.actor_net for a in agents])
+        self.critic_net.copy_into([a.critic_net for a in agents])
+        state = self.optimizer.state_dict()
+        for i, agent in enumerate(agents):
+            agent.optimizer.load_state_dict(split_optimizer_state(state, i))
+            agent.generator.set_state(self.generator.get_state())
 
     def extra_state(self) -> dict[str, Any]:
         return {"optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state()}

@@ -51,6 +51,7 @@ from rl4eng.run.folder import FolderClaim, claim_folder
 from rl4eng.run.logs import make_logger
 from rl4eng.run.loop import (
     Checkpointing,
+    Hook,
     Loop,
     MetricsLog,
     PeriodicEvaluation,
@@ -99,7 +100,15 @@ class Run:
             the run changed its folder is marked ``keep_folder``: no failure record goes there.
     """
 
-    def __init__(self, cfg: DictConfig, out_dir: str | Path | None = None) -> None:
+    def __init__(
+        self,
+        cfg: DictConfig,
+        out_dir: str | Path | None = None,
+        *,
+        stop: StopOnSignal | None = None,
+    ) -> None:
+        """``stop``: the signal handler of several runs trained together (one process has one
+        handler per signal); by default the run installs its own."""
         self.cfg = cfg
         self.out_dir = None if out_dir is None else Path(out_dir)
         self.env_cfg: DictConfig | None = None
@@ -114,7 +123,7 @@ class Run:
         self.wall_start = time.perf_counter()
         self._stack = contextlib.ExitStack()
         self._signals = contextlib.ExitStack()
-        self.stop: StopOnSignal | None = None
+        self.stop: StopOnSignal | None = stop
 
     # ---------------------------------------------------------------------------- lifecycle
     def __enter__(self) -> Run:
@@ -158,8 +167,9 @@ class Run:
         seed_everything(cfg.seed)
         # SIGINT/SIGTERM: inside the training loop, a stop request handled at the end of the
         # batch (checkpoint, then TrainingInterrupted); anywhere else, one at once.
-        self._stack.enter_context(self._signals)
-        self.stop = self._signals.enter_context(StopOnSignal(on_request=self._interrupt_now))
+        if self.stop is None:
+            self._stack.enter_context(self._signals)
+            self.stop = self._signals.enter_context(StopOnSignal(on_request=self._interrupt_now))
         _note_action_mode(cfg, self.env_cfg)
 
     def _claim_folder(self) -> None:
@@ -227,6 +237,21 @@ class Run:
         state: TrainState | None,
     ) -> TrainState:
         """The training loop with its hooks: evaluation, logging, progress, checkpoints."""
+        loop = Loop(
+            agent,
+            train_env,
+            total_frames=agent.cfg.total_frames,
+            hooks=self.hooks(agent, eval_env, reference_returns),
+            state=state,
+            stop=self.stop,
+        )
+        with self.training(agent.cfg.total_frames):
+            state = loop.run()
+        return state
+
+    def hooks(self, agent, eval_env, reference_returns: Mapping[str, float]) -> list[Hook]:
+        """The loop's hooks for this run (its logger opened): evaluation, logging, progress,
+        checkpoints into this run's folder."""
         cfg, algo = self.cfg, agent.cfg  # the settings the agent derived from the plant
         self.logger = make_logger(
             cfg.logger,
@@ -234,7 +259,7 @@ class Run:
             f"{eval_env.name}_{agent.name}_seed{cfg.seed}",
             resumed_at=self.resumed_at,
         )
-        hooks = [
+        return [
             PeriodicEvaluation(
                 eval_env,
                 interval=algo.eval_interval,
@@ -246,17 +271,14 @@ class Run:
             ProgressBar(enabled=cfg.progress),
             Checkpointing(cfg.checkpoint_interval or algo.eval_interval, self._save),
         ]
-        loop = Loop(
-            agent,
-            train_env,
-            total_frames=algo.total_frames,
-            hooks=hooks,
-            state=state,
-            stop=self.stop,
-        )
+
+    @contextlib.contextmanager
+    def training(self, total_frames: int):
+        """Around a training loop: a signal is the loop's to handle at the end of its batch, and
+        an interruption or a NaN says where this run stands (its checkpoint, how to resume)."""
         self.in_loop = True
         try:
-            state = loop.run()
+            yield
         except TrainingInterrupted as exc:
             raise self._interrupted(exc.signal_name, exc.total_frames) from None
         except NonFiniteError as exc:
@@ -270,8 +292,7 @@ class Run:
         finally:
             self.in_loop = False
         if self.stop.requested:  # arrived during the last batch or the final checkpoint
-            raise self._interrupted(self.stop.signal_name, algo.total_frames)
-        return state
+            raise self._interrupted(self.stop.signal_name, total_frames)
 
     def _save(self, state: TrainState) -> None:
         payload = checkpoint_payload(self.agent, state, self.cfg, self.env_cfg, self.env_name)

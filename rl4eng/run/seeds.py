@@ -21,10 +21,23 @@ from omegaconf import DictConfig
 from rl4eng.cli import run_dir
 from rl4eng.io import atomic_write
 from rl4eng.overrides import task_overrides
+from rl4eng.run.checkpoint import load_checkpoint
 from rl4eng.run.loop import TrainingInterrupted
 from rl4eng.run.resume import SEEDS_FILE, continuation, is_seeds_folder, kept_override
 
 __all__ = ["run_seeds", "seed_folder"]
+
+
+def can_stack(agent_cls: type) -> bool:
+    """Whether ``agent_cls``'s agents train as one stack (they have a ``stack`` constructor)."""
+    return callable(getattr(agent_cls, "stack", None))
+
+
+def train_stacked(pending):
+    """:func:`rl4eng.run.stacked.train_stacked` (imported when a stack trains)."""
+    from rl4eng.run.stacked import train_stacked as train
+
+    return train(pending)
 
 
 def seed_folder(folder: str | Path, seed: int) -> Path:
@@ -48,6 +61,7 @@ def run_seeds(
     if not is_seeds_folder(folder):
         atomic_write(folder / SEEDS_FILE, json.dumps(record, indent=2) + "\n")
     results: dict[int, dict[str, Any]] = {}
+    pending: list[tuple[int, Path, DictConfig]] = []
     for seed in seeds:
         target = seed_folder(folder, seed)
         one = cfg.copy()
@@ -56,15 +70,39 @@ def run_seeds(
         if finished is not None:
             print(f"seeds: seed {seed} finished before ({target}): kept")
             results[seed] = finished
-            continue
-        print(f"seeds: seed {seed} ({seeds.index(seed) + 1} of {len(seeds)}) in {target}")
-        try:
+        else:
+            pending.append((seed, target, one))
+    stacked = _stacked(cfg, pending)
+    try:
+        if stacked:
+            listed = ", ".join(str(seed) for seed, _, _ in pending)
+            print(f"seeds: {listed} trained together (one stack) in {folder}")
+            results |= train_stacked(pending)
+        for seed, target, one in [] if stacked else pending:
+            print(f"seeds: seed {seed} ({seeds.index(seed) + 1} of {len(seeds)}) in {target}")
             results[seed] = run(one, target)
-        except TrainingInterrupted as exc:
-            exc.resume = folder
-            raise
+    except TrainingInterrupted as exc:
+        exc.resume = folder
+        raise
+    results = {seed: results[seed] for seed in seeds}
     _print_summary(results)
     return {"seeds": results}
+
+
+def _stacked(cfg: DictConfig, pending: list[tuple[int, Path, DictConfig]]) -> bool:
+    """Whether the seeds left to train go as one stack: ``stack_seeds`` on, an agent that
+    stacks, more than one seed, and all of them fresh or stopped at one checkpoint frame."""
+    from rl4eng.agents import AGENTS
+
+    if not cfg.get("stack_seeds", True) or len(pending) < 2:
+        return False
+    if not can_stack(AGENTS[cfg.algo.name][0]):
+        return False
+    frames = {
+        None if one.resume is None else int(load_checkpoint(one.resume)["train"]["frames"])
+        for _, _, one in pending
+    }
+    return len(frames) == 1
 
 
 def _print_summary(results: dict[int, dict[str, Any]]) -> None:

@@ -1,0 +1,260 @@
+"""Seeds trained together: stacked parameters (rl4eng.agents.stack) and the stacked loop."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from rl4eng.agents.stack import (
+    Stacked,
+    clip_grad_norm_per_copy,
+    split_optimizer_state,
+    stack_optimizer_states,
+)
+from rl4eng.run import shared
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def copies(n: int = 3) -> list[nn.Module]:
+    torch.manual_seed(0)
+    return [nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2)) for _ in range(n)]
+
+
+def test_a_stack_computes_each_copy_on_its_own_slice_with_its_own_gradient():
+    nets = copies()
+    stack = Stacked(nets)
+    x = torch.randn(3, 5, 3)
+    out = stack(x)
+    torch.testing.assert_close(out, torch.stack([net(x[i]) for i, net in enumerate(nets)]))
+    # copy i's loss term reaches copy i's slice only, as its gradient alone
+    (out[1].square().sum()).backward()
+    alone = copy.deepcopy(nets[1])
+    alone(x[1]).square().sum().backward()
+    grad = stack.stacked("0.weight").grad
+    torch.testing.assert_close(grad[1], alone[0].weight.grad)
+    assert grad[0].abs().max() == 0 and grad[2].abs().max() == 0
+
+
+def test_copy_into_writes_each_copys_values_back():
+    nets = copies()
+    stack = Stacked(nets)
+    with torch.no_grad():
+        stack.stacked("2.bias").add_(torch.arange(3.0)[:, None])
+    before = nets[2][2].bias.clone()
+    stack.copy_into(nets)
+    torch.testing.assert_close(nets[2][2].bias, before + 2.0)
+    assert nets[0][0].weight.data_ptr() != stack.stacked("0.weight").data_ptr()
+
+
+def test_gradient_clipping_is_per_copy():
+    nets = copies()
+    stack = Stacked(nets)
+    x = torch.randn(3, 5, 3) * torch.tensor([1.0, 100.0, 0.01])[:, None, None]
+    stack(x).square().sum().backward()
+    singles = copy.deepcopy(nets)
+    for i, net in enumerate(singles):
+        net(x[i]).square().sum().backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 0.5)
+    clip_grad_norm_per_copy([stack], 0.5)
+    for i, net in enumerate(singles):
+        for name, p in net.named_parameters():
+            torch.testing.assert_close(stack.stacked(name).grad[i], p.grad)
+
+
+def test_a_stacked_adam_step_is_each_copys_step_and_its_state_splits_and_stacks():
+    nets = copies(2)
+    stack = Stacked(nets)
+    names = [n for n, _ in nets[0].named_parameters()]
+    opt = torch.optim.Adam([stack.stacked(n) for n in names], lr=0.1)
+    singles = copy.deepcopy(nets)
+    opts = [torch.optim.Adam(net.parameters(), lr=0.1) for net in singles]
+    x = torch.randn(2, 4, 3)
+    for _ in range(3):
+        opt.zero_grad()
+        stack(x).sum().backward()
+        opt.step()
+        for i, (net, o) in enumerate(zip(singles, opts, strict=True)):
+            o.zero_grad()
+            net(x[i]).sum().backward()
+            o.step()
+    for i, net in enumerate(singles):
+        for name, p in net.named_parameters():
+            torch.testing.assert_close(stack.stacked(name)[i], p, rtol=1e-5, atol=1e-6)
+    parts = [split_optimizer_state(opt.state_dict(), i) for i in range(2)]
+    for part, o in zip(parts, opts, strict=True):
+        for slot, entry in o.state_dict()["state"].items():
+            torch.testing.assert_close(part["state"][slot]["exp_avg"], entry["exp_avg"])
+    again = stack_optimizer_states(parts)
+    for slot, entry in opt.state_dict()["state"].items():
+        assert torch.equal(again["state"][slot]["exp_avg_sq"], entry["exp_avg_sq"])
+    parts[1]["state"][0]["step"] = parts[1]["state"][0]["step"] + 1
+    with pytest.raises(ValueError, match="differ"):
+        stack_optimizer_states(parts)
+
+
+def _tank_agents(seeds):
+    from hydra import compose, initialize_config_dir
+
+    from rl4eng.agents import build_agent
+    from rl4eng.config import conf_dir, register_configs
+    from rl4eng.run import checked_env_config
+    from rl4eng.seeding import seed_everything
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        cfg = compose("config", overrides=[*TANK, "algo.max_grad_norm=0.5"])
+    env_cfg = checked_env_config(cfg)
+    agents, envs = [], []
+    for seed in seeds:
+        one = cfg.copy()
+        one.seed = seed
+        seed_everything(seed)
+        agent, env = build_agent(one, env_cfg)
+        agents.append(agent)
+        envs.append(env)
+    return agents, envs
+
+
+def test_a_ppo_stack_update_is_each_seeds_own_update():
+    """Given each seed's batch, one stacked update moves each seed's networks (weights, Adam
+    moments, clipped gradients, advantages normalised per seed) as its own update does."""
+    from torchrl.collectors import Collector
+
+    from rl4eng.agents.ppo import PPOAgent
+
+    agents, envs = _tank_agents([0, 1])
+    batches = []
+    for agent, env in zip(agents, envs, strict=True):
+        collector = Collector(
+            env,
+            agent.collection_policy,
+            frames_per_batch=agent.cfg.frames_per_batch,
+            total_frames=-1,
+            auto_register_policy_transforms=False,
+        )
+        batches.append(next(iter(collector)))
+        collector.shutdown()
+    stack = PPOAgent.stack(agents, envs[0])
+    metrics = stack.update(torch.stack(batches).clone(), 1024)
+    for agent, batch in zip(agents, batches, strict=True):
+        alone = agent.update(batch.clone(), 1024)
+        assert alone["loss_critic"] == pytest.approx(
+            metrics["loss_critic"][agents.index(agent)], rel=1e-4
+        )
+    singles = [copy.deepcopy(a) for a in agents]
+    stack.unstack(agents)  # the stack's values into the agents
+    for updated, alone in zip(agents, singles, strict=True):
+        for (name, p), (_, q) in zip(
+            updated.actor_net.named_parameters(), alone.actor_net.named_parameters(), strict=True
+        ):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5, msg=name)
+
+
+#: a tank PPO run of seconds (4 batches of 1024 frames).
+TANK = [
+    "env=tank",
+    "algo=ppo",
+    "algo.total_frames=4096",
+    "algo.num_envs=8",
+    "algo.steps_per_batch=128",
+    "algo.eval_interval=1024",
+    "eval.episodes=20",
+    "periodic_eval_episodes=5",
+    "eval.plots=false",
+    "progress=false",
+]
+
+
+def results(folder: Path) -> dict:
+    data = json.loads((folder / "results.json").read_text())
+    for key in ("train", "provenance"):
+        data.pop(key, None)
+    return data
+
+
+@pytest.fixture
+def fresh_cache():
+    shared.clear()
+    yield
+    shared.clear()
+
+
+@pytest.mark.slow
+def test_a_stacked_seeds_run_is_the_same_twice_and_each_seed_is_a_run(
+    tmp_path, in_process_cli, fresh_cache
+):
+    runs = []
+    for name in ("a", "b"):
+        code, out, err = in_process_cli(
+            "train", [*TANK, "seeds=[3,4]", f"hydra.run.dir={tmp_path / name}"]
+        )
+        assert code == 0, err
+        assert "trained together" in out
+        runs.append(tmp_path / name)
+    for seed in (3, 4):
+        assert results(runs[0] / f"seed{seed}") == results(runs[1] / f"seed{seed}")
+        data = results(runs[0] / f"seed{seed}")
+        assert data["seed"] == seed and data["history"][-1]["frames"] == 4096
+    # the two seeds learned apart (their own initialisation, plants, minibatches)
+    assert results(runs[0] / "seed3")["policies"] != results(runs[0] / "seed4")["policies"]
+    # each seed's checkpoint is a run's: evaluate reads it
+    judged = tmp_path / "judged"
+    args = [f"checkpoint={runs[0] / 'seed4'}", "eval.episodes=20", "eval.plots=false"]
+    code, _, err = in_process_cli("evaluate", [*args, f"hydra.run.dir={judged}"])
+    assert code == 0, err
+    ours = json.loads((judged / "results.json").read_text())["policies"]["ppo"]["returns"]
+    assert ours == results(runs[0] / "seed4")["policies"]["ppo"]["returns"]
+
+
+class _StopAfter:
+    """A stand-in for the signal handler: asks to stop at the end of the ``n``-th batch."""
+
+    def __init__(self, n: int) -> None:
+        self.reads, self.n, self.signal_name = 0, n, "SIGINT"
+
+    def __call__(self, *args, **kwargs):
+        return self
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    @property
+    def requested(self) -> bool:
+        self.reads += 1
+        return self.reads >= self.n
+
+
+@pytest.mark.slow
+def test_an_interrupted_stack_resumes_to_the_uninterrupted_results(
+    tmp_path, in_process_cli, fresh_cache, monkeypatch
+):
+    import rl4eng.run.stacked as stacked
+
+    whole = tmp_path / "whole"
+    code, _, err = in_process_cli("train", [*TANK, "seeds=[0,1]", f"hydra.run.dir={whole}"])
+    assert code == 0, err
+    shared.clear()
+    run = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        patch.setattr(stacked, "StopOnSignal", lambda on_request: _StopAfter(2))
+        code, _, err = in_process_cli("train", [*TANK, "seeds=[0,1]", f"hydra.run.dir={run}"])
+    assert code == 130, err
+    assert f"resume={run}" in err
+    assert not list(run.glob("seed*/results.json"))
+    shared.clear()
+    code, out, err = in_process_cli("train", [f"resume={run}"])
+    assert code == 0, err
+    assert "trained together" in out
+    for seed in (0, 1):
+        resumed = results(run / f"seed{seed}")
+        assert resumed.pop("resumed_from_frame") == 2048
+        assert resumed == results(whole / f"seed{seed}")
