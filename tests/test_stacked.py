@@ -98,7 +98,7 @@ def test_a_stacked_adam_step_is_each_copys_step_and_its_state_splits_and_stacks(
         stack_optimizer_states(parts)
 
 
-def _tank_agents(seeds):
+def _tank_agents(seeds, args=None):
     from hydra import compose, initialize_config_dir
 
     from rl4eng.agents import build_agent
@@ -108,7 +108,7 @@ def _tank_agents(seeds):
 
     register_configs()
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        cfg = compose("config", overrides=[*TANK, "algo.max_grad_norm=0.5"])
+        cfg = compose("config", overrides=args or [*TANK, "algo.max_grad_norm=0.5"])
     env_cfg = checked_env_config(cfg)
     agents, envs = [], []
     for seed in seeds:
@@ -124,22 +124,10 @@ def _tank_agents(seeds):
 def test_a_ppo_stack_update_is_each_seeds_own_update():
     """Given each seed's batch, one stacked update moves each seed's networks (weights, Adam
     moments, clipped gradients, advantages normalised per seed) as its own update does."""
-    from torchrl.collectors import Collector
-
     from rl4eng.agents.ppo import PPOAgent
 
     agents, envs = _tank_agents([0, 1])
-    batches = []
-    for agent, env in zip(agents, envs, strict=True):
-        collector = Collector(
-            env,
-            agent.collection_policy,
-            frames_per_batch=agent.cfg.frames_per_batch,
-            total_frames=-1,
-            auto_register_policy_transforms=False,
-        )
-        batches.append(next(iter(collector)))
-        collector.shutdown()
+    batches = _batches(agents, envs)
     stack = PPOAgent.stack(agents, envs[0])
     metrics = stack.update(torch.stack(batches).clone(), 1024)
     for agent, batch in zip(agents, batches, strict=True):
@@ -156,6 +144,60 @@ def test_a_ppo_stack_update_is_each_seeds_own_update():
             torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5, msg=name)
 
 
+def _batches(agents, envs):
+    from torchrl.collectors import Collector
+
+    batches = []
+    for agent, env in zip(agents, envs, strict=True):
+        collector = Collector(
+            env,
+            agent.collection_policy,
+            frames_per_batch=agent.cfg.frames_per_batch,
+            total_frames=-1,
+            auto_register_policy_transforms=False,
+        )
+        batches.append(next(iter(collector)))
+        collector.shutdown()
+    return batches
+
+
+def test_a_dqn_stack_update_is_each_seeds_own_update_and_its_buffers_split():
+    """Drawing the same positions, one stacked DQN update moves each seed's online and target
+    networks as its own update does; each seed's replay buffer splits out of the stack."""
+    from rl4eng.agents.dqn import DQNAgent
+
+    agents, envs = _tank_agents([0, 1], [*DQN, "algo.max_grad_norm=1.0"])
+    batches = _batches(agents, envs)
+    for agent, batch in zip(agents, batches, strict=True):
+        agent.remember(batch)
+    stack = DQNAgent.stack(agents, envs[0])
+    for i, agent in enumerate(agents):
+        own, split = agent.replay_buffer.state_dict(), stack.buffer_state(i)
+        assert torch.equal(
+            own["_storage"]["_storage"]["observation"], split["_storage"]["_storage"]["observation"]
+        )
+    torch.manual_seed(7)
+    metrics = stack.update(torch.stack(batches).clone(), 2048)
+    alone = []
+    for agent, batch in zip(agents, batches, strict=True):
+        torch.manual_seed(7)
+        alone.append(agent.update(batch.clone(), 2048))
+        alone[-1]["target"] = [
+            t.clone() for t in agent.loss.target_value_network_params.values(True, True)
+        ]
+    singles = [copy.deepcopy(a.network) for a in agents]
+    stack.unstack(agents)
+    for i, (agent, single) in enumerate(zip(agents, singles, strict=True)):
+        assert alone[i]["loss_td"] == pytest.approx(metrics["loss_td"][i], rel=1e-4)
+        for (name, p), (_, q) in zip(
+            agent.network.named_parameters(), single.named_parameters(), strict=True
+        ):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5, msg=name)
+        targets = list(agent.loss.target_value_network_params.values(True, True))
+        for t, u in zip(targets, alone[i]["target"], strict=True):
+            torch.testing.assert_close(t, u, rtol=1e-4, atol=1e-5)
+
+
 #: a tank PPO run of seconds (4 batches of 1024 frames).
 TANK = [
     "env=tank",
@@ -168,6 +210,17 @@ TANK = [
     "periodic_eval_episodes=5",
     "eval.plots=false",
     "progress=false",
+]
+
+
+#: the same with DQN (learning from the second batch on).
+DQN = [
+    *(a for a in TANK if a != "algo=ppo"),
+    "algo=dqn",
+    "algo.learning_starts=1024",
+    "algo.buffer_size=4096",
+    "algo.batch_size=64",
+    "algo.updates_per_batch=2",
 ]
 
 
@@ -234,19 +287,21 @@ class _StopAfter:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("algo", ["ppo", "dqn"])
 def test_an_interrupted_stack_resumes_to_the_uninterrupted_results(
-    tmp_path, in_process_cli, fresh_cache, monkeypatch
+    tmp_path, in_process_cli, fresh_cache, monkeypatch, algo
 ):
     import rl4eng.run.stacked as stacked
 
+    args = TANK if algo == "ppo" else DQN
     whole = tmp_path / "whole"
-    code, _, err = in_process_cli("train", [*TANK, "seeds=[0,1]", f"hydra.run.dir={whole}"])
+    code, _, err = in_process_cli("train", [*args, "seeds=[0,1]", f"hydra.run.dir={whole}"])
     assert code == 0, err
     shared.clear()
     run = tmp_path / "run"
     with monkeypatch.context() as patch:
         patch.setattr(stacked, "StopOnSignal", lambda on_request: _StopAfter(2))
-        code, _, err = in_process_cli("train", [*TANK, "seeds=[0,1]", f"hydra.run.dir={run}"])
+        code, _, err = in_process_cli("train", [*args, "seeds=[0,1]", f"hydra.run.dir={run}"])
     assert code == 130, err
     assert f"resume={run}" in err
     assert not list(run.glob("seed*/results.json"))

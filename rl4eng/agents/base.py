@@ -309,6 +309,13 @@ class Agent(nn.Module):
         if not cls.supports(discrete=env.discrete_actions):
             raise IncompatibleEnv(action_space_error(cls, type(env), env.discrete_actions))
 
+    @classmethod
+    def stacks(cls, cfg: AlgoConfig) -> bool:
+        """Whether agents of ``cfg`` train several seeds as one stack (``seeds=[...]``: a
+        ``stack(agents, env)`` constructor and an ``unstack(agents)``; see
+        :mod:`rl4eng.run.stacked`). By default not: the seeds train one after another."""
+        return False
+
     def remember(self, batch: TensorDictBase) -> None:
         """Off-policy agents: add the collected ``batch`` to the replay buffer (before ``update``)."""
         self.replay_buffer.extend(batch.reshape(-1))

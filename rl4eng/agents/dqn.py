@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
+from torchrl.envs.transforms import RewardScaling
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from rl4eng.agents.base import (
@@ -35,6 +36,14 @@ from rl4eng.agents.base import (
     setting,
 )
 from rl4eng.agents.normalize import NormalisedObservation, plant_scales
+from rl4eng.agents.stack import (
+    Stacked,
+    clip_grad_norm_per_copy,
+    split_buffer_state,
+    split_optimizer_state,
+    stack_buffer_states,
+    stack_optimizer_states,
+)
 from rl4eng.errors import ConfigError
 from rl4eng.models import QNetworkModel, get_model
 from rl4eng.models.legacy import drop_alias_keys
@@ -138,19 +147,39 @@ class DQNAgent(Agent):
     on_policy = False
     supports_continuous_actions = False
 
-    def __init__(self, env: EngineeringEnv, cfg: DQNConfig, *, device) -> None:
+    def __init__(
+        self,
+        env: EngineeringEnv,
+        cfg: DQNConfig,
+        *,
+        device,
+        network: torch.nn.Module | None = None,
+        copies: int = 0,
+        scaling: RewardScaling | None = None,
+    ) -> None:
+        """``network``, ``copies`` and ``scaling`` (the copies' reward scaling): see
+        :meth:`stack` (by default the agent builds and calibrates its own)."""
         super().__init__(env, cfg, device=device)
         cfg = self.cfg
         spec = env.action_spec_unbatched.to(self.device)
         model = cfg.network_model()
-        network = model.build(env, cfg, device=self.device)
-        # Calibrated once from the plant where the config leaves the observation's scale or the
-        # reward's to it (a model that reads physical units, the afterstate's, is never scaled).
-        calibration, self.reward_scaling = plant_scales(
-            env, cfg, scaled_observation=model.scaled_observation
-        )
-        if calibration is not None:
-            network = torch.nn.Sequential(NormalisedObservation(calibration), network)
+        #: 0: one agent; n: a stack of n independent copies (:meth:`stack`).
+        self.copies = copies
+        if network is None:
+            network = model.build(env, cfg, device=self.device)
+            # Calibrated once from the plant where the config leaves the observation's scale or
+            # the reward's to it (a model that reads physical units, the afterstate's, is never
+            # scaled).
+            calibration, self.reward_scaling = plant_scales(
+                env, cfg, scaled_observation=model.scaled_observation
+            )
+            if calibration is not None:
+                network = torch.nn.Sequential(NormalisedObservation(calibration), network)
+        else:
+            self.reward_scaling = scaling
+        # The Q-network (observation -> one value per action), held in a tuple: the policy
+        # registers it, and a checkpoint's keys stay the policy's.
+        self._network_ = (network,)
         self.eval_policy, self.exploration, self.collection_policy = epsilon_greedy_policies(
             network, in_key="observation", spec=spec, cfg=cfg, device=self.device
         )
@@ -160,6 +189,7 @@ class DQNAgent(Agent):
             delay_value=True,
             double_dqn=cfg.double_dqn,
             action_space="categorical",
+            reduction="none" if copies else "mean",
         )
         self.loss.make_value_estimator(gamma=cfg.gamma)
         if self.reward_scaling is not None:
@@ -183,8 +213,87 @@ class DQNAgent(Agent):
         )
         self.gradient_steps = 0
         #: the model's own loss beside the TD loss (None: the TD loss alone).
-        self.auxiliary = model.auxiliary_loss(network, cfg, device=self.device)
+        self.auxiliary = None if copies else model.auxiliary_loss(network, cfg, device=self.device)
         self._register_load_state_dict_pre_hook(drop_alias_keys)  # checkpoints of rl4eng 0.1
+
+    @property
+    def network(self) -> torch.nn.Module:
+        """The Q-network: observation -> one value per action."""
+        return self._network_[0]
+
+    @classmethod
+    def stacks(cls, cfg: DQNConfig) -> bool:
+        """A config stacks unless its model brings a loss of its own (the market's plan)."""
+        model = type(cfg.network_model())
+        return model.auxiliary_loss is QNetworkModel.auxiliary_loss
+
+    @classmethod
+    def stack(cls, agents: list[DQNAgent], env: EngineeringEnv) -> DQNAgent:
+        """One agent training ``agents``' copies side by side (:mod:`rl4eng.agents.stack`).
+
+        ``env`` is one copy's training env. The copies keep their own online and target
+        networks, Adam moments and replay buffers (one storage whose items are the copies'
+        transitions side by side: each gradient step draws the same positions from each copy's
+        buffer); :meth:`unstack` and :meth:`buffer_state` write them back. A model with a loss
+        of its own (the market battery's plan) does not stack.
+        """
+        first = agents[0]
+        if first.auxiliary is not None:
+            raise ValueError(f"algo.model={first.cfg.model} has a loss of its own: no stack")
+        scales = {
+            None if a.reward_scaling is None else a.reward_scaling.scale.item() for a in agents
+        }
+        if len(scales) > 1:
+            raise ValueError(f"the copies' reward scales differ ({sorted(map(str, scales))})")
+        network = Stacked([a.network for a in agents])
+        stacked = cls(
+            env,
+            first.cfg,
+            device=first.device,
+            network=network,
+            copies=len(agents),
+            scaling=first.reward_scaling,
+        )
+        with torch.no_grad():  # each copy's target network, stacked
+            for target, ones in _target_pairs(stacked, agents):
+                target.copy_(torch.stack(ones))
+        order = [network.stacked(name) for name in _parameter_names(first)]
+        stacked.optimizer = make_adam(order, first.cfg.lr)
+        states = [a.optimizer.state_dict() for a in agents]
+        if any(s["state"] for s in states):  # resumed copies: their Adam moments, stacked
+            stacked.optimizer.load_state_dict(stack_optimizer_states(states))
+        stacked.gradient_steps = first.gradient_steps
+        stacked.exploration.eps.copy_(first.exploration.eps)  # a resumed schedule's rate
+        if hasattr(first.target_updater, "counter"):
+            stacked.target_updater.counter = first.target_updater.counter
+        if len(first.replay_buffer):  # resumed copies: their buffers, side by side
+            stacked.load_buffer_states([a.replay_buffer.state_dict() for a in agents])
+        return stacked
+
+    def unstack(self, agents: list[DQNAgent]) -> None:
+        """Write each copy's networks, optimiser state and counters into ``agents`` (the replay
+        buffers: :meth:`buffer_state`, at a checkpoint)."""
+        with torch.no_grad():
+            self.network.copy_into([a.network for a in agents])
+            for stacked, ones in _target_pairs(self, agents):
+                for i, one in enumerate(ones):
+                    one.copy_(stacked[i])
+        state = self.optimizer.state_dict()
+        for i, agent in enumerate(agents):
+            agent.optimizer.load_state_dict(split_optimizer_state(state, i))
+            agent.gradient_steps = self.gradient_steps
+            if hasattr(self.target_updater, "counter"):
+                agent.target_updater.counter = self.target_updater.counter
+            agent.exploration.eps.copy_(self.exploration.eps)
+
+    def buffer_state(self, i: int) -> dict[str, Any]:
+        """Copy ``i``'s replay buffer as its own buffer's ``state_dict`` (a checkpoint's)."""
+        return split_buffer_state(self.replay_buffer.state_dict(), i)
+
+    def load_buffer_states(self, states: list[dict[str, Any]]) -> None:
+        """The copies' replay buffers (their ``state_dict`` s) into the stack's."""
+        state = stack_buffer_states(states)
+        self.replay_buffer.load_state_dict(state)
 
     def remember(self, batch: TensorDictBase) -> None:
         """Store the batch's transitions, only the entries ``DQNLoss`` reads (a smaller buffer
@@ -195,6 +304,11 @@ class DQNAgent(Agent):
             batch = self.multi_step(batch.clone(False))
         if self.reward_scaling is not None:  # a new entry: the trainer reads the rewards after
             batch = self.reward_scaling(batch.clone(False))
+        if self.copies:  # items of the copies' transitions side by side: (frames, copies)
+            flat = batch.reshape(self.copies, -1).select(*self._stored_keys)
+            flat = flat.apply(lambda x: x.transpose(0, 1), batch_size=flat.shape[::-1])
+            self.replay_buffer.extend(flat)
+            return
         self.replay_buffer.extend(batch.reshape(-1).select(*self._stored_keys))
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
@@ -204,7 +318,7 @@ class DQNAgent(Agent):
         )
         out = {"epsilon": float(self.exploration.eps), "lr": lr}
         if frames < self.cfg.learning_starts:
-            return out
+            return {k: [v] * self.copies for k, v in out.items()} if self.copies else out
         # One draw for all the gradient steps: the buffer samples uniformly with replacement and
         # does not change between them, so k slices of one draw are k independent minibatches.
         steps, size = self.cfg.updates_per_batch, self.cfg.batch_size
@@ -212,19 +326,33 @@ class DQNAgent(Agent):
         extra = self.auxiliary.sample() if self.auxiliary is not None else None
         losses, extra_losses = [], []
         for step in range(steps):
-            loss = self.loss(samples[step * size : (step + 1) * size])["loss"]
-            losses.append(loss.detach())
+            minibatch = samples[step * size : (step + 1) * size]
+            if self.copies:  # (copies, size): each copy's mean, summed (its own gradient)
+                minibatch = minibatch.apply(
+                    lambda x: x.transpose(0, 1), batch_size=[self.copies, size]
+                )
+                per_copy = self.loss(minibatch)["loss"].reshape(self.copies, -1).mean(1)
+                losses.append(per_copy.detach())
+                loss = per_copy.sum()
+            else:
+                loss = self.loss(minibatch)["loss"]
+                losses.append(loss.detach())
             if extra is not None:
                 more = self.auxiliary.loss(extra[step * size : (step + 1) * size], self.loss)
                 extra_losses.append(more.detach())
                 loss = loss + more
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            if self.cfg.max_grad_norm > 0:
+            if self.cfg.max_grad_norm > 0 and self.copies:
+                clip_grad_norm_per_copy([self.network], self.cfg.max_grad_norm)
+            elif self.cfg.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.max_grad_norm)
             self.optimizer.step()
             self.target_updater.step()
             self.gradient_steps += 1
+        if self.copies:
+            per_copy = torch.stack(losses).mean(0).tolist()
+            return {k: [v] * self.copies for k, v in out.items()} | {"loss_td": per_copy}
         out["loss_td"] = float(torch.stack(losses).mean())
         if extra_losses:
             out[self.auxiliary.metric] = float(torch.stack(extra_losses).mean())
@@ -248,3 +376,24 @@ class DQNAgent(Agent):
             self.target_updater.counter = int(state["target_updater_counter"])
         if self.auxiliary is not None:
             self.auxiliary.load_state_dict(state)
+
+
+def _target_pairs(stack: DQNAgent, agents: list[DQNAgent]):
+    """Each tensor of the stack's target network with the copies' own, matched by name."""
+    network = stack.network
+    singles = [
+        dict(a.loss.target_value_network_params.items(include_nested=True, leaves_only=True))
+        for a in agents
+    ]
+    pairs = []
+    for key, value in stack.loss.target_value_network_params.items(True, True):
+        *prefix, slot = key
+        own = (*prefix, *network.name_of(slot).split("."))
+        pairs.append((value, [single[own] for single in singles]))
+    return pairs
+
+
+def _parameter_names(agent: DQNAgent) -> list[str]:
+    """The names in ``agent.network`` of the parameters of its optimiser, in its order."""
+    names = {id(p): n for n, p in agent.network.named_parameters()}
+    return [names[id(p)] for g in agent.optimizer.param_groups for p in g["params"]]

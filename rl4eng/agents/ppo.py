@@ -313,6 +313,11 @@ class PPOAgent(Agent):
         return list(self._networks_)
 
     @classmethod
+    def stacks(cls, cfg: PPOConfig) -> bool:
+        """Every PPO config stacks (its networks are called through ``torch.vmap``)."""
+        return True
+
+    @classmethod
     def stack(cls, agents: list[PPOAgent], env: EngineeringEnv) -> PPOAgent:
         """One agent training ``agents``' copies side by side (:mod:`rl4eng.agents.stack`).
 

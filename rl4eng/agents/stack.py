@@ -27,7 +27,9 @@ from torch import nn
 __all__ = [
     "Stacked",
     "clip_grad_norm_per_copy",
+    "split_buffer_state",
     "split_optimizer_state",
+    "stack_buffer_states",
     "stack_optimizer_states",
 ]
 
@@ -56,10 +58,15 @@ class Stacked(nn.Module):
         self._slot = {
             name: (f"p{i}" if name in parameters else f"b{i}") for i, name in enumerate(self.names)
         }
+        self._names_of = {slot: name for name, slot in self._slot.items()}
         # The architecture without values of its own (kept out of this module's parameters).
         base = copy.deepcopy(modules[0]).to("meta")
         self.__dict__["_base"] = base
         self._call = torch.vmap(self._one, in_dims=(0, 0), randomness="different")
+
+    def name_of(self, slot: str) -> str:
+        """The copies' name of the stack's parameter or buffer ``slot`` (``p0`` -> ``0.weight``)."""
+        return self._names_of[slot]
 
     def stacked(self, name: str) -> torch.Tensor:
         """The stacked tensor of the copies' ``name`` (a key of ``named_parameters``/buffers)."""
@@ -101,6 +108,47 @@ def clip_grad_norm_per_copy(stacks: Sequence[Stacked], max_norm: float) -> torch
     for g in grads:
         g.mul_(factor.view(n, *([1] * (g.dim() - 1))))
     return norms
+
+
+def split_buffer_state(state: dict[str, Any], i: int) -> dict[str, Any]:
+    """Copy ``i``'s replay buffer from a stacked buffer's ``state_dict`` (TorchRL's
+    ``TensorDictReplayBuffer`` over a ``LazyTensorStorage`` whose items are ``(copies,)``): the
+    storage's tensors sliced ``[:, i]`` (and its recorded batch shape with them), the counters
+    kept."""
+    return _with_storage(state, lambda t: t[:, i].clone(), lambda shape: shape[:1] + shape[2:])
+
+
+def stack_buffer_states(states: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Inverse of :func:`split_buffer_state`: the copies' buffers side by side."""
+    first = states[0]
+    for other in states[1:]:
+        if other["_storage"].get("_len") != first["_storage"].get("_len"):
+            raise ValueError("the copies' replay buffers hold different numbers of transitions")
+    tensors = [s["_storage"]["_storage"] for s in states]
+    n = len(states)
+    by_key = {key: torch.stack([t[key] for t in tensors], dim=1) for key in tensors[0]}
+    return _with_storage(first, None, lambda shape: shape[:1] + (n,) + shape[1:], by_key)
+
+
+def _with_storage(state, tensor_fn, shape_fn, replaced=None):
+    """``state`` with its storage's tensors mapped (or ``replaced`` by key) and the batch shapes
+    its tensordict state records (``_metadata``) mapped."""
+    out = copy.copy(state)
+    out["_storage"] = storage = dict(state["_storage"])
+    old = storage["_storage"]
+    if old is None:
+        return out
+    new = type(old)((k, replaced[k] if replaced else tensor_fn(v)) for k, v in old.items())
+    metadata = getattr(old, "_metadata", None)
+    if metadata is not None:
+        new._metadata = {
+            prefix: {**entry, "batch_size": torch.Size(shape_fn(tuple(entry["batch_size"])))}
+            if "batch_size" in entry
+            else entry
+            for prefix, entry in metadata.items()
+        }
+    storage["_storage"] = new
+    return out
 
 
 def split_optimizer_state(state: dict[str, Any], i: int) -> dict[str, Any]:

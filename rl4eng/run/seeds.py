@@ -28,11 +28,6 @@ from rl4eng.run.resume import SEEDS_FILE, continuation, is_seeds_folder, kept_ov
 __all__ = ["run_seeds", "seed_folder"]
 
 
-def can_stack(agent_cls: type) -> bool:
-    """Whether ``agent_cls``'s agents train as one stack (they have a ``stack`` constructor)."""
-    return callable(getattr(agent_cls, "stack", None))
-
-
 def train_stacked(pending):
     """:func:`rl4eng.run.stacked.train_stacked` (imported when a stack trains)."""
     from rl4eng.run.stacked import train_stacked as train
@@ -92,11 +87,11 @@ def run_seeds(
 def _stacked(cfg: DictConfig, pending: list[tuple[int, Path, DictConfig]]) -> bool:
     """Whether the seeds left to train go as one stack: ``stack_seeds`` on, an agent that
     stacks, more than one seed, and all of them fresh or stopped at one checkpoint frame."""
-    from rl4eng.agents import AGENTS
+    from rl4eng.agents import AGENTS, algo_config
 
     if not cfg.get("stack_seeds", True) or len(pending) < 2:
         return False
-    if not can_stack(AGENTS[cfg.algo.name][0]):
+    if not AGENTS[cfg.algo.name][0].stacks(algo_config(cfg)):
         return False
     frames = {
         None if one.resume is None else int(load_checkpoint(one.resume)["train"]["frames"])

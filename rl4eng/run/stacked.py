@@ -246,6 +246,8 @@ class StackedLoop:
             view.state.frames += seed_frames
             view.state.batches += 1
             view.batch_frames = seed_frames
+        if not self.agent.on_policy:
+            self.agent.remember(batch)
         metrics = self.agent.update(batch, views[0].state.frames)
         seeds = [seat.seed for seat in self.seats]
         every = {f"{k} of seed {s}": m[i] for k, m in metrics.items() for i, s in enumerate(seeds)}
@@ -274,7 +276,7 @@ class StackedLoop:
             "plant": view.train_env.get_plant_state(),
             "global_rng": GlobalRNGState().state_dict(),
             "episode_sum": self.episode_sum[index].clone(),
-            "replay_buffer": None,
+            "replay_buffer": None if self.agent.on_policy else self.agent.buffer_state(index),
             "stacked_seeds": [seat.seed for seat in self.seats],
         }
         for hook in view.hooks:
@@ -297,6 +299,8 @@ class StackedLoop:
                 "the checkpoint's collector carrier does not match this env and policy"
             )
         collector._carrier = carrier
+        if not self.agent.on_policy:
+            self.agent.load_buffer_states([s["replay_buffer"] for s in saved])
         for i, (view, s) in enumerate(zip(self.views, saved, strict=True)):
             view.train_env.set_plant_state(s["plant"])
             self.episode_sum[i].copy_(s["episode_sum"])
