@@ -198,6 +198,21 @@ def test_a_dqn_stack_update_is_each_seeds_own_update_and_its_buffers_split():
             torch.testing.assert_close(t, u, rtol=1e-4, atol=1e-5)
 
 
+def test_a_qlearning_stack_update_is_each_seeds_own_update_exactly():
+    from rl4eng.agents.qlearning import QLearningAgent
+
+    args = [*(a for a in TANK if a != "algo=ppo"), "algo=qlearning", "env.action_mode=discrete"]
+    agents, envs = _tank_agents([0, 1], args)
+    batches = _batches(agents, envs)
+    stack = QLearningAgent.stack(agents, envs[0])
+    metrics = stack.update(torch.stack(batches).clone(), 1024)
+    for i, (agent, batch) in enumerate(zip(agents, batches, strict=True)):
+        alone = agent.update(batch.clone(), 1024)
+        assert torch.equal(stack.table.values[i], agent.table.values)
+        assert alone["td_error"] == pytest.approx(metrics["td_error"][i], rel=1e-6)
+    assert not torch.equal(agents[0].table.values, agents[1].table.values)
+
+
 #: a tank PPO run of seconds (4 batches of 1024 frames).
 TANK = [
     "env=tank",

@@ -67,6 +67,8 @@ import numpy as np
 from rl4eng import chapter
 from rl4eng.bench import docs
 from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
+from rl4eng.bench.seeds import SEEDS_TARGET, measure_seeds
+from rl4eng.bench.seeds import format_rows as format_seed_rows
 from rl4eng.io import atomic_write, open_no_follow
 from rl4eng.outpaths import output_file_problem
 from rl4eng.plants import get_plant
@@ -442,6 +444,9 @@ TARGETS = {
     "wall": SpeedTarget("whole command at its target quality", 20.0, "s", False),
     "fps": SpeedTarget("training frames/s collected", 200_000.0, "frames/s"),
     "rss": SpeedTarget("peak resident set size", 1536.0, "MB", False),
+    "seeds": SpeedTarget(
+        "N seeds in one process / one seed, whole commands", SEEDS_TARGET, "x", False
+    ),
 }
 #: the pairs the training throughput target applies to.
 FPS_PAIRS = {("battery", "dqn"), ("battery", "ppo"), ("tank", "dqn"), ("tank", "ppo")}
@@ -519,6 +524,15 @@ def check_targets(report: dict[str, Any]) -> list[dict[str, Any]]:
         add(subject, "rss", row.get("peak_rss_mb"), "", "FAIL" if failed else "")
         if (row["env"], row["algo"]) in FPS_PAIRS:
             add(subject, "fps", row.get("train_fps"), "", "FAIL" if failed else "")
+    for row in report.get("seeds", []):
+        failed = row.get("status") != "ok"
+        note = (
+            "run failed"
+            if failed
+            else (f"{row['seeds']} seeds {'together' if row['together'] else 'one after another'}")
+        )
+        subject = f"{row['env']} {row['algo']}"
+        add(subject, "seeds", row.get("ratio"), note, "FAIL" if failed else "")
     return checks
 
 
@@ -620,6 +634,7 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append("")
         if skipped:  # one line, not a row each
             lines += [f"Not run (choose with --pairs): {', '.join(skipped)}.", ""]
+    lines += format_seed_rows(report.get("seeds", []))
     if report.get("targets"):
         lines += ["## Targets", "", "| subject | target | measured | result | note |"]
         lines.append("|---|---|---|---|---|")
@@ -690,6 +705,22 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-env", action="store_true", help="skip the env throughput rows")
     parser.add_argument(
         "--timeout", type=float, default=1800.0, help="seconds before a training run is killed"
+    )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also time N seeds in one process (seeds=[0..N-1]) against one seed, for each pair "
+        "of --pairs (default 0: not measured)",
+    )
+    parser.add_argument(
+        "--seeds-pairs",
+        type=_parse_pairs,
+        help="the pairs of the seeds rows: 'all', or env:algo,... (default: those of --pairs)",
+    )
+    parser.add_argument(
+        "--seeds-repeats", type=int, default=1, help="interleaved repeats of the seeds rows"
     )
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every training run")
     docs.add_arguments(parser, "speed", PAGE, source="SPEED_JSON")
@@ -808,6 +839,19 @@ def _measure_training(
             print(f"  {row['status']}: {row.get('error')}", flush=True)
 
 
+def _measure_seeds(args, settings: _Settings, report: dict[str, Any], root: Path) -> None:
+    """The seeds rows (``--seeds N``) for the chosen pairs."""
+    if args.seeds > 0:
+        report["seeds"] = measure_seeds(
+            settings.pairs if args.seeds_pairs is None else args.seeds_pairs,
+            root / "seeds",
+            seeds=args.seeds,
+            repeats=args.seeds_repeats,
+            overrides=settings.overrides,
+            timeout=args.timeout,
+        )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m rl4eng.bench speed``; returns the exit status.
 
@@ -818,6 +862,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats={args.repeats} is invalid: it must be >= 1")
+    if args.seeds < 0 or args.seeds_repeats < 1:
+        parser.error("--seeds must be >= 0 and --seeds-repeats >= 1")
     if args.out is not None and (problem := output_file_problem(args.out)) is not None:
         # Checked before the minutes of measuring, which a failed write at the end would lose.
         print(f"rl4eng: error: {problem}", file=sys.stderr)
@@ -858,9 +904,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         _measure_envs(settings, report)
     if args.keep is not None:
         _measure_training(settings, report, args.keep, args.timeout)
+        _measure_seeds(args, settings, report, args.keep)
     else:
         with tempfile.TemporaryDirectory(prefix="rl4eng_speed_") as tmp:
             _measure_training(settings, report, Path(tmp), args.timeout)
+            _measure_seeds(args, settings, report, Path(tmp))
     report["meta"]["load_end"] = _load()
     report["targets"] = check_targets(report)
     table = format_table(report)
@@ -878,7 +926,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
     else:
         print("docs: not written (--docs DIR writes them)")
-    if any(r.get("status") == "failed" for r in report["training"]):
+    if any(r.get("status") == "failed" for r in [*report["training"], *report.get("seeds", [])]):
         return 2
     if not quick and any(t["result"] == "FAIL" for t in report["targets"]):
         return 1
