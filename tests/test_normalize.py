@@ -7,7 +7,7 @@ import torch
 from torchrl.data import Bounded, Composite
 
 from rl4eng.agents import make_agent
-from rl4eng.agents.normalize import calibrate
+from rl4eng.agents.normalize import calibrate, episodes_end_terminal
 from rl4eng.agents.ppo import PPOConfig
 from rl4eng.plants import BatteryEnv, TankLevelEnv, TankVaryingEnv
 
@@ -100,6 +100,24 @@ def test_the_batch_shape_is_derived_from_the_episode_where_left_to_the_plant():
         steps_per_batch=3,
         minibatch_size=4,
         eval_interval=7,
+        gamma=0.99,
         action_distribution="normal",
     )
     assert given.resolved(BatteryEnv(batch_size=1)) == given
+
+
+def test_the_discount_is_one_where_every_episode_ends_terminal_within_its_horizon():
+    # The battery's day ends terminal (its daily cost is the objective); the tank's episode is
+    # cut at max_steps (truncated: the tank would go on).
+    assert episodes_end_terminal(BatteryEnv(batch_size=1))
+    assert not episodes_end_terminal(TankLevelEnv(batch_size=1))
+    assert not episodes_end_terminal(BatteryEnv(batch_size=1), within=23)
+    assert PPOConfig().resolved(BatteryEnv(batch_size=1)).gamma == 1.0
+    assert PPOConfig().resolved(TankLevelEnv(batch_size=1)).gamma == 0.99
+    # Terminal, but longer than 0.99's horizon of 100 steps: discounted.
+    assert PPOConfig().resolved(BatteryEnv(batch_size=1, hours=100)).gamma == 1.0
+    assert PPOConfig().resolved(BatteryEnv(batch_size=1, hours=101)).gamma == 0.99
+    rng = torch.get_rng_state()
+    episodes_end_terminal(BatteryEnv(batch_size=1))
+    assert torch.equal(torch.get_rng_state(), rng)  # its own random actions
+    assert PPOConfig(gamma=0.9).resolved(BatteryEnv(batch_size=1)).gamma == 0.9

@@ -45,6 +45,7 @@ __all__ = [
     "InActionUnits",
     "NormalisedObservation",
     "calibrate",
+    "episodes_end_terminal",
     "plant_scales",
     "reward_scaling",
 ]
@@ -127,6 +128,41 @@ def calibrate(
     rms = float(torch.cat(returns).pow(2).mean().sqrt())
     reward_scale = 1.0 / rms if rms > 1e-12 else 1.0
     return Calibration(loc.to(env.device), scale.to(env.device), reward_scale, source)
+
+
+@torch.no_grad()
+def episodes_end_terminal(
+    env: EngineeringEnv, *, within: int | None = None, plants: int = 64, seed: int = 0
+) -> bool:
+    """True when every episode of ``env`` ends in a terminal state within ``within`` steps.
+
+    One episode of ``plants`` copies of the plant under uniformly random actions (a copy with
+    its own seed, as :func:`calibrate`'s): each must end ``terminated`` within ``within`` steps
+    (``None``: ``env.max_steps``). Such a plant's objective is the sum of the rewards up to its
+    end (a daily cost); an episode cut at ``max_steps`` (``truncated``: the plant would go on),
+    or one still running after ``within`` steps, is not one.
+
+    Args:
+        env: the training env (any batch size).
+        within: the most steps an episode may last (``None``: ``env.max_steps``).
+        plants: plants of the episode.
+        seed: seed of the copy and of the random policy.
+    """
+    steps = env.max_steps if within is None else min(int(within), env.max_steps)
+    copy = env.with_batch(plants, seed=seed)
+    policy = RandomPolicy(copy, seed=seed)
+    td = copy.reset()
+    running = torch.ones(copy.batch_size, dtype=torch.bool, device=copy.device)
+    for _ in range(steps):
+        td = copy.step(policy(td))
+        done = td["next", "done"].reshape(copy.batch_size)
+        if (done & running & ~td["next", "terminated"].reshape(copy.batch_size)).any():
+            return False
+        running = running & ~done
+        if not running.any():
+            return True
+        td = step_mdp(td)
+    return False
 
 
 class NormalisedObservation(nn.Module):

@@ -11,7 +11,10 @@ observation. Both networks are the model ``algo.model`` names (:mod:`rl4eng.mode
 observation; the varying tank's ``feedforward`` actor lives with that plant). Each collected batch
 is turned into advantages by ``GAE`` once, then the clipped surrogate is optimised for ``epochs``
 passes of shuffled minibatches. Evaluation uses the distribution's deterministic action (the
-mode).
+mode). Unless ``gamma`` is given, GAE discounts by 0.99, or not at all on a plant whose every
+episode ends in a terminal state within 100 steps, the discount's horizon (the battery's day):
+there the objective is the undiscounted sum to the end, and a discount would reward acting early
+for its own sake (:func:`~rl4eng.agents.normalize.episodes_end_terminal`).
 """
 
 from __future__ import annotations
@@ -28,12 +31,21 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from rl4eng.agents.base import Agent, AlgoConfig, make_adam, set_learning_rate, setting
-from rl4eng.agents.normalize import InActionUnits, NormalisedObservation, plant_scales
+from rl4eng.agents.normalize import (
+    InActionUnits,
+    NormalisedObservation,
+    episodes_end_terminal,
+    plant_scales,
+)
 from rl4eng.errors import ConfigError
 from rl4eng.models import ActorCriticModel, get_model
 from rl4eng.plants.env import EngineeringEnv
 
-__all__ = ["PPOAgent", "PPOConfig"]
+__all__ = ["DISCOUNT", "PPOAgent", "PPOConfig"]
+
+#: the discount where the plant's episodes do not all end terminal within ``1 / (1 - DISCOUNT)``
+#: steps (:meth:`PPOConfig.resolved`).
+DISCOUNT = 0.99
 
 
 @dataclasses.dataclass
@@ -50,6 +62,10 @@ class PPOConfig(AlgoConfig):
     steps_per_batch: int | None = setting(None, range="> 0")
     #: frames between two periodic evaluations (``None``: an eighth of ``total_frames``).
     eval_interval: int | None = setting(None, range=">= 0")
+    #: discount factor in [0, 1] (``None``: 1 where every episode of the plant ends in a
+    #: terminal state within 100 steps, whose objective is the undiscounted sum up to it; else
+    #: 0.99).
+    gamma: float | None = setting(None, range="in [0, 1]")
     #: hidden layer sizes of the actor and of the critic.
     hidden: list[int] = setting(default_factory=lambda: [64, 64], range="each > 0")
     #: Adam learning rate at the start (annealed linearly to ``lr_end``).
@@ -98,8 +114,17 @@ class PPOConfig(AlgoConfig):
         self.network_model()  # an unknown model or setting is refused with the config
 
     def resolved(self, env: EngineeringEnv) -> PPOConfig:
-        """The batch shape, evaluation interval, minibatch and distribution where left ``None``."""
+        """The batch shape, evaluation interval, discount, minibatch and distribution if ``None``."""
         cfg = super().resolved(env)
+        if cfg.gamma is None:
+            # The discount bounds the horizon the critic predicts to about 1 / (1 - gamma)
+            # steps. A plant whose every episode ends terminal within it needs no bound, and a
+            # discount there trades the objective for earlier rewards: on the battery it made
+            # discharging at 6 h (where 0.99 ** h * price first peaks) a plateau a seed never
+            # left. A longer episode keeps it (the market battery's week learnt worse at 1).
+            horizon = round(1 / (1 - DISCOUNT))
+            terminal = episodes_end_terminal(env, within=horizon)
+            cfg = dataclasses.replace(cfg, gamma=1.0 if terminal else DISCOUNT)
         if cfg.minibatch_size is None:
             cfg = dataclasses.replace(cfg, minibatch_size=max(64, cfg.frames_per_batch // 8))
         if cfg.action_distribution is None:
