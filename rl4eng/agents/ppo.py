@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.envs.transforms import RewardScaling
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -175,8 +176,10 @@ class PPOAgent(Agent):
         device,
         networks: tuple[nn.Module, nn.Module] | None = None,
         copies: int = 0,
+        scaling: RewardScaling | None = None,
     ) -> None:
-        """``networks`` and ``copies``: see :meth:`stack` (by default the agent builds its own)."""
+        """``networks``, ``copies`` and ``scaling`` (the copies' reward scaling): see
+        :meth:`stack` (by default the agent builds and calibrates its own)."""
         super().__init__(env, cfg, device=device)
         cfg = self.cfg
         spec = env.action_spec_unbatched.to(self.device)
@@ -185,7 +188,7 @@ class PPOAgent(Agent):
         if networks is None:
             networks = self._build_networks(env)
         else:
-            self.reward_scaling = None
+            self.reward_scaling = scaling
         # The actor's network (observation -> the distribution's parameters) and the critic's:
         # held in a tuple, not as submodules of their own (the policy and critic register them,
         # and a checkpoint's keys stay those of the policy and critic).
@@ -219,6 +222,8 @@ class PPOAgent(Agent):
         self.advantage = GAE(
             gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=self.critic, average_gae=False
         )
+        if self.reward_scaling is not None:
+            self.advantage.set_keys(reward="scaled_reward")
         self.loss = ClipPPOLoss(
             self.eval_policy,
             self.critic,
@@ -357,8 +362,14 @@ class PPOAgent(Agent):
         if len(scales) > 1:
             raise ValueError(f"the copies' reward scales differ ({sorted(map(str, scales))})")
         networks = (Stacked([a.actor_net for a in agents]), Stacked([a.critic_net for a in agents]))
-        stacked = cls(env, first.cfg, device=first.device, networks=networks, copies=len(agents))
-        stacked.reward_scaling = first.reward_scaling
+        stacked = cls(
+            env,
+            first.cfg,
+            device=first.device,
+            networks=networks,
+            copies=len(agents),
+            scaling=first.reward_scaling,
+        )
         order = stacked._optimizer_order(first)
         stacked.optimizer = make_adam(order, first.cfg.lr)
         states = [a.optimizer.state_dict() for a in agents]
