@@ -322,11 +322,14 @@ class PPOAgent(Agent):
     def _stack_losses(self, minibatch: TensorDictBase) -> dict[str, torch.Tensor]:
         """A stack's losses on its ``(copies, size)`` minibatch: each term's mean per copy."""
         losses = self.loss(minibatch)
-        return {
+        out = {
             key: value.reshape(self.copies, -1).mean(1)
             for key, value in losses.items()
-            if key in ("loss_objective", "loss_critic", "loss_entropy", "entropy")
+            if key in ("loss_objective", "loss_critic", "loss_entropy")
         }
+        if "loss_entropy" in out:  # the logged entropy is one mean: each copy's from its loss
+            out["entropy"] = -out["loss_entropy"].detach() / self.cfg.entropy_coeff
+        return out
 
     @property
     def actor_net(self) -> nn.Module:
