@@ -109,7 +109,15 @@ def _tank_agents(seeds, args=None):
     register_configs()
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(
-            "config", overrides=args or [*TANK, "algo.max_grad_norm=0.5", "algo.entropy_coeff=0.01"]
+            "config",
+            # the entropy of a Gaussian is analytic (a squashed one's is sampled)
+            overrides=args
+            or [
+                *TANK,
+                "algo.max_grad_norm=0.5",
+                "algo.entropy_coeff=0.01",
+                "algo.action_distribution=normal",
+            ],
         )
     env_cfg = checked_env_config(cfg)
     agents, envs = [], []
