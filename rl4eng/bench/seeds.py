@@ -32,15 +32,21 @@ __all__ = ["SEEDS_TARGET", "format_rows", "measure_seeds"]
 SEEDS_TARGET = 2.0
 
 
-def _command(env: str, algo: str, folder: Path, seeds: int | None, overrides: Sequence[str]):
-    chosen = "seed=0" if seeds is None else f"seeds=[{','.join(map(str, range(seeds)))}]"
+def _command(
+    env: str, algo: str, folder: Path, seeds: int | None, overrides: Sequence[str], *, apart=False
+) -> list[str]:
+    """The ``train`` command of one seed (``seeds=None``) or of ``seeds`` seeds (``apart``: one
+    after another, ``stack_seeds=false``)."""
+    chosen = ["seed=0"] if seeds is None else [f"seeds=[{','.join(map(str, range(seeds)))}]"]
+    if apart:
+        chosen.append("stack_seeds=false")
     return [
         sys.executable,
         "-m",
         "rl4eng.train",
         f"env={env}",
         f"algo={algo}",
-        chosen,
+        *chosen,
         "progress=false",
         f"hydra.run.dir={folder.resolve()}",
         *overrides,
@@ -75,19 +81,22 @@ def measure_seeds(
     repeats: int = 1,
     overrides: Sequence[str] = (),
     timeout: float = 1800.0,
+    apart: bool = False,
 ) -> list[dict[str, Any]]:
-    """One row per pair: the two commands' median wall times, their ratio, the scores."""
+    """One row per pair: the commands' median wall times, their ratio, the scores (``apart``:
+    also the seeds one after another, ``stack_seeds=false``, to show what training them
+    together saves)."""
     rows = []
     for env, algo in pairs:
         row: dict[str, Any] = {"env": env, "algo": algo, "seeds": seeds}
-        walls: dict[str, list[float]] = {"one": [], "many": []}
+        walls: dict[str, list[float]] = {"one": [], "many": [], "apart": []}
+        kinds = [("one", None), ("many", seeds)] + ([("apart", seeds)] if apart else [])
         print(f"seeds: {env} {algo}, 1 seed vs {seeds} seeds ...", flush=True)
         for repeat in range(repeats):
-            for kind, count in (("one", None), ("many", seeds)):
+            for kind, count in kinds:
                 folder = root / f"{env}_{algo}_{kind}_{repeat}"
-                rc, wall, text = _timed(
-                    _command(env, algo, folder, count, overrides), folder, timeout
-                )
+                cmd = _command(env, algo, folder, count, overrides, apart=kind == "apart")
+                rc, wall, text = _timed(cmd, folder, timeout)
                 if rc != 0:
                     tail = " | ".join(text.strip().splitlines()[-3:])
                     rows.append({**row, "status": "failed", "error": tail or f"exit {rc}"})
@@ -95,7 +104,7 @@ def measure_seeds(
                 walls[kind].append(wall)
                 if kind == "one":
                     row["one_seed_score"] = _score(folder)
-                else:
+                elif kind == "many":
                     scores = [_score(folder / f"seed{s}") for s in range(seeds)]
                     row["seed_scores"] = scores
                     row["together"] = "trained together" in text
@@ -109,6 +118,7 @@ def measure_seeds(
                 one_seed_s=one,
                 seeds_s=many,
                 ratio=many / one,
+                apart_s=statistics.median(walls["apart"]) if walls["apart"] else None,
                 repeats=repeats,
                 result="PASS" if many / one <= SEEDS_TARGET else "FAIL",
             )
@@ -135,9 +145,9 @@ def format_rows(rows: Sequence[dict[str, Any]]) -> list[str]:
         "Together: the seeds' networks stacked, one update for all; else one after another in "
         "the process (imports, baselines and optimum paid once).",
         "",
-        f"| pair | 1 seed (s) | {n} seeds (s) | ratio | seeds trained | score, 1 seed | "
-        f"score, mean of {n} | result |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| pair | 1 seed (s) | {n} seeds (s) | ratio | seeds trained | one after another (s) | "
+        f"score, 1 seed | score, mean of {n} | result |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         pair = f"{row['env']} {row['algo']}"
@@ -151,6 +161,7 @@ def format_rows(rows: Sequence[dict[str, Any]]) -> list[str]:
         lines.append(
             f"| {pair} | {row['one_seed_s']:.1f} | {row['seeds_s']:.1f} | {row['ratio']:.2f}x | "
             f"{'together' if row['together'] else 'one after another'} | "
+            f"{'–' if row.get('apart_s') is None else format(row['apart_s'], '.1f')} | "
             f"{fmt(row['one_seed_score'])} | {fmt(row['mean_score'])} | **{row['result']}** |"
         )
     lines.append("")
