@@ -8,6 +8,9 @@
 ``resume.py``       what a resumed run or sweep continues with
 ``folder.py``       what a run leaves in its folder, and its lock
 ``logs.py``         the run's log file and its metrics loggers (CSV, TensorBoard, W&B)
+``seeds.py``        ``seeds=[...]``: one run per seed in one process
+``stacked.py``      the seeds trained together: one stacked agent, one loop, each seed's hooks
+``shared.py``       the baselines, optimum and their evaluations, once per plant in a process
 ==================  ========================================================================
 """
 

@@ -1,12 +1,17 @@
-"""``seeds=[0,1,2,3,4]``: several seeds trained one after another in one process.
+"""``seeds=[0,1,2,3,4]``: several seeds in one process, each a run of its own.
 
 Each seed is a whole run of its own, in ``RUN/seed<s>/`` (the run folder, ``results.json``,
 ``checkpoint.pt``, logs and figures in today's format, so ``report``, ``bench`` and ``evaluate
-checkpoint=RUN/seed<s>`` read it as any run), with the results it would have in a process of its
-own. The process pays its imports once, and the plant's baselines, optimum and their evaluations
-once (:mod:`rl4eng.run.shared`). ``RUN/seeds.json`` names the seeds and the command's overrides:
-``python -m rl4eng.train resume=RUN`` continues an interrupted one (finished seeds are kept, a
-stopped one resumes from its checkpoint, the rest start).
+checkpoint=RUN/seed<s>`` read it as any run). The process pays its imports once, and the plant's
+baselines, optimum and their evaluations once (:mod:`rl4eng.run.shared`). The seeds train
+
+* together, as one stack (:mod:`rl4eng.run.stacked`), where the agent stacks
+  (:meth:`rl4eng.agents.Agent.stacks`: PPO, DQN, tabular Q-learning) and ``stack_seeds`` is on;
+* else one after another, each to the results it would have in a process of its own.
+
+``RUN/seeds.json`` names the seeds and the command's overrides: ``python -m rl4eng.train
+resume=RUN`` continues an interrupted one (finished seeds are kept; the others resume from their
+checkpoints, together when they stopped at one frame, or start).
 """
 
 from __future__ import annotations
