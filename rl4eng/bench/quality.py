@@ -250,6 +250,13 @@ def _parser() -> argparse.ArgumentParser:
         help="parallel runs with the joblib launcher (default: every core of this machine)",
     )
     parser.add_argument(
+        "--compare-with",
+        type=Path,
+        metavar="OTHER_OUT_DIR",
+        help="beside each agent's mean score and CI, those of another finished bench (e.g. one "
+        "run with --separate-processes): written to OUT/compare.md",
+    )
+    parser.add_argument(
         "--separate-processes",
         action="store_true",
         help="one process per seed (default: the seeds of a pair in one process, seeds=[...])",
@@ -302,6 +309,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:  # the pages are checked before any work, not after an hour of training
         if docs_dir is not None:
             docs.check_pages(_docs_pages(docs_dir))
+        if args.from_dir is not None and args.compare_with is not None:
+            _compare(_loaded(args.from_dir), args.from_dir, args.compare_with)
+            if docs_dir is None:
+                return 0
         if args.from_dir is not None:
             return _render_from(args.from_dir, docs_dir)
     except (docs.DocsError, ReportError) as exc:
@@ -388,6 +399,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         tables.append(table if not tables else "\n".join(table.splitlines()[2:]) + "\n")
         all_pass &= passed
     report_s = time.perf_counter() - start
+    if args.compare_with is not None:
+        _compare(reports, out_dir, args.compare_with)
     targets = "".join(tables)
     atomic_write(
         out_dir / "targets.md",
@@ -429,6 +442,72 @@ def main(argv: Sequence[str] | None = None) -> int:
     if rc != 0:
         return 2 if not finished else 1
     return 0 if all_pass or args.tiny else 1
+
+
+def side_by_side(
+    ours: Sequence[tuple[Path, Report]], theirs: Sequence[tuple[Path, Report]], names=("A", "B")
+) -> str:
+    """Each agent's mean score and 95% CI across seeds in two benches, group by group: a
+    markdown table with whether the two intervals overlap."""
+
+    def rows(reports):
+        out = {}
+        for _, report in reports:
+            for group in report.groups:
+                for row in group.rows:
+                    if row.kind == "agent" and row.score is not None:
+                        out[(group.label, row.policy)] = row
+        return out
+
+    a, b = rows(ours), rows(theirs)
+    lines = [
+        f"| group | agent | seeds {names[0]} | score {names[0]} [95% CI] | seeds {names[1]} "
+        f"| score {names[1]} [95% CI] | difference | CIs overlap |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    overlap = 0
+    for key, row in a.items():
+        other = b.get(key)
+        if other is None:
+            continue
+
+        def cell(r):
+            lo, hi = r.score_ci if r.score_ci else (r.score, r.score)
+            return f"{r.score:.3f} [{lo:.3f}, {hi:.3f}]"
+
+        lo_a, hi_a = row.score_ci or (row.score, row.score)
+        lo_b, hi_b = other.score_ci or (other.score, other.score)
+        meets = lo_a <= hi_b and lo_b <= hi_a
+        overlap += meets
+        lines.append(
+            f"| {key[0]} | `{key[1]}` | {row.seeds} | {cell(row)} | {other.seeds} | {cell(other)} "
+            f"| {row.score - other.score:+.3f} | {'yes' if meets else '**no**'} |"
+        )
+    compared = len(lines) - 2
+    lines.append("")
+    lines.append(f"{overlap} of {compared} agents' intervals overlap.")
+    return "\n".join(lines) + "\n"
+
+
+def _loaded(out_dir: Path) -> list[tuple[Path, Report]]:
+    """The reports of a finished bench's sweeps (a sweep with no finished run left out)."""
+    reports = []
+    for folder, _ in _sweeps(out_dir):
+        try:
+            reports.append((folder, _load(folder, out_dir)))
+        except (ReportError, FileNotFoundError):
+            continue
+    return reports
+
+
+def _compare(reports, out_dir: Path, other_dir: Path) -> None:
+    """``--compare-with``: OUT/compare.md, this bench's agents beside another's."""
+    theirs = _loaded(other_dir)
+    text = f"# This bench ({out_dir}) beside {other_dir}\n\n" + side_by_side(
+        reports, theirs, names=("here", "there")
+    )
+    atomic_write(out_dir / "compare.md", text)
+    print(f"\n{text}")
 
 
 def _render_from(out_dir: Path, docs_dir: Path | None) -> int:
