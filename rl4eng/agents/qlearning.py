@@ -70,7 +70,8 @@ class QTable(nn.Module):
 
 class StackedQTable(nn.Module):
     """The tables of ``n`` independent copies, ``(n, states, actions)``: copy ``i`` reads its
-    table at the states ``[i]`` of an input of leading size ``n``."""
+    table at the states ``[i]`` of an input of leading size ``n`` (or at the ``i``-th ``k`` of a
+    flat one of leading size ``n * k``, one env's plants copy-major)."""
 
     def __init__(self, values: torch.Tensor) -> None:
         super().__init__()
@@ -78,8 +79,12 @@ class StackedQTable(nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         n = self.values.shape[0]
+        flat = state.shape[0] != n
+        if flat:
+            state = state.unflatten(0, (n, -1))
         copy = torch.arange(n, device=state.device).view(n, *([1] * (state.dim() - 1)))
-        return self.values[copy, state]
+        values = self.values[copy, state]
+        return values.flatten(0, 1) if flat else values
 
 
 class QLearningAgent(Agent):

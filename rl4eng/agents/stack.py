@@ -10,7 +10,8 @@ update each slice as they would the copy alone. What is not elementwise is done 
 :func:`stack_optimizer_states` move an optimiser's state between the stack and the copies (a
 checkpoint per seed, read back by one run or by a stack).
 
-Used by ``seeds=[...]`` (:mod:`rl4eng.run.stacked`): at the sizes of these agents the cost of a
+An input may also be flat, ``(n * k, ...)`` with copy ``i``'s rows the ``i``-th ``k`` (one env
+of ``n * k`` plants). Used by ``seeds=[...]`` (:mod:`rl4eng.run.stacked`): at the sizes of these agents the cost of a
 step is per call, not per FLOP, so ``n`` seeds in one call cost little more than one.
 """
 
@@ -81,8 +82,17 @@ class Stacked(nn.Module):
             return self._base(x)
 
     def forward(self, x: torch.Tensor):
-        """Copy ``i`` on ``x[i]`` for each ``i``; outputs keep the leading dimension n."""
-        return self._call(self._values(), x)
+        """Copy ``i`` on ``x[i]`` for each ``i``; outputs keep the leading dimension n.
+
+        An input whose leading size is ``k * n`` (the plants of one env, copy-major: copy ``i``'s
+        are the ``i``-th ``k``) is read as ``(n, k, ...)``, and the outputs are flat again.
+        """
+        if x.shape[0] == self.n:
+            return self._call(self._values(), x)
+        out = self._call(self._values(), x.unflatten(0, (self.n, -1)))
+        if isinstance(out, tuple):
+            return tuple(o.flatten(0, 1) for o in out)
+        return out.flatten(0, 1)
 
     @torch.no_grad()
     def copy_into(self, modules: Sequence[nn.Module]) -> None:

@@ -2,13 +2,14 @@
 
 The seeds' agents are built as each would be in a process of its own (under its own seed), then
 trained as one :meth:`stack <rl4eng.agents.ppo.PPOAgent.stack>`: their networks' parameters
-stacked (:class:`rl4eng.agents.stack.Stacked`), one collector over TorchRL's ``SerialEnv`` of
-their training plants (batch ``(seeds, plants)``: each seed's plants keep their own generator),
-and one optimiser step per minibatch for all of them. What is each seed's stays each seed's:
-its weights, Adam moments, gradient clipping, advantage normalisation, minibatch frames, plant
-draws, learning curve, logs, checkpoints and run folder. What is drawn once for all is the
-exploration noise of the collector's one policy call (from the process's generator): a seed's
-result depends on the seeds beside it, and the same command gives the same results.
+stacked (:class:`rl4eng.agents.stack.Stacked`), one collector over one batched env of
+``seeds x plants`` training plants (seed ``i``'s are the ``i``-th ``plants`` of the batch), and
+one optimiser step per minibatch for all of them. What is each seed's stays each seed's: its
+weights, Adam moments, gradient clipping, advantage normalisation, minibatch frames, replay
+buffer, learning curve, logs, checkpoints and run folder. What is drawn once for all, from
+streams of the stack's own (seeded from its seeds), are the plants' random draws (starts,
+noise) and the exploration noise of the collector's one policy call: a seed's result depends on
+the seeds beside it, and the same command gives the same results.
 
 Each seed's :class:`~rl4eng.run.Run` owns its folder as a run of its own, and its hooks (the
 periodic evaluation, metrics log, checkpoints) see a view of the loop for their seed
@@ -31,11 +32,10 @@ from omegaconf import DictConfig
 from tensordict import TensorDict
 from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from torchrl.collectors import Collector
-from torchrl.envs import SerialEnv
 
 from rl4eng.agents import build_agent
 from rl4eng.evaluate.harness import agent_result_name
-from rl4eng.plants import evaluation_envs
+from rl4eng.plants import build_env, evaluation_envs
 from rl4eng.run import shared
 from rl4eng.run.loop import (
     Hook,
@@ -47,6 +47,7 @@ from rl4eng.run.loop import (
     _GradientGuard,
 )
 from rl4eng.run.run import Run
+from rl4eng.seeding import derive_seed
 
 __all__ = ["SeedView", "StackedLoop", "train_stacked"]
 
@@ -83,7 +84,7 @@ def train_stacked(pending: Sequence[tuple[int, Path, DictConfig]]) -> dict[int, 
         ]
         agents = [seat.agent for seat in seats]
         agent = type(agents[0]).stack(agents, seats[0].train_env)
-        loop = StackedLoop(agent, seats, stop=stop)
+        loop = StackedLoop(agent, seats, stop=stop, plants=_stack_env(seats))
         total = agents[0].cfg.total_frames
         loop_running[0] = True
         with seats[0].job.training(total), _in_loop([s.job for s in seats]):
@@ -113,6 +114,19 @@ def _open_seat(stack: contextlib.ExitStack, seed, folder, cfg, stop, *, first: b
     if not first:  # one progress bar for the stack: the first seed's
         hooks = [h for h in hooks if not isinstance(h, ProgressBar)]
     return _Seat(int(seed), job, agent, train_env, eval_env, final_env, state, hooks, references)
+
+
+def _stack_env(seats: Sequence[_Seat]):
+    """The stack's training plants: one env of ``seeds x plants``, seeded from the seeds."""
+    first = seats[0]
+    cfg, plants = first.job.cfg, first.train_env.batch_size.numel()
+    seeds = "-".join(str(seat.seed) for seat in seats)
+    return build_env(
+        first.job.env_cfg,
+        batch_size=len(seats) * plants,
+        seed=derive_seed(first.seed, f"train stack {seeds}"),
+        device=cfg.device,
+    )
 
 
 def _finish(seat: _Seat) -> dict[str, Any]:
@@ -166,17 +180,22 @@ class StackedLoop:
     """The training loop of a stack (:meth:`rl4eng.run.loop.Loop.run`, for several seeds).
 
     Args:
-        agent: the stacked agent (its batches are ``(seeds, plants, steps)``).
+        agent: the stacked agent (its batches are ``(seeds x plants, steps)``, seed-major).
         seats: each seed's run, single agent (written back from the stack before the seed's
-            hooks), training plants, progress and hooks.
+            hooks), progress and hooks.
         stop: the signal handler whose ``requested`` stops the stack at a batch's end.
+        plants: the stack's training env, ``seeds x plants`` plants.
     """
 
-    def __init__(self, agent, seats: Sequence[_Seat], *, stop) -> None:
-        self.agent, self.seats, self.stop = agent, list(seats), stop
+    def __init__(self, agent, seats: Sequence[_Seat], *, stop, plants) -> None:
+        self.agent, self.seats, self.stop, self.plants = agent, list(seats), stop, plants
         self.views = [SeedView(self, i, seat) for i, seat in enumerate(self.seats)]
-        first = self.seats[0].train_env
-        self.episode_sum = torch.zeros((len(self.seats), *first.batch_size), device=agent.device)
+        self.per_seed = plants.batch_size.numel() // len(self.seats)
+        self.episode_sum = torch.zeros(plants.batch_size, device=agent.device)
+
+    def _rows(self, index: int) -> slice:
+        """Seed ``index``'s plants in the stack's batch."""
+        return slice(index * self.per_seed, (index + 1) * self.per_seed)
         self.collector: Collector | None = None
         self._stopping: bool | None = None
 
@@ -188,12 +207,10 @@ class StackedLoop:
     def run(self) -> None:
         views, agent = self.views, self.agent
         seeds_frames = agent.cfg.frames_per_batch  # per seed
-        envs = [seat.train_env for seat in self.seats]
-        threads = torch.get_num_threads()  # closing a SerialEnv sets the process's threads
         self.collector = Collector(
-            SerialEnv(len(envs), [_returning(env) for env in envs]),
+            self.plants,
             agent.collection_policy,
-            frames_per_batch=seeds_frames * len(envs),
+            frames_per_batch=seeds_frames * len(views),
             total_frames=-1,
             device=agent.device,
             auto_register_policy_transforms=False,
@@ -237,7 +254,6 @@ class StackedLoop:
                 for hook in view.hooks:
                     hook.close()
             self.collector.shutdown()
-            torch.set_num_threads(threads)
 
     def _learn(self, batch, seed_frames: int) -> list[dict[str, float]]:
         """One update of the stack; each seed's ``train/`` log."""
@@ -254,7 +270,8 @@ class StackedLoop:
         _check_finite(self.agent, every, views[0].state.frames)
         logs = []
         for i, view in enumerate(views):
-            finished = _finished_returns(batch[i], self.episode_sum[i])
+            rows = self._rows(i)
+            finished = _finished_returns(batch[rows], self.episode_sum[rows])
             view.state.episode_returns.extend(finished)
             log = {f"train/{k}": m[i] for k, m in metrics.items()}
             if finished:
@@ -272,10 +289,10 @@ class StackedLoop:
         view = self.views[index]
         snapshot = {
             "collector": counters,
-            "carrier": self.collector._carrier[index].to_dict(),
-            "plant": view.train_env.get_plant_state(),
+            "carrier": self.collector._carrier[self._rows(index)].to_dict(),
+            "plant": self._plant_part(self.plants.get_plant_state(), index),
             "global_rng": GlobalRNGState().state_dict(),
-            "episode_sum": self.episode_sum[index].clone(),
+            "episode_sum": self.episode_sum[self._rows(index)].clone(),
             "replay_buffer": None if self.agent.on_policy else self.agent.buffer_state(index),
             "stacked_seeds": [seat.seed for seat in self.seats],
         }
@@ -290,10 +307,9 @@ class StackedLoop:
         collector.load_state_dict(dict(saved[0]["collector"]), strict=False)
         fresh = collector._carrier
         carriers = [
-            TensorDict(s["carrier"], batch_size=fresh.batch_size[1:], device=fresh.device)
-            for s in saved
+            TensorDict(s["carrier"], batch_size=[self.per_seed], device=fresh.device) for s in saved
         ]
-        carrier = torch.stack(carriers)
+        carrier = torch.cat(carriers)
         if not set(fresh.keys(True, True)) <= set(carrier.keys(True, True)):
             raise ValueError(
                 "the checkpoint's collector carrier does not match this env and policy"
@@ -301,14 +317,27 @@ class StackedLoop:
         collector._carrier = carrier
         if not self.agent.on_policy:
             self.agent.load_buffer_states([s["replay_buffer"] for s in saved])
+        self.plants.set_plant_state(self._plant_whole([s["plant"] for s in saved]))
         for i, (view, s) in enumerate(zip(self.views, saved, strict=True)):
-            view.train_env.set_plant_state(s["plant"])
-            self.episode_sum[i].copy_(s["episode_sum"])
+            self.episode_sum[self._rows(i)].copy_(s["episode_sum"])
             for hook in view.hooks:
                 hook.load_state_dict(s)
         GlobalRNGState().load_state_dict(saved[0]["global_rng"])
 
+    def _plant_part(self, state: dict[str, Any], index: int) -> dict[str, Any]:
+        """Seed ``index``'s rows of the stack's plant state (the generator's state is the
+        stack's, whole)."""
+        n = self.plants.batch_size.numel()
+        rows = self._rows(index)
+        return {
+            k: v[rows].clone() if k != "rng" and v.dim() and v.shape[0] == n else v
+            for k, v in state.items()
+        }
 
-def _returning(env):
-    """A ``SerialEnv`` maker that hands over an env already built (and seeded)."""
-    return lambda: env
+    def _plant_whole(self, parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        """Inverse of :meth:`_plant_part`: the seeds' rows joined (the generator: the first's)."""
+        whole = {}
+        for key, value in parts[0].items():
+            joined = key != "rng" and value.dim() and value.shape[0] == self.per_seed
+            whole[key] = torch.cat([p[key] for p in parts]) if joined else value
+        return whole
