@@ -151,3 +151,22 @@ def test_which_docs_a_benchmark_writes(tmp_path, monkeypatch):
     assert docs.docs_dir(args(), bench.PAGE, smoke=True) is None  # --tiny never writes by default
     assert docs.docs_dir(args("--docs", "d"), bench.PAGE, smoke=True) == Path("d")
     assert docs.docs_dir(args("--docs", "d", "--no-docs"), bench.PAGE) is None
+
+
+def test_side_by_side_sets_each_agents_score_and_interval_beside_the_other_benchs():
+    from rl4eng.bench.quality import side_by_side
+    from rl4eng.report.stats import GroupReport, Report, Row
+
+    def report(score, ci):
+        agent = Row("ppo", "agent", 5, score, ci, score, -7.6, {}, algo="ppo")
+        group = GroupReport("tank", "tank", {}, None, "pid", 200, 1000, [agent], [], {}, {}, 50)
+        return [(None, Report([group], [], [], []))]
+
+    text = side_by_side(report(0.997, (0.996, 0.998)), report(0.999, (0.998, 0.999)))
+    assert (
+        "| tank | `ppo` | 5 | 0.997 [0.996, 0.998] | 5 | 0.999 [0.998, 0.999] | -0.002 | yes |"
+        in text
+    )
+    assert "1 of 1 agents' intervals overlap" in text
+    apart = side_by_side(report(0.90, (0.89, 0.91)), report(0.99, (0.98, 0.995)))
+    assert "| **no** |" in apart and "0 of 1" in apart

@@ -299,3 +299,42 @@ def test_the_bench_writes_its_tables_into_the_docs_from_a_saved_report(tmp_path,
     assert speed.main(["--from", str(tmp_path / "none.json"), "--docs", str(docs_dir)]) == 2
     assert_one_line_error(capsys.readouterr().err, "--no-docs")
     assert page.read_text() == "# no markers\n"
+
+
+def test_the_seeds_rows_are_judged_against_twice_one_seed_and_written_in_their_own_part(tmp_path):
+    from rl4eng.bench.docs import marker
+    from rl4eng.bench.seeds import SEEDS_TARGET
+
+    def row(env, one, many):
+        return {
+            "env": env,
+            "algo": "ppo",
+            "seeds": 5,
+            "status": "ok",
+            "one_seed_s": one,
+            "seeds_s": many,
+            "ratio": many / one,
+            "together": True,
+            "apart_s": None,
+            "one_seed_score": 0.99,
+            "mean_score": 0.98,
+            "result": "PASS" if many / one <= SEEDS_TARGET else "FAIL",
+        }
+
+    report = {"seeds": [row("tank", 10.0, 10.0 * SEEDS_TARGET), row("battery", 10.0, 21.0)]}
+    checks = {c["subject"]: c["result"] for c in speed.check_targets(report)}
+    assert checks["tank ppo"] == "PASS" and checks["battery ppo"] == "FAIL"
+    meta = {"quick": False, "date": "2026-12-21T12:00:00", "machine": "x86_64, 2 logical CPUs"}
+    meta |= {"torch": "2.13.0", "torchrl": "0.15.0", "load_start": [1.0], "load_end": [1.0]}
+    meta |= {"repeats": 7, "training_overrides": []}
+    report |= {"meta": meta, "training": [], "targets": []}
+    page = tmp_path / "results" / "speed.md"
+    page.parent.mkdir()
+    main = (marker("speed", None, False), marker("speed", None, True))
+    part = (marker("speed", "seeds", False), marker("speed", "seeds", True))
+    page.write_text(f"{main[0]}\nkept\n{main[1]}\n{part[0]}\nold\n{part[1]}\n")
+    speed.render_docs(report, tmp_path)
+    text = page.read_text()
+    assert "kept" in text and "old" not in text  # the seeds alone leave the other tables
+    seeds_part = text[text.index(part[0]) : text.index(part[1])]
+    assert "| battery ppo | 10.0 | 21.0 | 2.10x | together |" in seeds_part

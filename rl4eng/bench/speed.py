@@ -752,7 +752,10 @@ def render_docs(report: dict[str, Any], docs_dir: Path) -> list[Path]:
         "from its JSON with `python -m rl4eng.bench speed --from SPEED_JSON`._"
     )
     blocks = []
-    if report.get("training") and any(r.get("status") != "skipped" for r in report["training"]):
+    measured = report.get("env_throughput") or any(
+        r.get("status") != "skipped" for r in report.get("training", [])
+    )
+    if measured or not seeds:  # a run of the seeds rows alone keeps the other tables
         lines = [note, body.replace("\n## ", "\n### ").rstrip("\n")]
         if meta.get("training_overrides"):
             lines.append(f"\nTraining overrides: `{' '.join(meta['training_overrides'])}`.")
