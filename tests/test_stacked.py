@@ -338,3 +338,17 @@ def test_an_interrupted_stack_resumes_to_the_uninterrupted_results(
         resumed = results(run / f"seed{seed}")
         assert resumed.pop("resumed_from_frame") == 2048
         assert resumed == results(whole / f"seed{seed}")
+
+
+def test_only_models_that_batch_under_vmap_train_their_seeds_together():
+    import rl4eng.plants  # noqa: F401  (the plants register their own models)
+    from rl4eng.agents.dqn import DQNAgent, DQNConfig
+    from rl4eng.agents.ppo import PPOAgent, PPOConfig
+    from rl4eng.agents.qlearning import QLearningAgent, QLearningConfig
+
+    assert DQNAgent.stacks(DQNConfig()) and DQNAgent.stacks(DQNConfig(model="dueling"))
+    assert PPOAgent.stacks(PPOConfig()) and QLearningAgent.stacks(QLearningConfig())
+    # a plant's own networks (measured: the market's afterstate network 8x slower stacked)
+    assert not DQNAgent.stacks(DQNConfig(model="afterstate"))
+    assert not DQNAgent.stacks(DQNConfig(model="afterstate_plan"))
+    assert not PPOAgent.stacks(PPOConfig(model="feedforward"))

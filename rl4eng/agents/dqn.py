@@ -223,9 +223,9 @@ class DQNAgent(Agent):
 
     @classmethod
     def stacks(cls, cfg: DQNConfig) -> bool:
-        """A config stacks unless its model brings a loss of its own (the market's plan)."""
+        """A config stacks where its model does and brings no loss of its own."""
         model = type(cfg.network_model())
-        return model.auxiliary_loss is QNetworkModel.auxiliary_loss
+        return model.stacks and model.auxiliary_loss is QNetworkModel.auxiliary_loss
 
     @classmethod
     def stack(cls, agents: list[DQNAgent], env: EngineeringEnv) -> DQNAgent:

@@ -347,8 +347,8 @@ class PPOAgent(Agent):
 
     @classmethod
     def stacks(cls, cfg: PPOConfig) -> bool:
-        """Every PPO config stacks (its networks are called through ``torch.vmap``)."""
-        return True
+        """A config stacks where its model does (its networks called through ``torch.vmap``)."""
+        return type(cfg.network_model()).stacks
 
     @classmethod
     def stack(cls, agents: list[PPOAgent], env: EngineeringEnv) -> PPOAgent:

@@ -40,6 +40,11 @@ class Model:
     #: the model may be given the observation standardised (``algo.obs_norm``); False for a
     #: model that reads it in its physical units (a plant's own, e.g. the afterstate network).
     scaled_observation: ClassVar[bool] = True
+    #: several seeds' networks of this model train as one stack (``seeds=[...]``: its network
+    #: called through ``torch.vmap``, :mod:`rl4eng.agents.stack`). Off unless the model's ops
+    #: batch well under ``vmap``: measured, the market battery's afterstate network (in-place
+    #: indexing, its dynamics) trained 8x slower stacked than its seeds one after another.
+    stacks: ClassVar[bool] = False
 
 
 @dataclasses.dataclass

@@ -78,6 +78,7 @@ def _scaled_if_asked(network: nn.Module, env: EngineeringEnv, algo: Any, device)
 class MLPQNetwork(QNetworkModel):
     """DQN's default: an MLP (ReLU, ``algo.hidden``) from the observation to the action values."""
 
+    stacks: ClassVar[bool] = True  # plain layers: vmap batches them
     name: ClassVar[str] = "mlp"
 
     def build(self, env: EngineeringEnv, algo: Any, *, device) -> nn.Module:
@@ -97,6 +98,7 @@ class DuelingQNetwork(QNetworkModel):
     """TorchRL's ``DuelingMlpDQNet``: a shared trunk of ``algo.hidden``, then a state value and
     per-action advantages."""
 
+    stacks: ClassVar[bool] = True  # plain layers: vmap batches them
     name: ClassVar[str] = "dueling"
 
     def build(self, env: EngineeringEnv, algo: Any, *, device) -> nn.Module:
@@ -124,6 +126,7 @@ class MLPActorCritic(ActorCriticModel):
     location and a scale (``NormalParamExtractor``: a softplus that is 1 at a zero output).
     """
 
+    stacks: ClassVar[bool] = True  # plain layers: vmap batches them
     name: ClassVar[str] = "mlp"
 
     def actor(self, env: EngineeringEnv, algo: Any, *, device) -> nn.Module:

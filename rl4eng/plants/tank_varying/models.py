@@ -98,6 +98,8 @@ class FeedforwardActorCritic(MLPActorCritic):
     """
 
     name: ClassVar[str] = "feedforward"
+    #: its seeds train one after another: its actor's speed under vmap is not measured.
+    stacks: ClassVar[bool] = False
     scaled_observation: ClassVar[bool] = False  # reads the observation in its units
     action_distributions: ClassVar[tuple[str, ...]] = ("tanh_normal",)  # adds before the squash
     #: the feedback added to the feedforward: ``free`` (the network's output), ``error_gain``
