@@ -452,11 +452,14 @@ def side_by_side(
 
     def rows(reports):
         out = {}
-        for _, report in reports:
+        for folder, report in reports:
+            # a variant's sweep (variants/<env>_<algo>_<k>) apart from the defaults' groups
+            variant = folder.name if folder is not None and folder.parent.name == "variants" else ""
             for group in report.groups:
                 for row in group.rows:
                     if row.kind == "agent" and row.score is not None:
-                        out[(group.label, row.policy)] = row
+                        label = f"{group.label} ({variant})" if variant else group.label
+                        out[(label, row.policy)] = row
         return out
 
     a, b = rows(ours), rows(theirs)
