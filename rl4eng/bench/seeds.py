@@ -54,18 +54,19 @@ def _command(
 
 
 def _timed(cmd: list[str], folder: Path, timeout: float) -> tuple[int, float, str]:
-    """Run ``cmd``; its exit status, wall seconds and the last lines of its output."""
-    from rl4eng.bench.speed import _wait_with_usage
-
+    """Run ``cmd``; its exit status (-9 when killed at ``timeout``), wall seconds and output."""
     folder.mkdir(parents=True, exist_ok=True)
     log_path = folder.parent / f"{folder.name}.log"
     with open_no_follow(log_path, "wb") as log:
         start = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-        rc, _ = _wait_with_usage(proc, timeout)
+        try:
+            rc = proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait()
         wall = time.perf_counter() - start
-    text = log_path.read_text(errors="replace")
-    return rc, wall, text
+    return rc, wall, log_path.read_text(errors="replace")
 
 
 def _score(folder: Path) -> float | None:
