@@ -183,8 +183,11 @@ def test_a_dqn_stack_update_is_each_seeds_own_update_and_its_buffers_split():
     stack = DQNAgent.stack(agents, envs[0])
     for i, agent in enumerate(agents):
         own, split = agent.replay_buffer.state_dict(), stack.buffer_state(i)
+        written = own["_storage"]["_len"]  # the rows past it are the storage's unset memory
+        assert written > 0 and split["_storage"]["_len"] == written
         assert torch.equal(
-            own["_storage"]["_storage"]["observation"], split["_storage"]["_storage"]["observation"]
+            own["_storage"]["_storage"]["observation"][:written],
+            split["_storage"]["_storage"]["observation"][:written],
         )
     torch.manual_seed(7)
     metrics = stack.update(torch.stack(batches).clone(), 2048)
