@@ -39,10 +39,12 @@ from rl4eng.agents.normalize import NormalisedObservation, plant_scales
 from rl4eng.agents.stack import (
     Stacked,
     clip_grad_norm_per_copy,
+    load_copies_optimizers,
+    optimizer_slots,
+    shared_reward_scaling,
     split_buffer_state,
     split_optimizer_state,
     stack_buffer_states,
-    stack_optimizer_states,
 )
 from rl4eng.errors import ConfigError
 from rl4eng.models import QNetworkModel, get_model
@@ -240,11 +242,7 @@ class DQNAgent(Agent):
         first = agents[0]
         if first.auxiliary is not None:
             raise ValueError(f"algo.model={first.cfg.model} has a loss of its own: no stack")
-        scales = {
-            None if a.reward_scaling is None else a.reward_scaling.scale.item() for a in agents
-        }
-        if len(scales) > 1:
-            raise ValueError(f"the copies' reward scales differ ({sorted(map(str, scales))})")
+        scaling = shared_reward_scaling(agents)
         network = Stacked([a.network for a in agents])
         stacked = cls(
             env,
@@ -252,16 +250,14 @@ class DQNAgent(Agent):
             device=first.device,
             network=network,
             copies=len(agents),
-            scaling=first.reward_scaling,
+            scaling=scaling,
         )
         with torch.no_grad():  # each copy's target network, stacked
             for target, ones in _target_pairs(stacked, agents):
                 target.copy_(torch.stack(ones))
-        order = [network.stacked(name) for name in _parameter_names(first)]
-        stacked.optimizer = make_adam(order, first.cfg.lr)
-        states = [a.optimizer.state_dict() for a in agents]
-        if any(s["state"] for s in states):  # resumed copies: their Adam moments, stacked
-            stacked.optimizer.load_state_dict(stack_optimizer_states(states))
+        slots = optimizer_slots(first.optimizer, {"network": first.network})
+        stacked.optimizer = make_adam([network.stacked(n) for _, n in slots], first.cfg.lr)
+        load_copies_optimizers(stacked.optimizer, agents)
         stacked.gradient_steps = first.gradient_steps
         stacked.exploration.eps.copy_(first.exploration.eps)  # a resumed schedule's rate
         if hasattr(first.target_updater, "counter"):
@@ -391,9 +387,3 @@ def _target_pairs(stack: DQNAgent, agents: list[DQNAgent]):
         own = (*prefix, *network.name_of(slot).split("."))
         pairs.append((value, [single[own] for single in singles]))
     return pairs
-
-
-def _parameter_names(agent: DQNAgent) -> list[str]:
-    """The names in ``agent.network`` of the parameters of its optimiser, in its order."""
-    names = {id(p): n for n, p in agent.network.named_parameters()}
-    return [names[id(p)] for g in agent.optimizer.param_groups for p in g["params"]]

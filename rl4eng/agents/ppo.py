@@ -41,8 +41,10 @@ from rl4eng.agents.normalize import (
 from rl4eng.agents.stack import (
     Stacked,
     clip_grad_norm_per_copy,
+    load_copies_optimizers,
+    optimizer_slots,
+    shared_reward_scaling,
     split_optimizer_state,
-    stack_optimizer_states,
 )
 from rl4eng.errors import ConfigError
 from rl4eng.models import ActorCriticModel, get_model
@@ -359,11 +361,7 @@ class PPOAgent(Agent):
         state and calibration; :meth:`unstack` writes them back into ``agents``.
         """
         first = agents[0]
-        scales = {
-            None if a.reward_scaling is None else a.reward_scaling.scale.item() for a in agents
-        }
-        if len(scales) > 1:
-            raise ValueError(f"the copies' reward scales differ ({sorted(map(str, scales))})")
+        scaling = shared_reward_scaling(agents)
         networks = (Stacked([a.actor_net for a in agents]), Stacked([a.critic_net for a in agents]))
         stacked = cls(
             env,
@@ -371,25 +369,15 @@ class PPOAgent(Agent):
             device=first.device,
             networks=networks,
             copies=len(agents),
-            scaling=first.reward_scaling,
+            scaling=scaling,
         )
-        order = stacked._optimizer_order(first)
-        stacked.optimizer = make_adam(order, first.cfg.lr)
-        states = [a.optimizer.state_dict() for a in agents]
-        if any(s["state"] for s in states):  # resumed copies: their Adam moments, stacked
-            stacked.optimizer.load_state_dict(stack_optimizer_states(states))
+        stacks = {"actor": stacked.actor_net, "critic": stacked.critic_net}
+        singles = {"actor": first.actor_net, "critic": first.critic_net}
+        slots = optimizer_slots(first.optimizer, singles)
+        stacked.optimizer = make_adam([stacks[k].stacked(n) for k, n in slots], first.cfg.lr)
+        load_copies_optimizers(stacked.optimizer, agents)
         stacked.generator.set_state(first.generator.get_state())
         return stacked
-
-    def _optimizer_order(self, single: PPOAgent) -> list[nn.Parameter]:
-        """The stack's parameters in the order of ``single``'s optimiser (so that its state
-        splits into, and stacks from, the copies' optimisers slot by slot)."""
-        names = {}
-        for prefix, net in (("actor", single.actor_net), ("critic", single.critic_net)):
-            names |= {id(p): (prefix, n) for n, p in net.named_parameters()}
-        stacks = {"actor": self.actor_net, "critic": self.critic_net}
-        params = [p for g in single.optimizer.param_groups for p in g["params"]]
-        return [stacks[names[id(p)][0]].stacked(names[id(p)][1]) for p in params]
 
     def unstack(self, agents: list[PPOAgent]) -> None:
         """Write each copy's weights, optimiser state and minibatch generator into ``agents``."""

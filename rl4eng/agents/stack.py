@@ -11,14 +11,16 @@ update each slice as they would the copy alone. What is not elementwise is done 
 checkpoint per seed, read back by one run or by a stack).
 
 An input may also be flat, ``(n * k, ...)`` with copy ``i``'s rows the ``i``-th ``k`` (one env
-of ``n * k`` plants). Used by ``seeds=[...]`` (:mod:`rl4eng.run.stacked`): at the sizes of these agents the cost of a
-step is per call, not per FLOP, so ``n`` seeds in one call cost little more than one.
+of ``n * k`` plants). Used by ``seeds=[...]`` (:mod:`rl4eng.run.stacked`). Where a step's cost
+is per call (small minibatches, a GPU), ``n`` copies in one call cost little more than one; at
+the shipped agents' minibatches on a CPU the arithmetic dominates and ``n`` copies cost about
+``n`` times one (docs/results/speed.md, the seeds rows).
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -28,6 +30,9 @@ from torch import nn
 __all__ = [
     "Stacked",
     "clip_grad_norm_per_copy",
+    "load_copies_optimizers",
+    "optimizer_slots",
+    "shared_reward_scaling",
     "split_buffer_state",
     "split_optimizer_state",
     "stack_buffer_states",
@@ -194,3 +199,30 @@ def stack_optimizer_states(states: Sequence[dict[str, Any]]) -> dict[str, Any]:
                     raise ValueError(f"the copies' optimiser {name!r} differ: {values}")
                 stacked[key][name] = value
     return {"state": stacked, "param_groups": copy.deepcopy(first["param_groups"])}
+
+
+def shared_reward_scaling(agents: Sequence[Any]) -> Any:
+    """The copies' one reward scaling (TorchRL's ``RewardScaling`` or ``None``): a stack scales
+    every copy's rewards alike, so copies calibrated to different scales are refused."""
+    scales = {None if a.reward_scaling is None else a.reward_scaling.scale.item() for a in agents}
+    if len(scales) > 1:
+        raise ValueError(f"the copies' reward scales differ ({sorted(map(str, scales))})")
+    return agents[0].reward_scaling
+
+
+def optimizer_slots(
+    optimizer: torch.optim.Optimizer, networks: Mapping[str, nn.Module]
+) -> list[tuple[str, str]]:
+    """Each parameter of one copy's ``optimizer``, in its order, as ``(key of its network in
+    networks, its name there)``: the stack's optimiser takes the stacked parameters in this order,
+    so that its state splits into, and stacks from, the copies' optimisers slot by slot."""
+    names = {id(p): (key, n) for key, net in networks.items() for n, p in net.named_parameters()}
+    return [names[id(p)] for group in optimizer.param_groups for p in group["params"]]
+
+
+def load_copies_optimizers(optimizer: torch.optim.Optimizer, agents: Sequence[Any]) -> None:
+    """The copies' optimiser states (their Adam moments, once they have trained: a resume),
+    stacked into the stack's ``optimizer``; fresh copies leave it fresh."""
+    states = [a.optimizer.state_dict() for a in agents]
+    if any(s["state"] for s in states):
+        optimizer.load_state_dict(stack_optimizer_states(states))
