@@ -12,10 +12,10 @@ defaults:
 
 hydra:
   run:
-    dir: outputs/train/${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/train/${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}/${rl4eng_seeds:${seed},${seeds}}_${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}_seed${seed}
+    subdir: ${hydra.job.num}_${hydra:runtime.choices.env}_${hydra:runtime.choices.algo}_${rl4eng_seeds:${seed},${seeds}}
   job:
     chdir: false
   job_logging:

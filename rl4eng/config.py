@@ -352,6 +352,19 @@ def _register_plant_search_path() -> None:
         plugins.register(PlantConfigSearchPath)
 
 
+def seeds_label(seed: Any, seeds: Any = None) -> str:
+    """A run's seeds in its folder's name (``${rl4eng_seeds:${seed},${seeds}}``): ``seed3`` for
+    ``seed=3``, ``seeds0-1-2`` for ``seeds=[0,1,2]``."""
+    if seeds is None or len(seeds) == 0:
+        return f"seed{seed}"
+    return "seeds" + "-".join(str(s) for s in seeds)
+
+
+# Registered on import: a launcher's worker process (Slurm, joblib) resolves the folder's name too.
+if not OmegaConf.has_resolver("rl4eng_seeds"):
+    OmegaConf.register_new_resolver("rl4eng_seeds", seeds_label)
+
+
 def register_configs() -> None:
     """Register every schema in Hydra's ``ConfigStore`` (idempotent), and the plants' own
     config folders on Hydra's search path."""

@@ -115,3 +115,14 @@ def the_docs_stay_as_they_are():
     after = snapshot()
     changed = sorted(f for f in before.keys() | after.keys() if before.get(f) != after.get(f))
     assert not changed, f"a test wrote into the project's docs: {changed}"
+
+
+@pytest.fixture
+def fresh_cache():
+    """An empty cache of the baselines shared by the runs of a process (rl4eng.run.shared),
+    before and after the test: each test builds its plants' baselines itself."""
+    from rl4eng.run import shared
+
+    shared.clear()
+    yield
+    shared.clear()

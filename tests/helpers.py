@@ -5,6 +5,7 @@ Fixtures live in ``conftest.py``; plain functions here.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -45,3 +46,11 @@ def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.Comp
         text=True,
         timeout=timeout,
     )
+
+
+def run_results(folder: Path) -> dict:
+    """A run's results.json without what differs between two runs of it (timings, provenance)."""
+    data = json.loads((folder / "results.json").read_text())
+    for key in ("train", "provenance"):
+        data.pop(key, None)
+    return data

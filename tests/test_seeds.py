@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 from conftest import assert_one_line_error
+from helpers import run_results
 
 from rl4eng.run import shared
 
@@ -27,21 +27,6 @@ TANK = [
 ]
 
 
-def results(folder: Path) -> dict:
-    """A run's results.json without what differs between two runs of it (timings, provenance)."""
-    data = json.loads((folder / "results.json").read_text())
-    for key in ("train", "provenance"):
-        data.pop(key, None)
-    return data
-
-
-@pytest.fixture
-def fresh_cache():
-    shared.clear()
-    yield
-    shared.clear()
-
-
 def test_each_seed_is_the_run_it_would_be_in_a_process_of_its_own(
     tmp_path, in_process_cli, fresh_cache
 ):
@@ -54,8 +39,8 @@ def test_each_seed_is_the_run_it_would_be_in_a_process_of_its_own(
     shared.clear()  # seed 4 alone builds its baselines itself, as a process of its own would
     code, _, err = in_process_cli("train", [*TANK, "seed=4", f"hydra.run.dir={alone}"])
     assert code == 0, err
-    assert results(both / "seed4") == results(alone)
-    assert results(both / "seed3")["seed"] == 3
+    assert run_results(both / "seed4") == run_results(alone)
+    assert run_results(both / "seed3")["seed"] == 3
     assert json.loads((both / "seeds.json").read_text())["seeds"] == [3, 4]
 
 
@@ -87,13 +72,13 @@ def test_a_seeds_run_resumes_as_a_whole(tmp_path, in_process_cli, fresh_cache):
     run = tmp_path / "run"
     code, _, err = in_process_cli("train", [*TANK, "seeds=[0,1]", f"hydra.run.dir={run}"])
     assert code == 0, err
-    before = {s: results(run / f"seed{s}") for s in (0, 1)}
+    before = {s: run_results(run / f"seed{s}") for s in (0, 1)}
     # As after a kill during seed 1's final evaluation: its checkpoint is there, its results not.
     (run / "seed1" / "results.json").unlink()
     code, out, err = in_process_cli("train", [f"resume={run}"])
     assert code == 0, err
     assert "seed 0 finished before" in out and "resume: continuing" in out
-    assert {s: results(run / f"seed{s}") for s in (0, 1)} == {
+    assert {s: run_results(run / f"seed{s}") for s in (0, 1)} == {
         0: before[0],
         1: {**before[1], "resumed_from_frame": 2048},
     }
@@ -127,14 +112,58 @@ def test_seeds_and_resume_together_are_refused(tmp_path, in_process_cli):
     assert "rl4eng: error:" in err and "Traceback" not in err
 
 
-def test_evaluate_of_a_seeds_folder_names_a_seed(tmp_path, in_process_cli, fresh_cache):
+def test_evaluate_of_a_seeds_folder_judges_each_seed_with_the_baselines_once(
+    tmp_path, in_process_cli, fresh_cache, monkeypatch
+):
+    """``evaluate checkpoint=SEEDS_RUN``: each seed judged into ``OUT/seed<s>/`` as
+    ``checkpoint=SEEDS_RUN/seed<s>`` judges it alone, the baselines built and evaluated once."""
     run = tmp_path / "run"
-    code, _, err = in_process_cli("train", [*TANK, "seeds=[0]", f"hydra.run.dir={run}"])
+    code, _, err = in_process_cli("train", [*TANK, "seeds=[0,1]", f"hydra.run.dir={run}"])
     assert code == 0, err
-    code, _, err = in_process_cli("evaluate", [f"checkpoint={run}", "eval.plots=false"])
-    assert code == 2
-    assert_one_line_error(err, "is a seeds run", str(run / "seed0"))
-    judged = tmp_path / "judged"
-    args = [f"checkpoint={run / 'seed0'}", "eval.plots=false", f"hydra.run.dir={judged}"]
-    code, _, err = in_process_cli("evaluate", args)
+    shared.clear()
+    built = []
+    build = shared.reference_policies
+
+    def counted_build(env, **kwargs):
+        built.append(env.name)
+        return build(env, **kwargs)
+
+    monkeypatch.setattr(shared, "reference_policies", counted_build)
+    both = tmp_path / "both"
+    args = ["eval.episodes=20", "eval.plots=false"]
+    code, out, err = in_process_cli(
+        "evaluate", [f"checkpoint={run}", *args, f"hydra.run.dir={both}"]
+    )
     assert code == 0, err
+    assert built == ["tank"] and "seed1 of" in out
+    for seed in (0, 1):
+        shared.clear()  # alone, as a process of its own
+        alone = tmp_path / f"alone{seed}"
+        code, _, err = in_process_cli(
+            "evaluate", [f"checkpoint={run / f'seed{seed}'}", *args, f"hydra.run.dir={alone}"]
+        )
+        assert code == 0, err
+        ours = run_results(both / f"seed{seed}")
+        assert ours == run_results(alone) and ours["seed"] == seed
+
+
+def test_a_seeds_job_is_named_after_its_seeds(tmp_path, in_process_cli, fresh_cache):
+    """A sweep's job of ``seeds=[...]`` says which seeds its folder holds (``seed0`` would name
+    one run)."""
+    from rl4eng.config import seeds_label
+
+    assert seeds_label(3) == "seed3" and seeds_label(0, [2, 5]) == "seeds2-5"
+    sweep = tmp_path / "sweep"
+    grid = [
+        "env=gridworld",
+        "algo=qlearning",
+        "algo.total_frames=512",
+        "algo.eval_interval=0",
+        "eval.episodes=5",
+        "eval.plots=false",
+        "progress=false",
+    ]
+    code, _, err = in_process_cli("train", ["-m", *grid, "seeds=[0,1]", f"hydra.sweep.dir={sweep}"])
+    assert code == 0, err
+    job = sweep / "0_gridworld_qlearning_seeds0-1"
+    assert sorted(p.parent.name for p in job.glob("seed*/results.json")) == ["seed0", "seed1"]

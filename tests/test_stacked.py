@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import copy
 import json
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import run_results
 from torch import nn
 
 from rl4eng.agents.stack import (
@@ -252,20 +252,6 @@ DQN = [
 ]
 
 
-def results(folder: Path) -> dict:
-    data = json.loads((folder / "results.json").read_text())
-    for key in ("train", "provenance"):
-        data.pop(key, None)
-    return data
-
-
-@pytest.fixture
-def fresh_cache():
-    shared.clear()
-    yield
-    shared.clear()
-
-
 @pytest.mark.slow
 def test_a_stacked_seeds_run_is_the_same_twice_and_each_seed_is_a_run(
     tmp_path, in_process_cli, fresh_cache
@@ -279,18 +265,20 @@ def test_a_stacked_seeds_run_is_the_same_twice_and_each_seed_is_a_run(
         assert "trained together" in out
         runs.append(tmp_path / name)
     for seed in (3, 4):
-        assert results(runs[0] / f"seed{seed}") == results(runs[1] / f"seed{seed}")
-        data = results(runs[0] / f"seed{seed}")
+        assert run_results(runs[0] / f"seed{seed}") == run_results(runs[1] / f"seed{seed}")
+        data = run_results(runs[0] / f"seed{seed}")
         assert data["seed"] == seed and data["history"][-1]["frames"] == 4096
+        train = json.loads((runs[0] / f"seed{seed}" / "results.json").read_text())["train"]
+        assert train["trained_with"] == [3, 4]  # its wall time is the stack's
     # the two seeds learned apart (their own initialisation, plants, minibatches)
-    assert results(runs[0] / "seed3")["policies"] != results(runs[0] / "seed4")["policies"]
+    assert run_results(runs[0] / "seed3")["policies"] != run_results(runs[0] / "seed4")["policies"]
     # each seed's checkpoint is a run's: evaluate reads it
     judged = tmp_path / "judged"
     args = [f"checkpoint={runs[0] / 'seed4'}", "eval.episodes=20", "eval.plots=false"]
     code, _, err = in_process_cli("evaluate", [*args, f"hydra.run.dir={judged}"])
     assert code == 0, err
     ours = json.loads((judged / "results.json").read_text())["policies"]["ppo"]["returns"]
-    assert ours == results(runs[0] / "seed4")["policies"]["ppo"]["returns"]
+    assert ours == run_results(runs[0] / "seed4")["policies"]["ppo"]["returns"]
 
 
 class _StopAfter:
@@ -338,9 +326,9 @@ def test_an_interrupted_stack_resumes_to_the_uninterrupted_results(
     assert code == 0, err
     assert "trained together" in out
     for seed in (0, 1):
-        resumed = results(run / f"seed{seed}")
+        resumed = run_results(run / f"seed{seed}")
         assert resumed.pop("resumed_from_frame") == 2048
-        assert resumed == results(whole / f"seed{seed}")
+        assert resumed == run_results(whole / f"seed{seed}")
 
 
 def test_only_models_that_batch_under_vmap_train_their_seeds_together():
@@ -351,7 +339,8 @@ def test_only_models_that_batch_under_vmap_train_their_seeds_together():
 
     assert DQNAgent.stacks(DQNConfig()) and DQNAgent.stacks(DQNConfig(model="dueling"))
     assert PPOAgent.stacks(PPOConfig()) and QLearningAgent.stacks(QLearningConfig())
-    # a plant's own networks (measured: the market's afterstate network 8x slower stacked)
+    # a plant's own networks as measured: the varying tank's feedforward actor stacks (plain
+    # tensor operations), the market's afterstate networks do not (8x slower stacked)
+    assert PPOAgent.stacks(PPOConfig(model="feedforward"))
     assert not DQNAgent.stacks(DQNConfig(model="afterstate"))
     assert not DQNAgent.stacks(DQNConfig(model="afterstate_plan"))
-    assert not PPOAgent.stacks(PPOConfig(model="feedforward"))

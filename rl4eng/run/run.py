@@ -124,6 +124,9 @@ class Run:
         self._stack = contextlib.ExitStack()
         self._signals = contextlib.ExitStack()
         self.stop: StopOnSignal | None = stop
+        #: the seeds this run trained beside, as one stack (``train.trained_with`` of its
+        #: results: its ``wall_s`` is the stack's); ``None`` for a run trained alone.
+        self.trained_with: list[int] | None = None
 
     # ---------------------------------------------------------------------------- lifecycle
     def __enter__(self) -> Run:
@@ -348,6 +351,7 @@ class Run:
                 "wall_s": state.wall_s,
                 "fps": state.frames / max(state.wall_s, 1e-9),
                 "episodes": len(state.episode_returns),
+                **({} if self.trained_with is None else {"trained_with": self.trained_with}),
             },
             "history": state.history,
             "periodic_eval": {

@@ -90,6 +90,8 @@ def train_stacked(pending: Sequence[tuple[int, Path, DictConfig]]) -> dict[int, 
         with seats[0].job.training(total), _in_loop([s.job for s in seats]):
             loop.run()
         loop_running[0] = False
+        for seat in seats:
+            seat.job.trained_with = [s.seed for s in seats]
         return {seat.seed: _finish(seat) for seat in seats}
 
 
@@ -192,12 +194,12 @@ class StackedLoop:
         self.views = [SeedView(self, i, seat) for i, seat in enumerate(self.seats)]
         self.per_seed = plants.batch_size.numel() // len(self.seats)
         self.episode_sum = torch.zeros(plants.batch_size, device=agent.device)
+        self.collector: Collector | None = None
+        self._stopping: bool | None = None
 
     def _rows(self, index: int) -> slice:
         """Seed ``index``'s plants in the stack's batch."""
         return slice(index * self.per_seed, (index + 1) * self.per_seed)
-        self.collector: Collector | None = None
-        self._stopping: bool | None = None
 
     def stopping(self) -> bool:
         if self._stopping is None:
