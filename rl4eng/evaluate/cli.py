@@ -5,8 +5,10 @@ Command line (Hydra)::
     python -m rl4eng.evaluate env=tank                    # baselines vs optimum
     python -m rl4eng.evaluate checkpoint=outputs/.../checkpoint.pt   # a trained agent beside them
     python -m rl4eng.evaluate checkpoint=RUN conditions=tank_grid    # ... on a grid of conditions
+    python -m rl4eng.evaluate checkpoint=SEEDS_RUN   # each seed of a seeds=[...] run, in one process
 
-writes ``results.json``, ``comparison.md`` and the plots into the run folder.
+writes ``results.json``, ``comparison.md`` and the plots into the run folder (for a seeds run,
+into its ``seed<s>/`` folders: the baselines, the optimum and their evaluation made once).
 """
 
 from __future__ import annotations
@@ -28,7 +30,13 @@ from rl4eng.evaluate.write import (
     write_outputs,
 )
 from rl4eng.plants import build_env, get_plant, plant_of
-from rl4eng.run.checkpoint import checkpoint_in_use, load_checkpoint, resolve_checkpoint
+from rl4eng.run import shared
+from rl4eng.run.checkpoint import (
+    checkpoint_in_use,
+    load_checkpoint,
+    resolve_checkpoint,
+    seeds_checkpoints,
+)
 
 __all__ = [
     "check_start",
@@ -47,11 +55,11 @@ def validate(cfg) -> None:
     validate_config(cfg, EvaluateConfig)
     if cfg.checkpoint is None:
         env = build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
-    else:
-        # A missing, corrupt, unsafe or hand-edited checkpoint is refused here, in one line,
-        # before any run folder is made.
-        payload = load_checkpoint(cfg.checkpoint)
-        with checkpoint_in_use(resolve_checkpoint(cfg.checkpoint)):
+    # A missing, corrupt, unsafe or hand-edited checkpoint (any seed's of a seeds run) is refused
+    # here, in one line, before any run folder is made.
+    for path in _checkpoints(cfg):
+        payload = load_checkpoint(path)
+        with checkpoint_in_use(resolve_checkpoint(path)):
             run_cfg = payload["config"]
             int(run_cfg["seed"]), int(run_cfg["tune_seed"]), int(payload["train"]["frames"])
             env = build_env(judged_envs(cfg, payload)[2], batch_size=1)
@@ -62,13 +70,20 @@ def validate(cfg) -> None:
         base = (
             OmegaConf.to_container(cfg.env, resolve=True)
             if cfg.checkpoint is None
-            else judged_envs(cfg, load_checkpoint(cfg.checkpoint))[2]
+            else judged_envs(cfg, load_checkpoint(_checkpoints(cfg)[0]))[2]
         )
         for name, (_, params) in condition_envs(cfg.conditions, base).items():
             try:
                 build_env(params, batch_size=1)
             except ConfigError as exc:
                 raise ConfigError(f"condition {name!r}: {exc}") from None
+
+
+def _checkpoints(cfg) -> list[Path | str]:
+    """The checkpoints ``cfg.checkpoint`` names: none, one, or each seed's of a seeds run."""
+    if cfg.checkpoint is None:
+        return []
+    return seeds_checkpoints(cfg.checkpoint) or [cfg.checkpoint]
 
 
 def prepare_checkpoint(args: list[str]) -> list[str]:
@@ -91,7 +106,7 @@ def prepare_checkpoint(args: list[str]) -> list[str]:
     given = values("checkpoint")
     if not given or given[-1] in ("", "null", "None"):
         return args
-    payload = load_checkpoint(given[-1])
+    payload = load_checkpoint((seeds_checkpoints(given[-1]) or [given[-1]])[0])
     name, algo = payload["env_config"]["name"], payload["config"]["algo"]["name"]
     asked = values("env")
     if asked and asked[-1] != name:
@@ -129,11 +144,16 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
     # on the new data with the training settings).
     unpinned = {**trained, **unpinned_data(plant, trained)}
     trained_env = build_env(unpinned, batch_size=1, device=cfg.device) if changed else None
-    policies = reference_policies(eval_env, tune_seed=run_cfg["tune_seed"], trained_on=trained_env)
     name = agent_result_name(agent.name, trained)
-    policies[name] = agent.eval_policy
-    evaluation = evaluate(
-        policies, eval_env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=cfg.eval.plots
+    # The baselines' part once per process (the seeds of a seeds run judged one after another).
+    evaluation, policies = shared.evaluate_with_references(
+        {name: agent.eval_policy},
+        eval_env,
+        tune_seed=run_cfg["tune_seed"],
+        trained_on=trained_env,
+        episodes=cfg.eval.episodes,
+        seed=cfg.eval.seed,
+        keep_trajectories=cfg.eval.plots,
     )
     header = {
         "env": eval_env.name,
@@ -177,7 +197,17 @@ def _evaluate_job(cfg) -> float | None:
         # The folder is this evaluation's alone: never a run's (checked again under the lock:
         # the command line may not name it in advance), never written by two processes.
         claim_folder(out_dir, stack, FolderClaim(), resuming=False, command="evaluate")
-        return _evaluate(cfg, out_dir)
+        seeds = [] if cfg.checkpoint is None else seeds_checkpoints(cfg.checkpoint)
+        if not seeds:
+            return _evaluate(cfg, out_dir)
+        scores = []
+        for folder in seeds:  # the baselines' part of each evaluation is made once (shared)
+            print(f"evaluate: {folder.name} of {cfg.checkpoint} into {out_dir / folder.name}")
+            one = cfg.copy()
+            one.checkpoint = str(folder)
+            scores.append(_evaluate(one, out_dir / folder.name))
+        known = [s for s in scores if s is not None]
+        return sum(known) / len(known) if known else None  # a sweep's objective: their mean
 
 
 def _evaluate(cfg, out_dir: Path) -> float | None:

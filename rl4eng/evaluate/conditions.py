@@ -15,10 +15,11 @@ from pathlib import Path
 from typing import Any
 
 from rl4eng.errors import ConfigError, NonFiniteError
-from rl4eng.evaluate.harness import Evaluation, agent_result_name, evaluate, reference_policies
+from rl4eng.evaluate.harness import Evaluation, agent_result_name
 from rl4eng.evaluate.saved import judged_envs
 from rl4eng.io import atomic_write, write_json
 from rl4eng.plants import EngineeringEnv, Plant, build_env, plant_of
+from rl4eng.run import shared
 from rl4eng.run.checkpoint import load_checkpoint, resolve_checkpoint
 from rl4eng.stats import paired_win_probability
 
@@ -192,12 +193,16 @@ def _judge_condition(
                 f"condition {name!r}: the agent of checkpoint={cfg.checkpoint} cannot act on "
                 f"it: {problem}; change only parameters that keep what the agent observes"
             )
-    policies = reference_policies(
-        env, tune_seed=who.tune_seed, trained_on=who.train_env, retune=False
-    )
-    if agent is not None:
-        policies[who.key] = agent.eval_policy
-    evaluation = evaluate(policies, env, cfg.eval.episodes, cfg.eval.seed, keep_trajectories=keep)
+    # The baselines' part once per process (the seeds of a seeds run judged one after another),
+    # the baselines tuned on the training plant (not re-tuned for the held-out one).
+    held_out = {"tune_seed": who.tune_seed, "trained_on": who.train_env, "retune": False}
+    starts = {"episodes": cfg.eval.episodes, "seed": cfg.eval.seed, "keep_trajectories": keep}
+    if agent is None:
+        evaluation = shared.evaluated_references(env, **held_out, **starts)
+    else:
+        evaluation, _ = shared.evaluate_with_references(
+            {who.key: agent.eval_policy}, env, **held_out, **starts
+        )
     try:
         evaluation.check_finite()
     except NonFiniteError as exc:

@@ -34,6 +34,7 @@ __all__ = [
     "resolve_checkpoint",
     "restore_agent",
     "save_checkpoint",
+    "seeds_checkpoints",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -70,6 +71,18 @@ def resolve_checkpoint(path: str | Path) -> Path:
             f"checkpoint {str(path)!r} does not exist: give a checkpoint.pt or its run folder"
         )
     return path
+
+
+def seeds_checkpoints(path: str | Path) -> list[Path]:
+    """The seed folders of a ``seeds=[...]`` run (its ``seeds.json`` beside ``seed<s>/``) that
+    hold a checkpoint, in the order of their seeds; ``[]`` for any other path."""
+    path = Path(path)
+    if not (path.is_dir() and (path / "seeds.json").is_file()):
+        return []
+    found = [p for p in path.glob("seed*") if p.name[4:].isdigit()]
+    return sorted(
+        (p for p in found if (p / CHECKPOINT_NAME).is_file()), key=lambda p: int(p.name[4:])
+    )
 
 
 #: the last checkpoint read, keyed by (path, modification time, size, map_location): a command
