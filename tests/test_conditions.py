@@ -153,6 +153,39 @@ def test_an_agent_on_a_condition_set_worst_last_with_p_beats(
     assert "oracle: reads the true level" in rows[0] + rows[-1] or any("oracle" in r for r in rows)
 
 
+def test_a_seeds_run_on_a_condition_set_is_each_seed_judged_alone(
+    tmp_path, in_process_cli, fresh_cache
+):
+    """``checkpoint=SEEDS_RUN conditions=...``: each seed's grid in ``OUT/seed<s>/``, the one it
+    has judged alone (the baselines' part of each condition made once for both)."""
+    from helpers import run_results
+    from test_train import compose_cfg
+
+    from rl4eng import train as train_cli
+    from rl4eng.run import shared
+
+    run = tmp_path / "run"
+    overrides = [
+        "env=tank_varying",
+        "algo=ppo",
+        "algo.total_frames=1000",
+        "algo.num_envs=8",
+        "eval.episodes=4",
+        "periodic_eval_episodes=2",
+        "eval.plots=false",
+        "progress=false",
+        "seeds=[0,1]",
+    ]
+    train_cli.run(compose_cfg(overrides), run)
+    both, alone = tmp_path / "both", tmp_path / "alone"
+    args = [*SMALL, "eval.plots=false"]
+    assert in_process_cli([f"checkpoint={run}", *args, f"hydra.run.dir={both}"]) == 0
+    shared.clear()  # seed 1 alone, as a process of its own
+    assert in_process_cli([f"checkpoint={run / 'seed1'}", *args, f"hydra.run.dir={alone}"]) == 0
+    assert run_results(both / "seed1") == run_results(alone)
+    assert run_results(both / "seed0")["seed"] == 0
+
+
 @pytest.mark.parametrize(
     ("extra", "named"),
     [
@@ -211,8 +244,24 @@ def test_the_bench_aggregates_seeds_and_checks_the_targets():
     assert not any(t.startswith("a setpoint step") for t in checks)  # none in this set
 
 
-def test_the_bench_writes_its_tables_into_the_docs_from_a_finished_run(tmp_path, capsys):
-    """`bench conditions --from OUT --docs DIR`: the tables between the page's markers, nothing else."""
+def test_the_bench_trains_an_algorithms_seeds_in_one_process_unless_told_otherwise(tmp_path):
+    from rl4eng.bench import conditions as bench
+
+    def command(*argv, jobs=2):
+        return bench.train_command(tmp_path, bench._parser().parse_args(list(argv)), jobs)
+
+    together = command("--seeds", "3", "--algos", "ppo")
+    assert "seeds=[0,1,2]" in together and not any(a.startswith("seed=") for a in together)
+    assert "threads=2" in together  # one process: it has both cores
+    assert "threads=1" in command("--seeds", "3")  # ppo and dqn beside each other: one each
+    apart = command("--seeds", "3", "--algos", "ppo", "--separate-processes")
+    assert "seed=0,1,2" in apart and "threads=1" in apart
+
+
+@pytest.mark.parametrize("together", [False, True], ids=["one process per seed", "seeds=[...]"])
+def test_the_bench_writes_its_tables_into_the_docs_from_a_finished_run(tmp_path, capsys, together):
+    """`bench conditions --from OUT --docs DIR`: the tables between the page's markers, nothing
+    else; the runs of a job that trained its seeds in one process are found in its seed folders."""
     import shutil
 
     from rl4eng.bench import conditions as bench
@@ -221,8 +270,16 @@ def test_the_bench_writes_its_tables_into_the_docs_from_a_finished_run(tmp_path,
     out = tmp_path / "bench"
     for seed, score in ((0, 0.97), (1, 0.99)):
         run = out / "train" / f"{seed}_tank_varying_ppo_seed{seed}"
-        (run / "tank_grid").mkdir(parents=True)
-        (run / "results.json").write_text(json.dumps({"train": {"wall_s": 10.0 + seed}}))
+        grid = run / "tank_grid"
+        if together:  # a seeds job, judged as one: JOB/tank_grid/seed<s>/
+            job = out / "train" / "0_tank_varying_ppo_seeds0-1"
+            run, grid = job / f"seed{seed}", job / "tank_grid" / f"seed{seed}"
+            job.mkdir(parents=True, exist_ok=True)
+            (job / "seeds.json").write_text(json.dumps({"seeds": [0, 1], "overrides": []}))
+        grid.mkdir(parents=True)
+        run.mkdir(parents=True, exist_ok=True)
+        train = {"wall_s": 12.0, "trained_with": [0, 1]} if together else {"wall_s": 10.0 + seed}
+        (run / "results.json").write_text(json.dumps({"train": train}))
         env = {"area": 1.0, "outlet_coefficient": 0.4, "measurement_noise_std": 0.0}
         policies = {
             "ppo": {"score": score, "p_beats": {"pid_tuned": 0.7, "mpc": 0.4}},
@@ -244,7 +301,7 @@ def test_the_bench_writes_its_tables_into_the_docs_from_a_finished_run(tmp_path,
                 }
             },
         }
-        (run / "tank_grid" / "results.json").write_text(json.dumps(results))
+        (grid / "results.json").write_text(json.dumps(results))
     docs_dir = tmp_path / "docs"
     (docs_dir / "results").mkdir(parents=True)
     page = docs_dir / "results" / "conditions.md"
@@ -256,6 +313,8 @@ def test_the_bench_writes_its_tables_into_the_docs_from_a_finished_run(tmp_path,
     assert text.startswith(f"# by hand\n\n{begin}\n") and text.endswith(f"{end}\n\nafter\n")
     block = text[text.index(begin) : text.index(end)]
     assert "\nold\n" not in block and "### ppo: mean score over seeds [0, 1]" in block
+    trained = "12.0 s per job of seeds trained together" if together else "10.5 s per run"
+    assert f"(training {trained} on average)" in block
     assert "| k=0.4 | 0.980 | 0.950 | 0.990 | 0.70 | 0.40 | `optimal` |" in block
     assert "| ppo | noise-free" in block and "**PASS**" in block
     # a page without its markers: one line, and the page as it was

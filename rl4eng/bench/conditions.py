@@ -2,12 +2,14 @@
 
 Trains ``env=tank_varying`` with every algorithm of ``--algos`` (default ppo and dqn, each with
 its defaults from ``conf/env_algo/tank_varying_<algo>.yaml``) on ``--seeds`` seeds in one Hydra
-multirun, then judges every saved agent on the condition grid (``python -m rl4eng.evaluate
+multirun (an algorithm's seeds in one process, ``seeds=[...]``; ``--separate-processes`` for one
+process per seed), then judges every saved agent on the condition grid (``python -m rl4eng.evaluate
 checkpoint=RUN conditions=tank_grid``, ``--jobs`` at a time), and writes ``conditions.md``: per
 algorithm, the condition-by-policy table of the mean score over seeds (worst condition at the
 bottom) and the targets of the issue with PASS/FAIL::
 
     python -m rl4eng.bench conditions                       # 10 runs, then 10 grid evaluations
+    python -m rl4eng.bench conditions --separate-processes  # the same, one process per seed
     python -m rl4eng.bench conditions --algos ppo --seeds 3 --out outputs/bench/conditions/x
     python -m rl4eng.bench conditions --tiny --seeds 2      # smoke test of the whole path
 
@@ -265,6 +267,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--jobs", type=int, help="parallel runs (default: every core)")
     parser.add_argument("--tiny", action="store_true", help="tiny budgets: a smoke test")
     parser.add_argument(
+        "--separate-processes",
+        action="store_true",
+        help="one process per seed (default: an algorithm's seeds in one process, seeds=[...])",
+    )
+    parser.add_argument(
         "--skip-training",
         action="store_true",
         help="judge the agents already trained under --out/train (no new training; agents "
@@ -274,7 +281,12 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _train(out: Path, args, jobs: int) -> int:
+def train_command(out: Path, args, jobs: int) -> list[str]:
+    """The ``python -m rl4eng.train -m ...`` command that trains the bench's agents."""
+    seeds = ",".join(str(s) for s in range(args.seeds))
+    # One thread per process where a process runs per seed; an algorithm's seeds in one process
+    # share the cores its fewer processes leave free.
+    threads = 1 if args.separate_processes else max(1, jobs // min(jobs, len(args.algos)))
     cmd = [
         sys.executable,
         "-m",
@@ -282,23 +294,34 @@ def _train(out: Path, args, jobs: int) -> int:
         "-m",
         "env=tank_varying",
         f"algo={','.join(args.algos)}",
-        f"seed={','.join(str(s) for s in range(args.seeds))}",
+        f"seed={seeds}" if args.separate_processes else f"seeds=[{seeds}]",
         "progress=false",
-        "threads=1",
+        f"threads={threads}",
         f"hydra.sweep.dir={_quote(str((out / 'train').resolve()))}",
     ]
     if _joblib_installed():
         cmd += ["hydra/launcher=joblib", f"hydra.launcher.n_jobs={jobs}"]
     if args.tiny:
         cmd += list(TINY_TRAIN)
+    return cmd
+
+
+def _train(out: Path, args, jobs: int) -> int:
+    cmd = train_command(out, args, jobs)
     print("$ python " + " ".join(cmd[1:]), flush=True)
     with open_no_follow(out / "train.log", "w") as log:
         return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
 
 
-def _judge(run: Path, args) -> tuple[Path, int, float]:
+def _judge(run: Path, args, threads: int = 1) -> tuple[Path, int, float]:
+    """Judge ``run`` on the grid (a seeds job: each of its seeds, in one process, the baselines'
+    part of the grid made once); the grid's folder, the exit status and the wall seconds."""
     dest = run / args.conditions
-    if args.skip_training and (dest / "results.json").is_file():
+    seeds = [] if not (run / "seeds.json").is_file() else trained_runs_of(run)
+    done = [grid_folder(r, args.conditions) / "results.json" for r in seeds] or [
+        dest / "results.json"
+    ]
+    if args.skip_training and all(p.is_file() for p in done):
         return dest, 0, 0.0  # judged already
     cmd = [
         sys.executable,
@@ -307,7 +330,7 @@ def _judge(run: Path, args) -> tuple[Path, int, float]:
         # checkpoint= is read before Hydra parses the command line: a plain path, not quoted.
         f"checkpoint={run.resolve()}",
         f"conditions={args.conditions}",
-        "threads=1",
+        f"threads={threads}",
         f"hydra.run.dir={_quote(str(dest.resolve()))}",
     ]
     if args.tiny:
@@ -352,7 +375,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.skip_training:
         code = _train(out, args, jobs)
         print(f"training: {time.perf_counter() - began:.1f} s, exit status {code}")
-    runs = sorted(p.parent for p in (out / "train").glob("*/results.json"))
+    runs = trained_runs(out)
+    units = list(dict.fromkeys(_unit(run) for run in runs))  # a seeds job is judged as one
     if not runs:
         print(
             f"rl4eng: error: no finished run under {out / 'train'} (see {out / 'train.log'})",
@@ -361,12 +385,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     began = time.perf_counter()
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        judged = list(pool.map(lambda run: _judge(run, args), runs))
-    print(f"grid evaluations: {len(judged)} in {time.perf_counter() - began:.1f} s")
-    for (dest, code, _), run in zip(judged, runs, strict=True):
-        if code != 0 or not (dest / "results.json").is_file():
+        threads = max(1, jobs // max(1, len(units)))  # fewer judges than cores: threads each
+        judged = dict(
+            zip(units, pool.map(lambda unit: _judge(unit, args, threads), units), strict=True)
+        )
+    print(f"grid evaluations: {len(runs)} in {time.perf_counter() - began:.1f} s")
+    for run in runs:
+        unit = _unit(run)
+        if (
+            judged[unit][1] != 0
+            or not (grid_folder(run, args.conditions) / "results.json").is_file()
+        ):
             print(
-                f"skipped {run.name}: the grid evaluation failed (see {run}/{args.conditions}.log)"
+                f"skipped {run.name}: the grid evaluation failed (see {unit}/{args.conditions}.log)"
             )
     try:
         report, all_pass = summarise(out, args.conditions)
@@ -390,11 +421,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0 if all_pass else 1
 
 
+def trained_runs(out: Path) -> list[Path]:
+    """The finished training runs under ``out/train``: a multirun's job folders, or for a job
+    that trained its seeds in one process (``seeds=[...]``) its ``seed<s>/`` folders."""
+    train = out / "train"
+    found = [*train.glob("*/results.json"), *train.glob("*/seed*/results.json")]
+    return sorted(p.parent for p in found)
+
+
+def trained_runs_of(job: Path) -> list[Path]:
+    """The finished seeds of a job that trained its seeds in one process."""
+    return sorted(p.parent for p in job.glob("seed*/results.json"))
+
+
+def _unit(run: Path) -> Path:
+    """What judges ``run``: its seeds job (judged as one), or the run itself."""
+    return run.parent if (run.parent / "seeds.json").is_file() else run
+
+
+def grid_folder(run: Path, conditions: str) -> Path:
+    """Where ``run``'s grid evaluation goes: ``RUN/<conditions>/``, or for a seed of a seeds job
+    ``JOB/<conditions>/seed<s>/`` (the job's seeds judged in one ``rl4eng.evaluate``)."""
+    if (run.parent / "seeds.json").is_file():
+        return run.parent / conditions / run.name
+    return run / conditions
+
+
 def _judged(out: Path, conditions: str) -> list[tuple[Path, dict[str, Any]]]:
     """Each trained run with a finished grid evaluation, and that evaluation's results."""
     found = []
-    for run in sorted(p.parent for p in (out / "train").glob("*/results.json")):
-        dest = run / conditions / "results.json"
+    for run in trained_runs(out):
+        dest = grid_folder(run, conditions) / "results.json"
         if dest.is_file():
             found.append((run, json.loads(dest.read_text())))
     return found
@@ -407,7 +464,7 @@ def summarise(out: Path, conditions: str) -> tuple[str, bool]:
         docs.DocsError: no run of ``out`` has a finished grid evaluation (``--from``).
     """
     by_algo: dict[str, list[dict[str, Any]]] = {}
-    wall: dict[str, list[float]] = {}
+    wall: dict[str, dict[Any, float]] = {}  # per training job: a run, or a stack of seeds
     judged = _judged(out, conditions)
     if not judged:
         raise docs.DocsError(
@@ -418,7 +475,9 @@ def summarise(out: Path, conditions: str) -> tuple[str, bool]:
     for run, results in judged:
         trained = json.loads((run / "results.json").read_text())
         by_algo.setdefault(results["algo"], []).append(results)
-        wall.setdefault(results["algo"], []).append(trained["train"]["wall_s"])
+        together = trained["train"].get("trained_with")
+        job = (run.parent, "stack") if together else run
+        wall.setdefault(results["algo"], {})[job] = trained["train"]["wall_s"]
     text = [f"# {conditions}: agents trained on env=tank_varying, judged on held-out plants\n"]
     all_pass = True
     for algo, results in by_algo.items():
@@ -426,9 +485,11 @@ def summarise(out: Path, conditions: str) -> tuple[str, bool]:
         summary = aggregate(results)
         checks = check_targets(summary)
         all_pass &= all(c["passed"] is not False for c in checks) or algo != "ppo"
+        jobs = wall[algo]
+        per = "per run" if len(jobs) == len(results) else "per job of seeds trained together"
         text.append(
             f"\n## {algo}: mean score over seeds {summary['seeds']} "
-            f"(training {np.mean(wall[algo]):.1f} s per run on average)\n\n"
+            f"(training {np.mean(list(jobs.values())):.1f} s {per} on average)\n\n"
         )
         text.append(table(summary))
         text.append("\n" + targets_table(algo, checks))
@@ -450,7 +511,10 @@ def render_docs(out: Path, conditions: str, report: str, docs_dir: Path) -> list
     from rl4eng.report import provenance_lines
 
     judged = _judged(out, conditions)
-    runs = [SimpleNamespace(results=results) for _, results in judged]
+    # What made the agents: the training runs' provenance (a grid's results.json records none).
+    runs = [
+        SimpleNamespace(results=json.loads((run / "results.json").read_text())) for run, _ in judged
+    ]
     body = report.split("\n", 1)[1].replace("\n## ", "\n### ")  # under the page's headings
     lines = [
         f"_Generated by `python -m rl4eng.bench conditions` from {len(judged)} judged agents, "
@@ -462,7 +526,7 @@ def render_docs(out: Path, conditions: str, report: str, docs_dir: Path) -> list
     ]
     figures = {}
     first = next((run for run, r in judged if r["algo"] == "ppo" and r["seed"] == 0), None)
-    figure = None if first is None else first / conditions / "conditions.png"
+    figure = None if first is None else grid_folder(first, conditions) / "conditions.png"
     if figure is not None and figure.is_file():
         name = f"conditions_{conditions}.png"
         figures[figure] = docs_dir / "img" / name

@@ -98,8 +98,9 @@ class FeedforwardActorCritic(MLPActorCritic):
     """
 
     name: ClassVar[str] = "feedforward"
-    #: its seeds train one after another: its actor's speed under vmap is not measured.
-    stacks: ClassVar[bool] = False
+    #: its seeds train as one stack (plain tensor operations: vmap batches them; three seeds of
+    #: 102,400 frames took 35.8 s together against 38.3 s one after another, one thread).
+    stacks: ClassVar[bool] = True
     scaled_observation: ClassVar[bool] = False  # reads the observation in its units
     action_distributions: ClassVar[tuple[str, ...]] = ("tanh_normal",)  # adds before the squash
     #: the feedback added to the feedforward: ``free`` (the network's output), ``error_gain``
