@@ -26,6 +26,18 @@ SMALL = [
 ]
 
 
+#: a tiny PPO run on the varying tank (its checkpoint is what the tests judge).
+TINY = [
+    "env=tank_varying",
+    "algo=ppo",
+    "algo.total_frames=1000",
+    "algo.num_envs=8",
+    "eval.episodes=4",
+    "periodic_eval_episodes=2",
+    "eval.plots=false",
+    "progress=false",
+]
+
 #: one torch thread per module (tests/conftest.py): the cores are shared.
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -43,17 +55,7 @@ def tiny_agent(tmp_path_factory):
     from rl4eng import train as train_cli
 
     out = tmp_path_factory.mktemp("tank_varying_ppo")
-    overrides = [
-        "env=tank_varying",
-        "algo=ppo",
-        "algo.total_frames=1000",
-        "algo.num_envs=8",
-        "eval.episodes=4",
-        "periodic_eval_episodes=2",
-        "eval.plots=false",
-        "progress=false",
-    ]
-    train_cli.run(compose_cfg(overrides), out)
+    train_cli.run(compose_cfg(TINY), out)
     return out
 
 
@@ -165,18 +167,7 @@ def test_a_seeds_run_on_a_condition_set_is_each_seed_judged_alone(
     from rl4eng.run import shared
 
     run = tmp_path / "run"
-    overrides = [
-        "env=tank_varying",
-        "algo=ppo",
-        "algo.total_frames=1000",
-        "algo.num_envs=8",
-        "eval.episodes=4",
-        "periodic_eval_episodes=2",
-        "eval.plots=false",
-        "progress=false",
-        "seeds=[0,1]",
-    ]
-    train_cli.run(compose_cfg(overrides), run)
+    train_cli.run(compose_cfg([*TINY, "seeds=[0,1]"]), run)
     both, alone = tmp_path / "both", tmp_path / "alone"
     args = [*SMALL, "eval.plots=false"]
     assert in_process_cli([f"checkpoint={run}", *args, f"hydra.run.dir={both}"]) == 0
