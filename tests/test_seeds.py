@@ -167,3 +167,24 @@ def test_a_seeds_job_is_named_after_its_seeds(tmp_path, in_process_cli, fresh_ca
     assert code == 0, err
     job = sweep / "0_gridworld_qlearning_seeds0-1"
     assert sorted(p.parent.name for p in job.glob("seed*/results.json")) == ["seed0", "seed1"]
+
+
+def test_a_seeds_folder_is_no_checkpoint_and_lists_its_seeds_in_order(tmp_path):
+    from rl4eng.errors import ConfigError
+    from rl4eng.run.checkpoint import (
+        CHECKPOINT_NAME,
+        SEEDS_FILE,
+        resolve_checkpoint,
+        seeds_checkpoints,
+    )
+
+    (tmp_path / SEEDS_FILE).write_text("{}")
+    for seed in (10, 2):
+        (tmp_path / f"seed{seed}").mkdir()
+        (tmp_path / f"seed{seed}" / CHECKPOINT_NAME).write_bytes(b"")
+    (tmp_path / "seed3").mkdir()  # no checkpoint: not a seed that can be judged
+    assert seeds_checkpoints(tmp_path) == [tmp_path / "seed2", tmp_path / "seed10"]
+    with pytest.raises(ConfigError, match=r"is a seeds run .*e\.g\. .*seed2$"):
+        resolve_checkpoint(tmp_path)
+    assert seeds_checkpoints(tmp_path / "seed2") == []  # a seed's own folder is a plain run
+    assert resolve_checkpoint(tmp_path / "seed2") == tmp_path / "seed2" / CHECKPOINT_NAME

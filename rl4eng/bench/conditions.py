@@ -54,6 +54,7 @@ import numpy as np
 from rl4eng.bench import docs
 from rl4eng.bench.quality import _cores, _joblib_installed, _quote
 from rl4eng.io import atomic_write, open_no_follow
+from rl4eng.run.checkpoint import is_seeds_folder
 
 __all__ = ["TargetResult", "aggregate", "check_targets", "main"]
 
@@ -317,7 +318,7 @@ def _judge(run: Path, args, threads: int = 1) -> tuple[Path, int, float]:
     """Judge ``run`` on the grid (a seeds job: each of its seeds, in one process, the baselines'
     part of the grid made once); the grid's folder, the exit status and the wall seconds."""
     dest = run / args.conditions
-    seeds = [] if not (run / "seeds.json").is_file() else trained_runs_of(run)
+    seeds = trained_runs_of(run) if is_seeds_folder(run) else []
     done = [grid_folder(r, args.conditions) / "results.json" for r in seeds] or [
         dest / "results.json"
     ]
@@ -436,13 +437,13 @@ def trained_runs_of(job: Path) -> list[Path]:
 
 def _unit(run: Path) -> Path:
     """What judges ``run``: its seeds job (judged as one), or the run itself."""
-    return run.parent if (run.parent / "seeds.json").is_file() else run
+    return run.parent if is_seeds_folder(run.parent) else run
 
 
 def grid_folder(run: Path, conditions: str) -> Path:
     """Where ``run``'s grid evaluation goes: ``RUN/<conditions>/``, or for a seed of a seeds job
     ``JOB/<conditions>/seed<s>/`` (the job's seeds judged in one ``rl4eng.evaluate``)."""
-    if (run.parent / "seeds.json").is_file():
+    if is_seeds_folder(run.parent):
         return run.parent / conditions / run.name
     return run / conditions
 

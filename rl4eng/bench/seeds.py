@@ -26,10 +26,24 @@ from typing import Any
 
 from rl4eng.io import open_no_follow
 
-__all__ = ["SEEDS_TARGET", "format_rows", "measure_seeds"]
+__all__ = ["SEEDS_TARGET", "format_rows", "measure_seeds", "train_command"]
 
 #: N seeds in one process take at most this many times one seed's whole command.
 SEEDS_TARGET = 2.0
+
+
+def train_command(env: str, algo: str, folder: Path, overrides: Sequence[str] = ()) -> list[str]:
+    """``python -m rl4eng.train env=E algo=A`` into ``folder``, no progress bar, ``overrides``."""
+    return [
+        sys.executable,
+        "-m",
+        "rl4eng.train",
+        f"env={env}",
+        f"algo={algo}",
+        "progress=false",
+        f"hydra.run.dir={folder.resolve()}",
+        *overrides,
+    ]
 
 
 def _command(
@@ -40,17 +54,7 @@ def _command(
     chosen = ["seed=0"] if seeds is None else [f"seeds=[{','.join(map(str, range(seeds)))}]"]
     if apart:
         chosen.append("stack_seeds=false")
-    return [
-        sys.executable,
-        "-m",
-        "rl4eng.train",
-        f"env={env}",
-        f"algo={algo}",
-        *chosen,
-        "progress=false",
-        f"hydra.run.dir={folder.resolve()}",
-        *overrides,
-    ]
+    return train_command(env, algo, folder, [*chosen, *overrides])
 
 
 def _timed(cmd: list[str], folder: Path, timeout: float) -> tuple[int, float, str]:

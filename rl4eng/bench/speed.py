@@ -67,7 +67,7 @@ import numpy as np
 from rl4eng import chapter
 from rl4eng.bench import docs
 from rl4eng.bench.quality import TARGETS as QUALITY_TARGETS
-from rl4eng.bench.seeds import SEEDS_TARGET, measure_seeds
+from rl4eng.bench.seeds import SEEDS_TARGET, measure_seeds, train_command
 from rl4eng.bench.seeds import format_rows as format_seed_rows
 from rl4eng.io import atomic_write, open_no_follow
 from rl4eng.outpaths import output_file_problem
@@ -339,16 +339,7 @@ def train_pair(
         frames/s and time to target read from ``results.json``, and the final score.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [
-        sys.executable,
-        "-m",
-        "rl4eng.train",
-        f"env={env}",
-        f"algo={algo}",
-        "progress=false",
-        f"hydra.run.dir={run_dir.resolve()}",
-        *overrides,
-    ]
+    cmd = train_command(env, algo, run_dir, overrides)
     row: dict[str, Any] = {"env": env, "algo": algo, "command": " ".join(["python", *cmd[1:]])}
     log_path = run_dir / "train.log"
     with open_no_follow(log_path, "wb") as log:

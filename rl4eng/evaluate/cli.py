@@ -57,7 +57,7 @@ def validate(cfg) -> None:
         env = build_env(cfg.env, batch_size=1)  # a bad env parameter fails here, with its message
     # A missing, corrupt, unsafe or hand-edited checkpoint (any seed's of a seeds run) is refused
     # here, in one line, before any run folder is made.
-    for path in _checkpoints(cfg):
+    for path in _checkpoints(cfg.checkpoint):
         payload = load_checkpoint(path)
         with checkpoint_in_use(resolve_checkpoint(path)):
             run_cfg = payload["config"]
@@ -70,7 +70,7 @@ def validate(cfg) -> None:
         base = (
             OmegaConf.to_container(cfg.env, resolve=True)
             if cfg.checkpoint is None
-            else judged_envs(cfg, load_checkpoint(_checkpoints(cfg)[0]))[2]
+            else judged_envs(cfg, load_checkpoint(_checkpoints(cfg.checkpoint)[0]))[2]
         )
         for name, (_, params) in condition_envs(cfg.conditions, base).items():
             try:
@@ -79,11 +79,11 @@ def validate(cfg) -> None:
                 raise ConfigError(f"condition {name!r}: {exc}") from None
 
 
-def _checkpoints(cfg) -> list[Path | str]:
-    """The checkpoints ``cfg.checkpoint`` names: none, one, or each seed's of a seeds run."""
-    if cfg.checkpoint is None:
+def _checkpoints(path: str | Path | None) -> list[Path | str]:
+    """The checkpoints ``checkpoint=PATH`` names: none, one, or each seed's of a seeds run."""
+    if path is None:
         return []
-    return seeds_checkpoints(cfg.checkpoint) or [cfg.checkpoint]
+    return seeds_checkpoints(path) or [path]
 
 
 def prepare_checkpoint(args: list[str]) -> list[str]:
@@ -106,7 +106,7 @@ def prepare_checkpoint(args: list[str]) -> list[str]:
     given = values("checkpoint")
     if not given or given[-1] in ("", "null", "None"):
         return args
-    payload = load_checkpoint((seeds_checkpoints(given[-1]) or [given[-1]])[0])
+    payload = load_checkpoint(_checkpoints(given[-1])[0])
     name, algo = payload["env_config"]["name"], payload["config"]["algo"]["name"]
     asked = values("env")
     if asked and asked[-1] != name:

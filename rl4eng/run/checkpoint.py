@@ -28,16 +28,25 @@ from rl4eng.models.legacy import upgrade_algo_config
 
 __all__ = [
     "CHECKPOINT_NAME",
+    "SEEDS_FILE",
     "checkpoint_in_use",
     "load_checkpoint",
     "non_finite_weights",
     "resolve_checkpoint",
     "restore_agent",
+    "is_seeds_folder",
     "save_checkpoint",
     "seeds_checkpoints",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+#: the record of a seeds run in its folder: its seeds and the command's overrides.
+SEEDS_FILE = "seeds.json"
+
+
+def is_seeds_folder(path: str | Path) -> bool:
+    """Whether ``path`` is the folder of a ``seeds=[...]`` run (it holds :data:`SEEDS_FILE`)."""
+    return (Path(path) / SEEDS_FILE).is_file()
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
@@ -59,11 +68,10 @@ def resolve_checkpoint(path: str | Path) -> Path:
     """The checkpoint file of ``path`` (a file, or a run folder holding ``checkpoint.pt``)."""
     path = Path(path)
     if path.is_dir():
-        seeds = sorted(p.name for p in path.glob("seed*") if (p / CHECKPOINT_NAME).is_file())
-        if (path / "seeds.json").is_file() and seeds:
+        seeds = seeds_checkpoints(path)
+        if seeds:
             raise ConfigError(
-                f"{path} is a seeds run (seeds.json): give one seed's folder, e.g. "
-                f"{path / seeds[0]}"
+                f"{path} is a seeds run ({SEEDS_FILE}): give one seed's folder, e.g. {seeds[0]}"
             )
         path = path / CHECKPOINT_NAME
     if not path.is_file():
@@ -77,7 +85,7 @@ def seeds_checkpoints(path: str | Path) -> list[Path]:
     """The seed folders of a ``seeds=[...]`` run (its ``seeds.json`` beside ``seed<s>/``) that
     hold a checkpoint, in the order of their seeds; ``[]`` for any other path."""
     path = Path(path)
-    if not (path.is_dir() and (path / "seeds.json").is_file()):
+    if not (path.is_dir() and is_seeds_folder(path)):
         return []
     found = [p for p in path.glob("seed*") if p.name[4:].isdigit()]
     return sorted(

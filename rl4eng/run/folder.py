@@ -21,7 +21,7 @@ except ImportError:  # Windows: no advisory locks; the used-folder check still a
 from rl4eng.cli import override_key
 from rl4eng.errors import ConfigError
 from rl4eng.io import link_error, open_no_follow
-from rl4eng.run.checkpoint import CHECKPOINT_NAME
+from rl4eng.run.checkpoint import CHECKPOINT_NAME, SEEDS_FILE
 
 __all__ = [
     "LOCK_NAME",
@@ -46,7 +46,7 @@ RUN_FILES = (
     "logs",
     "tensorboard",
     "wandb",
-    "seeds.json",
+    SEEDS_FILE,
 )
 #: the lock file of a run folder (``fcntl.flock``: held by the process writing into it).
 LOCK_NAME = ".rl4eng.lock"

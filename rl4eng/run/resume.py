@@ -21,6 +21,8 @@ from rl4eng.cli import override_key, run_dir
 from rl4eng.errors import ConfigError
 from rl4eng.run.checkpoint import (
     CHECKPOINT_NAME,
+    SEEDS_FILE,
+    is_seeds_folder,
     load_checkpoint,
     resolve_checkpoint,
     restore_agent,
@@ -35,8 +37,6 @@ __all__ = [
     "continuation",
     "drop_after_checkpoint",
     "finished_results",
-    "SEEDS_FILE",
-    "is_seeds_folder",
     "is_sweep_folder",
     "kept_override",
     "prepare_seeds_resume",
@@ -373,15 +373,6 @@ def continuation(folder: Path) -> tuple[str | None, dict[str, Any] | None]:
         else:
             path.unlink(missing_ok=True)
     return None, None
-
-
-#: the record of a seeds run in its folder: its seeds and the command's overrides.
-SEEDS_FILE = "seeds.json"
-
-
-def is_seeds_folder(path: str | Path) -> bool:
-    """Whether ``path`` is the folder of a ``seeds=[...]`` run."""
-    return (Path(path) / SEEDS_FILE).is_file()
 
 
 def kept_override(override: str) -> bool:

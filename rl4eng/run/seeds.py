@@ -26,9 +26,9 @@ from omegaconf import DictConfig
 from rl4eng.cli import run_dir
 from rl4eng.io import atomic_write
 from rl4eng.overrides import task_overrides
-from rl4eng.run.checkpoint import load_checkpoint
+from rl4eng.run.checkpoint import SEEDS_FILE, is_seeds_folder, load_checkpoint
 from rl4eng.run.loop import TrainingInterrupted
-from rl4eng.run.resume import SEEDS_FILE, continuation, is_seeds_folder, kept_override
+from rl4eng.run.resume import continuation, kept_override
 
 __all__ = ["run_seeds", "seed_folder"]
 
