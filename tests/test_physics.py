@@ -377,3 +377,30 @@ def test_a_plant_of_three_states_scores_against_its_best_baseline():
     assert "No optimum" in plant.optimum_note(env)
     td = plant.optimum(env)(env.reset())
     assert td["action"].shape == (4, 1)
+
+
+@pytest.mark.parametrize(
+    "unit, mse, iae",
+    [("°C", "MSE (°C²)", "IAE (°C·s)"), ("rad/s", "MSE ((rad/s)²)", "IAE ((rad/s)·s)")],
+)
+def test_the_error_metrics_square_the_whole_unit(unit, mse, iae):
+    class Spinner(PhysicsPlant):
+        """A first-order speed loop (a test of the metrics' headers)."""
+
+        states = {"speed": (0.0, 10.0)}
+        actions = {"torque": (0.0, 1.0)}
+        units = {"speed": unit}
+        measured = "speed"
+        starts = {"speed": (0.0, 1.0)}
+        dt, horizon, substeps, integrator = 1.0, 5, 1, "euler"
+        setpoint = Param(5.0, "wanted speed")
+        name = "spinner_probe"
+
+        def derivatives(self, s, a, p):
+            return {"speed": a["torque"] - 0.1 * s["speed"]}
+
+        def reward(self, s, a, n, p):
+            return -((n["speed"] - p.setpoint) ** 2)
+
+    headers = {m.key: m.header for m in Spinner.metrics}
+    assert (headers["mse"], headers["iae"]) == (mse, iae)

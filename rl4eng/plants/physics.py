@@ -461,10 +461,11 @@ class PhysicsPlant(Plant):
     @classmethod
     def _default_metrics(cls) -> tuple[Metric, ...]:
         unit = cls.units.get(cls.measured, "")
-        sq = f" ({unit}²)" if unit else ""
+        # A compound unit is one factor: (rad/s)², not rad/s² (an acceleration).
+        factor = unit if unit.replace("°", "").isalnum() else f"({unit})"
         metrics = [
-            Metric("mse", f"MSE{sq}", "{:.4f}", report=True),
-            Metric("iae", f"IAE ({unit}·s)" if unit else "IAE (s)", "{:.1f}"),
+            Metric("mse", f"MSE ({factor}²)" if unit else "MSE", "{:.4f}", report=True),
+            Metric("iae", f"IAE ({factor}·s)" if unit else "IAE (s)", "{:.1f}"),
         ]
         for name in cls.actions:
             u = cls.units.get(name, "")
