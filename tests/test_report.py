@@ -243,6 +243,28 @@ def test_skipped_runs_are_listed_with_reasons(sweep):
     assert len(report.runs) == 6
 
 
+def test_a_seeds_run_is_its_seeds_not_its_job_folder(tmp_path):
+    job = tmp_path / "0_tank_ppo_seeds0-1"
+    for seed in (0, 1):
+        write_run(
+            job / f"seed{seed}",
+            env="tank",
+            algo="ppo",
+            seed=seed,
+            agent=PPO[seed],
+            baselines={"pid": PID},
+            optimal=OPTIMAL,
+            reference="pid",
+            env_params={"action_mode": "continuous"},
+        )
+    (job / ".hydra").mkdir()  # Hydra's job folder: the seeds run's, no run of its own
+    (job / "seeds.json").write_text('{"seeds": [0, 1, 2]}')
+    (job / "seed2").mkdir()  # a seed that did not finish
+    report = rep.load_report([tmp_path])
+    assert sorted(r.path.name for r in report.runs) == ["seed0", "seed1"]
+    assert [(s.path.name, s.reason[:15]) for s in report.skipped] == [("seed2", "no results.json")]
+
+
 def test_variants_with_other_hyperparameters_get_their_own_rows(tmp_path):
     for i, lr in enumerate((0.001, 0.001, 0.01)):
         write_run(

@@ -30,6 +30,8 @@ __all__ = [
 
 RESULTS = "results.json"
 FAILED = "failed.json"
+#: a ``seeds=[...]`` run's folder holds it: the runs are its ``seed<s>/`` folders, not the folder.
+SEEDS = "seeds.json"
 
 
 class ReportError(ValueError):
@@ -122,16 +124,19 @@ def expand_paths(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def _run_folders(path: Path) -> list[Path]:
-    """Run folders at or below ``path``: those with a results.json, a failed.json or a .hydra/."""
+    """Run folders at or below ``path``: those with a results.json, a failed.json or a .hydra/,
+    and each ``seed<s>/`` of a seeds run (whose own folder, Hydra's job folder, is none)."""
     if path.is_file():
         return [path.parent] if path.name in (RESULTS, FAILED) else []
     found = []
     for root, dirs, files in os.walk(path):
         # .hydra/ and .submitit/ hold Hydra's and submitit's own files, never a run.
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        if RESULTS in files or FAILED in files or os.path.isdir(os.path.join(root, ".hydra")):
+        if SEEDS in files:  # each seed is a run, finished or not
+            found.extend(Path(root, d) for d in dirs if d.startswith("seed") and d[4:].isdigit())
+        elif RESULTS in files or FAILED in files or os.path.isdir(os.path.join(root, ".hydra")):
             found.append(Path(root))
-    return found
+    return list(dict.fromkeys(found))
 
 
 def _first_line(text: Any) -> str:
