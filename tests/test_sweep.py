@@ -288,5 +288,10 @@ def test_bench_quality_tiny(tmp_path, capsys):
     # a variant's runs have a folder and a report of their own, and the defaults' report
     # leaves them out
     assert VARIANTS and (out / "variants" / "battery_market_dqn_0" / "report.md").exists()
+    # the variant's sweep ran beside the defaults' (joblib), its log in its folder
+    variant_log = (out / "variants" / "battery_market_dqn_0" / "sweep.log").read_text()
+    assert "env.price_info=day_ahead" in variant_log.splitlines()[0]
+    assert "day_ahead" not in (out / "sweep.log").read_text()
+    assert "[variants/battery_market_dqn_0] " in printed and "skipped" not in printed
     assert "dqn (env.price_info=day_ahead env_algo=battery_market_dqn_plan)" in printed
     assert "day_ahead" not in (out / "report.md").read_text()

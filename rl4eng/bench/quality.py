@@ -35,8 +35,10 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -297,6 +299,41 @@ def _docs_pages(docs_dir: Path) -> dict[Path, list[tuple[str, str | None]]]:
     return pages
 
 
+def _run_sweeps(
+    sweeps: Sequence[tuple[Path, list[str]]], out_dir: Path, *, side_by_side: bool
+) -> list[int]:
+    """Run each sweep's command, its output into its folder's ``sweep.log``; their exit statuses.
+
+    The console gets each sweep's progress (Hydra's job lines, prefixed with a variant's folder)
+    and its errors; the runs' comparison tables stay in the logs.
+    """
+    env = dict(os.environ, RL_WARNINGS="False")
+    printing = threading.Lock()
+
+    def run(folder: Path, cmd: list[str]) -> int:
+        folder.mkdir(parents=True, exist_ok=True)
+        prefix = "" if folder == out_dir else f"[{folder.relative_to(out_dir)}] "
+        with printing:
+            print("$ python " + " ".join(cmd[1:]), flush=True)
+        with open_no_follow(folder / "sweep.log", "w") as log:
+            log.write("$ python " + " ".join(cmd[1:]) + "\n")
+            proc = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+            )
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                log.write(line)
+                if "[HYDRA]" in line or "rl4eng: error" in line or "Traceback" in line:
+                    with printing:
+                        print(prefix + line.rstrip(), flush=True)
+            return proc.wait()
+
+    if not side_by_side:
+        return [run(folder, cmd) for folder, cmd in sweeps]
+    with ThreadPoolExecutor(max_workers=len(sweeps)) as pool:
+        return list(pool.map(lambda sweep: run(*sweep), sweeps))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m rl4eng.bench quality``; returns the exit status."""
     parser = _parser()
@@ -356,26 +393,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         sweeps.append((folder, cmd, targets))
     out_dir.mkdir(parents=True, exist_ok=True)
     log_path = out_dir / "sweep.log"
-    print(f"{runs} runs{' (tiny budgets)' if args.tiny else ''} into {out_dir}; log: {log_path}")
+    print(
+        f"{runs} runs{' (tiny budgets)' if args.tiny else ''} into {out_dir}; log: {log_path} "
+        "(a variant's: sweep.log in its folder)"
+    )
     start = time.perf_counter()
-    env = dict(os.environ, RL_WARNINGS="False")
-    rcs = []
-    with open_no_follow(log_path, "w") as log:
-        for folder, cmd, _ in sweeps:
-            folder.mkdir(parents=True, exist_ok=True)
-            print("$ python " + " ".join(cmd[1:]), flush=True)
-            log.write("$ python " + " ".join(cmd[1:]) + "\n")
-            proc = subprocess.Popen(
-                cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
-            )
-            assert proc.stdout is not None
-            for line in proc.stdout:
-                log.write(line)
-                # The console gets the progress (Hydra's job lines) and the errors; the runs'
-                # comparison tables stay in the log.
-                if "[HYDRA]" in line or "rl4eng: error" in line or "Traceback" in line:
-                    print(line.rstrip(), flush=True)
-            rcs.append(proc.wait())
+    # With parallel runs the variants' sweeps run beside the defaults' (each a job or a few: on
+    # their own they would leave cores idle); one after the other with the basic launcher.
+    rcs = _run_sweeps([(f, cmd) for f, cmd, _ in sweeps], out_dir, side_by_side=joblib)
     rc = max(rcs)
     sweep_s = time.perf_counter() - start
     print(f"sweep: {sweep_s:.1f} s, exit status {rc}")
@@ -386,7 +411,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             report = _load(folder, out_dir)
         except ReportError as exc:
-            print(f"rl4eng: error: {exc} (see {log_path})", file=sys.stderr)
+            print(f"rl4eng: error: {exc} (see {folder / 'sweep.log'})", file=sys.stderr)
             return 2
         written += write_report(report, folder)
         finished += len(report.runs)
