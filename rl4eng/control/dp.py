@@ -44,6 +44,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tqdm.auto import tqdm
 
 from rl4eng.control.model import StepModel
 from rl4eng.policy import FixedPolicy
@@ -66,6 +67,9 @@ MAX_STATE_DIMS = 2
 _CHUNK = 1 << 21
 #: at most this many (transition, corner) entries are kept between steps of a time-invariant model.
 _CACHE_ELEMENTS = 1 << 24
+#: (transition, corner) entries x steps from which a backward pass shows a progress bar (tens of
+#: seconds on a CPU core: a DC motor's 101 x 101 grid, 201 voltages, 60 steps is 4.9e8).
+_PROGRESS_ENTRIES = 1 << 28
 #: the relative change of the optimal mean return below which the grid counts as exact.
 EXACT_TOLERANCE = 1e-3
 
@@ -402,7 +406,15 @@ def solve(
     # interpolation corners and rewards once (where they fit in memory), as the tank's DP does.
     cache = model.time_invariant and transitions.entries <= _CACHE_ELEMENTS
     cached: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
-    for t in range(model.horizon - 1, -1, -1):
+    # A bar on a terminal (tqdm's disable=None: none in logs and pipes) where the pass is long.
+    steps = tqdm(
+        range(model.horizon - 1, -1, -1),
+        desc=f"optimum: DP over {grid.size:,} nodes x {actions.shape[0]} actions",
+        unit="step",
+        leave=False,
+        disable=None if transitions.entries * model.horizon >= _PROGRESS_ENTRIES else True,
+    )
+    for t in steps:
         for number, (first, last) in enumerate(transitions.chunks):
             if not cache:
                 step = transitions(first, last, t)
@@ -411,6 +423,7 @@ def solve(
                     cached.append(transitions(first, last, t))
                 step = cached[number]
             transitions.backup(values[t + 1], values[t], first, last, step)
+    steps.close()
     seconds = time.perf_counter() - started
     return DPSolution(model, grid, actions, values, refine_points, seconds)
 
