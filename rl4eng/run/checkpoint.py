@@ -30,11 +30,11 @@ __all__ = [
     "CHECKPOINT_NAME",
     "SEEDS_FILE",
     "checkpoint_in_use",
+    "is_seeds_folder",
     "load_checkpoint",
     "non_finite_weights",
     "resolve_checkpoint",
     "restore_agent",
-    "is_seeds_folder",
     "save_checkpoint",
     "seeds_checkpoints",
 ]
