@@ -1,7 +1,7 @@
 """Plants declared from their physics (``tests/plants/``): the env, baselines and optimum they get.
 
-The three plants (a heated room, two tanks in cascade, a CSTR) are declared in ``tests/plants/``
-as a user would, outside the package; importing one registers it. The tank declared from its
+The four plants (a heated room, two tanks in cascade, a CSTR, a warehouse counted once a day) are
+declared in ``tests/plants/`` as a user would, outside the package; importing one registers it. The tank declared from its
 physics (``tests/plants/tank_physics.py``) has the same optimum as the shipped tank's own DP.
 """
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -26,7 +27,12 @@ from rl4eng.plants import PLANTS, Param, PhysicsPlant, build_env, get_plant, mak
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 PLANT_DIR = Path(__file__).resolve().parent / "plants"
-MODULES = {"heated_room": "heated_room", "two_tanks": "two_tanks", "cstr": "cstr"}
+MODULES = {
+    "heated_room": "heated_room",
+    "two_tanks": "two_tanks",
+    "cstr": "cstr",
+    "warehouse": "warehouse",
+}
 
 
 @pytest.fixture(scope="module")
@@ -184,6 +190,47 @@ def test_the_step_model_is_the_env_step(plants):
     env_new = torch.cat([out[name] for name in plant.state_names], dim=-1).double()
     torch.testing.assert_close(new, env_new, rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(reward, out["reward"][:, 0].double(), rtol=1e-4, atol=1e-3)
+
+
+def test_discrete_time_physics_a_setpoint_in_time_and_starts_of_its_own(plants):
+    plant = plants["warehouse"]
+    env = make_env("warehouse", batch_size=4000, seed=5)
+    td = env.reset()
+    low, high = plant.starts["stock"]
+    share = (td["stock"] - low) / (high - low)
+    assert bool(((share >= 0) & (share <= 1)).all())
+    # the author's start, a triangle: 4% in the outer tenths, where a uniform draw puts 20%
+    assert float(((share < 0.1) | (share > 0.9)).double().mean()) < 0.08
+    again = make_env("warehouse", batch_size=4000, seed=5).reset()
+    assert torch.equal(again["stock"], td["stock"])
+    order, setpoints = torch.full((4000, 1), 10.0), [float(td["setpoint"][0])]
+    for day in range(7):
+        stock = td["stock"].clone()
+        demand = 25.0 * (1.0 + 0.6 * math.sin(2 * math.pi * day / 7))
+        td = env.step(td.set("action", order))["next"]
+        # the author's step, the stock held within its bounds (what is not there is not sold)
+        torch.testing.assert_close(td["stock"], (stock + 10.0 - demand).clamp(0.0, 300.0))
+        unmet = (demand - stock - 10.0).clamp(min=0.0)
+        torch.testing.assert_close(td["reward"], -0.02 * td["stock"] - unmet)
+        setpoints.append(float(td["setpoint"][0]))
+    assert setpoints == [60.0] * 4 + [110.0] + [60.0] * 3  # the setpoint method, day by day
+    # the planners' model is the env's step, day by day
+    state = torch.linspace(0.0, 300.0, 7).double().unsqueeze(-1)
+    days = torch.arange(7)
+    new, reward = plant.step_model(env).step(state, torch.full((7, 1), 10.0).double(), days)
+    demand = 25.0 * (1.0 + 0.6 * torch.sin(2 * math.pi * days.double() / 7))
+    torch.testing.assert_close(new[:, 0], (state[:, 0] + 10.0 - demand).clamp(0.0, 300.0))
+    torch.testing.assert_close(reward, -0.02 * new[:, 0] - (demand - state[:, 0] - 10).clamp(min=0))
+
+
+@pytest.mark.parametrize(
+    ("span", "unit"), [(3.0, "s"), (600.0, "s"), (14_400.0, "min"), (86_400.0, "h"), (2.4e6, "day")]
+)
+def test_the_figure_reads_time_in_a_unit_of_the_episodes_length(span, unit):
+    from rl4eng.plants.physics_baselines import time_unit
+
+    scale, name = time_unit(span)
+    assert name == unit and 1.0 <= span / scale <= 600.0
 
 
 # ---------------------------------------------------------------------------------- baselines, optimum

@@ -1,6 +1,6 @@
 """``python -m rl4eng.bench plants``: the default agents on plants declared from their physics.
 
-For each plant module (by default the three test plants of a source checkout's ``tests/plants/``:
+For each plant module (by default three of the test plants of a source checkout's ``tests/plants/``:
 a heated room, two tanks in cascade and a CSTR), PPO and DQN with their DEFAULT settings (no
 ``env_algo`` file applies to these plants) over ``--seeds`` seeds. Each run is one whole
 ``python -m rl4eng.train env=<plant> algo=<algo> seed=<s>`` command in a process of its own

@@ -43,6 +43,7 @@ __all__ = [
     "physics_refinement",
     "plot_physics_trajectories",
     "standard_starts",
+    "time_unit",
 ]
 
 #: the evaluation starts the refinement check averages over (the standard evaluation set's).
@@ -220,6 +221,20 @@ def best_baseline(plant: PhysicsPlant, env: PhysicsEnv, *, draws: int = 64) -> s
 
 
 # ---------------------------------------------------------------------------------- figure
+#: (longest episode in seconds, seconds per unit, unit) of a figure's time axis, shortest first.
+_TIME_UNITS = ((600.0, 1.0, "s"), (36_000.0, 60.0, "min"), (172_800.0, 3600.0, "h"))
+
+
+def time_unit(span: float) -> tuple[float, str]:
+    """``(seconds per unit, unit)`` for the time axis of an episode of ``span`` seconds: seconds
+    up to 10 minutes, minutes up to 10 hours, hours up to two days, days beyond (a daily
+    plant's month reads in days, not in tens of thousands of minutes)."""
+    for longest, scale, unit in _TIME_UNITS:
+        if span <= longest:
+            return scale, unit
+    return 86_400.0, "day"
+
+
 def plot_physics_trajectories(
     plant: PhysicsPlant,
     env: PhysicsEnv,
@@ -231,15 +246,15 @@ def plot_physics_trajectories(
 ) -> Path:
     """Every state and actuator of one episode against time, one line per policy.
 
-    The measured state's panel shows the setpoint (pale grey); time is in minutes where an
-    episode lasts longer than 10 minutes, else in seconds.
+    The measured state's panel shows the setpoint (pale grey); time is in the unit of
+    :func:`time_unit` for the episode's length.
     """
     check_episode(trajectories, episode)
     rows = [*plant.states, *plant.actions]
     fig, axes = plt.subplots(len(rows), 1, figsize=(7.5, 2.2 * len(rows) + 0.6), sharex=True)
     axes = np.atleast_1d(axes)
     span = plant.dt * env.max_steps
-    scale, unit = (60.0, "min") if span > 600 else (1.0, "s")
+    scale, unit = time_unit(span)
     first = next(iter(trajectories.values()))[episode]
     for name, traj in trajectories.items():
         n = steps_alive(alive, name, episode, traj.batch_size[1])
