@@ -91,12 +91,49 @@ def _declare(**overrides):
         ({"horizon": Param(3, "steps")}, "takes a name the env uses"),
         ({"gain": Param(doc="a gain")}, "Param 'gain' has no default"),
         ({"starts": {"x": (0.0, 2.0)}}, "must lie within its bounds"),
+        ({"actions": {"u": (0.0, 1.0), "v": (0.0, 1.0)}}, "drive one actuator of ['u', 'v']"),
+        ({"pid_actuator": "w"}, "pid_actuator='w' is not an action"),
+        (
+            {
+                "actions": {"u": (0.0, 1.0), "v": (0.0, 1.0)},
+                "pid_actuator": "u",
+                "pid_hold": {"v": 2},
+            },
+            "pid_hold['v']=2 must lie within its bounds",
+        ),
     ],
 )
 def test_a_declaration_that_cannot_work_is_refused_at_once(overrides, says):
     with pytest.raises(TypeError) as info:
         _declare(**overrides)
     assert says in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("mode", ["continuous", "discrete"])
+def test_the_pids_drive_one_actuator_and_hold_the_others(mode):
+    from rl4eng.plants.physics_baselines import make_pid, reverse_acting
+
+    plant = _declare(
+        actions={"fan": (0.0, 2.0), "u": (0.0, 1.0)},
+        derivatives=lambda self, s, a, p: {"x": a["u"] - a["fan"] * s["x"]},
+        pid_actuator="u",
+        pid_hold={"fan": 0.4},
+        dt=0.1,
+        horizon=5,
+    )()
+    env = plant.env_cls(batch_size=64, seed=0, action_mode=mode)
+    td = env.reset()
+    action = make_pid(plant, env, (2.0, 0.0, 0.0))(td)["action"]
+    values = env.action_values[action] if mode == "discrete" else action
+    wanted = (2.0 * (0.5 - td["x"][:, 0])).clamp(0.0, 1.0)
+    if mode == "discrete":  # five levels: the fan at 0.5 (the level nearest 0.4), u nearest
+        assert bool((values[:, 0] == 0.5).all())
+        levels = torch.linspace(0.0, 1.0, 5)
+        wanted = levels[(wanted.unsqueeze(-1) - levels).abs().argmin(-1)]
+    else:
+        assert bool((values[:, 0] == 0.4).all())
+    torch.testing.assert_close(values[:, 1], wanted)
+    assert not reverse_acting(plant, env)  # more u raises x, the fan held
 
 
 def test_params_check_their_range_and_type_in_one_line(plants):

@@ -131,7 +131,8 @@ class PIDMemory(NamedTuple):
 
 
 class PID(FixedPolicy):
-    """A batched PID controller of one measured entry with one actuator (see the module docstring).
+    """A batched PID controller of one measured entry with one actuator (see the module docstring;
+    on a plant of several, the others held: ``actuator`` and ``hold``).
 
     Reads the measured entry, the setpoint (a key, or a fixed number) and ``"step_count"``;
     writes ``"action"`` (continuous: ``(*batch, 1)`` in the action spec's dtype; discrete: the
@@ -158,11 +159,15 @@ class PID(FixedPolicy):
             ``env.action_values``), ``(K,)`` or ``(K, 1)``.
         memory_prefix: prefix of the tensordict keys holding the memory (distinct PIDs on one
             tensordict need distinct prefixes).
+        actuator: on a plant of several actuators, the index of the one the PID drives.
+        hold: on a plant of several actuators, the value of each (in action order; the driven
+            one's entry is ignored) held while the PID drives ``actuator``. A discrete plant
+            holds each at its level nearest that value.
 
     Raises:
-        ValueError: an env without ``dt`` (and no ``dt`` given), an action of more than one
-            entry, a discrete env without action values, or a bad option (the message says
-            which).
+        ValueError: an env without ``dt`` (and no ``dt`` given), an action of several entries
+            without ``hold``, a discrete env without action values, or a bad option (the
+            message says which).
     """
 
     def __init__(
@@ -182,6 +187,8 @@ class PID(FixedPolicy):
         high: float | None = None,
         action_values: Sequence[float] | torch.Tensor | None = None,
         memory_prefix: str = "pid",
+        actuator: int = 0,
+        hold: Sequence[float] | None = None,
     ) -> None:
         if derivative not in ("measurement", "error"):
             raise ValueError(
@@ -211,7 +218,7 @@ class PID(FixedPolicy):
         self.derivative_filter_time = filter_time
         #: the filter's weight of the new derivative: dt / (T_f + dt) (1: unfiltered).
         self.filter_weight = self.dt / (filter_time + self.dt)
-        default_low, default_high = self._actuator(env, action_values)
+        default_low, default_high = self._actuator(env, action_values, int(actuator), hold)
         self.low = default_low if low is None else float(low)
         self.high = default_high if high is None else float(high)
         if not self.low <= self.high:
@@ -226,11 +233,15 @@ class PID(FixedPolicy):
             self.memory_keys.append(self.derivative_key)
         self.out_keys = ["action", *self.memory_keys]
 
-    def _actuator(self, env, action_values) -> tuple[float, float]:
-        """The action's kind and values from the env's action spec; its default limits."""
+    def _actuator(self, env, action_values, actuator: int, hold) -> tuple[float, float]:
+        """The action's kind and values from the env's action spec; the driven actuator's
+        default limits (and, on a plant of several, the others' held values)."""
         spec = env.action_spec
         self.discrete = not spec.dtype.is_floating_point
         self.action_dtype = spec.dtype
+        #: the index of each value the PID chooses from in the env's discrete action set.
+        self.action_index = None
+        self.held = None
         if self.discrete:
             values = getattr(env, "action_values", None) if action_values is None else action_values
             if values is None:
@@ -238,22 +249,54 @@ class PID(FixedPolicy):
                     f"the {getattr(env, 'name', 'env')} plant has discrete actions but no "
                     "action_values: pass action_values=<the physical value of each action>"
                 )
-            values = torch.as_tensor(values, dtype=torch.float32).reshape(-1).clone()
+            values = torch.as_tensor(values, dtype=torch.float32)
+            if values.dim() == 2 and values.shape[-1] > 1:
+                held = self._held(values.shape[-1], actuator, hold)
+                # The actions whose other actuators sit at their levels nearest the held values.
+                others = [i for i in range(values.shape[-1]) if i != actuator]
+                keep = torch.ones(len(values), dtype=torch.bool)
+                for i in others:
+                    levels = values[:, i].unique()
+                    level = levels[(levels - held[i]).abs().argmin()]
+                    keep &= values[:, i] == level
+                self.action_index = keep.nonzero()[:, 0]
+                values = values[keep, actuator]
+            values = values.reshape(-1).clone()
             self.action_values = values
             # Saturation (for the anti-windup) happens at the extreme values; clipping to them
             # first leaves the nearest value unchanged.
             default_low, default_high = float(values.min()), float(values.max())
         else:
-            if spec.shape[-1] != 1:
-                raise ValueError(
-                    f"PID drives one actuator, the env's action has {spec.shape[-1]} entries: "
-                    "write a controller per actuator or a policy of your own"
-                )
-            self.action_values = None
             space = spec.space
-            default_low = float(space.low.reshape(-1)[0])
-            default_high = float(space.high.reshape(-1)[0])
+            n = spec.shape[-1]  # the bounds of one plant's action
+            low, high = space.low.reshape(-1, n)[0].cpu(), space.high.reshape(-1, n)[0].cpu()
+            if spec.shape[-1] == 1 and actuator != 0:
+                raise ValueError(f"actuator={actuator} is invalid: the action has 1 entry")
+            if spec.shape[-1] != 1:
+                held = self._held(spec.shape[-1], actuator, hold)
+                self.held = torch.maximum(torch.minimum(held, high), low)
+                self.actuator = actuator
+            self.action_values = None
+            default_low, default_high = float(low[actuator]), float(high[actuator])
         return default_low, default_high
+
+    @staticmethod
+    def _held(n: int, actuator: int, hold) -> torch.Tensor:
+        """The held values of a plant of ``n`` actuators, checked."""
+        if hold is None:
+            raise ValueError(
+                f"PID drives one actuator, the env's action has {n} entries: pass "
+                f"actuator=<the driven one's index> and hold=<a value for each of the {n}> "
+                "(the others are held there), or write a policy of your own"
+            )
+        if not 0 <= actuator < n:
+            raise ValueError(f"actuator={actuator} is invalid: the action has {n} entries")
+        held = torch.as_tensor(hold, dtype=torch.float32).reshape(-1)
+        if held.numel() != n:
+            raise ValueError(
+                f"hold has {held.numel()} values, the action has {n} entries: give one per entry"
+            )
+        return held
 
     # ------------------------------------------------------------------ the law on tensors
     def step_law(
@@ -316,9 +359,18 @@ class PID(FixedPolicy):
         return output, PIDMemory(integral, remember, filtered)
 
     def to_action(self, output: torch.Tensor) -> torch.Tensor:
-        """Env action of a PID output (``(*batch, 1)``): itself, or the nearest value's index."""
+        """Env action of a PID output (``(*batch, 1)``): itself (beside the held actuators), or
+        the nearest value's index."""
         if self.discrete:
-            return nearest_index(output[..., 0], self.action_values.to(output.device))
+            index = nearest_index(output[..., 0], self.action_values.to(output.device))
+            if self.action_index is not None:
+                index = self.action_index.to(output.device)[index]
+            return index
+        if self.held is not None:
+            full = self.held.to(output.device, output.dtype).expand(*output.shape[:-1], -1)
+            full = full.clone()
+            full[..., self.actuator] = output[..., 0]
+            output = full
         return output.to(self.action_dtype)
 
     # ------------------------------------------------------------------ the policy

@@ -340,6 +340,10 @@ class PhysicsPlant(Plant):
             steps per control step).
         pid_gains: ``(kp, ki, kd)`` of the ``pid`` baseline, the reference (score 0): the
             engineer's own gains (``None``: the tuned gains, ``pid`` is then ``pid_tuned``).
+        pid_actuator: the actuator the PIDs drive, on a plant of several (``None``: the only
+            one); the others are held at ``pid_hold``.
+        pid_hold: actuator name -> the value it is held at while the PIDs drive
+            ``pid_actuator`` (an actuator left out: its low bound).
         dp_points: grid points per state dimension of the optimum (the refinement check halves
             the grid step once to see whether it is fine enough).
         dp_action_points: actuator values the optimum's backward pass searches per actuator
@@ -372,6 +376,8 @@ class PhysicsPlant(Plant):
     integrator: ClassVar[Literal["rk4", "euler"]] = "rk4"
     substeps: ClassVar[int] = 4
     pid_gains: ClassVar[tuple[float, float, float] | None] = None
+    pid_actuator: ClassVar[str | None] = None
+    pid_hold: ClassVar[Mapping[str, float]] = {}
     dp_points: ClassVar[int | tuple[int, ...]] = 101
     dp_action_points: ClassVar[int | None] = None
     mpc_horizon: ClassVar[int | None] = None
@@ -433,6 +439,22 @@ class PhysicsPlant(Plant):
             fail("a state and an action share a name")
         if cls.measured not in cls.states:
             fail(f"measured={cls.measured!r} is not a state: choose one of {list(cls.states)}")
+        if cls.pid_actuator is None and len(cls.actions) > 1:
+            fail(
+                f"the PIDs drive one actuator of {list(cls.actions)}: name it, "
+                f"pid_actuator = {next(iter(cls.actions))!r} (the others are held at pid_hold, "
+                "by default their low bound)"
+            )
+        if cls.pid_actuator is not None and cls.pid_actuator not in cls.actions:
+            fail(
+                f"pid_actuator={cls.pid_actuator!r} is not an action: choose one of {list(cls.actions)}"
+            )
+        for key, value in cls.pid_hold.items():
+            if key not in cls.actions or key == cls.pid_actuator:
+                fail(f"pid_hold names {key!r}: give values of the actuators the PIDs do not drive")
+            low, high = cls.actions[key]
+            if not low <= float(value) <= high:
+                fail(f"pid_hold[{key!r}]={value} must lie within its bounds ({low}, {high})")
         own_start = cls.start is not PhysicsPlant.start
         if not own_start:
             missing = [s for s in cls.states if s not in cls.starts]
@@ -514,6 +536,15 @@ class PhysicsPlant(Plant):
                 f"setpoint={value.flatten()[0].item():g} is out of range: it must lie in the "
                 f"{self.measured} bounds [{low:g}, {high:g}]"
             )
+
+    def pid_options(self) -> dict[str, Any]:
+        """The PIDs' ``actuator`` and ``hold`` (:class:`rl4eng.control.pid.PID`) on a plant of
+        several actuators; none on a plant of one."""
+        if len(self.actions) == 1:
+            return {}
+        names = list(self.actions)
+        hold = [float(self.pid_hold.get(n, self.actions[n][0])) for n in names]
+        return {"actuator": names.index(self.pid_actuator), "hold": hold}
 
     # ------------------------------------------------------------------ the one copy of the physics
     def setpoint_at(self, t: torch.Tensor, p: Params) -> float | torch.Tensor:

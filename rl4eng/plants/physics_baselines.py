@@ -82,7 +82,15 @@ def make_pid(
     from rl4eng.control.pid import PID
 
     kp, ki, kd = gains
-    return PID(env, measured=plant.measured, setpoint="setpoint", kp=kp, ki=ki, kd=kd)
+    return PID(
+        env,
+        measured=plant.measured,
+        setpoint="setpoint",
+        kp=kp,
+        ki=ki,
+        kd=kd,
+        **plant.pid_options(),
+    )
 
 
 def pid_gains(
@@ -107,6 +115,12 @@ def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
     if plant.starts:
         middle = torch.stack([torch.stack([starts[n].mean() for n in plant.states])] * 2)
     action = torch.stack([model.action_low, model.action_high])
+    options = plant.pid_options()
+    if options:  # only the driven actuator moves, the others at their held values
+        held = torch.tensor(options["hold"], dtype=torch.float64)
+        driven = options["actuator"]
+        action = torch.stack([held, held])
+        action[:, driven] = torch.stack([model.action_low[driven], model.action_high[driven]])
     new, _ = model.step(middle, action, torch.zeros(2, dtype=torch.int64))
     index = plant.state_names.index(plant.measured)
     return bool(new[1, index] < new[0, index])
@@ -124,6 +138,7 @@ def tuned_gains(plant: PhysicsPlant, env: PhysicsEnv, *, seed: int) -> tuple[flo
             setpoint="setpoint",
             seed=seed,
             reverse=reverse_acting(plant, env),
+            **plant.pid_options(),
         )
         _TUNED[key] = tuple(float(tuning.params.get(g, 0.0)) for g in ("kp", "ki", "kd"))
     return _TUNED[key]
