@@ -1,8 +1,10 @@
 """Plants declared from their physics (``tests/plants/``): the env, baselines and optimum they get.
 
 The four plants (a heated room, two tanks in cascade, a CSTR, a warehouse counted once a day) are
-declared in ``tests/plants/`` as a user would, outside the package; importing one registers it. The tank declared from its
-physics (``tests/plants/tank_physics.py``) has the same optimum as the shipped tank's own DP.
+declared in ``tests/plants/`` as a user would, outside the package; importing one registers it.
+The tank declared from its physics (``tests/plants/tank_physics.py``) has the same optimum as the
+shipped tank's own DP; a room with a heater and a fan (``tests/plants/vent_room.py``) is a plant
+of two actuators.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ MODULES = {
     "cstr": "cstr",
     "warehouse": "warehouse",
 }
+#: test plants of one test each: the tank declared from its physics, a plant of two actuators.
+EXTRA = ("tank_physics", "vent_room")
 
 
 @pytest.fixture(scope="module")
@@ -40,25 +44,25 @@ def plants():
     """The test plants, registered for this module only (other tests walk the registry)."""
     sys.path.insert(0, str(PLANT_DIR))
     try:
-        for module in [*MODULES.values(), "tank_physics"]:
+        for module in [*MODULES.values(), *EXTRA]:
             importlib.import_module(module)
         yield {name: get_plant(name) for name in MODULES}
     finally:
         from hydra.core.config_store import ConfigStore
 
         group = ConfigStore.instance().repo.get("env", {})
-        for name in [*MODULES, "tank_physics"]:
+        for name in [*MODULES, *EXTRA]:
             PLANTS.pop(name, None)
             for entry in (f"{name}.yaml", f"{name}_schema.yaml"):
                 group.pop(entry, None)
-        for module in [*MODULES.values(), "tank_physics"]:
+        for module in [*MODULES.values(), *EXTRA]:
             sys.modules.pop(module, None)
         sys.path.remove(str(PLANT_DIR))
 
 
 # ---------------------------------------------------------------------------------- declaration
 def test_each_test_plant_is_one_short_file():
-    for module in [*MODULES.values(), "tank_physics"]:
+    for module in [*MODULES.values(), *EXTRA]:
         lines = (PLANT_DIR / f"{module}.py").read_text().splitlines()
         assert len(lines) <= 80, (module, len(lines))
 
@@ -461,6 +465,20 @@ def test_a_plant_of_three_states_scores_against_its_best_baseline():
     assert "No optimum" in plant.optimum_note(env)
     td = plant.optimum(env)(env.reset())
     assert td["action"].shape == (4, 1)
+
+
+@pytest.mark.slow
+def test_a_plant_of_two_actuators_gets_every_baseline_and_its_optimum(plants):
+    plant, env = get_plant("vent_room"), make_env("vent_room")
+    summary = evaluate(reference_policies(env), env, episodes=50).summary()
+    assert {"pid", "pid_tuned", "mpc", "random", "optimal"} <= set(summary)
+    for name in ("pid", "pid_tuned"):  # the PIDs drive the heater, the fan held off
+        assert summary[name]["metrics"]["mean_fan"] == 0.0
+    assert summary["optimal"]["metrics"]["mean_fan"] > 0.0  # it cools warm starts with the fan
+    slack = plant.refinement(env).change
+    for name, entry in summary.items():
+        assert entry["return_mean"] <= summary["optimal"]["return_mean"] + slack, name
+    assert summary["pid_tuned"]["return_mean"] >= summary["pid"]["return_mean"]
 
 
 @pytest.mark.parametrize(
