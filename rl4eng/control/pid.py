@@ -270,10 +270,10 @@ class PID(FixedPolicy):
             space = spec.space
             n = spec.shape[-1]  # the bounds of one plant's action
             low, high = space.low.reshape(-1, n)[0].cpu(), space.high.reshape(-1, n)[0].cpu()
-            if spec.shape[-1] == 1 and actuator != 0:
+            if n == 1 and actuator != 0:
                 raise ValueError(f"actuator={actuator} is invalid: the action has 1 entry")
-            if spec.shape[-1] != 1:
-                held = self._held(spec.shape[-1], actuator, hold)
+            if n > 1:
+                held = self._held(n, actuator, hold)
                 self.held = torch.maximum(torch.minimum(held, high), low)
                 self.actuator = actuator
             self.action_values = None

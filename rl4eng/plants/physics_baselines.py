@@ -105,7 +105,8 @@ def pid_gains(
 def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
     """True when more actuator lowers the measured state (e.g. cooling), read off the model.
 
-    One step of the model from the middle of the start box, at the actuator's low and high end.
+    One step of the model from the middle of the start box, at the driven actuator's low and
+    high end (any other actuator at its held value, :meth:`PhysicsPlant.pid_options`).
     """
     model = plant.step_model(env)
     middle = torch.stack([(model.state_low + model.state_high) / 2] * 2)
@@ -114,13 +115,11 @@ def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
     }
     if plant.starts:
         middle = torch.stack([torch.stack([starts[n].mean() for n in plant.states])] * 2)
-    action = torch.stack([model.action_low, model.action_high])
     options = plant.pid_options()
-    if options:  # only the driven actuator moves, the others at their held values
-        held = torch.tensor(options["hold"], dtype=torch.float64)
-        driven = options["actuator"]
-        action = torch.stack([held, held])
-        action[:, driven] = torch.stack([model.action_low[driven], model.action_high[driven]])
+    driven = options.get("actuator", 0)
+    held = torch.tensor(options["hold"], dtype=torch.float64) if options else model.action_low
+    action = torch.stack([held, held])
+    action[:, driven] = torch.stack([model.action_low[driven], model.action_high[driven]])
     new, _ = model.step(middle, action, torch.zeros(2, dtype=torch.int64))
     index = plant.state_names.index(plant.measured)
     return bool(new[1, index] < new[0, index])
