@@ -23,6 +23,7 @@ def test_calibration_is_reproducible_and_leaves_the_global_random_state_alone():
     assert first.reward_scale == again.reward_scale
     assert first.loc.shape == (env.n_observations,) and (first.scale > 0).all()
     assert first.source == "random actions"
+    assert first.reward_source == "random actions"  # a plant without a calibration policy
 
 
 def test_a_constant_feature_is_centred_at_unit_scale():

@@ -467,6 +467,31 @@ def test_a_plant_of_three_states_scores_against_its_best_baseline():
     assert td["action"].shape == (4, 1)
 
 
+def test_the_agents_reward_scale_is_calibrated_on_the_plants_pid(plants):
+    # On the ventilated room random actions cost about 20 times the PID's (an open fan chills
+    # the room): the scale comes from the PID's episodes from the same starts.
+    from rl4eng.agents.normalize import calibrate
+    from rl4eng.plants.physics_baselines import reference_pid
+    from rl4eng.random_policy import RandomPolicy
+
+    env = make_env("vent_room", batch_size=2)
+    rng = torch.get_rng_state()
+    calibration = calibrate(env, gamma=1.0, plants=64, seed=5)
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert calibration.reward_source == "controller"
+
+    def rms_to_go(policy_of):
+        copy = env.with_batch(64, seed=5)
+        rollout = copy.rollout(copy.max_steps, policy_of(copy), break_when_any_done=False)
+        rewards = rollout["next", "reward"][..., 0].double()
+        return float(rewards.flip(-1).cumsum(-1).flip(-1).pow(2).mean().sqrt())
+
+    pid = rms_to_go(lambda copy: reference_pid(get_plant("vent_room"), copy))
+    assert calibration.reward_scale == pytest.approx(1.0 / pid)
+    random = rms_to_go(lambda copy: RandomPolicy(copy, seed=5))
+    assert calibration.reward_scale > 10.0 / random
+
+
 @pytest.mark.slow
 def test_a_plant_of_two_actuators_gets_every_baseline_and_its_optimum(plants):
     plant, env = get_plant("vent_room"), make_env("vent_room")

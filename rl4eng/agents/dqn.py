@@ -106,7 +106,8 @@ class DQNConfig(AlgoConfig):
     #: for models that take it), calibrated once from the plant (:mod:`rl4eng.agents.normalize`).
     obs_norm: bool = True
     #: the factor on the rewards of the TD targets (the reported returns stay as they are).
-    #: ``None``: calibrated, ``1 / rms`` of the return-to-go under random actions.
+    #: ``None``: calibrated, ``1 / rms`` of the return-to-go of the plant's controller (a declared
+    #: plant's ``pid``) or, for a plant without one, of random actions.
     reward_scale: float | None = setting(None, range="> 0")
     #: the Q-network: a ``q_network`` model of :mod:`rl4eng.models` (``mlp``, ``dueling``, or a
     #: plant's own, e.g. the market battery's ``afterstate`` and ``afterstate_plan``).

@@ -11,16 +11,21 @@ the plant itself, once, before training:
   under uniformly random actions (a feature that does not vary, such as a fixed setpoint, is
   centred and left at unit scale, so a changed plant still shows the change);
 * **the reward** the critic and the value targets see is multiplied (TorchRL's ``RewardScaling``)
-  by ``1 / rms(G)``, the root mean square of the discounted return-to-go of every step of the same
-  calibration episodes, so that the values a critic fits are of order one. The returns the run
-  reports are the plant's own: only the learning signal is scaled. With normalised advantages the
-  scale changes the critic's targets alone (PPO); for DQN it scales the Q values, which leaves
-  the greedy action unchanged.
+  by ``1 / rms(G)``, the root mean square of the discounted return-to-go of every step of one
+  episode from the same starts, run by the plant's own controller where it names one
+  (:meth:`~rl4eng.plants.plant.Plant.calibration_policy`: a declared plant's ``pid``), else by the
+  random actions, so that the values a critic fits are of order one where a controller works.
+  Random actions alone can be far costlier than any controller (a room whose open fan chills it:
+  -3841 per episode against the PID's -167), which made the scale 35 times too small there for
+  the critic to tell good policies apart. The returns the run reports are the plant's own: only
+  the learning signal is scaled. With normalised advantages the scale changes the critic's
+  targets alone (PPO); for DQN it scales the Q values, which leaves the greedy action unchanged.
 
-The calibration runs on a copy of the training env (:meth:`EngineeringEnv.with_batch`, its own
-seed) with the project's :class:`~rl4eng.random_policy.RandomPolicy` (its own generator): the
-training env and the global random state are untouched, the same plant always gives the same
-statistics, and the statistics are buffers of the agent's modules, so they are checkpointed.
+The calibration runs on copies of the training env (:meth:`EngineeringEnv.with_batch`, its own
+seed) with the project's :class:`~rl4eng.random_policy.RandomPolicy` (its own generator) and
+the plant's controller: the training env and the global random state are untouched, the same
+plant always gives the same statistics, and the statistics are buffers of the agent's modules,
+so they are checkpointed.
 
 The action side: :class:`InActionUnits` reads a Gaussian policy's network output in half-ranges
 of the action around its centre, so a zero output acts mid-range with a spread of half the range
@@ -38,6 +43,7 @@ from torchrl.envs import ObservationNorm, RewardScaling
 from torchrl.envs.utils import step_mdp
 
 from rl4eng.plants.env import EngineeringEnv
+from rl4eng.plants.registry import PLANTS
 from rl4eng.random_policy import RandomPolicy
 
 __all__ = [
@@ -62,14 +68,18 @@ class Calibration:
         loc: per-feature centre of the observation, ``(n_obs,)``.
         scale: per-feature scale (``(x - loc) / scale`` is of order one), ``(n_obs,)``.
         reward_scale: the factor on the rewards the learning sees (``1 / rms`` of the discounted
-            return-to-go under random actions).
-        source: ``"bounds"`` (the observation spec's) or ``"random actions"``.
+            return-to-go of the calibration episodes).
+        source: where the observation's statistics came from: ``"bounds"`` (the observation
+            spec's) or ``"random actions"``.
+        reward_source: whose returns set ``reward_scale``: ``"controller"`` (the plant's
+            :meth:`~rl4eng.plants.plant.Plant.calibration_policy`) or ``"random actions"``.
     """
 
     loc: torch.Tensor
     scale: torch.Tensor
     reward_scale: float
     source: str
+    reward_source: str = "random actions"
 
 
 def _finite_bounds(env: EngineeringEnv) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -82,6 +92,27 @@ def _finite_bounds(env: EngineeringEnv) -> tuple[torch.Tensor, torch.Tensor] | N
     if not (torch.isfinite(low).all() and torch.isfinite(high).all() and (high > low).all()):
         return None
     return low, high
+
+
+def _episode(env: EngineeringEnv, policy) -> tuple[list, list, list]:
+    """One episode of every plant of ``env`` from a reset: ``(observations, rewards, alive)``.
+
+    Per step: the observations of the plants still in their first episode, every plant's reward
+    (float64) and the mask of the plants still in their first episode.
+    """
+    td = env.reset()
+    seen, rewards, alive = [], [], []
+    running = torch.ones(env.batch_size, dtype=torch.bool, device=env.device)
+    for _ in range(env.max_steps):
+        seen.append(td["observation"][running])
+        td = env.step(policy(td))
+        rewards.append(td["next", "reward"].reshape(env.batch_size).double())
+        alive.append(running.clone())
+        running = running & ~td["next", "done"].reshape(env.batch_size)
+        td = step_mdp(td)
+        if not running.any():
+            break
+    return seen, rewards, alive
 
 
 @torch.no_grad()
@@ -97,19 +128,15 @@ def calibrate(
         seed: seed of the copy and of the random policy.
     """
     calibration = env.with_batch(plants, seed=seed)
-    policy = RandomPolicy(calibration, seed=seed)
-    td = calibration.reset()
-    seen, rewards, alive = [], [], []
-    running = torch.ones(calibration.batch_size, dtype=torch.bool, device=calibration.device)
-    for _ in range(calibration.max_steps):
-        seen.append(td["observation"][running])
-        td = calibration.step(policy(td))
-        rewards.append(td["next", "reward"].reshape(calibration.batch_size).double())
-        alive.append(running.clone())
-        running = running & ~td["next", "done"].reshape(calibration.batch_size)
-        td = step_mdp(td)
-        if not running.any():
-            break
+    seen, rewards, alive = _episode(calibration, RandomPolicy(calibration, seed=seed))
+    reward_source = "random actions"
+    plant = PLANTS.get(env.name)
+    if plant is not None:
+        controlled = env.with_batch(plants, seed=seed)  # the same starts and noise
+        controller = plant.calibration_policy(controlled)
+        if controller is not None:
+            _, rewards, alive = _episode(controlled, controller)
+            reward_source = "controller"
     observations = torch.cat(seen).reshape(-1, seen[0].shape[-1]).double()
     bounds = _finite_bounds(env)
     if bounds is not None:
@@ -127,7 +154,9 @@ def calibrate(
         returns.append(to_go[live])
     rms = float(torch.cat(returns).pow(2).mean().sqrt())
     reward_scale = 1.0 / rms if rms > 1e-12 else 1.0
-    return Calibration(loc.to(env.device), scale.to(env.device), reward_scale, source)
+    return Calibration(
+        loc.to(env.device), scale.to(env.device), reward_scale, source, reward_source
+    )
 
 
 @torch.no_grad()

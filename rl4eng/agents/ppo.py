@@ -104,7 +104,8 @@ class PPOConfig(AlgoConfig):
     obs_norm: bool = True
     #: the factor on the rewards the critic learns and GAE sees (the returns it reports stay as
     #: they are); with normalised advantages it changes only the critic's value targets.
-    #: ``None``: calibrated, ``1 / rms`` of the return-to-go under random actions.
+    #: ``None``: calibrated, ``1 / rms`` of the return-to-go of the plant's controller (a declared
+    #: plant's ``pid``) or, for a plant without one, of random actions.
     reward_scale: float | None = setting(None, range="> 0")
     #: continuous actions: ``"normal"``, a Gaussian in the action's units clipped by the plant
     #: (as SB3's PPO: a saturating optimum is one the mean reaches), or ``"tanh_normal"``, one

@@ -670,6 +670,12 @@ class PhysicsPlant(Plant):
 
         return physics_baselines(self, env, tune_seed=tune_seed, tuned_on=tuned_on)
 
+    def calibration_policy(self, env) -> FixedPolicy:
+        """The ``pid`` (declared gains; without them, those the refinement check tunes)."""
+        from rl4eng.plants.physics_baselines import reference_pid
+
+        return reference_pid(self, env)
+
     def optimum(self, env) -> FixedPolicy:
         """Dynamic programming over the declared states' grid (see :meth:`refinement`)."""
         from rl4eng.plants.physics_baselines import physics_optimum

@@ -42,6 +42,7 @@ __all__ = [
     "physics_optimum",
     "physics_refinement",
     "plot_physics_trajectories",
+    "reference_pid",
     "standard_starts",
     "time_unit",
 ]
@@ -100,6 +101,20 @@ def pid_gains(
     if plant.pid_gains is not None:
         return tuple(float(g) for g in plant.pid_gains)
     return tuned_gains(plant, env, seed=tune_seed)
+
+
+def reference_pid(
+    plant: PhysicsPlant, env: PhysicsEnv, *, tuned_on: PhysicsEnv | None = None
+) -> FixedPolicy:
+    """``pid`` for ``env``: the declared gains or, without them, tuned on ``tuned_on`` (default
+    ``env``) with :data:`REFERENCE_TUNE_SEED`.
+
+    The refinement check's reference and the policy the agents' reward scale is calibrated on.
+    """
+    gains = pid_gains(
+        plant, tuned_on if tuned_on is not None else env, tune_seed=REFERENCE_TUNE_SEED
+    )
+    return make_pid(plant, env, gains)
 
 
 def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
@@ -178,7 +193,7 @@ def physics_refinement(plant: PhysicsPlant, env: PhysicsEnv) -> Refinement:
         starts = standard_starts(env)
         probe = env.with_batch(starts.shape[0], seed=0)
         probe.set_seed(derive_seed(EVAL_SEED, "eval"))
-        pid = make_pid(plant, probe, pid_gains(plant, env, tune_seed=REFERENCE_TUNE_SEED))
+        pid = reference_pid(plant, probe, tuned_on=env)
         reference = float(episode_returns(probe, pid).mean())
         _REFINEMENTS[key] = refine_check(
             plant.step_model(env),

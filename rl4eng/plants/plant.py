@@ -161,6 +161,17 @@ class Plant:
         """The optimal policy of ``env`` (a FixedPolicy, with ``optimal_return(tensordict)``)."""
         raise NotImplementedError
 
+    def calibration_policy(self, env: EngineeringEnv) -> FixedPolicy | None:
+        """The controller whose returns set the default agents' reward scale on ``env``.
+
+        :func:`rl4eng.agents.normalize.calibrate` scales the rewards the agents learn by
+        ``1 / rms`` of this policy's discounted return-to-go, so that the values a critic fits
+        are of order one where a controller works (a declared plant: its ``pid``). ``None``
+        (the default): uniformly random actions. The shipped plants fix their scales in
+        ``conf/env_algo``, so this reaches plants without such a file.
+        """
+        return None
+
     def optimum_is_exact(self, env: EngineeringEnv) -> bool:
         """True when :meth:`optimum` is the optimum of ``env`` itself (an upper bound)."""
         return True
