@@ -24,7 +24,15 @@ from torchrl.envs.utils import check_env_specs
 
 from rl4eng.errors import ConfigError
 from rl4eng.evaluate import evaluate, reference_policies
-from rl4eng.plants import PLANTS, Param, PhysicsPlant, build_env, get_plant, make_env
+from rl4eng.plants import (
+    PLANTS,
+    Param,
+    PhysicsPlant,
+    build_env,
+    get_plant,
+    make_env,
+    register_plant,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -490,6 +498,46 @@ def test_the_agents_reward_scale_is_calibrated_on_the_plants_pid(plants):
     assert calibration.reward_scale == pytest.approx(1.0 / pid)
     random = rms_to_go(lambda copy: RandomPolicy(copy, seed=5))
     assert calibration.reward_scale > 10.0 / random
+
+
+def test_a_controller_with_returns_of_about_zero_caps_the_reward_factor():
+    # A plant at rest at its setpoint: the PID's episodes cost nothing, and the factor is then
+    # the cap times random actions' rather than unbounded.
+    from hydra.core.config_store import ConfigStore
+
+    from rl4eng.agents.normalize import CONTROLLER_FACTOR_CAP, calibrate
+
+    class AtRest(PhysicsPlant):
+        """An integrator that starts at its setpoint (a test of the reward factor's cap)."""
+
+        name = "at_rest_probe"
+        states = {"x": (-1.0, 1.0)}
+        actions = {"u": (-1.0, 1.0)}
+        measured = "x"
+        starts = {"x": (0.0, 0.0)}
+        dt, horizon, substeps, integrator = 1.0, 10, 1, "euler"
+        pid_gains = (1.0, 0.0, 0.0)
+        setpoint = 0.0
+
+        def derivatives(self, s, a, p):
+            return {"x": a["u"]}
+
+        def reward(self, s, a, n, p):
+            return -(n["x"] ** 2)
+
+    register_plant(AtRest)
+    try:
+        env = make_env("at_rest_probe", batch_size=2)
+        capped = calibrate(env, gamma=1.0, plants=64)
+        PLANTS.pop("at_rest_probe")
+        random = calibrate(env, gamma=1.0, plants=64)  # unregistered: random actions alone
+    finally:
+        PLANTS.pop("at_rest_probe", None)
+        group = ConfigStore.instance().repo.get("env", {})
+        for entry in ("at_rest_probe.yaml", "at_rest_probe_schema.yaml"):
+            group.pop(entry, None)
+    assert (capped.reward_source, random.reward_source) == ("controller", "random actions")
+    assert capped.reward_scale == pytest.approx(CONTROLLER_FACTOR_CAP * random.reward_scale)
 
 
 @pytest.mark.slow

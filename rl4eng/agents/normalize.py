@@ -14,7 +14,8 @@ the plant itself, once, before training:
   by ``1 / rms(G)``, the root mean square of the discounted return-to-go of every step of one
   episode from the same starts, run by the plant's own controller where it names one
   (:meth:`~rl4eng.plants.plant.Plant.calibration_policy`: a declared plant's ``pid``), else by the
-  random actions, so that the values a critic fits are of order one where a controller works.
+  random actions, so that the values a critic fits are of order one where a controller works
+  (the controller's factor at most :data:`CONTROLLER_FACTOR_CAP` times random actions').
   Random actions alone can be far costlier than any controller (a room whose open fan chills it:
   -3841 per episode against the PID's -167), which made the scale 35 times too small there for
   the critic to tell good policies apart. The returns the run reports are the plant's own: only
@@ -58,6 +59,10 @@ __all__ = [
 
 #: a standard deviation below this fraction of a feature's magnitude (+1) counts as constant.
 _CONSTANT = 1e-6
+#: the most times a controller's calibration may raise the reward factor over random actions'
+#: (35 on the ventilated test room): a controller whose returns are about zero, such as one that
+#: starts at its setpoint on a plant already at rest there, would otherwise make it unbounded.
+CONTROLLER_FACTOR_CAP = 100.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +120,15 @@ def _episode(env: EngineeringEnv, policy) -> tuple[list, list, list]:
     return seen, rewards, alive
 
 
+def _rms_to_go(rewards: list, alive: list, gamma: float) -> float:
+    """The root mean square of the discounted return-to-go of every step of :func:`_episode`."""
+    to_go, returns = torch.zeros_like(rewards[0]), []
+    for reward, live in zip(reversed(rewards), reversed(alive), strict=True):
+        to_go = torch.where(live, reward + gamma * to_go, torch.zeros_like(to_go))
+        returns.append(to_go[live])
+    return float(torch.cat(returns).pow(2).mean().sqrt())
+
+
 @torch.no_grad()
 def calibrate(
     env: EngineeringEnv, *, gamma: float, plants: int = 256, seed: int = 0
@@ -129,14 +143,16 @@ def calibrate(
     """
     calibration = env.with_batch(plants, seed=seed)
     seen, rewards, alive = _episode(calibration, RandomPolicy(calibration, seed=seed))
-    reward_source = "random actions"
+    rms, reward_source = _rms_to_go(rewards, alive, gamma), "random actions"
     plant = PLANTS.get(env.name)
     if plant is not None:
         controlled = env.with_batch(plants, seed=seed)  # the same starts and noise
         controller = plant.calibration_policy(controlled)
         if controller is not None:
             _, rewards, alive = _episode(controlled, controller)
+            rms = max(_rms_to_go(rewards, alive, gamma), rms / CONTROLLER_FACTOR_CAP)
             reward_source = "controller"
+    reward_scale = 1.0 / rms if rms > 1e-12 else 1.0
     observations = torch.cat(seen).reshape(-1, seen[0].shape[-1]).double()
     bounds = _finite_bounds(env)
     if bounds is not None:
@@ -147,13 +163,6 @@ def calibrate(
         constant = std <= _CONSTANT * (loc.abs() + 1.0)
         scale = torch.where(constant, torch.ones_like(std), std).float()
         loc, source = loc.float(), "random actions"
-    # The discounted return-to-go of every step of the first episode of each plant.
-    to_go, returns = torch.zeros_like(rewards[0]), []
-    for reward, live in zip(reversed(rewards), reversed(alive), strict=True):
-        to_go = torch.where(live, reward + gamma * to_go, torch.zeros_like(to_go))
-        returns.append(to_go[live])
-    rms = float(torch.cat(returns).pow(2).mean().sqrt())
-    reward_scale = 1.0 / rms if rms > 1e-12 else 1.0
     return Calibration(
         loc.to(env.device), scale.to(env.device), reward_scale, source, reward_source
     )
