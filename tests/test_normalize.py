@@ -103,6 +103,7 @@ def test_the_batch_shape_is_derived_from_the_episode_where_left_to_the_plant():
         eval_interval=7,
         gamma=0.99,
         action_distribution="normal",
+        horizon_terminal=False,
     )
     assert given.resolved(BatteryEnv(batch_size=1)) == given
 

@@ -500,6 +500,32 @@ def test_the_agents_reward_scale_is_calibrated_on_the_plants_pid(plants):
     assert calibration.reward_scale > 10.0 / random
 
 
+def test_the_agents_learn_a_declared_plants_horizon_as_the_objectives_end(plants):
+    # The score is the return over `horizon` steps: the episode's last step is the end of the
+    # objective for the agents' value targets (no bootstrap beyond it); the chapter tank's is
+    # a time limit, bootstrapped as before.
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.dqn import DQNConfig
+    from rl4eng.agents.ppo import PPOConfig
+    from rl4eng.plants import TankLevelEnv
+    from rl4eng.random_policy import RandomPolicy
+
+    room = make_env("heated_room", batch_size=3, action_mode="discrete")
+    tank = TankLevelEnv(batch_size=3, action_mode="discrete")
+    assert PPOConfig().resolved(room).horizon_terminal and PPOConfig().resolved(room).gamma == 1.0
+    assert not PPOConfig().resolved(tank).horizon_terminal
+    assert PPOConfig().resolved(tank).gamma == pytest.approx(0.99)
+    assert not PPOConfig(horizon_terminal=False).resolved(room).horizon_terminal
+    for env, ends in ((room, True), (tank, False)):
+        rollout = env.rollout(env.max_steps, RandomPolicy(env, seed=0), break_when_any_done=False)
+        assert rollout["next", "truncated"][:, -1].all()  # the env itself says: time limit
+        agent = make_agent("dqn", env, DQNConfig(hidden=[8], buffer_size=1000, reward_scale=1.0))
+        agent.remember(rollout)
+        stored = agent.replay_buffer[:]["next", "terminated"].reshape(3, env.max_steps)
+        assert bool(stored[:, -1].all()) is ends and not stored[:, :-1].any()
+        assert not rollout["next", "terminated"].any()  # the collected batch is left as it was
+
+
 def test_a_controller_with_returns_of_about_zero_caps_the_reward_factor():
     # A plant at rest at its setpoint: the PID's episodes cost nothing, and the factor is then
     # the cap times random actions' rather than unbounded.

@@ -40,7 +40,9 @@ __all__ = [
     "ObservationScale",
     "action_space_error",
     "anneal_epsilon",
+    "end_at_horizon",
     "epsilon_greedy_policies",
+    "horizon_terminal",
     "linear_schedule",
     "make_adam",
     "set_learning_rate",
@@ -174,6 +176,28 @@ class AlgoConfig:
         Raises:
             ConfigError: the one line naming both settings and the fix.
         """
+
+
+def horizon_terminal(env: EngineeringEnv, given: bool | None) -> bool:
+    """``algo.horizon_terminal`` for ``env``: ``given``, or (``None``) the plant's
+    :attr:`~rl4eng.plants.plant.Plant.finite_horizon` (``False`` for a plant not registered)."""
+    if given is not None:
+        return bool(given)
+    from rl4eng.plants.registry import PLANTS
+
+    plant = PLANTS.get(env.name)
+    return bool(plant is not None and plant.finite_horizon)
+
+
+def end_at_horizon(batch: TensorDictBase) -> TensorDictBase:
+    """``batch`` (in place) with every episode cut at the time limit marked ``terminated``.
+
+    The agents' value targets then take nothing beyond a plant's last step: its objective
+    ends there (``algo.horizon_terminal``). ``done`` and ``truncated`` stay as collected.
+    """
+    terminated, truncated = batch.get(("next", "terminated")), batch.get(("next", "truncated"))
+    batch.set(("next", "terminated"), terminated | truncated)
+    return batch
 
 
 def linear_schedule(start: float, end: float, duration: int, frames: int) -> float:

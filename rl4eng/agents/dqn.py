@@ -30,7 +30,9 @@ from rl4eng.agents.base import (
     Agent,
     AlgoConfig,
     anneal_epsilon,
+    end_at_horizon,
     epsilon_greedy_policies,
+    horizon_terminal,
     make_adam,
     set_learning_rate,
     setting,
@@ -109,6 +111,10 @@ class DQNConfig(AlgoConfig):
     #: ``None``: calibrated, ``1 / rms`` of the return-to-go of the plant's controller (a declared
     #: plant's ``pid``) or, for a plant without one, of random actions.
     reward_scale: float | None = setting(None, range="> 0")
+    #: learn the end of an episode at the plant's time limit as the end of the objective (no
+    #: value bootstrapped beyond the last step), as a finite-horizon return is scored. ``None``:
+    #: the plant's ``finite_horizon`` (a declared plant: yes; the shipped plants: no).
+    horizon_terminal: bool | None = None
     #: the Q-network: a ``q_network`` model of :mod:`rl4eng.models` (``mlp``, ``dueling``, or a
     #: plant's own, e.g. the market battery's ``afterstate`` and ``afterstate_plan``).
     model: str = "mlp"
@@ -124,6 +130,8 @@ class DQNConfig(AlgoConfig):
     def resolved(self, env: EngineeringEnv) -> DQNConfig:
         """The evaluation interval and exploration schedule derived where left ``None``."""
         cfg = super().resolved(env)
+        if cfg.horizon_terminal is None:
+            cfg = dataclasses.replace(cfg, horizon_terminal=horizon_terminal(env, None))
         if cfg.epsilon_decay_frames is None:
             cfg = dataclasses.replace(cfg, epsilon_decay_frames=int(0.4 * cfg.total_frames))
         return cfg
@@ -295,6 +303,8 @@ class DQNAgent(Agent):
     def remember(self, batch: TensorDictBase) -> None:
         """Store the batch's transitions, only the entries ``DQNLoss`` reads (a smaller buffer
         and faster draws: docs/experiments/2026-12-performance.md)."""
+        if self.cfg.horizon_terminal:
+            batch = end_at_horizon(batch.clone(False))
         if self.auxiliary is not None:
             self.auxiliary.remember(batch)
         if self.multi_step is not None:

@@ -31,7 +31,15 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, V
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from rl4eng.agents.base import Agent, AlgoConfig, make_adam, set_learning_rate, setting
+from rl4eng.agents.base import (
+    Agent,
+    AlgoConfig,
+    end_at_horizon,
+    horizon_terminal,
+    make_adam,
+    set_learning_rate,
+    setting,
+)
 from rl4eng.agents.normalize import (
     InActionUnits,
     NormalisedObservation,
@@ -107,6 +115,10 @@ class PPOConfig(AlgoConfig):
     #: ``None``: calibrated, ``1 / rms`` of the return-to-go of the plant's controller (a declared
     #: plant's ``pid``) or, for a plant without one, of random actions.
     reward_scale: float | None = setting(None, range="> 0")
+    #: learn the end of an episode at the plant's time limit as the end of the objective (no
+    #: value bootstrapped beyond the last step), as a finite-horizon return is scored. ``None``:
+    #: the plant's ``finite_horizon`` (a declared plant: yes; the shipped plants: no).
+    horizon_terminal: bool | None = None
     #: continuous actions: ``"normal"``, a Gaussian in the action's units clipped by the plant
     #: (as SB3's PPO: a saturating optimum is one the mean reaches), or ``"tanh_normal"``, one
     #: squashed onto the bounds. ``None``: the model's first choice (``normal`` for ``mlp``).
@@ -126,6 +138,8 @@ class PPOConfig(AlgoConfig):
     def resolved(self, env: EngineeringEnv) -> PPOConfig:
         """The batch shape, evaluation interval, discount, minibatch and distribution if ``None``."""
         cfg = super().resolved(env)
+        if cfg.horizon_terminal is None:
+            cfg = dataclasses.replace(cfg, horizon_terminal=horizon_terminal(env, None))
         if cfg.gamma is None:
             # The discount bounds the horizon the critic predicts to about 1 / (1 - gamma)
             # steps. A plant whose every episode ends terminal within it needs no bound, and a
@@ -133,7 +147,9 @@ class PPOConfig(AlgoConfig):
             # discharging at 6 h (where 0.99 ** h * price first peaks) a plateau a seed never
             # left. A longer episode keeps it (the market battery's week learnt worse at 1).
             horizon = round(1 / (1 - DISCOUNT))
-            terminal = episodes_end_terminal(env, within=horizon)
+            terminal = (cfg.horizon_terminal and env.max_steps <= horizon) or episodes_end_terminal(
+                env, within=horizon
+            )
             cfg = dataclasses.replace(cfg, gamma=1.0 if terminal else DISCOUNT)
         if cfg.minibatch_size is None:
             cfg = dataclasses.replace(cfg, minibatch_size=max(64, cfg.frames_per_batch // 8))
@@ -275,6 +291,8 @@ class PPOAgent(Agent):
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         cfg = self.cfg
         lr = set_learning_rate(self.optimizer, cfg.lr, cfg.lr_end, cfg.total_frames, frames)
+        if cfg.horizon_terminal:
+            end_at_horizon(batch)
         if self.reward_scaling is not None:  # a new entry: the trainer reads the rewards after
             self.reward_scaling(batch)
         with torch.no_grad():

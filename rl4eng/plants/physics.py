@@ -387,6 +387,7 @@ class PhysicsPlant(Plant):
     reference_text = "PID (`pid`)"
     tuned_baselines = ("pid_tuned",)
     command_budget_s = 60.0
+    finite_horizon = True  # scored on the return over ``horizon`` steps, as the optimum is
 
     #: name -> Param of the declaration (filled when the class is created).
     param_table: ClassVar[dict[str, Param]] = {}

@@ -102,6 +102,11 @@ class Plant:
     report_note: ClassVar[str | None] = None
     order: ClassVar[int] = 100
     command_budget_s: ClassVar[float] = 20.0
+    #: the objective ends at the episode's last step (a finite-horizon return, as a declared
+    #: plant's optimum and scores are): the default networks' agents then learn no value beyond
+    #: it (``algo.horizon_terminal``). ``False``: the plant would go on, and the last step's
+    #: value is bootstrapped (the shipped plants, whose results stay as they were).
+    finite_horizon: ClassVar[bool] = False
     data_params: ClassVar[tuple[str, ...]] = ()
     config_dir: ClassVar[Path | str | None] = None
 
