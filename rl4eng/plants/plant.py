@@ -80,6 +80,8 @@ class Plant:
         command_budget_s: the most seconds one default ``python -m rl4eng.train env=<name>
             algo=A`` may take, whole command, on the project's 2-core CPU machine (the speed
             bench's target; the chapter's plants 20 s, the larger ones their issues' 60 s).
+        finite_horizon: the objective ends at the episode's last step (``True`` for a declared
+            plant): the default agents' value targets end there (``algo.horizon_terminal``).
         data_params: env parameters that pin the data the env read from outside its config
             (a file's content hash): the env fills them in ``env.params``, a training run
             records them with its config (so a resume refuses other data), and
@@ -102,10 +104,8 @@ class Plant:
     report_note: ClassVar[str | None] = None
     order: ClassVar[int] = 100
     command_budget_s: ClassVar[float] = 20.0
-    #: the objective ends at the episode's last step (a finite-horizon return, as a declared
-    #: plant's optimum and scores are): the default networks' agents then learn no value beyond
-    #: it (``algo.horizon_terminal``). ``False``: the plant would go on, and the last step's
-    #: value is bootstrapped (the shipped plants, whose results stay as they were).
+    #: ``False``: the plant would go on past its time limit, and the last step's value is
+    #: bootstrapped (the shipped plants, whose results stay as they were).
     finite_horizon: ClassVar[bool] = False
     data_params: ClassVar[tuple[str, ...]] = ()
     config_dir: ClassVar[Path | str | None] = None
