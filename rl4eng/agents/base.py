@@ -178,11 +178,9 @@ class AlgoConfig:
         """
 
 
-def horizon_terminal(env: EngineeringEnv, given: bool | None) -> bool:
-    """``algo.horizon_terminal`` for ``env``: ``given``, or (``None``) the plant's
+def horizon_terminal(env: EngineeringEnv) -> bool:
+    """``algo.horizon_terminal=None`` on ``env``: the plant's
     :attr:`~rl4eng.plants.plant.Plant.finite_horizon` (``False`` for a plant not registered)."""
-    if given is not None:
-        return bool(given)
     from rl4eng.plants.registry import PLANTS
 
     plant = PLANTS.get(env.name)

@@ -131,7 +131,7 @@ class DQNConfig(AlgoConfig):
         """The evaluation interval and exploration schedule derived where left ``None``."""
         cfg = super().resolved(env)
         if cfg.horizon_terminal is None:
-            cfg = dataclasses.replace(cfg, horizon_terminal=horizon_terminal(env, None))
+            cfg = dataclasses.replace(cfg, horizon_terminal=horizon_terminal(env))
         if cfg.epsilon_decay_frames is None:
             cfg = dataclasses.replace(cfg, epsilon_decay_frames=int(0.4 * cfg.total_frames))
         return cfg

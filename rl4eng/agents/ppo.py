@@ -139,7 +139,7 @@ class PPOConfig(AlgoConfig):
         """The batch shape, evaluation interval, discount, minibatch and distribution if ``None``."""
         cfg = super().resolved(env)
         if cfg.horizon_terminal is None:
-            cfg = dataclasses.replace(cfg, horizon_terminal=horizon_terminal(env, None))
+            cfg = dataclasses.replace(cfg, horizon_terminal=horizon_terminal(env))
         if cfg.gamma is None:
             # The discount bounds the horizon the critic predicts to about 1 / (1 - gamma)
             # steps. A plant whose every episode ends terminal within it needs no bound, and a
