@@ -8,7 +8,7 @@ from torchrl.data import Bounded, Composite
 
 from rl4eng.agents import make_agent
 from rl4eng.agents.normalize import calibrate, episodes_end_terminal
-from rl4eng.agents.ppo import PPOConfig
+from rl4eng.agents.ppo import MINIBATCH, PPOConfig
 from rl4eng.plants import BatteryEnv, TankLevelEnv, TankVaryingEnv
 
 
@@ -92,10 +92,12 @@ def test_a_fixed_obs_scale_replaces_the_calibrated_norm():
 def test_the_batch_shape_is_derived_from_the_episode_where_left_to_the_plant():
     tank = PPOConfig().resolved(TankLevelEnv(batch_size=1))  # 100 steps per episode
     assert (tank.steps_per_batch, tank.num_envs) == (100, 128)
-    assert tank.minibatch_size == 12_800 // 8
+    assert tank.minibatch_size == MINIBATCH  # 512 of the 12,800 frames
     assert tank.eval_interval == 409_600 // 8
     battery = PPOConfig().resolved(BatteryEnv(batch_size=1))  # 24 steps
     assert (battery.steps_per_batch, battery.num_envs) == (24, 512)
+    small = PPOConfig(num_envs=4, steps_per_batch=10).resolved(TankLevelEnv(batch_size=1))
+    assert small.minibatch_size == 40  # a batch below MINIBATCH is one minibatch
     given = PPOConfig(
         num_envs=16,
         steps_per_batch=3,

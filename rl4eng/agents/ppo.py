@@ -58,11 +58,16 @@ from rl4eng.errors import ConfigError
 from rl4eng.models import ActorCriticModel, get_model
 from rl4eng.plants.env import EngineeringEnv
 
-__all__ = ["DISCOUNT", "PPOAgent", "PPOConfig"]
+__all__ = ["DISCOUNT", "MINIBATCH", "PPOAgent", "PPOConfig"]
 
 #: the discount where the plant's episodes do not all end terminal within ``1 / (1 - DISCOUNT)``
 #: steps (:meth:`PPOConfig.resolved`).
 DISCOUNT = 0.99
+
+#: transitions per minibatch where ``minibatch_size`` is ``None`` (a plant without a preset: 24
+#: to 32 gradient steps per pass over a batch of 12k-16k frames; an eighth of the batch, as
+#: before 2026-12-25, left PPO far short of its quality on the declared plants: the tuning page).
+MINIBATCH = 512
 
 
 @dataclasses.dataclass
@@ -85,13 +90,14 @@ class PPOConfig(AlgoConfig):
     gamma: float | None = setting(None, range="in [0, 1]")
     #: hidden layer sizes of the actor and of the critic.
     hidden: list[int] = setting(default_factory=lambda: [64, 64], range="each > 0")
-    #: Adam learning rate at the start (annealed linearly to ``lr_end``).
-    lr: float = setting(1e-3, range="> 0")
+    #: Adam learning rate at the start (annealed linearly to ``lr_end``). The shipped plants'
+    #: presets set their own (``conf/env_algo``).
+    lr: float = setting(3e-3, range="> 0")
     #: learning rate at the end of training.
     lr_end: float = setting(1e-5, range="> 0")
     #: passes over each collected batch.
     epochs: int = setting(10, range="> 0")
-    #: transitions per minibatch (``None``: an eighth of a batch).
+    #: transitions per minibatch (``None``: :data:`MINIBATCH`, or the whole batch if smaller).
     minibatch_size: int | None = setting(None, range="> 0")
     #: PPO clipping range of the probability ratio.
     clip_epsilon: float = setting(0.2, range="> 0")
@@ -152,7 +158,8 @@ class PPOConfig(AlgoConfig):
             )
             cfg = dataclasses.replace(cfg, gamma=1.0 if terminal else DISCOUNT)
         if cfg.minibatch_size is None:
-            cfg = dataclasses.replace(cfg, minibatch_size=max(64, cfg.frames_per_batch // 8))
+            minibatch = min(MINIBATCH, cfg.frames_per_batch)
+            cfg = dataclasses.replace(cfg, minibatch_size=minibatch)
         if cfg.action_distribution is None:
             distribution = cfg.network_model().action_distributions[0]
             cfg = dataclasses.replace(cfg, action_distribution=distribution)
