@@ -65,7 +65,7 @@ __all__ = ["DISCOUNT", "MINIBATCH", "PPOAgent", "PPOConfig"]
 DISCOUNT = 0.99
 
 #: transitions per minibatch where ``minibatch_size`` is ``None`` (a plant without a preset: 24
-#: to 32 gradient steps per pass over a batch of 12k-16k frames; an eighth of the batch, as
+#: to 36 gradient steps per pass over a batch of 12k-18k frames; an eighth of the batch, as
 #: before 2026-12-25, left PPO far short of its quality on the declared plants: the tuning page).
 MINIBATCH = 512
 
