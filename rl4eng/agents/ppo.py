@@ -97,7 +97,7 @@ class PPOConfig(AlgoConfig):
     lr_end: float = setting(1e-5, range="> 0")
     #: passes over each collected batch.
     epochs: int = setting(10, range="> 0")
-    #: transitions per minibatch (``None``: :data:`MINIBATCH`, or the whole batch if smaller).
+    #: transitions per minibatch (``None``: 512, ``MINIBATCH``, or the whole batch if smaller).
     minibatch_size: int | None = setting(None, range="> 0")
     #: PPO clipping range of the probability ratio.
     clip_epsilon: float = setting(0.2, range="> 0")
