@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import logging
 import math
 import os
 import subprocess
@@ -446,7 +447,7 @@ def test_bench_plants_runs_and_judges_against_the_tuned_pid(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_plant_of_three_states_scores_against_its_best_baseline():
+def test_a_plant_of_three_states_scores_against_its_best_baseline(caplog):
     class ThreeTanks(PhysicsPlant):
         """Three linear tanks in series (a test of the no-optimum path)."""
 
@@ -468,11 +469,15 @@ def test_a_plant_of_three_states_scores_against_its_best_baseline():
     plant = ThreeTanks()
     env = plant.env_cls(batch_size=4)
     assert not plant.has_optimum(env) and not plant.optimum_is_exact(env)
-    label = plant.optimum_label(env)
-    assert label.startswith("optimal (none: the best baseline, ") and "random" not in label
-    assert "No optimum" in plant.optimum_note(env)
-    td = plant.optimum(env)(env.reset())
+    with caplog.at_level(logging.INFO, logger="rl4eng.plants.physics_baselines"):
+        label = plant.optimum_label(env)
+        assert label.startswith("optimal (none: the best baseline, ") and "random" not in label
+        assert "No optimum" in plant.optimum_note(env)
+        td = plant.optimum(env)(env.reset())
     assert td["action"].shape == (4, 1)
+    # Its MPC is TorchRL's CEM planner, much slower than a DP: said once, before the wait.
+    said = [r.getMessage() for r in caplog.records if "CEM planner" in r.getMessage()]
+    assert len(said) == 1 and said[0].startswith("mpc of three_tanks_probe: 3 states, no DP grid")
 
 
 def test_the_agents_reward_scale_is_calibrated_on_the_plants_pid(plants):

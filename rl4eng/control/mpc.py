@@ -184,14 +184,18 @@ class MPC(FixedPolicy):
         }
         #: DP solutions by the step their window starts at (-1: the time-invariant one).
         self.solutions: dict[int, DPSolution] = {}
+        #: the CEM planner's rounds per step, sequences per round and elite (``planner="cem"``).
+        self.cem_options = {
+            "optim_steps": int(optim_steps),
+            "num_candidates": int(num_candidates),
+            "top_k": int(top_k),
+        }
         if self.planner == "cem":
             self.model_env = StepModelEnv(model)
             self._cem = CEMPlanner(
                 self.model_env,
                 planning_horizon=self.horizon,
-                optim_steps=int(optim_steps),
-                num_candidates=int(num_candidates),
-                top_k=int(top_k),
+                **self.cem_options,
             )
             self.seed = int(seed)
             self._generator_state = torch.Generator().manual_seed(self.seed).get_state()

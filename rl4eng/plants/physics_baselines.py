@@ -15,6 +15,7 @@ declaration), so a command that asks for the label, the note and the policy solv
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -59,6 +60,10 @@ REFERENCE_TUNE_SEED = 0
 _REFINEMENTS: dict[tuple, Refinement] = {}
 _TUNED: dict[tuple, tuple[float, float, float]] = {}
 _BEST: dict[tuple, str] = {}
+#: plants whose CEM-planned ``mpc`` has been announced in this process (once each).
+_CEM_ANNOUNCED: set[str] = set()
+
+log = logging.getLogger(__name__)
 
 
 def _key(plant: PhysicsPlant, env: PhysicsEnv) -> tuple:
@@ -169,13 +174,25 @@ def physics_baselines(
     }
     from rl4eng.control.mpc import MPC
 
-    policies["mpc"] = MPC(
+    mpc = policies["mpc"] = MPC(
         plant.step_model(env),
         env,
         horizon=plant.mpc_horizon or max(1, env.max_steps // 4),
         points=plant.mpc_points or plant.dp_points,
         action_points=plant.dp_action_points,
     )
+    if mpc.planner == "cem" and plant.name not in _CEM_ANNOUNCED:
+        _CEM_ANNOUNCED.add(plant.name)
+        log.info(
+            "mpc of %s: %d states, no DP grid: TorchRL's CEM planner samples %d action sequences "
+            "of %d steps in %d rounds at every step of every start; its evaluations take minutes "
+            "(the plant's mpc_horizon shortens them)",
+            plant.name,
+            mpc.model.n_state,
+            mpc.cem_options["num_candidates"],
+            mpc.horizon,
+            mpc.cem_options["optim_steps"],
+        )
     policies["random"] = RandomPolicy(env, seed=0)
     return policies
 
