@@ -99,6 +99,26 @@ def test_another_eval_seed_gives_other_starts_and_the_same_seed_the_same():
     assert not torch.equal(level0(a), level0(c))
 
 
+def test_a_policy_listed_under_two_names_is_evaluated_once():
+    # A plant's best baseline can be its ``optimal`` (a declared plant of more than two states):
+    # the same object, so its episodes are run once and serve both names.
+    env = make_env("tank")
+    calls = []
+
+    def counted():
+        pid = chapter_pid(env)
+        pid.register_forward_hook(lambda *_: calls.append(1))
+        return pid
+
+    alone = evaluate({"pid": counted()}, env, 6, seed=EVAL_SEED)
+    steps = len(calls)
+    pid = counted()
+    both = evaluate({"pid": pid, "optimal": pid, "again": counted()}, env, 6, seed=EVAL_SEED)
+    assert steps > 0 and len(calls) == 3 * steps  # pid once, its second name not, "again" once
+    for name in ("pid", "optimal", "again"):
+        assert torch.equal(both.results[name].returns, alone.results["pid"].returns)
+
+
 def test_noise_is_common_to_every_policy():
     # Common random numbers: the measurement noise of step t of episode i is the same draw
     # whatever the policy does (the plant's draws never depend on the state).

@@ -457,6 +457,7 @@ def test_a_plant_of_three_states_scores_against_its_best_baseline(caplog):
         starts = {"h1": (0.0, 1.0), "h2": (0.0, 1.0), "h3": (0.0, 1.0)}
         dt, horizon, substeps, integrator = 1.0, 10, 1, "euler"
         pid_gains = (1.0, 0.1, 0.0)
+        mpc_horizon = 10
         setpoint = Param(1.0, "wanted h3")
         name = "three_tanks_probe"
 
@@ -478,6 +479,12 @@ def test_a_plant_of_three_states_scores_against_its_best_baseline(caplog):
     # Its MPC is TorchRL's CEM planner, much slower than a DP: said once, before the wait.
     said = [r.getMessage() for r in caplog.records if "CEM planner" in r.getMessage()]
     assert len(said) == 1 and said[0].startswith("mpc of three_tanks_probe: 3 states, no DP grid")
+    # One planner per plant and parameter set: where the best baseline is the mpc, the table's
+    # `mpc` and `optimal` are one object, which the harness evaluates once.
+    mpc = plant.baselines(env, tune_seed=7)["mpc"]
+    assert mpc is plant.baselines(plant.env_cls(batch_size=9), tune_seed=1)["mpc"]
+    assert mpc is not plant.baselines(plant.env_cls(batch_size=4, setpoint=0.5), tune_seed=7)["mpc"]
+    assert label == "optimal (none: the best baseline, mpc)" and plant.optimum(env) is mpc
 
 
 def test_the_agents_reward_scale_is_calibrated_on_the_plants_pid(plants):

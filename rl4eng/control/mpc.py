@@ -23,7 +23,8 @@ first move is the exact one up to the grids:
 With ``horizon >= T`` and a time-invariant model this is the DP optimum itself.
 
 **Larger states: TorchRL's cross-entropy planner** (:class:`torchrl.modules.planners.CEMPlanner`)
-on a stateless env made from the model (:class:`StepModelEnv`, actions normalised to ``[-1, 1]``):
+on a stateless env made from the model (:class:`StepModelEnv`, actions normalised to ``[-1, 1]``,
+the model stepped in float32, the declared plants' own precision: ``cem_dtype``):
 ``optim_steps`` rounds of ``num_candidates`` sampled action sequences, refitted to the ``top_k``
 best (defaults 8, 256, 32). It is a sampling planner: approximate, and random (seeded per policy).
 A discrete action set is planned over its range and the nearest value applied. (TorchRL's
@@ -63,51 +64,55 @@ class StepModelEnv(EnvBase):
     """A stateless TorchRL env of a :class:`StepModel`, for TorchRL's planners.
 
     Not batch-locked: it steps whatever batch of states it is given. Keys: ``"state"``
-    (``(..., n_state)`` float64, the model's state), ``"step_count"`` (``(..., 1)`` int64) and
-    ``"action"`` in ``[-1, 1]`` per entry (mapped linearly onto ``[action_low, action_high]``);
-    steps past the model's horizon earn no reward (never ``done``: it has no states to reset to).
+    (``(..., n_state)`` of ``dtype``, the model's state), ``"step_count"`` (``(..., 1)`` int64)
+    and ``"action"`` in ``[-1, 1]`` per entry (mapped linearly onto ``[action_low,
+    action_high]``); steps past the model's horizon earn no reward (never ``done``: it has no
+    states to reset to).
 
     Args:
         model: the plant's one-step model.
+        dtype: the floating type the model is stepped in (states, actions, rewards).
     """
 
     batch_locked = False
 
-    def __init__(self, model: StepModel) -> None:
+    def __init__(self, model: StepModel, *, dtype: torch.dtype = torch.float64) -> None:
         super().__init__(batch_size=torch.Size([]))
         self.model = model
+        self.dtype = dtype
         self.observation_spec = Composite(
-            state=Unbounded((model.n_state,), dtype=torch.float64),
+            state=Unbounded((model.n_state,), dtype=dtype),
             step_count=Unbounded((1,), dtype=torch.int64),
         )
         self.action_spec = Bounded(-1.0, 1.0, (model.n_action,))
-        self.reward_spec = Unbounded((1,), dtype=torch.float64)
+        self.reward_spec = Unbounded((1,), dtype=dtype)
 
-    def physical(self, action: torch.Tensor) -> torch.Tensor:
-        """The actuator values (model units) of normalised actions in ``[-1, 1]``."""
-        low = self.model.action_low.to(torch.float64)
-        high = self.model.action_high.to(torch.float64)
-        return low + (action.to(torch.float64).clamp(-1.0, 1.0) + 1.0) / 2.0 * (high - low)
+    def physical(self, action: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """The actuator values (model units, ``dtype`` or the env's) of actions in ``[-1, 1]``."""
+        dtype = dtype or self.dtype
+        low = self.model.action_low.to(dtype)
+        high = self.model.action_high.to(dtype)
+        return low + (action.to(dtype).clamp(-1.0, 1.0) + 1.0) / 2.0 * (high - low)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         raise RuntimeError("StepModelEnv is stepped from given states; it draws none itself")
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         shape = tensordict.batch_size
-        state = tensordict.get("state").reshape(-1, self.model.n_state)
+        state = tensordict.get("state").to(self.dtype).reshape(-1, self.model.n_state)
         step = tensordict.get("step_count").reshape(-1)
         action = self.physical(tensordict.get("action")).reshape(-1, self.model.n_action)
         arrival, reward = self.model.step(state, action, step.clamp(max=self.model.horizon - 1))
         # Past the episode's end a step earns nothing. It is not flagged done: TorchRL's rollout
         # would reset a done candidate, and this env has no states of its own to reset to.
-        reward = torch.where(step < self.model.horizon, reward.reshape(-1).to(torch.float64), 0.0)
+        reward = torch.where(step < self.model.horizon, reward.reshape(-1).to(self.dtype), 0.0)
         following = step + 1
         done = torch.zeros((*shape, 1), dtype=torch.bool)
         return TensorDict(
             {
-                "state": arrival.to(torch.float64).reshape(*shape, -1),
+                "state": arrival.to(self.dtype).reshape(*shape, -1),
                 "step_count": following.reshape(*shape, 1),
-                "reward": reward.to(torch.float64).reshape(*shape, 1),
+                "reward": reward.reshape(*shape, 1),
                 "done": done,
                 "terminated": done.clone(),
             },
@@ -138,6 +143,10 @@ class MPC(FixedPolicy):
         num_candidates: CEM action sequences sampled per round.
         top_k: CEM elite size.
         seed: seed of the CEM planner's sampling.
+        cem_dtype: the floating type the CEM planner steps the model in. float32 by default,
+            the precision the declared plants' envs step in; float64 triples the cost of a
+            model step with square roots (a three-tank cascade: 12.7 ms against 3.9 ms for
+            51,200 rows on one CPU thread) and only refines the ranking of sampled sequences.
 
     Raises:
         ValueError: a horizon below 1, an unknown planner, or ``"dp"`` for a state of more than
@@ -158,6 +167,7 @@ class MPC(FixedPolicy):
         num_candidates: int = 256,
         top_k: int = 32,
         seed: int = 0,
+        cem_dtype: torch.dtype = torch.float32,
     ) -> None:
         if int(horizon) < 1:
             raise ValueError(f"horizon={horizon!r} is invalid: the MPC plans >= 1 step ahead")
@@ -191,7 +201,7 @@ class MPC(FixedPolicy):
             "top_k": int(top_k),
         }
         if self.planner == "cem":
-            self.model_env = StepModelEnv(model)
+            self.model_env = StepModelEnv(model, dtype=cem_dtype)
             self._cem = CEMPlanner(
                 self.model_env,
                 planning_horizon=self.horizon,
@@ -240,7 +250,8 @@ class MPC(FixedPolicy):
         self, state: torch.Tensor, step: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         td = TensorDict(
-            {"state": state, "step_count": step.reshape(-1, 1)}, batch_size=[state.shape[0]]
+            {"state": state.to(self.model_env.dtype), "step_count": step.reshape(-1, 1)},
+            batch_size=[state.shape[0]],
         )
         # The planner samples from torch's global generator: run it on this policy's own stream,
         # so its actions are reproducible, and leave the global stream as it was.
@@ -250,7 +261,7 @@ class MPC(FixedPolicy):
             torch.manual_seed(int(torch.randint(2**62, (), generator=generator)))
             self._generator_state = generator.get_state()
             normalised = self._cem.planning(td)
-        action = self.model_env.physical(normalised)
+        action = self.model_env.physical(normalised, torch.float64)
         index = torch.zeros(state.shape[0], dtype=torch.int64)
         if self.discrete:
             values = self.model.action_values.to(torch.float64)

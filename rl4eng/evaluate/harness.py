@@ -184,7 +184,8 @@ def evaluate(
 
     Args:
         policies: name -> policy (a TensorDict module that writes ``"action"``). Include the
-            env's reference baseline and ``"optimal"`` to get scores.
+            env's reference baseline and ``"optimal"`` to get scores. An object listed under
+            two names is evaluated once (its result serves both).
         env: any env of the plant; its parameters are reused with ``episodes`` plants.
         episodes: number of evaluation starts.
         seed: evaluation seed; the starts come from the stream ``derive_seed(seed, stream)``.
@@ -200,7 +201,14 @@ def evaluate(
     eval_env = env.with_batch(episodes, seed=0)
     stream = derive_seed(seed, stream)
     evaluation = Evaluation(env.name, episodes, seed, plant_of(env).reference)
+    evaluated: dict[int, str] = {}
     for name, policy in policies.items():
+        if id(policy) in evaluated:
+            # One object under two names (a plant's best baseline is its ``optimal``): its
+            # episodes from these starts are the ones already run.
+            evaluation.results[name] = evaluation.results[evaluated[id(policy)]]
+            continue
+        evaluated[id(policy)] = name
         # A policy with its own random stream (the random baseline) restarts it, so that every
         # evaluation of it is reproducible and paired, however often it was evaluated before.
         if callable(getattr(policy, "reset_seed", None)):

@@ -630,12 +630,15 @@ class PhysicsPlant(Plant):
         names, p = self.state_names, env.p
 
         def step(state: torch.Tensor, action: torch.Tensor, t: torch.Tensor):
-            x = dict(zip(names, state.unbind(-1), strict=True))
+            # Each state a contiguous row: the physics' elementwise ops then run on dense memory.
+            # The next state is returned as the transpose of its rows (same values, the layout
+            # the next call reads without a copy).
+            x = dict(zip(names, state.T.contiguous().unbind(0), strict=True))
             low = env.action_low.to(action.device, action.dtype)
             high = env.action_high.to(action.device, action.dtype)
-            u = dict(zip(self.action_names, action.clamp(low, high).unbind(-1), strict=True))
+            u = dict(zip(self.action_names, action.clamp(low, high).T.contiguous(), strict=True))
             new, reward = self.transition(x, u, t, p)
-            return torch.stack([new[n] for n in names], dim=-1), reward
+            return torch.stack([new[n] for n in names], dim=0).T, reward
 
         return StepModel(
             state_names=names,

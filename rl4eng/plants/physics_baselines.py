@@ -40,6 +40,7 @@ __all__ = [
     "REFINE_EPISODES",
     "episode_returns",
     "physics_baselines",
+    "physics_mpc",
     "physics_optimum",
     "physics_refinement",
     "plot_physics_trajectories",
@@ -62,6 +63,9 @@ _TUNED: dict[tuple, tuple[float, float, float]] = {}
 _BEST: dict[tuple, str] = {}
 #: plants whose CEM-planned ``mpc`` has been announced in this process (once each).
 _CEM_ANNOUNCED: set[str] = set()
+#: the CEM-planned ``mpc`` per plant, parameter set and action format: one object, so that an
+#: evaluation that lists it twice (as ``mpc`` and as the best baseline ``optimal``) plans once.
+_CEM_MPC: dict[tuple, FixedPolicy] = {}
 
 log = logging.getLogger(__name__)
 
@@ -172,16 +176,38 @@ def physics_baselines(
         "pid": make_pid(plant, env, pid_gains(plant, tuning_env, tune_seed=tune_seed)),
         "pid_tuned": make_pid(plant, env, tuned_gains(plant, tuning_env, seed=tune_seed)),
     }
+    policies["mpc"] = physics_mpc(plant, env)
+    policies["random"] = RandomPolicy(env, seed=0)
+    return policies
+
+
+def physics_mpc(plant: PhysicsPlant, env: PhysicsEnv) -> FixedPolicy:
+    """``mpc`` of a declared plant for ``env``: a DP over its window, or TorchRL's CEM planner.
+
+    A CEM-planned one (more than two states) is built once per plant, parameter set and action
+    format and shared: its only state is its seeded random stream, which every evaluation
+    restarts (``reset_seed``), and the evaluation harness evaluates an object listed twice once.
+    """
+    from rl4eng.control.dp import MAX_STATE_DIMS
     from rl4eng.control.mpc import MPC
 
-    mpc = policies["mpc"] = MPC(
-        plant.step_model(env),
+    model = plant.step_model(env)
+    horizon = plant.mpc_horizon or max(1, env.max_steps // 4)
+    values = tuple(env.action_values.flatten().tolist()) if env.discrete_actions else None
+    key = (*_key(plant, env), env.max_steps, horizon, str(env.device), values)
+    if model.n_state > MAX_STATE_DIMS and key in _CEM_MPC:
+        return _CEM_MPC[key]
+    mpc = MPC(
+        model,
         env,
-        horizon=plant.mpc_horizon or max(1, env.max_steps // 4),
+        horizon=horizon,
         points=plant.mpc_points or plant.dp_points,
         action_points=plant.dp_action_points,
     )
-    if mpc.planner == "cem" and plant.name not in _CEM_ANNOUNCED:
+    if mpc.planner != "cem":
+        return mpc
+    _CEM_MPC[key] = mpc
+    if plant.name not in _CEM_ANNOUNCED:
         _CEM_ANNOUNCED.add(plant.name)
         log.info(
             "mpc of %s: %d states, no DP grid: TorchRL's CEM planner samples %d action sequences "
@@ -193,8 +219,7 @@ def physics_baselines(
             mpc.horizon,
             mpc.cem_options["optim_steps"],
         )
-    policies["random"] = RandomPolicy(env, seed=0)
-    return policies
+    return mpc
 
 
 def physics_refinement(plant: PhysicsPlant, env: PhysicsEnv) -> Refinement:
@@ -261,6 +286,8 @@ def best_baseline(plant: PhysicsPlant, env: PhysicsEnv, *, draws: int = 64) -> s
             if name == "random":
                 continue
             probe.set_seed(derive_seed(BEST_SEED, "best baseline draws"))
+            if callable(getattr(policy, "reset_seed", None)):
+                policy.reset_seed()
             returns[name] = float(episode_returns(probe, policy).mean())
         _BEST[key] = max(returns, key=returns.get)
     return _BEST[key]
