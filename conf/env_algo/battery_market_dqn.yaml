@@ -25,6 +25,7 @@ algo:
   lr_end: 1.0e-4
   batch_size: 512
   buffer_size: 153600
+  tau: 0.01
   updates_per_batch: 16
   learning_starts: 5000
   epsilon: 1.0

@@ -6,6 +6,8 @@ algo:
   steps_per_batch: 1
   gamma: 0.99
   batch_size: 256
+  buffer_size: 100000
+  tau: 0.01
   learning_starts: 1000
   epsilon: 1.0
   epsilon_end: 0.05

@@ -17,6 +17,8 @@ algo:
   lr: 1.0e-3
   lr_end: 1.0e-4
   batch_size: 512
+  buffer_size: 100000
+  tau: 0.01
   updates_per_batch: 4
   learning_starts: 5000
   epsilon: 1.0

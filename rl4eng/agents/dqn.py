@@ -62,7 +62,7 @@ class DQNConfig(AlgoConfig):
 
     name: str = "dqn"
     #: frames (plant-steps) to collect in total.
-    total_frames: int = setting(400_000, range="> 0")
+    total_frames: int = setting(800_000, range="> 0")
     #: plants side by side in the collector.
     num_envs: int = setting(256, range="> 0")
     #: steps per plant in each collected batch.
@@ -78,7 +78,7 @@ class DQNConfig(AlgoConfig):
     #: transitions per gradient step.
     batch_size: int = setting(512, range="> 0")
     #: replay buffer capacity (transitions).
-    buffer_size: int = setting(100_000, range="> 0")
+    buffer_size: int = setting(500_000, range="> 0")
     #: gradient steps after each collected batch.
     updates_per_batch: int = setting(8, range="> 0")
     #: frames collected before the first gradient step.
@@ -86,7 +86,7 @@ class DQNConfig(AlgoConfig):
     #: ``"soft"`` (Polyak, rate ``tau``) or ``"hard"`` (copy every ``target_update_interval``).
     target_update: str = setting("soft", choices=("soft", "hard"))
     #: Polyak rate of the soft target update.
-    tau: float = setting(0.01, range="in [0, 1]")
+    tau: float = setting(0.005, range="in [0, 1]")
     #: gradient steps between hard target copies.
     target_update_interval: int = setting(500, range="> 0")
     #: use the online network to pick the bootstrap action (double DQN).
