@@ -49,8 +49,9 @@ From that declaration come:
 (``integrator = "rk4"``, the default) or explicit Euler (``"euler"``) with ``substeps`` equal
 steps per control step of ``dt`` seconds, the action held over the step (a zero-order hold).
 Every stage's state is clipped to the declared bounds (a level cannot go below 0, where
-``sqrt`` would fail), and so is the state after the step. Quantities are float32 in the env and
-float64 in the planners: write the physics with torch operations that accept both.
+``sqrt`` would fail), and so is the state after the step. Quantities are float32 in the env
+(and so in the PID tuner's simulations) and in the CEM-planned MPC, float64 in the DP (the
+optimum, the MPC of one or two states): write the physics with torch operations that accept both.
 
 **The parameters** ``p`` that ``derivatives``, ``step`` and ``reward`` receive hold every
 :class:`Param` by name (floats) plus ``p.setpoint`` (the setpoint in force, a float or, for a
