@@ -188,17 +188,15 @@ def physics_mpc(plant: PhysicsPlant, env: PhysicsEnv) -> FixedPolicy:
     format and shared: its only state is its seeded random stream, which every evaluation
     restarts (``reset_seed``), and the evaluation harness evaluates an object listed twice once.
     """
-    from rl4eng.control.dp import MAX_STATE_DIMS
     from rl4eng.control.mpc import MPC
 
-    model = plant.step_model(env)
     horizon = plant.mpc_horizon or max(1, env.max_steps // 4)
     values = tuple(env.action_values.flatten().tolist()) if env.discrete_actions else None
     key = (*_key(plant, env), env.max_steps, horizon, str(env.device), values)
-    if model.n_state > MAX_STATE_DIMS and key in _CEM_MPC:
+    if key in _CEM_MPC:  # only CEM-planned ones are kept
         return _CEM_MPC[key]
     mpc = MPC(
-        model,
+        plant.step_model(env),
         env,
         horizon=horizon,
         points=plant.mpc_points or plant.dp_points,
