@@ -122,6 +122,37 @@ def test_a_declaration_that_cannot_work_is_refused_at_once(overrides, says):
     assert says in str(info.value) and "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize(
+    ("sign", "gains", "agree"),
+    [(1.0, (2.0, 0.1, 0.0), True), (-1.0, (-2.0, -0.1, 0.0), True), (-1.0, (2.0, 0.1, 0.0), False)],
+)
+def test_declared_gains_that_act_against_the_loop_are_named_with_the_fix(
+    sign, gains, agree, caplog
+):
+    """A cooling loop (more actuator lowers the measured state) declared with a heating loop's
+    gains gets one warning naming the flipped gains; gains of the loop's sign get none."""
+    from rl4eng.plants.physics_baselines import pid_gains
+
+    plant = _declare(
+        derivatives=lambda self, s, a, p: {"x": sign * a["u"] - 0.1 * s["x"]},
+        pid_gains=gains,
+        name=f"sign_probe_{'up' if sign > 0 else 'down'}_{gains[0]:+g}",
+    )()
+    env = plant.env_cls(batch_size=4, seed=0)
+    with caplog.at_level(logging.WARNING, logger="rl4eng.plants.physics_baselines"):
+        assert pid_gains(plant, env, tune_seed=0) == gains
+        assert pid_gains(plant, env, tune_seed=0) == gains  # checked once
+    warned = [r.getMessage() for r in caplog.records if "act against the loop" in r.getMessage()]
+    if agree:
+        assert warned == []
+    else:
+        assert warned == [
+            f"{plant.name}.pid_gains=(2, 0.1, 0) act against the loop (more u lowers x): pid will "
+            "run away from the setpoint and every score is measured from it; give "
+            "pid_gains=(-2, -0.1, 0), or leave pid_gains out to use the tuned PID"
+        ]
+
+
 @pytest.mark.parametrize("mode", ["continuous", "discrete"])
 def test_the_pids_drive_one_actuator_and_hold_the_others(mode):
     from rl4eng.plants.physics_baselines import make_pid, reverse_acting
@@ -617,3 +648,4 @@ def test_the_error_metrics_square_the_whole_unit(unit, mse, iae):
 
     headers = {m.key: m.header for m in Spinner.metrics}
     assert (headers["mse"], headers["iae"]) == (mse, iae)
+

@@ -66,6 +66,8 @@ _CEM_ANNOUNCED: set[str] = set()
 #: the CEM-planned ``mpc`` per plant, parameter set and action format: one object, so that an
 #: evaluation that lists it twice (as ``mpc`` and as the best baseline ``optimal``) plans once.
 _CEM_MPC: dict[tuple, FixedPolicy] = {}
+#: plants whose declared gains were checked against the loop's direction in this process.
+_SIGNS_CHECKED: set[tuple] = set()
 
 log = logging.getLogger(__name__)
 
@@ -108,8 +110,52 @@ def pid_gains(
 ) -> tuple[float, float, float]:
     """The declared ``pid_gains``; without them, the tuned gains (``pid`` is then ``pid_tuned``)."""
     if plant.pid_gains is not None:
-        return tuple(float(g) for g in plant.pid_gains)
+        gains = tuple(float(g) for g in plant.pid_gains)
+        check_gain_signs(plant, env, gains)
+        return gains
     return tuned_gains(plant, env, seed=tune_seed)
+
+
+def check_gain_signs(plant: PhysicsPlant, env: PhysicsEnv, gains: tuple[float, ...]) -> None:
+    """Warn (once per plant and parameter set) where the declared gains act against the loop.
+
+    The PID acts on ``e = setpoint - measured``: a loop where more actuator raises the measured
+    state (heating) needs gains >= 0, a reverse-acting one (cooling, :func:`reverse_acting`)
+    gains <= 0, read off one step of the model (no warning where the step shows no effect). The
+    sign read is the proportional gain's (the integral's where ``kp`` is 0).
+    With the wrong sign ``pid`` drives the plant away from its setpoint, and every score (``pid``
+    is their 0) and the agents' reward scale (calibrated on ``pid``'s episodes) read off a
+    runaway controller.
+    """
+    lead = next((g for g in gains[:2] if g != 0.0), 0.0)
+    key = (*_key(plant, env), gains)
+    if lead == 0.0 or key in _SIGNS_CHECKED:
+        return
+    _SIGNS_CHECKED.add(key)
+    direction = loop_direction(plant, env)
+    if direction == 0 or (lead < 0.0) == (direction < 0):  # no verdict where one step shows none
+        return
+    reverse = direction < 0
+    actuator = plant.pid_options().get("actuator", 0)
+    more = (
+        f"more {list(plant.actions)[actuator]} lowers {plant.measured}"
+        if reverse
+        else f"more {list(plant.actions)[actuator]} raises {plant.measured}"
+    )
+    flipped = tuple(-g if g else 0.0 for g in gains)
+    log.warning(
+        "%s.pid_gains=%s act against the loop (%s): pid will run away from the setpoint and "
+        "every score is measured from it; give pid_gains=%s, or leave pid_gains out to use the "
+        "tuned PID",
+        plant.name,
+        _gains_text(gains),
+        more,
+        _gains_text(flipped),
+    )
+
+
+def _gains_text(gains: tuple[float, ...]) -> str:
+    return "(" + ", ".join(f"{g:.6g}" for g in gains) + ")"
 
 
 def reference_pid(
@@ -132,6 +178,12 @@ def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
     One step of the model from the middle of the start box, at the driven actuator's low and
     high end (any other actuator at its held value, :meth:`PhysicsPlant.pid_options`).
     """
+    return loop_direction(plant, env) < 0
+
+
+def loop_direction(plant: PhysicsPlant, env: PhysicsEnv) -> int:
+    """+1 where more actuator raises the measured state within one step, -1 where it lowers
+    it, 0 where the step shows no effect (see :func:`reverse_acting`)."""
     model = plant.step_model(env)
     middle = torch.stack([(model.state_low + model.state_high) / 2] * 2)
     starts = {
@@ -146,7 +198,7 @@ def reverse_acting(plant: PhysicsPlant, env: PhysicsEnv) -> bool:
     action[:, driven] = torch.stack([model.action_low[driven], model.action_high[driven]])
     new, _ = model.step(middle, action, torch.zeros(2, dtype=torch.int64))
     index = plant.state_names.index(plant.measured)
-    return bool(new[1, index] < new[0, index])
+    return int(torch.sign(new[1, index] - new[0, index]))
 
 
 def tuned_gains(plant: PhysicsPlant, env: PhysicsEnv, *, seed: int) -> tuple[float, float, float]:
