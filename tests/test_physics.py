@@ -4,7 +4,7 @@ The four plants (a heated room, two tanks in cascade, a CSTR, a warehouse counte
 declared in ``tests/plants/`` as a user would, outside the package; importing one registers it.
 The tank declared from its physics (``tests/plants/tank_physics.py``) has the same optimum as the
 shipped tank's own DP; a room with a heater and a fan (``tests/plants/vent_room.py``) is a plant
-of two actuators.
+of two actuators; an office with a chiller (``tests/plants/office.py``) a reverse-acting loop.
 """
 
 from __future__ import annotations
@@ -44,8 +44,9 @@ MODULES = {
     "cstr": "cstr",
     "warehouse": "warehouse",
 }
-#: test plants of one test each: the tank declared from its physics, a plant of two actuators.
-EXTRA = ("tank_physics", "vent_room")
+#: test plants of one test each: the tank declared from its physics, a plant of two actuators, a
+#: cooling loop.
+EXTRA = ("tank_physics", "vent_room", "office")
 
 
 @pytest.fixture(scope="module")
@@ -649,3 +650,25 @@ def test_the_error_metrics_square_the_whole_unit(unit, mse, iae):
     headers = {m.key: m.header for m in Spinner.metrics}
     assert (headers["mse"], headers["iae"]) == (mse, iae)
 
+
+@pytest.mark.slow
+def test_a_cooling_plant_gets_a_reverse_acting_pid_and_an_optimum_that_pre_cools(plants):
+    """The office (``tests/plants/office.py``): more chiller lowers the temperature, so the tuned
+    PID's gains are negative, as the author's; the optimum buys cold before the day tariff (8 h)
+    for the occupied hours, where the PIDs only cool once the room is warm."""
+    from rl4eng.plants.physics_baselines import reverse_acting, tuned_gains
+
+    plant, env = get_plant("office"), make_env("office")
+    assert reverse_acting(plant, env)
+    kp, ki, _ = tuned_gains(plant, env, seed=0)
+    assert kp <= 0 and ki <= 0 and (kp, ki) != (0.0, 0.0)
+    result = evaluate(reference_policies(env), env, episodes=20, keep_trajectories=True)
+    summary = result.summary()
+    for name in ("pid", "pid_tuned", "mpc"):
+        assert summary[name]["return_mean"] <= summary["optimal"]["return_mean"] + 1e-6, name
+    assert summary["pid_tuned"]["return_mean"] > summary["pid"]["return_mean"]
+
+    def before_eight(name):  # mean chiller power over 4 h to 8 h (steps 16-31)
+        return float(result.results[name].trajectory["action"][:, 16:32].float().mean())
+
+    assert before_eight("optimal") > 0.5 > before_eight("pid")
