@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from rl4eng.config import conf_dir
-from rl4eng.errors import ConfigError, NonFiniteError
+from rl4eng.errors import ConfigError, NonFiniteError, PlantError
 from rl4eng.overrides import _preflight_overrides, override_key, task_overrides
 from rl4eng.run.logs import logged
 
@@ -301,6 +301,9 @@ def _preflight(config_name: str, args: list[str]) -> None:
             _validate(config_name, cfg)
         except ConfigError as exc:
             _error_exit(str(exc))
+        except PlantError as exc:  # the plant's physics, stepped by a check: as in the job
+            print(f"rl4eng: error: {_one_line(str(exc))}", file=sys.stderr)
+            sys.exit(1)
         except Exception as exc:
             _error_exit(
                 _describe(exc),
@@ -408,7 +411,7 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
             return task(cfg)
         except ConfigError as exc:
             _error_exit(str(exc))
-        except NonFiniteError as exc:  # a broken result: one line, exit 1, nothing written
+        except (NonFiniteError, PlantError) as exc:  # a broken result or plant: one line, exit 1
             print(f"rl4eng: error: {_one_line(str(exc))}", file=sys.stderr)
             sys.exit(1)
         except KeyboardInterrupt:

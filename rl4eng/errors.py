@@ -1,9 +1,9 @@
-"""The errors every command turns into one line: a configuration value that cannot work, and a
-plant plugin that cannot be loaded."""
+"""The errors every command turns into one line: a configuration value that cannot work, a
+declared plant whose physics cannot be stepped, and a plant plugin that cannot be loaded."""
 
 from __future__ import annotations
 
-__all__ = ["ConfigError", "NonFiniteError", "PluginError"]
+__all__ = ["ConfigError", "NonFiniteError", "PlantError", "PluginError"]
 
 
 class ConfigError(ValueError):
@@ -14,6 +14,13 @@ class NonFiniteError(RuntimeError):
     """A NaN or an infinity where a result was to be: a loss, a gradient, a weight, a return.
 
     Nothing that looks like a result is written after it; the message names the quantity.
+    """
+
+
+class PlantError(ValueError):
+    """A declared plant's physics gave what no step can use: a missing rate, a next state or
+    reward of the wrong shape, a NaN or an infinity. The message names the plant's method and
+    what to return instead; the commands print it as one line (exit status 1).
     """
 
 

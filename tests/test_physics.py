@@ -124,6 +124,75 @@ def test_a_declaration_that_cannot_work_is_refused_at_once(overrides, says):
 
 
 @pytest.mark.parametrize(
+    ("overrides", "says"),
+    [
+        (
+            {"reward": lambda self, s, a, n, p: -(n["x"] ** 2).unsqueeze(-1)},
+            "Probe.reward() returned shape (4, 1) for states of shape (4,): return one value per "
+            "plant",
+        ),
+        (
+            {"derivatives": lambda self, s, a, p: {"x": (a["u"] - s["x"]).unsqueeze(-1)}},
+            "Probe.derivatives() gave x of shape (4, 1) for states of shape (4,): return one value",
+        ),
+        (
+            {"derivatives": lambda self, s, a, p: {"y": a["u"] - s["x"]}},
+            "Probe.derivatives() has no rate for ['x'] (it returned ['y'])",
+        ),
+        (
+            {"derivatives": lambda self, s, a, p: {"x": torch.log(s["x"] - 2.0)}},
+            "Probe.derivatives() gave a non-finite x at step 0 from x=",
+        ),
+        (
+            {"reward": lambda self, s, a, n, p: 1.0 / (n["x"] - n["x"])},
+            "Probe.reward() gave a non-finite reward at step 0",
+        ),
+    ],
+)
+def test_physics_that_cannot_be_stepped_is_a_one_line_plant_error(overrides, says):
+    """A reward or rate of the wrong shape, a missing rate, a NaN or an infinity stops the first
+    step with one line naming the plant's method, not a broadcast or a NaN further on."""
+    from rl4eng.errors import PlantError
+
+    plant = _declare(**overrides)()
+    env = plant.env_cls(batch_size=4, seed=0)
+    td = env.reset()
+    td["action"] = torch.full((4, 1), 0.5)
+    with pytest.raises(PlantError) as info:
+        env.step(td)
+    assert says in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_misspelt_parameter_in_the_physics_is_named_with_the_close_one():
+    plant = _declare(
+        gain=Param(2.0, "a gain"),
+        derivatives=lambda self, s, a, p: {"x": p.gian * a["u"] - s["x"]},
+    )()
+    env = plant.env_cls(batch_size=2, seed=0)
+    td = env.reset()
+    td["action"] = torch.full((2, 1), 0.5)
+    with pytest.raises(
+        AttributeError,
+        match=r"p.gian is not a parameter of this plant: did you "
+        r"mean p.gain\? it has gain, setpoint, t",
+    ):
+        env.step(td)
+
+
+def test_a_plant_error_inside_the_pid_tuner_reaches_the_user_as_raised():
+    """scipy's search rewrites an objective's ValueError into a message about its map; the
+    tuner hands the plant's own error on."""
+    from rl4eng.errors import PlantError
+    from rl4eng.plants.physics_baselines import tuned_gains
+
+    plant = _declare(
+        derivatives=lambda self, s, a, p: {"x": torch.log(s["x"] - 2.0)}, name="nan_probe"
+    )()
+    with pytest.raises(PlantError, match="derivatives\\(\\) gave a non-finite x"):
+        tuned_gains(plant, plant.env_cls(batch_size=4, seed=0), seed=0)
+
+
+@pytest.mark.parametrize(
     ("sign", "gains", "agree"),
     [(1.0, (2.0, 0.1, 0.0), True), (-1.0, (-2.0, -0.1, 0.0), True), (-1.0, (2.0, 0.1, 0.0), False)],
 )
@@ -407,6 +476,37 @@ def test_evaluate_a_plugin_plant_from_the_command_line(tmp_path):
     bad = _command("rl4eng.evaluate", "env=heated_room", "env.capacity=0", cwd=tmp_path)
     assert bad.returncode == 2
     assert bad.stderr.strip() == "rl4eng: error: env.capacity=0.0 is out of range: it must be > 0"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", [["rl4eng.evaluate"], ["rl4eng.train", "algo=dqn"]])
+def test_physics_that_breaks_down_is_one_line_from_the_command_line(tmp_path, command):
+    """A user's room whose physics takes the log of a negative number: evaluate and train stop
+    with one line naming the method, the state and the step, exit 1, and no result."""
+    source = (PLANT_DIR / "heated_room.py").read_text()
+    broken = source.replace('name = "heated_room"', 'name = "log_room"').replace(
+        "heat_loss = (state", "heat_loss = torch.log(state['temperature'] - 30.0) + (state"
+    )
+    assert broken != source and "torch.log" in broken
+    (tmp_path / "log_room.py").write_text(broken)
+    out = tmp_path / "run"
+    env = {**os.environ, "RL4ENG_PLUGINS": "log_room", "PYTHONPATH": str(tmp_path)}
+    done = subprocess.run(
+        [sys.executable, "-m", *command, "env=log_room", f"hydra.run.dir={out}"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 1, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith(
+        "rl4eng: error: HeatedRoom.derivatives() gave a non-finite temperature at step 0 from "
+        "temperature="
+    ), done.stderr
+    assert "Traceback" not in done.stderr
+    assert not (out / "results.json").exists()
 
 
 @pytest.mark.slow

@@ -165,6 +165,15 @@ def _episode_returns(plants, policy) -> torch.Tensor:
     return total.reshape(-1)
 
 
+class _SimulationError(RuntimeError):
+    """A candidate's simulation failed (carried past scipy, which rewrites a ``TypeError`` or
+    ``ValueError`` of the objective into a message about its map)."""
+
+    def __init__(self, error: Exception) -> None:
+        super().__init__(str(error))
+        self.error = error
+
+
 def tune(
     make_policy: MakePolicy,
     space: Mapping[str, Range],
@@ -215,26 +224,32 @@ def tune(
         nonlocal spent
         x = np.asarray(x).reshape(len(names), -1)
         spent += x.shape[1]
-        returns = simulate_returns(
-            env, make_policy, physical(x), n_starts=n_starts, draw_seed=draw_seed
-        )
+        try:
+            returns = simulate_returns(
+                env, make_policy, physical(x), n_starts=n_starts, draw_seed=draw_seed
+            )
+        except (TypeError, ValueError) as error:  # scipy would hide it behind its own message
+            raise _SimulationError(error) from error
         # A diverging candidate (NaN) is the worst, not a crash of the search.
         return np.nan_to_num(-returns.numpy(), nan=np.inf)
 
     start = None if x0 is None else _start_point(x0, names, logs, lows, highs)
-    result = differential_evolution(
-        cost,
-        bounds=list(zip(lows, highs, strict=True)),
-        popsize=popsize,
-        maxiter=generations,
-        tol=0.0,
-        polish=False,
-        vectorized=True,
-        updating="deferred",
-        init="latinhypercube",
-        x0=start,
-        rng=np.random.default_rng(int(seed) % (2**63)),
-    )
+    try:
+        result = differential_evolution(
+            cost,
+            bounds=list(zip(lows, highs, strict=True)),
+            popsize=popsize,
+            maxiter=generations,
+            tol=0.0,
+            polish=False,
+            vectorized=True,
+            updating="deferred",
+            init="latinhypercube",
+            x0=start,
+            rng=np.random.default_rng(int(seed) % (2**63)),
+        )
+    except _SimulationError as failed:  # the plant's or the policy's own error, as raised
+        raise failed.error.with_traceback(failed.error.__traceback__) from None
     best = physical(np.asarray(result.x).reshape(-1, 1))[0].tolist()
     return Tuning(
         params=dict(zip(names, best, strict=True)),

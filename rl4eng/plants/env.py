@@ -79,7 +79,9 @@ class EngineeringEnv(EnvBase):
         device: where every tensor of the env lives.
         seed: seed of the env's own random generator (initial states, noise).
         check_actions: reject NaN and out-of-range discrete actions with a ``ValueError``
-            (continuous actions outside their bounds are always clipped, see :meth:`_clip_action`).
+            (continuous actions outside their bounds are always clipped, see :meth:`_clip_action`);
+            a declared plant then also refuses a NaN state or a non-finite reward
+            (:class:`~rl4eng.errors.PlantError`).
         params: the subclass's physical parameters, kept so :meth:`with_batch` can rebuild it.
     """
 

@@ -61,6 +61,7 @@ tensor of the batch shape).
 
 from __future__ import annotations
 
+import difflib
 import inspect
 import types
 from collections.abc import Mapping
@@ -70,6 +71,7 @@ import numpy as np
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
+from rl4eng.errors import PlantError
 from rl4eng.plants.env import EngineeringEnv
 from rl4eng.plants.params import FROM_SIGNATURE, Param
 from rl4eng.plants.plant import Metric, Plant
@@ -94,6 +96,19 @@ class Params(types.SimpleNamespace):
     def replace(self, **changes: Any) -> Params:
         """A copy with ``changes``."""
         return Params(**{**vars(self), **changes})
+
+    def __getattr__(self, name: str) -> Any:
+        # Only for a name that is not set: a misspelt parameter in the physics is named with
+        # what there is (a plain AttributeError, so that hasattr and copy behave as before).
+        if name.startswith("__"):
+            raise AttributeError(name)
+        known = sorted(vars(self))
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"did you mean p.{close[0]}? " if close else ""
+        raise AttributeError(
+            f"p.{name} is not a parameter of this plant: {hint}it has {', '.join(known)} "
+            "(declare a Param for a new one)"
+        )
 
 
 # ---------------------------------------------------------------------------------- the env
@@ -237,12 +252,35 @@ class PhysicsEnv(EngineeringEnv):
     def _advance(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         values = self.actuators_of(action)
         actuators = dict(zip(self.action_names, values.unbind(-1), strict=True))
-        new, reward = self.plant.transition(
-            self.state_dict_of(), actuators, self.step_count, self.p
-        )
+        before = self.state_dict_of()
+        new, reward = self.plant.transition(before, actuators, self.step_count, self.p)
+        if self.check_actions:
+            self._check_finite_step(before, actuators, new, reward)
         for name in self.state_names:
             setattr(self, name, new[name])
         return reward, torch.zeros(self.batch_size, dtype=torch.bool, device=self.device)
+
+    def _check_finite_step(self, before, actuators, new, reward) -> None:
+        """Refuse a step whose next state or reward is NaN or infinite, naming the plant's method,
+        the step and the first plant's state and action (a state is clipped to its bounds, so
+        only NaN gets through; one ``amax`` pass each, as for the actions)."""
+        bad = [n for n in self.state_names if bool(torch.isnan(new[n].amax()))]
+        what = "derivatives" if type(self.plant).step is PhysicsPlant.step else "step"
+        if not bad and not bool(torch.isfinite(reward.abs().amax())):
+            bad, what = ["reward"], "reward"
+        if not bad:
+            return
+        value = new[bad[0]] if bad[0] != "reward" else reward
+        row = int((~torch.isfinite(value)).reshape(-1).nonzero()[0])
+        at = ", ".join(
+            f"{n}={float(v.reshape(-1)[row]):.6g}" for n, v in (*before.items(), *actuators.items())
+        )
+        step = int(self.step_count.reshape(-1)[row])
+        raise PlantError(
+            f"{type(self.plant).__name__}.{what}() gave a non-finite {bad[0]} at step {step} from "
+            f"{at}: the physics must stay finite for every state in its bounds and every action "
+            "in its range"
+        )
 
     def current_setpoint(self) -> torch.Tensor:
         """The setpoint in force for each plant now (shape ``batch``)."""
@@ -565,7 +603,7 @@ class PhysicsPlant(Plant):
         fresh = self.start(shape, generator, p)
         missing = [s for s in self.states if s not in fresh]
         if missing:
-            raise ValueError(f"{type(self).__name__}.start() returned no value for {missing}")
+            raise PlantError(f"{type(self).__name__}.start() returned no value for {missing}")
         return {
             name: torch.as_tensor(fresh[name], device=device).expand(shape) for name in self.states
         }
@@ -583,11 +621,49 @@ class PhysicsPlant(Plant):
         """
         p = p.replace(setpoint=self.setpoint_at(t, p), t=t)
         if type(self).step is not PhysicsPlant.step:
-            new = self.clip(self.step(state, action, p))
+            new = self.step(state, action, p)
+            missing = [s for s in self.states if s not in new]
+            if missing:
+                raise PlantError(
+                    f"{type(self).__name__}.step() has no next value for {missing} (it returned "
+                    f"{sorted(new)}): return a dict with one value per state, by the states' names"
+                )
+            self._check_ranks(new, state, action, "step")
+            new = self.clip(new)
         else:
             new = self._integrate(state, action, p)
         reward = self.reward(state, action, new, p)
-        return new, torch.as_tensor(reward).expand(t.shape).to(new[self.measured].dtype)
+        try:
+            reward = torch.as_tensor(reward).expand(t.shape)
+        except RuntimeError:
+            raise PlantError(self._shape_error(state, action, new, reward, t)) from None
+        return new, reward.to(new[self.measured].dtype)
+
+    def _shape_error(self, state, action, new, reward, t) -> str:
+        """The one line for a step whose reward has the wrong shape."""
+        given = [tuple(v.shape) for v in (*state.values(), *action.values()) if torch.is_tensor(v)]
+        want = tuple(torch.broadcast_shapes(*given, tuple(t.shape)))
+        return (
+            f"{type(self).__name__}.reward() returned shape "
+            f"{tuple(torch.as_tensor(reward).shape)} for states of shape {want}: return one value "
+            "per plant, shaped as the states it reads (or a number)"
+        )
+
+    def _check_ranks(self, values: Tensors, state: Tensors, action: Tensors, method: str) -> None:
+        """Refuse a rate or next state with more dimensions than the states and actions it was
+        computed from (an extra ``unsqueeze`` or ``keepdim``): added to the state it would
+        broadcast into a square and grow at every stage."""
+        rank = max(v.dim() for v in (*state.values(), *action.values()) if torch.is_tensor(v))
+        for key in self.states:
+            value = values[key]
+            if torch.is_tensor(value) and value.dim() > rank:
+                shapes = {tuple(v.shape) for v in state.values() if torch.is_tensor(v)}
+                raise PlantError(
+                    f"{type(self).__name__}.{method}() gave {key} of shape "
+                    f"{tuple(value.shape)} for states of shape {', '.join(map(str, shapes))}: "
+                    "return one value per plant (no extra unsqueeze or keepdim), shaped as the "
+                    "states it reads"
+                )
 
     def _integrate(self, state: Tensors, action: Tensors, p: Params) -> Tensors:
         h = float(self.dt) / int(self.substeps)
@@ -596,7 +672,11 @@ class PhysicsPlant(Plant):
             rates = self.derivatives(x, action, p)
             missing = [s for s in self.states if s not in rates]
             if missing:
-                raise ValueError(f"{type(self).__name__}.derivatives() has no rate for {missing}")
+                raise PlantError(
+                    f"{type(self).__name__}.derivatives() has no rate for {missing} (it returned "
+                    f"{sorted(rates)}): return a dict with one rate per state, by the states' names"
+                )
+            self._check_ranks(rates, x, action, "derivatives")
             return rates
 
         def add(x: Tensors, k: Tensors, scale: float) -> Tensors:
