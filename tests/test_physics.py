@@ -107,6 +107,10 @@ def _declare(**overrides):
         ({"starts": {"x": (0.0, 2.0)}}, "must lie within its bounds"),
         ({"actions": {"u": (0.0, 1.0), "v": (0.0, 1.0)}}, "drive one actuator of ['u', 'v']"),
         ({"pid_actuator": "w"}, "pid_actuator='w' is not an action"),
+        ({"pid_gains": (1.0, 0.1)}, "pid_gains=(1.0, 0.1): give (kp, ki, kd), three numbers"),
+        ({"units": {"y": "m"}}, "units names ['y']: give units of the states and actions only"),
+        ({"dp_points": 1}, "dp_points=1: give whole numbers of grid points >= 2"),
+        ({"dp_points": (11, 11)}, "dp_points=(11, 11): give one number of points per state (1)"),
         (
             {
                 "actions": {"u": (0.0, 1.0), "v": (0.0, 1.0)},

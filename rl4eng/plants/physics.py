@@ -63,6 +63,8 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import math
+import numbers
 import types
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
@@ -519,6 +521,29 @@ class PhysicsPlant(Plant):
         setpoint = vars(cls).get("setpoint", getattr(cls, "setpoint", None))
         if setpoint is None:
             fail("declare `setpoint` (a Param, a number or a method setpoint(self, t, p))")
+        gains = cls.pid_gains
+        if gains is not None and not (
+            isinstance(gains, (tuple, list))
+            and len(gains) == 3
+            and all(isinstance(g, (int, float)) and math.isfinite(g) for g in gains)
+        ):
+            fail(
+                f"pid_gains={gains!r}: give (kp, ki, kd), three numbers (0 for a term you do not "
+                "use), or leave pid_gains out for the tuned PID"
+            )
+        unknown = sorted(set(cls.units) - set(cls.states) - set(cls.actions))
+        if unknown:
+            fail(f"units names {unknown}: give units of the states and actions only")
+        for attr in ("dp_points", "mpc_points", "dp_action_points"):
+            value = getattr(cls, attr)
+            points = value if isinstance(value, (tuple, list)) else (value,)
+            if value is None and attr != "dp_points":
+                continue
+            per_state = isinstance(value, (tuple, list)) and attr != "dp_action_points"
+            if per_state and len(value) != len(cls.states):
+                fail(f"{attr}={value!r}: give one number of points per state ({len(cls.states)})")
+            if not all(isinstance(n, numbers.Integral) and n >= 2 for n in points):
+                fail(f"{attr}={value!r}: give whole numbers of grid points >= 2")
 
     @classmethod
     def _default_metrics(cls) -> tuple[Metric, ...]:
