@@ -167,20 +167,38 @@ def test_physics_that_cannot_be_stepped_is_a_one_line_plant_error(overrides, say
     assert says in str(info.value) and "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize(
+    ("overrides", "method"),
+    [
+        ({"reward": lambda self, s, a, n, p: -n["x"] * (p.t >= 3)}, "reward"),
+        ({"derivatives": lambda self, s, a, p: {"x": a["u"] * (p.t < 3) - s["x"]}}, "derivatives"),
+    ],
+)
+def test_a_plant_that_reads_the_time_must_say_it_is_time_varying(overrides, method):
+    """The planners solve a time-invariant plant's step once for every step to go: a reward or
+    physics that reads p.t without time_varying = True would get a silently wrong optimum."""
+    from rl4eng.errors import PlantError
+
+    with pytest.raises(PlantError) as info:
+        _declare(**overrides)().env_cls(batch_size=2, seed=0)
+    assert str(info.value) == (
+        f"Probe.{method}() reads p.t, but the plant is not declared time_varying: its optimum "
+        "and MPC would solve every step as the first; add time_varying = True to the class"
+    )
+    _declare(**overrides, time_varying=True)().env_cls(batch_size=2, seed=0)  # declared: fine
+
+
 def test_a_misspelt_parameter_in_the_physics_is_named_with_the_close_one():
     plant = _declare(
         gain=Param(2.0, "a gain"),
         derivatives=lambda self, s, a, p: {"x": p.gian * a["u"] - s["x"]},
     )()
-    env = plant.env_cls(batch_size=2, seed=0)
-    td = env.reset()
-    td["action"] = torch.full((2, 1), 0.5)
     with pytest.raises(
         AttributeError,
         match=r"p.gian is not a parameter of this plant: did you "
         r"mean p.gain\? it has gain, setpoint, t",
     ):
-        env.step(td)
+        plant.env_cls(batch_size=2, seed=0)  # its first call of the physics
 
 
 def test_a_plant_error_inside_the_pid_tuner_reaches_the_user_as_raised():

@@ -90,6 +90,8 @@ Tensors = dict[str, torch.Tensor]
 _ENV_ARGS = ("action_mode", "action_levels", "state_bins", "horizon")
 _RUNTIME_ARGS = ("batch_size", "device", "seed", "check_actions", "params")
 _INTEGRATORS = ("rk4", "euler")
+#: declaration classes whose reads of ``p.t`` were checked (:meth:`PhysicsPlant.check_time_reads`).
+_TIME_CHECKED: set[type] = set()
 
 
 class Params(types.SimpleNamespace):
@@ -166,6 +168,7 @@ class PhysicsEnv(EngineeringEnv):
         #: the plant's parameters as the physics reads them (``p``); see :class:`Params`.
         self.p = Params(**values)
         plant.check_params(self.p)
+        plant.check_time_reads(self.p)
         self.state_names = tuple(plant.states)
         self.action_names = tuple(plant.actions)
         self.plant_state_keys = self.state_names
@@ -587,6 +590,51 @@ class PhysicsPlant(Plant):
             u = torch.rand(shape, generator=generator, device=generator.device)
             out[name] = low + (high - low) * u
         return out
+
+    def check_time_reads(self, p: Params) -> None:
+        """Refuse a plant whose physics or reward reads ``p.t`` but that is not declared
+        ``time_varying`` (once per declaration class).
+
+        The planners solve a time-invariant plant's step once for every step to go, so such a
+        plant's optimum and MPC would take every step for its first: a tariff or a schedule read
+        off ``p.t`` would be silently ignored. One call of the physics and the reward on two
+        starts at the middle of the actions, with ``p.t`` watched.
+        """
+        cls = type(self)
+        if self.is_time_varying or cls in _TIME_CHECKED:
+            return
+        _TIME_CHECKED.add(cls)
+        read: list[str] = []
+
+        class Watched(Params):
+            def __getattribute__(self, name: str) -> Any:
+                if name == "t":
+                    read.append(name)
+                return super().__getattribute__(name)
+
+        generator = torch.Generator().manual_seed(0)
+        starts = self.draw_starts(torch.Size([2]), generator, p)
+        state = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in starts.items()}
+        action = {
+            n: torch.full((2,), (lo + hi) / 2, dtype=torch.float32)
+            for n, (lo, hi) in self.actions.items()
+        }
+        t = torch.zeros(2, dtype=torch.int64)
+        watched = Watched(**{**vars(p), "setpoint": self.setpoint_at(t, p), "t": t})
+        method = "step" if cls.step is not PhysicsPlant.step else "derivatives"
+        if method == "step":
+            self.step(state, action, watched)
+        else:
+            self.derivatives(state, action, watched)
+        if not read:
+            method = "reward"
+            self.reward(state, action, state, watched)
+        if read:
+            raise PlantError(
+                f"{cls.__name__}.{method}() reads p.t, but the plant is not declared "
+                "time_varying: its optimum and MPC would solve every step as the first; add "
+                "time_varying = True to the class"
+            )
 
     def check_params(self, p: Params) -> None:
         """Checks of parameters together (each alone is checked by its Param); raise ValueError.

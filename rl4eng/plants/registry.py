@@ -108,7 +108,7 @@ def build_env(env_cfg: Any, **runtime: Any) -> EngineeringEnv:
     """
     from omegaconf import OmegaConf
 
-    from rl4eng.errors import ConfigError
+    from rl4eng.errors import ConfigError, PlantError
 
     if OmegaConf.is_config(env_cfg):
         env_cfg = OmegaConf.to_container(env_cfg, resolve=True)
@@ -120,6 +120,8 @@ def build_env(env_cfg: Any, **runtime: Any) -> EngineeringEnv:
         raise ConfigError(str(exc)) from None
     try:
         return plant.env_cls(**params, **runtime)
+    except PlantError:  # the plant's code, not a value of the config: as raised
+        raise
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"env.{exc}") from None
 
