@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -186,6 +187,28 @@ def test_a_plant_that_reads_the_time_must_say_it_is_time_varying(overrides, meth
         "and MPC would solve every step as the first; add time_varying = True to the class"
     )
     _declare(**overrides, time_varying=True)().env_cls(batch_size=2, seed=0)  # declared: fine
+
+
+@pytest.mark.parametrize(
+    ("overrides", "says"),
+    [
+        (
+            {"derivatives": lambda self, s, a, p: {"x": a["u"] - float(s["x"].mean())}},
+            "Probe.derivatives() gives a plant another x rate beside a second plant than alone",
+        ),
+        (
+            {"reward": lambda self, s, a, n, p: -((n["x"] - n["x"].mean()) ** 2) - a["u"]},
+            "Probe.reward() gives a plant another reward beside a second plant than alone",
+        ),
+    ],
+)
+def test_physics_that_mixes_the_plants_of_a_batch_is_refused(overrides, says):
+    """A mean or a float() over the batch makes every result depend on how many plants run
+    side by side; plant 0 of two is compared with plant 0 alone when the first env is made."""
+    from rl4eng.errors import PlantError
+
+    with pytest.raises(PlantError, match=re.escape(says)):
+        _declare(**overrides)().env_cls(batch_size=2, seed=0)
 
 
 def test_a_misspelt_parameter_in_the_physics_is_named_with_the_close_one():

@@ -90,8 +90,8 @@ Tensors = dict[str, torch.Tensor]
 _ENV_ARGS = ("action_mode", "action_levels", "state_bins", "horizon")
 _RUNTIME_ARGS = ("batch_size", "device", "seed", "check_actions", "params")
 _INTEGRATORS = ("rk4", "euler")
-#: declaration classes whose reads of ``p.t`` were checked (:meth:`PhysicsPlant.check_time_reads`).
-_TIME_CHECKED: set[type] = set()
+#: declaration classes whose physics was checked (:meth:`PhysicsPlant.check_physics`).
+_PHYSICS_CHECKED: set[type] = set()
 
 
 class Params(types.SimpleNamespace):
@@ -168,7 +168,7 @@ class PhysicsEnv(EngineeringEnv):
         #: the plant's parameters as the physics reads them (``p``); see :class:`Params`.
         self.p = Params(**values)
         plant.check_params(self.p)
-        plant.check_time_reads(self.p)
+        plant.check_physics(self.p)
         self.state_names = tuple(plant.states)
         self.action_names = tuple(plant.actions)
         self.plant_state_keys = self.state_names
@@ -400,7 +400,8 @@ class PhysicsPlant(Plant):
         mpc_points: the MPC's grid (``None``: ``dp_points``); a coarser one makes a plant that
             varies in time (one window solved per step) cheaper.
         time_varying: the physics or the reward reads ``p.t`` (a setpoint method makes the plant
-            time-varying by itself); the planners then solve each step's window apart.
+            time-varying by itself); the planners then solve each step's window apart. A plant
+            that reads ``p.t`` without it is refused (:meth:`check_physics`).
         gym_id: the Gymnasium id (default ``rl4eng/<ClassName>-v0``).
         any :class:`Param`: a physical parameter (an env argument).
 
@@ -591,19 +592,24 @@ class PhysicsPlant(Plant):
             out[name] = low + (high - low) * u
         return out
 
-    def check_time_reads(self, p: Params) -> None:
-        """Refuse a plant whose physics or reward reads ``p.t`` but that is not declared
-        ``time_varying`` (once per declaration class).
+    def check_physics(self, p: Params) -> None:
+        """Refuse physics or a reward that the planners and a batch would silently get wrong
+        (once per declaration class, when its first env is made).
 
-        The planners solve a time-invariant plant's step once for every step to go, so such a
-        plant's optimum and MPC would take every step for its first: a tariff or a schedule read
-        off ``p.t`` would be silently ignored. One call of the physics and the reward on two
-        starts at the middle of the actions, with ``p.t`` watched.
+        * It reads ``p.t`` but the plant is not declared ``time_varying``: the planners solve a
+          time-invariant plant's step once for every step to go, so its optimum and MPC would
+          take every step for its first (a tariff read off ``p.t`` silently ignored).
+        * It mixes the plants of a batch (a mean, a sum, a ``float()`` over the batch): plant 0
+          of two gets another rate or reward than plant 0 alone, and every result would depend
+          on how many plants run side by side.
+
+        Two starts, two actions (a quarter and three quarters of each actuator's range), ``p.t``
+        watched; then the first alone.
         """
         cls = type(self)
-        if self.is_time_varying or cls in _TIME_CHECKED:
+        if cls in _PHYSICS_CHECKED:
             return
-        _TIME_CHECKED.add(cls)
+        _PHYSICS_CHECKED.add(cls)
         read: list[str] = []
 
         class Watched(Params):
@@ -616,25 +622,49 @@ class PhysicsPlant(Plant):
         starts = self.draw_starts(torch.Size([2]), generator, p)
         state = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in starts.items()}
         action = {
-            n: torch.full((2,), (lo + hi) / 2, dtype=torch.float32)
+            n: torch.tensor([lo + (hi - lo) / 4, hi - (hi - lo) / 4], dtype=torch.float32)
             for n, (lo, hi) in self.actions.items()
         }
-        t = torch.zeros(2, dtype=torch.int64)
-        watched = Watched(**{**vars(p), "setpoint": self.setpoint_at(t, p), "t": t})
         method = "step" if cls.step is not PhysicsPlant.step else "derivatives"
-        if method == "step":
-            self.step(state, action, watched)
-        else:
-            self.derivatives(state, action, watched)
-        if not read:
-            method = "reward"
-            self.reward(state, action, state, watched)
-        if read:
+
+        def call(rows: int, params: type[Params]) -> tuple[str, dict[str, torch.Tensor] | None]:
+            x = {k: v[:rows] for k, v in state.items()}
+            u = {k: v[:rows] for k, v in action.items()}
+            t = torch.zeros(rows, dtype=torch.int64)
+            q = params(**{**vars(p), "setpoint": self.setpoint_at(t, p), "t": t})
+            out = getattr(self, method)(x, u, q)
+            if not all(k in out for k in self.states):  # the first step names what is missing
+                return method, None
+            seen = "reward" if not read else method
+            following = out if method == "step" else x
+            out = {**out, "reward": self.reward(x, u, following, q)}
+            try:
+                values = {k: torch.as_tensor(v).expand(rows) for k, v in out.items()}
+            except RuntimeError:  # a wrong shape: the first step names it (transition)
+                values = None
+            return seen, values
+
+        seen, both = call(2, Watched)
+        if read and not self.is_time_varying:
             raise PlantError(
-                f"{cls.__name__}.{method}() reads p.t, but the plant is not declared "
+                f"{cls.__name__}.{seen}() reads p.t, but the plant is not declared "
                 "time_varying: its optimum and MPC would solve every step as the first; add "
                 "time_varying = True to the class"
             )
+        _, alone = call(1, Params)
+        for key in [*self.states, "reward"] if both and alone else []:
+            a, b = both[key][0].double(), alone[key][0].double()
+            if bool(torch.isfinite(a) & torch.isfinite(b)) and bool(
+                (a - b).abs() > 1e-4 * torch.maximum(a.abs(), b.abs()) + 1e-30
+            ):
+                who = "reward" if key == "reward" else method
+                what = "reward" if key == "reward" else f"{key} rate" if method != "step" else key
+                raise PlantError(
+                    f"{cls.__name__}.{who}() gives a plant another {what} beside a second plant "
+                    f"than alone ({float(a):.6g} against {float(b):.6g}): it mixes the plants of "
+                    "a batch (a mean, sum, max or float() over them?); compute each plant's "
+                    "value from its own state and action"
+                )
 
     def check_params(self, p: Params) -> None:
         """Checks of parameters together (each alone is checked by its Param); raise ValueError.
