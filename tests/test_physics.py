@@ -211,6 +211,24 @@ def test_physics_that_mixes_the_plants_of_a_batch_is_refused(overrides, says):
         _declare(**overrides)().env_cls(batch_size=2, seed=0)
 
 
+@pytest.mark.parametrize(
+    ("start", "says"),
+    [
+        (lambda self, shape, g, p: {"x": torch.full(shape, 5.0)}, "Probe.start() gave x=5 outside"),
+        (lambda self, shape, g, p: {"x": torch.zeros(3)}, "gave x of shape (3,) for a batch of"),
+        (lambda self, shape, g, p: {}, "Probe.start() returned no value for ['x']"),
+    ],
+)
+def test_starts_of_the_plants_own_that_cannot_be_used_are_one_line(start, says):
+    """A start() whose states lie outside their bounds (silently clipped before), have another
+    shape than the batch, or are missing: one line naming start()."""
+    from rl4eng.errors import PlantError
+
+    with pytest.raises(PlantError) as info:
+        _declare(start=start)().env_cls(batch_size=2, seed=0).reset()
+    assert says in str(info.value) and "\n" not in str(info.value)
+
+
 def test_a_misspelt_parameter_in_the_physics_is_named_with_the_close_one():
     plant = _declare(
         gain=Param(2.0, "a gain"),

@@ -704,12 +704,29 @@ class PhysicsPlant(Plant):
     ) -> Tensors:
         """:meth:`start`, checked: every state, each of ``shape``."""
         fresh = self.start(shape, generator, p)
+        name = type(self).__name__
         missing = [s for s in self.states if s not in fresh]
         if missing:
-            raise PlantError(f"{type(self).__name__}.start() returned no value for {missing}")
-        return {
-            name: torch.as_tensor(fresh[name], device=device).expand(shape) for name in self.states
-        }
+            raise PlantError(f"{name}.start() returned no value for {missing}")
+        out = {}
+        for key, (low, high) in self.states.items():
+            value = torch.as_tensor(fresh[key], device=device)
+            try:
+                out[key] = value.expand(shape)
+            except RuntimeError:
+                raise PlantError(
+                    f"{name}.start() gave {key} of shape {tuple(value.shape)} for a batch of "
+                    f"shape {tuple(shape)}: return one tensor of the `shape` it is given per state"
+                ) from None
+            slack = 1e-6 * (high - low)  # rounding of a draw to the edge (then clipped)
+            inside = (value.amin() >= low - slack) & (value.amax() <= high + slack)  # NaN: False
+            if value.numel() and not bool(inside):
+                bad = value[~((value >= low - slack) & (value <= high + slack))].reshape(-1)[0]
+                raise PlantError(
+                    f"{name}.start() gave {key}={float(bad):.6g} outside its bounds "
+                    f"({low:g}, {high:g}): draw the starts within the declared states' bounds"
+                )
+        return out
 
     def clip(self, state: Tensors) -> Tensors:
         """Every state clipped to its declared bounds."""
