@@ -14,6 +14,8 @@ e.g. a wheel install: then ``"commit"`` is ``None``).
 from __future__ import annotations
 
 import datetime
+import hashlib
+import inspect
 import os
 import platform
 import subprocess
@@ -23,7 +25,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-__all__ = ["LIBRARIES", "differences", "git_state", "provenance"]
+__all__ = ["LIBRARIES", "differences", "git_state", "plant_source", "provenance"]
 
 #: the distributions whose versions decide the numbers (their names on PyPI).
 LIBRARIES = ("torch", "torchrl", "tensordict", "hydra-core", "numpy")
@@ -79,15 +81,39 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def provenance(*, threads: int | None = None) -> dict[str, Any]:
+def plant_source(plant: Any) -> dict[str, Any] | None:
+    """The file a plant defined outside rl4eng (a user's plugin) comes from, and its SHA-256.
+
+    The commit records rl4eng's own plants; a plugin's physics lives in the user's file, and
+    two versions of it give different numbers under one commit. ``None`` for a plant of the
+    package, or one whose source file cannot be read.
+
+    Returns:
+        ``{"module", "file", "sha256"}``.
+    """
+    cls = type(plant)
+    try:
+        path = Path(inspect.getsourcefile(cls) or "").resolve()
+        data = path.read_bytes()
+    except (OSError, TypeError):
+        return None
+    if (_SOURCE / "rl4eng") in path.parents:
+        return None
+    return {"module": cls.__module__, "file": str(path), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def provenance(*, threads: int | None = None, plant: Any = None) -> dict[str, Any]:
     """The record of what is producing a result now.
 
     Args:
         threads: the torch CPU threads the run used (``None``: read from torch, if loaded).
+        plant: the plant evaluated: one defined outside rl4eng adds ``"plant_source"``
+            (:func:`plant_source`).
 
     Returns:
         ``{"commit", "dirty", "versions": {library: version}, "python", "cpu", "cpu_count",
-        "threads", "command", "time"}``; ``time`` is local ISO 8601 with its UTC offset.
+        "threads", "command", "time"}`` (and ``"plant_source"``); ``time`` is local ISO 8601
+        with its UTC offset.
     """
     if threads is None and "torch" in sys.modules:
         threads = sys.modules["torch"].get_num_threads()
@@ -97,7 +123,7 @@ def provenance(*, threads: int | None = None) -> dict[str, Any]:
         module = getattr(sys.modules.get("__main__"), "__spec__", None)
         if module is not None and module.name:
             argv[0] = f"python -m {module.name.removesuffix('.__main__')}"
-    return {
+    record = {
         **git_state(),
         "versions": {name: _version(name) for name in LIBRARIES},
         "python": platform.python_version(),
@@ -107,13 +133,18 @@ def provenance(*, threads: int | None = None) -> dict[str, Any]:
         "command": " ".join(argv),
         "time": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
     }
+    source = None if plant is None else plant_source(plant)
+    if source is not None:
+        record["plant_source"] = source
+    return record
 
 
 def differences(records: Sequence[Mapping[str, Any] | None]) -> dict[str, list[Any]]:
     """What differs between runs' provenance that can change their numbers.
 
-    Compares the commit, the dirty flag and the library versions (not the time, the command or
-    the machine, which differ between any two runs of a sweep).
+    Compares the commit, the dirty flag, the library versions and, among the runs of one plugin
+    plant, its source file (``plant source (<module>)``: its SHA-256; not the time, the command
+    or the machine, which differ between any two runs of a sweep).
 
     Returns:
         ``{"commit": [...], "torch": [...], ...}``: each differing item with its distinct values
@@ -124,6 +155,10 @@ def differences(records: Sequence[Mapping[str, Any] | None]) -> dict[str, list[A
         record = record or {}
         out = {"commit": record.get("commit"), "dirty": record.get("dirty")}
         out.update((record.get("versions") or {}).items())
+        source = record.get("plant_source")
+        if source is not None:  # per plant: runs of two plants have two files
+            key = f"plant source ({source['module']})"
+            out[key] = f"{Path(source['file']).name} {source['sha256'][:12]}"
         return out
 
     flat = [items(r) for r in records]
@@ -131,6 +166,8 @@ def differences(records: Sequence[Mapping[str, Any] | None]) -> dict[str, list[A
     out: dict[str, list[Any]] = {}
     for key in keys:
         values = list(dict.fromkeys(f.get(key) for f in flat))
+        if key.startswith("plant source"):  # only the runs of that plant record it
+            values = [v for v in values if v is not None]
         if len(values) > 1:
             out[key] = values
     return out

@@ -535,6 +535,7 @@ def test_evaluate_a_plugin_plant_from_the_command_line(tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert {"pid", "pid_tuned", "mpc", "random", "optimal"} <= set(results["policies"])
     assert results["optimal_is_exact"] is True
+    assert results["provenance"]["plant_source"]["module"] == "heated_room"
     assert (out / "trajectories.png").stat().st_size > 10_000
     bad = _command("rl4eng.evaluate", "env=heated_room", "env.capacity=0", cwd=tmp_path)
     assert bad.returncode == 2
@@ -835,3 +836,31 @@ def test_a_cooling_plant_gets_a_reverse_acting_pid_and_an_optimum_that_pre_cools
         return float(result.results[name].trajectory["action"][:, 16:32].float().mean())
 
     assert before_eight("optimal") > 0.5 > before_eight("pid")
+
+
+def test_a_plugin_plants_source_file_is_in_the_provenance_and_a_change_is_named(plants):
+    """Two versions of a user's plant file give different numbers under one rl4eng commit: the
+    file's SHA-256 is recorded, and the report's check names runs of one plant whose files
+    differ (runs of two plants, or of a shipped plant, are not a difference)."""
+    import hashlib
+
+    from rl4eng.provenance import differences, provenance
+
+    record = provenance(plant=get_plant("heated_room"))
+    source = record["plant_source"]
+    path = PLANT_DIR / "heated_room.py"
+    assert source == {
+        "module": "heated_room",
+        "file": str(path.resolve()),
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+    }
+    assert "plant_source" not in provenance(plant=get_plant("tank"))  # the commit records it
+    other = provenance(plant=get_plant("two_tanks"))
+    edited = {**record, "plant_source": {**source, "sha256": "f" * 64}}
+    assert differences([record, other, provenance(plant=get_plant("tank"))]) == {}
+    assert differences([record, edited]) == {
+        "plant source (heated_room)": [
+            f"heated_room.py {source['sha256'][:12]}",
+            "heated_room.py ffffffffffff",
+        ]
+    }

@@ -97,7 +97,7 @@ def write_outputs(
         summary["optimal"]["label"] = results["optimal_label"]
     results["policies"] = summary
     # What made these numbers: commit, library versions, machine, command line, time.
-    results["provenance"] = provenance()
+    results["provenance"] = provenance(plant=plant)
     table = comparison_table(plant, summary)
     title = f"# {plant.title}: paired comparison on {evaluation.episodes} evaluation starts\n\n"
     note = (
