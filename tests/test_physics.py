@@ -593,6 +593,48 @@ def test_every_algorithm_trains_on_a_declared_plant_with_defaults(tmp_path, algo
     assert results["algo"] == algo and algo in results["policies"]
 
 
+@pytest.mark.slow
+def test_a_checkpoint_judged_after_its_plant_file_was_edited_says_so(tmp_path):
+    """The run's results.json records the plugin's file; evaluate checkpoint=RUN after an edit of
+    the file prints one note naming it (the agent is judged on the physics as it is now)."""
+    (tmp_path / "my_room.py").write_text(
+        (PLANT_DIR / "heated_room.py").read_text().replace('"heated_room"', '"my_room"')
+    )
+    env = {**os.environ, "RL4ENG_PLUGINS": "my_room", "PYTHONPATH": str(tmp_path)}
+
+    def command(module, *args):
+        return subprocess.run(
+            [sys.executable, "-m", module, *args],
+            env=env,
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+
+    run = tmp_path / "run"
+    trained = command(
+        "rl4eng.train",
+        "env=my_room",
+        "algo=qlearning",
+        "algo.total_frames=2048",
+        "progress=false",
+        "eval.episodes=10",
+        "eval.plots=false",
+        f"hydra.run.dir={run}",
+    )
+    assert trained.returncode == 0, trained.stderr[-2000:]
+    same = command("rl4eng.evaluate", f"checkpoint={run}", "eval.episodes=10", "eval.plots=false")
+    assert same.returncode == 0, same.stderr[-2000:]
+    assert "changed since this agent was trained" not in same.stdout
+    path = tmp_path / "my_room.py"
+    path.write_text(path.read_text().replace("Param(5.0,", "Param(4.0,"))  # the outdoor default
+    edited = command("rl4eng.evaluate", f"checkpoint={run}", "eval.episodes=10", "eval.plots=false")
+    assert edited.returncode == 0, edited.stderr[-2000:]
+    lines = [x for x in edited.stdout.splitlines() if "changed since this agent was trained" in x]
+    assert len(lines) == 1 and lines[0].startswith("note: my_room.py changed since"), lines
+
+
 def test_bench_plants_names_a_missing_plant_module(tmp_path, capsys):
     from rl4eng.bench import plants as bench
 

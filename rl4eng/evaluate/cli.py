@@ -173,8 +173,37 @@ def evaluate_checkpoint(cfg, out_dir: Path) -> float | None:
         print(results["optimal_note"].replace("**", ""))
     if changed:
         print(changed_plant_line(changed).replace("**", ""))
+    edited = edited_plant_line(resolve_checkpoint(cfg.checkpoint), plant_of(eval_env))
+    if edited:
+        print(edited)
     print(f"results written to {out_dir}")
     return results["policies"][name]["score"]
+
+
+def edited_plant_line(checkpoint: Path, plant) -> str | None:
+    """A line when the plugin plant's file differs from the one the run was trained on.
+
+    Read from the run's ``results.json`` (its provenance's ``plant_source``); ``None`` when the
+    files agree, or when the run recorded none (a shipped plant, an unfinished run, or one
+    written before rl4eng recorded it).
+    """
+    import json
+
+    from rl4eng.provenance import plant_source
+
+    try:
+        record = json.loads((checkpoint.parent / "results.json").read_text())
+    except (OSError, ValueError):
+        return None
+    then = (record.get("provenance") or {}).get("plant_source")
+    now = plant_source(plant)
+    if not then or not now or then.get("sha256") == now["sha256"]:
+        return None
+    return (
+        f"note: {Path(now['file']).name} changed since this agent was trained (sha256 "
+        f"{then['sha256'][:12]} then, {now['sha256'][:12]} now): it is judged on the plant as "
+        "the file is now"
+    )
 
 
 def main() -> None:
