@@ -511,11 +511,14 @@ def test_the_tank_declared_from_its_physics_has_the_tanks_optimum(plants):
 
 
 # ---------------------------------------------------------------------------------- commands
-def _command(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+def _command(
+    module: str, *args: str, cwd: Path, plugin: str = "heated_room", folder: Path = PLANT_DIR
+) -> subprocess.CompletedProcess:
+    """``python -m module args`` with the plant module ``plugin`` of ``folder`` loaded."""
     env = {
         **os.environ,
-        "RL4ENG_PLUGINS": "heated_room",
-        "PYTHONPATH": os.pathsep.join([str(PLANT_DIR), os.environ.get("PYTHONPATH", "")]),
+        "RL4ENG_PLUGINS": plugin,
+        "PYTHONPATH": os.pathsep.join([str(folder), os.environ.get("PYTHONPATH", "")]),
     }
     return subprocess.run(
         [sys.executable, "-m", module, *args],
@@ -554,14 +557,13 @@ def test_physics_that_breaks_down_is_one_line_from_the_command_line(tmp_path, co
     assert broken != source and "torch.log" in broken
     (tmp_path / "log_room.py").write_text(broken)
     out = tmp_path / "run"
-    env = {**os.environ, "RL4ENG_PLUGINS": "log_room", "PYTHONPATH": str(tmp_path)}
-    done = subprocess.run(
-        [sys.executable, "-m", *command, "env=log_room", f"hydra.run.dir={out}"],
-        env=env,
+    done = _command(
+        *command,
+        "env=log_room",
+        f"hydra.run.dir={out}",
         cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=600,
+        plugin="log_room",
+        folder=tmp_path,
     )
     assert done.returncode == 1, done.stderr
     last = done.stderr.strip().splitlines()[-1]
@@ -600,17 +602,9 @@ def test_a_checkpoint_judged_after_its_plant_file_was_edited_says_so(tmp_path):
     (tmp_path / "my_room.py").write_text(
         (PLANT_DIR / "heated_room.py").read_text().replace('"heated_room"', '"my_room"')
     )
-    env = {**os.environ, "RL4ENG_PLUGINS": "my_room", "PYTHONPATH": str(tmp_path)}
 
     def command(module, *args):
-        return subprocess.run(
-            [sys.executable, "-m", module, *args],
-            env=env,
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=600,
-        )
+        return _command(module, *args, cwd=tmp_path, plugin="my_room", folder=tmp_path)
 
     run = tmp_path / "run"
     trained = command(

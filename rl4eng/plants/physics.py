@@ -741,15 +741,7 @@ class PhysicsPlant(Plant):
         """
         p = p.replace(setpoint=self.setpoint_at(t, p), t=t)
         if type(self).step is not PhysicsPlant.step:
-            new = self.step(state, action, p)
-            missing = [s for s in self.states if s not in new]
-            if missing:
-                raise PlantError(
-                    f"{type(self).__name__}.step() has no next value for {missing} (it returned "
-                    f"{sorted(new)}): return a dict with one value per state, by the states' names"
-                )
-            self._check_ranks(new, state, action, "step")
-            new = self.clip(new)
+            new = self.clip(self._checked(self.step(state, action, p), state, action, "step"))
         else:
             new = self._integrate(state, action, p)
         reward = self.reward(state, action, new, p)
@@ -769,10 +761,18 @@ class PhysicsPlant(Plant):
             "per plant, shaped as the states it reads (or a number)"
         )
 
-    def _check_ranks(self, values: Tensors, state: Tensors, action: Tensors, method: str) -> None:
-        """Refuse a rate or next state with more dimensions than the states and actions it was
-        computed from (an extra ``unsqueeze`` or ``keepdim``): added to the state it would
-        broadcast into a square and grow at every stage."""
+    def _checked(self, values: Tensors, state: Tensors, action: Tensors, method: str) -> Tensors:
+        """``values`` (the rates of ``derivatives`` or the next state of ``step``), refused where
+        a state is missing or has more dimensions than the states and actions it was computed
+        from (an extra ``unsqueeze`` or ``keepdim``: added to the state it would broadcast into
+        a square and grow at every stage)."""
+        missing = [s for s in self.states if s not in values]
+        if missing:
+            what = "rate" if method == "derivatives" else "next value"
+            raise PlantError(
+                f"{type(self).__name__}.{method}() has no {what} for {missing} (it returned "
+                f"{sorted(values)}): return a dict with one {what} per state, by the states' names"
+            )
         rank = max(v.dim() for v in (*state.values(), *action.values()) if torch.is_tensor(v))
         for key in self.states:
             value = values[key]
@@ -784,20 +784,13 @@ class PhysicsPlant(Plant):
                     "return one value per plant (no extra unsqueeze or keepdim), shaped as the "
                     "states it reads"
                 )
+        return values
 
     def _integrate(self, state: Tensors, action: Tensors, p: Params) -> Tensors:
         h = float(self.dt) / int(self.substeps)
 
         def f(x: Tensors) -> Tensors:
-            rates = self.derivatives(x, action, p)
-            missing = [s for s in self.states if s not in rates]
-            if missing:
-                raise PlantError(
-                    f"{type(self).__name__}.derivatives() has no rate for {missing} (it returned "
-                    f"{sorted(rates)}): return a dict with one rate per state, by the states' names"
-                )
-            self._check_ranks(rates, x, action, "derivatives")
-            return rates
+            return self._checked(self.derivatives(x, action, p), x, action, "derivatives")
 
         def add(x: Tensors, k: Tensors, scale: float) -> Tensors:
             return self.clip({s: x[s] + scale * k[s] for s in self.states})
