@@ -92,12 +92,14 @@ def _describe(exc: BaseException) -> str:
     return _one_line(str(exc))
 
 
-def _error_exit(message: str, hint: str = "") -> None:
+def _error_exit(message: str, hint: str = "", *, status: int = 2) -> None:
+    """One ``rl4eng: error:`` line on stderr, then exit: 2 for a command that cannot run, 1 for
+    one that broke in its work (a plant's physics, a non-finite result)."""
     line = _one_line(message)
     if hint:
         line = f"{line} ({hint})"
     print(f"rl4eng: error: {line}", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(status)
 
 
 def _user_overrides(args: list[str]) -> list[str]:
@@ -302,8 +304,7 @@ def _preflight(config_name: str, args: list[str]) -> None:
         except ConfigError as exc:
             _error_exit(str(exc))
         except PlantError as exc:  # the plant's physics, stepped by a check: as in the job
-            print(f"rl4eng: error: {_one_line(str(exc))}", file=sys.stderr)
-            sys.exit(1)
+            _error_exit(str(exc), status=1)
         except Exception as exc:
             _error_exit(
                 _describe(exc),
@@ -412,8 +413,7 @@ def run_hydra(task: Callable[[Any], Any], *, config_name: str) -> None:
         except ConfigError as exc:
             _error_exit(str(exc))
         except (NonFiniteError, PlantError) as exc:  # a broken result or plant: one line, exit 1
-            print(f"rl4eng: error: {_one_line(str(exc))}", file=sys.stderr)
-            sys.exit(1)
+            _error_exit(str(exc), status=1)
         except KeyboardInterrupt:
             print("rl4eng: interrupted", file=sys.stderr)
             sys.exit(130)

@@ -270,7 +270,7 @@ class PhysicsEnv(EngineeringEnv):
         the step and the first plant's state and action (a state is clipped to its bounds, so
         only NaN gets through; one ``amax`` pass each, as for the actions)."""
         bad = [n for n in self.state_names if bool(torch.isnan(new[n].amax()))]
-        what = "derivatives" if type(self.plant).step is PhysicsPlant.step else "step"
+        what = self.plant.physics_method()
         if not bad and not bool(torch.isfinite(reward.abs().amax())):
             bad, what = ["reward"], "reward"
         if not bad:
@@ -625,7 +625,7 @@ class PhysicsPlant(Plant):
             n: torch.tensor([lo + (hi - lo) / 4, hi - (hi - lo) / 4], dtype=torch.float32)
             for n, (lo, hi) in self.actions.items()
         }
-        method = "step" if cls.step is not PhysicsPlant.step else "derivatives"
+        method = self.physics_method()
 
         def call(rows: int, params: type[Params]) -> tuple[str, dict[str, torch.Tensor] | None]:
             x = {k: v[:rows] for k, v in state.items()}
@@ -740,7 +740,7 @@ class PhysicsPlant(Plant):
         ``action`` must already lie in its bounds; ``t`` is the step index (int64, batch shape).
         """
         p = p.replace(setpoint=self.setpoint_at(t, p), t=t)
-        if type(self).step is not PhysicsPlant.step:
+        if self.physics_method() == "step":
             new = self.clip(self._checked(self.step(state, action, p), state, action, "step"))
         else:
             new = self._integrate(state, action, p)
@@ -750,6 +750,12 @@ class PhysicsPlant(Plant):
         except RuntimeError:
             raise PlantError(self._shape_error(state, action, new, reward, t)) from None
         return new, reward.to(new[self.measured].dtype)
+
+    @classmethod
+    def physics_method(cls) -> str:
+        """The method the declaration writes its physics in: ``"step"`` (discrete in time) or
+        ``"derivatives"``."""
+        return "step" if cls.step is not PhysicsPlant.step else "derivatives"
 
     def _shape_error(self, state, action, new, reward, t) -> str:
         """The one line for a step whose reward has the wrong shape."""
@@ -790,14 +796,16 @@ class PhysicsPlant(Plant):
         h = float(self.dt) / int(self.substeps)
 
         def f(x: Tensors) -> Tensors:
-            return self._checked(self.derivatives(x, action, p), x, action, "derivatives")
+            return self.derivatives(x, action, p)
 
         def add(x: Tensors, k: Tensors, scale: float) -> Tensors:
             return self.clip({s: x[s] + scale * k[s] for s in self.states})
 
         x = state
-        for _ in range(int(self.substeps)):
-            k1 = f(x)
+        for substep in range(int(self.substeps)):
+            # The rates' names and shapes are checked on the first stage, from the step's own
+            # state and action (every later stage has the same: a wrong shape grows from there).
+            k1 = f(x) if substep else self._checked(f(x), x, action, "derivatives")
             if self.integrator == "euler":
                 x = add(x, k1, h)
                 continue
