@@ -348,7 +348,8 @@ def plot_learning_curve(
 
     Args:
         history: evaluation points, each with ``"frames"`` and ``"eval_return"`` (and
-            ``"eval_score"`` where the run recorded it).
+            ``"eval_score"`` where the run recorded it; ``"kept"``: the point whose policy the
+            run kept, ``algo.keep_best``, drawn as a star).
         path: PNG file to write.
         references: baseline/optimum name -> mean return on the same periodic starts.
         reference: the baseline that scores 0.
@@ -370,6 +371,20 @@ def plot_learning_curve(
     )
     off = _reference_lines(ax_score, ax_gap, lines)
     clipped = _curve(ax_score, ax_gap, name, *curve)
+    kept = [float(h["frames"]) for h in history if h.get("kept")]
+    if kept:  # algo.keep_best: the point whose policy the final evaluation judged
+        at = int(np.flatnonzero(curve[0] == kept[0])[0])
+        ax_score.plot(
+            curve[0][at],
+            max(curve[1][at], SCORE_FLOOR),
+            linestyle="none",
+            marker="*",
+            markersize=12,
+            color=policy_style(name)["color"],
+            markeredgecolor="black",
+            zorder=_Z_CURVE + 1,
+            label="policy kept (best on validation)",
+        )
     _format_panels(ax_score, ax_gap)
     ax_score.set_title(title or "Learning curve", fontsize=10)
     handles, labels = _merged_legend_entries(ax_score, ax_gap)

@@ -96,6 +96,7 @@ EXACT = {
             "algo.target_update=hard",  # its step counter is state too
             "algo.target_update_interval=7",
             "algo.max_grad_norm=10.0",
+            "algo.keep_best=true",  # the best policy so far is loop state too
             "algo.eval_interval=3072",
             "checkpoint_interval=4096",
         ],

@@ -106,6 +106,7 @@ def test_the_batch_shape_is_derived_from_the_episode_where_left_to_the_plant():
         gamma=0.99,
         action_distribution="normal",
         horizon_terminal=False,
+        keep_best=False,
     )
     assert given.resolved(BatteryEnv(batch_size=1)) == given
 

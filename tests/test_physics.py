@@ -760,6 +760,10 @@ def test_the_agents_learn_a_declared_plants_horizon_as_the_objectives_end(plants
     assert not PPOConfig().resolved(tank).horizon_terminal
     assert PPOConfig().resolved(tank).gamma == pytest.approx(0.99)
     assert not PPOConfig(horizon_terminal=False).resolved(room).horizon_terminal
+    # a declared plant's agents keep their best validated policy; the shipped plants' their last
+    assert DQNConfig().resolved(room).keep_best and PPOConfig().resolved(room).keep_best
+    assert not DQNConfig().resolved(tank).keep_best
+    assert not PPOConfig(keep_best=False).resolved(room).keep_best
     for env, ends in ((room, True), (tank, False)):
         rollout = env.rollout(env.max_steps, RandomPolicy(env, seed=0), break_when_any_done=False)
         assert rollout["next", "truncated"][:, -1].all()  # the env itself says: time limit

@@ -303,13 +303,13 @@ class _StopAfter:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["ppo", "dqn"])
+@pytest.mark.parametrize("algo", ["ppo", "dqn", "dqn_keep_best"])
 def test_an_interrupted_stack_resumes_to_the_uninterrupted_results(
     tmp_path, in_process_cli, fresh_cache, monkeypatch, algo
 ):
     import rl4eng.run.stacked as stacked
 
-    args = TANK if algo == "ppo" else DQN
+    args = {"ppo": TANK, "dqn": DQN, "dqn_keep_best": [*DQN, "algo.keep_best=true"]}[algo]
     whole = tmp_path / "whole"
     code, _, err = in_process_cli("train", [*args, "seeds=[0,1]", f"hydra.run.dir={whole}"])
     assert code == 0, err
@@ -344,3 +344,71 @@ def test_only_models_that_batch_under_vmap_train_their_seeds_together():
     assert PPOAgent.stacks(PPOConfig(model="feedforward"))
     assert not DQNAgent.stacks(DQNConfig(model="afterstate"))
     assert not DQNAgent.stacks(DQNConfig(model="afterstate_plan"))
+
+
+# --------------------------------------------------------------------- the best policy kept
+def test_keep_best_keeps_the_weights_of_the_best_validation_point_and_loads_them_at_the_end():
+    from types import SimpleNamespace
+
+    from rl4eng.run.loop import KeepBest, TrainState
+
+    agent = nn.Linear(2, 1)
+    loop = SimpleNamespace(agent=agent, state=TrainState())
+    hook, weights = KeepBest(), {}
+    for frames, ret in [(0, -5.0), (100, -1.0), (200, -3.0), (300, -1.0), (400, -2.0)]:
+        with torch.no_grad():
+            agent.weight.fill_(float(frames))
+        loop.state.frames = frames
+        loop.state.history.append({"frames": frames, "eval_return": ret})
+        weights[frames] = agent.weight.clone()
+        hook.after_batch(loop, {})
+        if frames == 200:  # a checkpoint's copy of the hook's state, restored into a new one
+            saved = copy.deepcopy(hook.state_dict())
+    hook.end(loop)
+    # the later of two equal returns, its weights back in the agent, its point marked
+    assert torch.equal(agent.weight, weights[300])
+    assert [h["frames"] for h in loop.state.history if h.get("kept")] == [300]
+    again = KeepBest()
+    again.load_state_dict(saved)
+    assert again.best["frames"] == 100 and again.seen == 3
+    assert torch.equal(again.best["agent"]["weight"], weights[100])
+
+
+@pytest.mark.slow
+def test_a_run_keeping_its_best_policy_is_judged_on_it_and_its_checkpoint_holds_it(
+    tmp_path, in_process_cli, fresh_cache
+):
+    """``algo.keep_best=true``: the final evaluation is of the policy of the best periodic
+    evaluation (on the validation starts), the results say which, and ``evaluate checkpoint=``
+    judges the same policy; seeds trained together keep each its own."""
+    run = tmp_path / "run"
+    args = [*DQN, "algo.total_frames=8192", "algo.keep_best=true"]
+    code, out, err = in_process_cli("train", [*args, "seeds=[0,1]", f"hydra.run.dir={run}"])
+    assert code == 0, err
+    for seed in (0, 1):
+        results = json.loads((run / f"seed{seed}" / "results.json").read_text())
+        history = results["history"]
+        best = max(h["eval_return"] for h in history)
+        kept = [h for h in history if h.get("kept")]
+        assert len(kept) == 1 and kept[0]["eval_return"] == best
+        assert results["train"]["policy_from_frame"] == kept[0]["frames"]
+        judged = tmp_path / f"judged{seed}"
+        code, _, err = in_process_cli(
+            "evaluate",
+            [
+                f"checkpoint={run / f'seed{seed}'}",
+                "eval.episodes=20",
+                "eval.plots=false",
+                f"hydra.run.dir={judged}",
+            ],
+        )
+        assert code == 0, err
+        again = json.loads((judged / "results.json").read_text())["policies"]["dqn"]["returns"]
+        assert again == results["policies"]["dqn"]["returns"]
+    # the same seed trained alone keeps the same point of its own curve
+    alone = tmp_path / "alone"
+    code, _, err = in_process_cli(
+        "train", [*args, "seed=0", "stack_seeds=false", f"hydra.run.dir={alone}"]
+    )
+    assert code == 0, err
+    assert "kept" in json.dumps(run_results(alone)["history"])

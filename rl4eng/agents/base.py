@@ -109,6 +109,11 @@ class AlgoConfig:
     eval_interval: int = setting(10_000, range=">= 0")
     #: gradient-norm clipping (0 disables it; unused by tabular agents).
     max_grad_norm: float = setting(0.0, range=">= 0")
+    #: judge the policy of the periodic evaluation that scored best on the validation starts
+    #: (the latest of equals), not the last one: it is loaded back at the end of training, and
+    #: the final evaluation and checkpoint are of it. ``None``: the plant's
+    #: :attr:`~rl4eng.plants.plant.Plant.keep_best` (a declared plant: yes; the shipped: no).
+    keep_best: bool | None = None
 
     def __post_init__(self) -> None:
         """Refuse a setting out of the range or choices its field declares (:func:`setting`)."""
@@ -158,6 +163,8 @@ class AlgoConfig:
         if self.eval_interval is None:  # an eighth of the budget, at least one batch
             envs = changes.get("num_envs", self.num_envs)
             changes["eval_interval"] = max(envs * steps, self.total_frames // 8)
+        if self.keep_best is None:
+            changes["keep_best"] = _plant_flag(env, "keep_best")
         return dataclasses.replace(self, **changes) if changes else self
 
     #: frames per collected batch that :meth:`resolved` aims at when it derives the batch shape.
@@ -181,10 +188,15 @@ class AlgoConfig:
 def horizon_terminal(env: EngineeringEnv) -> bool:
     """``algo.horizon_terminal=None`` on ``env``: the plant's
     :attr:`~rl4eng.plants.plant.Plant.finite_horizon` (``False`` for a plant not registered)."""
+    return _plant_flag(env, "finite_horizon")
+
+
+def _plant_flag(env: EngineeringEnv, flag: str) -> bool:
+    """The plant's class attribute ``flag`` (``False`` for a plant not registered)."""
     from rl4eng.plants.registry import PLANTS
 
     plant = PLANTS.get(env.name)
-    return bool(plant is not None and plant.finite_horizon)
+    return bool(plant is not None and getattr(plant, flag))
 
 
 def end_at_horizon(batch: TensorDictBase) -> TensorDictBase:

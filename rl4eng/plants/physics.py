@@ -433,6 +433,7 @@ class PhysicsPlant(Plant):
     tuned_baselines = ("pid_tuned",)
     command_budget_s = 60.0
     finite_horizon = True  # scored on the return over ``horizon`` steps, as the optimum is
+    keep_best = True  # the best validated policy, not the last (``algo.keep_best``)
 
     #: name -> Param of the declaration (filled when the class is created).
     param_table: ClassVar[dict[str, Param]] = {}

@@ -82,6 +82,9 @@ class Plant:
             bench's target; the chapter's plants 20 s, the larger ones their issues' 60 s).
         finite_horizon: the objective ends at the episode's last step (``True`` for a declared
             plant): the default agents' value targets end there (``algo.horizon_terminal``).
+        keep_best: the default agents are judged on the policy of their best periodic
+            evaluation on the validation starts, not their last (``True`` for a declared plant,
+            whose learning curves the defaults were not tuned on: ``algo.keep_best``).
         data_params: env parameters that pin the data the env read from outside its config
             (a file's content hash): the env fills them in ``env.params``, a training run
             records them with its config (so a resume refuses other data), and
@@ -107,6 +110,8 @@ class Plant:
     #: ``False``: the plant would go on past its time limit, and the last step's value is
     #: bootstrapped (the shipped plants, whose results stay as they were).
     finite_horizon: ClassVar[bool] = False
+    #: ``False``: the last policy is judged (the shipped plants, whose results stay as they were).
+    keep_best: ClassVar[bool] = False
     data_params: ClassVar[tuple[str, ...]] = ()
     config_dir: ClassVar[Path | str | None] = None
 

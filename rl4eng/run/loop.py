@@ -14,9 +14,10 @@ update
     and learn from samples of it. This is the loop's only branch on the agent.
 hook
     what acts at the loop's fixed points (:class:`Hook`: ``start``, ``after_batch``, ``end``):
-    the periodic evaluation (:class:`PeriodicEvaluation`), the metrics logger
-    (:class:`MetricsLog`), the progress bar (:class:`ProgressBar`) and the checkpoints
-    (:class:`Checkpointing`), in that order. TorchRL's ``Trainer`` has the same pattern
+    the periodic evaluation (:class:`PeriodicEvaluation`), the best policy's keeper
+    (:class:`KeepBest`, with ``algo.keep_best``), the metrics logger (:class:`MetricsLog`), the
+    progress bar (:class:`ProgressBar`) and the checkpoints (:class:`Checkpointing`), in that
+    order. TorchRL's ``Trainer`` has the same pattern
     (``register_op``) but owns the optimisation step (one loss module, one optimiser schedule),
     where our agents own their updates (PPO epochs, DQN replay, Q-tables): the loop is ours,
     its collector, checkpoint RNG state and loggers are TorchRL's.
@@ -57,6 +58,7 @@ from rl4eng.plants.env import EngineeringEnv
 __all__ = [
     "Checkpointing",
     "Hook",
+    "KeepBest",
     "Loop",
     "MetricsLog",
     "NonFiniteError",
@@ -414,6 +416,56 @@ class PeriodicEvaluation(_Scheduled):
         if score is not None:
             log["eval/score"] = score
         return log
+
+
+class KeepBest(Hook):
+    """Keeps the agent's weights at its best periodic evaluation; loads them back at the end.
+
+    After each point :class:`PeriodicEvaluation` adds to ``state.history`` (it comes before this
+    hook), the agent's ``state_dict`` is copied if the point's mean validation return is the best
+    so far (the later of equals). At the end of training the copy goes back into the agent, so
+    the final evaluation, the last checkpoint and ``evaluate checkpoint=`` judge that policy,
+    chosen on the validation starts only. The checkpoints taken before the end hold the
+    training's own weights (a resume goes on from them) and this hook's copy in the loop state.
+    ``state.history``'s chosen point is marked ``"kept": True`` at the end.
+    """
+
+    def __init__(self) -> None:
+        self.best: dict[str, Any] | None = None  # frames, eval_return, agent (its weights)
+        self.seen = 0  # points of the history already compared
+
+    def start(self, loop: Loop, log: dict[str, float]) -> None:
+        self._compare(loop)
+
+    def after_batch(self, loop: Loop, log: dict[str, float]) -> None:
+        self._compare(loop)
+
+    def _compare(self, loop: Loop) -> None:
+        history = loop.state.history
+        for point in history[self.seen :]:
+            if point["frames"] != loop.state.frames:
+                continue  # not this agent's weights (a history from elsewhere)
+            ret = float(point["eval_return"])
+            if self.best is None or ret >= self.best["eval_return"]:
+                weights = {k: v.detach().clone() for k, v in loop.agent.state_dict().items()}
+                self.best = {"frames": int(point["frames"]), "eval_return": ret, "agent": weights}
+        self.seen = len(history)
+
+    def end(self, loop: Loop) -> None:
+        if self.best is None:
+            return
+        loop.agent.load_state_dict(self.best["agent"])
+        for point in loop.state.history:
+            point.pop("kept", None)
+            if point["frames"] == self.best["frames"]:
+                point["kept"] = True
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"keep_best": self.best, "keep_best_seen": self.seen}
+
+    def load_state_dict(self, saved: Mapping[str, Any]) -> None:
+        if "keep_best_seen" in saved:
+            self.best, self.seen = saved["keep_best"], int(saved["keep_best_seen"])
 
 
 class MetricsLog(Hook):

@@ -52,6 +52,7 @@ from rl4eng.run.logs import make_logger
 from rl4eng.run.loop import (
     Checkpointing,
     Hook,
+    KeepBest,
     Loop,
     MetricsLog,
     PeriodicEvaluation,
@@ -270,6 +271,7 @@ class Run:
                 seed=cfg.eval.seed,
                 reference_returns=reference_returns,
             ),
+            *([KeepBest()] if algo.keep_best else []),
             MetricsLog(self.logger),
             ProgressBar(enabled=cfg.progress),
             Checkpointing(cfg.checkpoint_interval or algo.eval_interval, self._save),
@@ -352,6 +354,7 @@ class Run:
                 "fps": state.frames / max(state.wall_s, 1e-9),
                 "episodes": len(state.episode_returns),
                 **({} if self.trained_with is None else {"trained_with": self.trained_with}),
+                **_kept(state.history),
             },
             "history": state.history,
             "periodic_eval": {
@@ -374,6 +377,14 @@ class Run:
         print(comparison_table(plant, results["policies"]))
         if results["optimal_note"]:
             print(results["optimal_note"].replace("**", ""))
+        kept = _kept(state.history)
+        if kept and state.history and kept["policy_from_frame"] != state.history[-1]["frames"]:
+            point = next(h for h in state.history if h.get("kept"))
+            print(
+                f"{name}: the policy judged is the one of frame {point['frames']:,}, the best "
+                f"on the validation starts ({_eval_text(point)}; the last: "
+                f"{_eval_text(state.history[-1])}; algo.keep_best)"
+            )
         total = time.perf_counter() - self.wall_start
         print(f"run folder: {self.out_dir}")
         print(f"trained {state.frames:,} frames in {state.wall_s:.1f} s; whole run {total:.1f} s")
@@ -394,6 +405,17 @@ class Run:
             title=f"{agent.name} on {self.env_name} (seed {cfg.seed}): periodic evaluation "
             f"on {cfg.periodic_eval_episodes} starts",
         )
+
+
+def _kept(history) -> dict[str, int]:
+    """``{"policy_from_frame": F}`` where the run kept the policy of frame F (``algo.keep_best``)."""
+    kept = [h for h in history if h.get("kept")]
+    return {"policy_from_frame": int(kept[0]["frames"])} if kept else {}
+
+
+def _eval_text(point) -> str:
+    score = point.get("eval_score")
+    return f"score {score:.3f}" if score is not None else f"return {point['eval_return']:.4g}"
 
 
 # ------------------------------------------------------------------------- the config check
