@@ -235,6 +235,18 @@ def test_a_checkpoint_of_rl4eng_0_1_0_loads_into_the_model_its_flags_chose(
         assert agent.eval_policy.module[0].module.corrective
 
 
+def test_a_checkpoint_from_before_keep_best_goes_on_judging_its_last_policy(tmp_path):
+    env_cfg = {"name": "battery"}
+    env = build_env(env_cfg, batch_size=1, seed=0)
+    cfg = PPOConfig(hidden=[8], num_envs=1)
+    agent = make_agent("ppo", env, cfg)
+    algo = dataclasses.asdict(cfg)
+    for saved, read in (({}, False), ({"keep_best": None}, None), ({"keep_best": True}, True)):
+        older = {k: v for k, v in algo.items() if k != "keep_best"} | saved
+        torch.save(_legacy_payload(agent, older, env_cfg), tmp_path / "checkpoint.pt")
+        assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["algo"]["keep_best"] is read
+
+
 def test_a_checkpoint_with_a_removed_option_on_is_one_line_naming_the_version(tmp_path):
     env_cfg = {"name": "battery"}
     env = build_env(env_cfg, batch_size=1, seed=0)

@@ -368,6 +368,11 @@ def test_keep_best_keeps_the_weights_of_the_best_validation_point_and_loads_them
     # the later of two equal returns, its weights back in the agent, its point marked
     assert torch.equal(agent.weight, weights[300])
     assert [h["frames"] for h in loop.state.history if h.get("kept")] == [300]
+    # what the results, the log line and a sweep's objective read as the policy judged
+    from rl4eng.run.run import _kept_point
+
+    assert _kept_point(loop.state.history)["frames"] == 300
+    assert _kept_point([{"frames": 0}, {"frames": 8}]) is None
     again = KeepBest()
     again.load_state_dict(saved)
     assert again.best["frames"] == 100 and again.seen == 3

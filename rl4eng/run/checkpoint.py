@@ -159,6 +159,9 @@ def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict[str, 
         )
     # rl4eng 0.1.0 chose the networks by flags on the algorithm: the same networks by name
     algo = upgrade_algo_config(config["algo"], source=f"checkpoint {str(path)!r}")
+    if "keep_best" not in algo:
+        # A run from before algo.keep_best judged its last policy: a resume goes on doing so.
+        algo = {**algo, "keep_best": False}
     if algo is not config["algo"]:
         payload = {**payload, "config": {**config, "algo": algo}}
     return payload

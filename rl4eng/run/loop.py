@@ -17,10 +17,10 @@ hook
     the periodic evaluation (:class:`PeriodicEvaluation`), the best policy's keeper
     (:class:`KeepBest`, with ``algo.keep_best``), the metrics logger (:class:`MetricsLog`), the
     progress bar (:class:`ProgressBar`) and the checkpoints (:class:`Checkpointing`), in that
-    order. TorchRL's ``Trainer`` has the same pattern
-    (``register_op``) but owns the optimisation step (one loss module, one optimiser schedule),
-    where our agents own their updates (PPO epochs, DQN replay, Q-tables): the loop is ours,
-    its collector, checkpoint RNG state and loggers are TorchRL's.
+    order. TorchRL's ``Trainer`` has the same pattern (``register_op``) but owns the
+    optimisation step (one loss module, one optimiser schedule), where our agents own their
+    updates (PPO epochs, DQN replay, Q-tables): the loop is ours, its collector, checkpoint RNG
+    state and loggers are TorchRL's.
 
 Stopping and resuming: a checkpoint is taken at the end of a batch, and holds, besides the
 agent, everything that decides what the loop does next (``TrainState.loop``, see

@@ -340,6 +340,7 @@ class Run:
         parameters).
         """
         cfg, plant = self.cfg, plant_of(final_env)
+        kept = _kept_point(state.history)
         if cfg.eval.plots:
             self._plot_learning_curve(state, reference_returns, plant.reference)
         header = {
@@ -354,7 +355,7 @@ class Run:
                 "fps": state.frames / max(state.wall_s, 1e-9),
                 "episodes": len(state.episode_returns),
                 **({} if self.trained_with is None else {"trained_with": self.trained_with}),
-                **_kept(state.history),
+                **({} if kept is None else {"policy_from_frame": int(kept["frames"])}),
             },
             "history": state.history,
             "periodic_eval": {
@@ -377,12 +378,10 @@ class Run:
         print(comparison_table(plant, results["policies"]))
         if results["optimal_note"]:
             print(results["optimal_note"].replace("**", ""))
-        kept = _kept(state.history)
-        if kept and state.history and kept["policy_from_frame"] != state.history[-1]["frames"]:
-            point = next(h for h in state.history if h.get("kept"))
+        if kept is not None and kept is not state.history[-1]:
             print(
-                f"{name}: the policy judged is the one of frame {point['frames']:,}, the best "
-                f"on the validation starts ({_eval_text(point)}; the last: "
+                f"{name}: the policy judged is the one of frame {kept['frames']:,}, the best "
+                f"on the validation starts ({_eval_text(kept)}; the last: "
                 f"{_eval_text(state.history[-1])}; algo.keep_best)"
             )
         total = time.perf_counter() - self.wall_start
@@ -407,10 +406,9 @@ class Run:
         )
 
 
-def _kept(history) -> dict[str, int]:
-    """``{"policy_from_frame": F}`` where the run kept the policy of frame F (``algo.keep_best``)."""
-    kept = [h for h in history if h.get("kept")]
-    return {"policy_from_frame": int(kept[0]["frames"])} if kept else {}
+def _kept_point(history):
+    """The periodic evaluation whose policy ``algo.keep_best`` kept (``None``: none was)."""
+    return next((h for h in history if h.get("kept")), None)
 
 
 def _eval_text(point) -> str:
@@ -480,12 +478,13 @@ def hydra_job(run: Callable[[DictConfig], dict[str, Any]]) -> Callable[[DictConf
             if not HydraConfig.initialized():  # a plain call, outside Hydra: nowhere to record
                 raise
             return _record_failure(exc, cfg)
-        # The objective a Hydra sweeper (Optuna) maximises: the agent's score at the last
-        # periodic evaluation, on validation starts (the mean over a seeds run's seeds). Never
-        # the final table's evaluation starts: what a search selects on must not be what the
-        # result is judged on.
+        # The objective a Hydra sweeper (Optuna) maximises: the agent's score at the periodic
+        # evaluation of the policy judged (the last, or the one algo.keep_best kept), on
+        # validation starts (the mean over a seeds run's seeds). Never the final table's
+        # evaluation starts: what a search selects on must not be what the result is judged on.
         runs = list(results["seeds"].values()) if "seeds" in results else [results]
-        scores = [(r.get("history") or [{}])[-1].get("eval_score") for r in runs]
+        history = [r.get("history") or [{}] for r in runs]
+        scores = [(_kept_point(h) or h[-1]).get("eval_score") for h in history]
         return None if None in scores else sum(scores) / len(scores)
 
     return job
