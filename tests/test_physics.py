@@ -46,8 +46,8 @@ MODULES = {
     "warehouse": "warehouse",
 }
 #: test plants of one test each: the tank declared from its physics, a plant of two actuators, a
-#: cooling loop.
-EXTRA = ("tank_physics", "vent_room", "office")
+#: cooling loop, a week with the hour of the day as a feature.
+EXTRA = ("tank_physics", "vent_room", "office", "pool")
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +112,10 @@ def _declare(**overrides):
         ({"units": {"y": "m"}}, "units names ['y']: give units of the states and actions only"),
         ({"dp_points": 1}, "dp_points=1: give whole numbers of grid points >= 2"),
         ({"dp_points": (11, 11)}, "dp_points=(11, 11): give one number of points per state (1)"),
+        ({"features": {"hour": (0.0, 24.0)}}, "write `feature_values(state, p)` together"),
+        ({"feature_values": lambda self, s, p: {}}, "declare `features = {name: (low, high)}`"),
+        ({"features": {"hour": (24.0, 0.0)}}, "feature 'hour' has bounds (24.0, 0.0)"),
+        ({"features": {"u": (0.0, 1.0)}}, "features ['u'] share a name with a state or an action"),
         (
             {
                 "actions": {"u": (0.0, 1.0), "v": (0.0, 1.0)},
@@ -125,6 +129,56 @@ def _declare(**overrides):
 def test_a_declaration_that_cannot_work_is_refused_at_once(overrides, says):
     with pytest.raises(TypeError) as info:
         _declare(**overrides)
+    assert says in str(info.value) and "\n" not in str(info.value)
+
+
+def _hour_of(self, s, p):
+    return {"hour": torch.remainder(p.t.float(), 24.0), "load": 2.0}
+
+
+def test_declared_features_end_the_observation_and_its_bounds():
+    from torchrl.envs.utils import check_env_specs
+
+    plant = _declare(
+        features={"hour": (0.0, 24.0), "load": (0.0, 5.0)},
+        feature_values=_hour_of,
+        horizon=30,
+    )()
+    env = plant.env_cls(batch_size=3, seed=0)
+    check_env_specs(env)
+    spec = env.observation_spec["observation"]
+    assert spec.shape[-1] == 6  # x, setpoint, error, time, then hour and load
+    assert spec.space.low[0, 4:].tolist() == [0.0, 0.0] and spec.space.high[0, 4:].tolist() == [
+        24.0,
+        5.0,
+    ]
+    rollout = env.rollout(26, break_when_any_done=False)
+    observed = rollout["next", "observation"][0, :, 4:]
+    assert observed[:, 0].tolist() == [float(t % 24) for t in range(1, 27)]
+    assert observed[:, 1].eq(2.0).all()
+
+
+@pytest.mark.parametrize(
+    ("values", "says"),
+    [
+        (lambda self, s, p: {}, "Probe.feature_values() gave no ['hour']: return a value"),
+        (
+            lambda self, s, p: {"hour": torch.zeros(4, 2)},
+            "Probe.feature_values() returned shapes {'hour': (4, 2)} for a batch of (4,)",
+        ),
+        (
+            lambda self, s, p: {"hour": s["x"] / 0.0},
+            "Probe.feature_values() gave a non-finite value",
+        ),
+    ],
+)
+def test_features_that_cannot_be_observed_are_a_one_line_plant_error(values, says):
+    from rl4eng.errors import PlantError
+
+    plant = _declare(features={"hour": (0.0, 24.0)}, feature_values=values)()
+    env = plant.env_cls(batch_size=4, seed=0)
+    with pytest.raises(PlantError) as info:
+        env.reset()
     assert says in str(info.value) and "\n" not in str(info.value)
 
 

@@ -447,6 +447,7 @@ def test_ppos_error_gain_feedback_acts_the_feedforward_at_the_setpoint_whatever_
     level, _ = env.observer_state.unbind(-1)
     torch.testing.assert_close(td["observation"][..., error], level - td["setpoint"][..., 0])
     cfg = PPOConfig(model="feedforward", model_kwargs={"feedback": "error_gain"})
+    torch.manual_seed(0)  # untrained weights of their own, whatever the tests before drew
     agent = make_agent("ppo", env, cfg)
     feedforward = torch.tensor([0.2, 0.7, 1.0, 1.3, 1.8])
     td["observation"][:, env.steady_state_action_index] = feedforward

@@ -229,6 +229,8 @@ class PhysicsEnv(EngineeringEnv):
         lo, hi = plant.states[plant.measured]
         low = [b[0] for b in plant.states.values()] + [lo, lo - hi, 0.0]
         high = [b[1] for b in plant.states.values()] + [hi, hi - lo, 1.0]
+        low += [b[0] for b in plant.features.values()]  # then the declared features'
+        high += [b[1] for b in plant.features.values()]
         return np.array(low, np.float32), np.array(high, np.float32)
 
     # ------------------------------------------------------------------ dynamics
@@ -308,6 +310,9 @@ class PhysicsEnv(EngineeringEnv):
         observation = torch.stack(
             [*states.values(), setpoint, measured - setpoint, time.clamp(max=1.0)], dim=-1
         )
+        if self.plant.features:
+            features = self.plant.features_at(states, self.step_count, self.p)
+            observation = torch.cat([observation, features.to(observation)], dim=-1)
         out = {name: value.unsqueeze(-1).clone() for name, value in states.items()}
         out.update(
             observation=observation,
@@ -402,13 +407,19 @@ class PhysicsPlant(Plant):
         time_varying: the physics or the reward reads ``p.t`` (a setpoint method makes the plant
             time-varying by itself); the planners then solve each step's window apart. A plant
             that reads ``p.t`` without it is refused (:meth:`check_physics`).
+        features: name -> ``(low, high)`` of what a controller sees besides the states, the
+            setpoint, the error and the time through the episode (the hour of the day in an
+            episode of several days, the price in force, a forecast): their values come from
+            :meth:`feature_values`, and the agents read them at the end of ``observation``,
+            standardised from these bounds. The baselines and the optimum read the model and
+            ``t`` already.
         gym_id: the Gymnasium id (default ``rl4eng/<ClassName>-v0``).
         any :class:`Param`: a physical parameter (an env argument).
 
     Methods to write: ``reward(state, action, next_state, p)`` and either
     ``derivatives(state, action, p)`` (dict of ``d state / dt`` per second) or
     ``step(state, action, p)`` (dict of the next state). ``state`` and ``action`` are dicts of
-    tensors of one batch shape, by name.
+    tensors of one batch shape, by name. With ``features``: ``feature_values(state, p)``.
     """
 
     states: ClassVar[Mapping[str, tuple[float, float]]] = {}
@@ -428,6 +439,7 @@ class PhysicsPlant(Plant):
     mpc_horizon: ClassVar[int | None] = None
     mpc_points: ClassVar[int | tuple[int, ...] | None] = None
     time_varying: ClassVar[bool] = False
+    features: ClassVar[Mapping[str, tuple[float, float]]] = {}
     reference = "pid"
     reference_text = "PID (`pid`)"
     tuned_baselines = ("pid_tuned",)
@@ -482,8 +494,22 @@ class PhysicsPlant(Plant):
                     fail(f"{kind} name {key!r} is not allowed (a Python name not used by the env)")
                 if len(bounds) != 2 or not float(bounds[0]) < float(bounds[1]):
                     fail(f"{kind} {key!r} has bounds {bounds!r}: give (low, high) with low < high")
+        for key, bounds in cls.features.items():
+            if not str(key).isidentifier() or key in reserved:
+                fail(f"feature name {key!r} is not allowed (a Python name not used by the env)")
+            if len(bounds) != 2 or not float(bounds[0]) < float(bounds[1]):
+                fail(f"feature {key!r} has bounds {bounds!r}: give (low, high) with low < high")
         if set(cls.states) & set(cls.actions):
             fail("a state and an action share a name")
+        shared = sorted(set(cls.features) & (set(cls.states) | set(cls.actions)))
+        if shared:
+            fail(f"features {shared} share a name with a state or an action: rename them")
+        has_features = cls.feature_values is not PhysicsPlant.feature_values
+        if bool(cls.features) != has_features:
+            fail(
+                "declare `features = {name: (low, high)}` and write `feature_values(state, p)` "
+                "together (one is missing)"
+            )
         if cls.measured not in cls.states:
             fail(f"measured={cls.measured!r} is not a state: choose one of {list(cls.states)}")
         if cls.pid_actuator is None and len(cls.actions) > 1:
@@ -581,6 +607,11 @@ class PhysicsPlant(Plant):
         """The reward of one control step (shape: the batch's)."""
         raise NotImplementedError
 
+    def feature_values(self, state: Tensors, p: Params) -> Tensors:
+        """The value of each of ``features`` by name (shape: the batch's, or a number), seen
+        with ``state`` before the step at ``p.t``; ``p.setpoint`` is the setpoint then."""
+        raise NotImplementedError
+
     def start(self, shape: torch.Size, generator: torch.Generator, p: Params) -> Tensors:
         """Initial states by name (each of ``shape``), drawn with ``generator`` only.
 
@@ -666,6 +697,32 @@ class PhysicsPlant(Plant):
                     "a batch (a mean, sum, max or float() over them?); compute each plant's "
                     "value from its own state and action"
                 )
+
+    def features_at(self, state: Tensors, t: torch.Tensor, p: Params) -> torch.Tensor:
+        """The ``features`` of the plants in ``state`` before step ``t``: ``(*t.shape, n)``, in
+        declared order (:meth:`feature_values`, its output checked)."""
+        name = f"{type(self).__name__}.feature_values()"
+        values = self.feature_values(state, p.replace(setpoint=self.setpoint_at(t, p), t=t))
+        missing = [n for n in self.features if n not in (values or {})]
+        if missing:
+            raise PlantError(f"{name} gave no {missing}: return a value for each of `features`")
+        try:
+            out = torch.stack(
+                [
+                    torch.as_tensor(values[n], dtype=torch.float32, device=t.device).expand(t.shape)
+                    for n in self.features
+                ],
+                dim=-1,
+            )
+        except RuntimeError:
+            shapes = {n: tuple(torch.as_tensor(values[n]).shape) for n in self.features}
+            raise PlantError(
+                f"{name} returned shapes {shapes} for a batch of {tuple(t.shape)}: return one "
+                "value per plant, shaped as the states it reads (or a number)"
+            ) from None
+        if not bool(torch.isfinite(out).all()):
+            raise PlantError(f"{name} gave a non-finite value: the features must stay finite")
+        return out
 
     def check_params(self, p: Params) -> None:
         """Checks of parameters together (each alone is checked by its Param); raise ValueError.
