@@ -159,6 +159,20 @@ def test_declared_features_end_the_observation_and_its_bounds():
 
 
 @pytest.mark.parametrize(
+    ("days", "features", "noted"), [(3, False, True), (3, True, False), (1, False, False)]
+)
+def test_a_plant_varying_over_days_without_the_hour_gets_a_note(caplog, days, features, noted):
+    overrides = {"features": {"hour": (0.0, 24.0)}, "feature_values": _hour_of} if features else {}
+    plant = _declare(time_varying=True, dt=3600.0, horizon=24 * days, **overrides)()
+    with caplog.at_level("WARNING", logger="rl4eng.plants.physics"):
+        plant.env_cls(batch_size=2, seed=0)
+    notes = [r.getMessage() for r in caplog.records if "time of day" in r.getMessage()]
+    assert len(notes) == noted
+    if noted:
+        assert notes[0].startswith("probe_plant varies in time over an episode of 3 days")
+
+
+@pytest.mark.parametrize(
     ("values", "says"),
     [
         (lambda self, s, p: {}, "Probe.feature_values() gave no ['hour']: return a value"),

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import logging
 import math
 import numbers
 import types
@@ -77,6 +78,8 @@ from rl4eng.errors import PlantError
 from rl4eng.plants.env import EngineeringEnv
 from rl4eng.plants.params import FROM_SIGNATURE, Param
 from rl4eng.plants.plant import Metric, Plant
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from rl4eng.control.model import StepModel
@@ -642,6 +645,16 @@ class PhysicsPlant(Plant):
         if cls in _PHYSICS_CHECKED:
             return
         _PHYSICS_CHECKED.add(cls)
+        days = float(self.dt) * int(self.horizon) / 86400  # the declared episode
+        if self.is_time_varying and not self.features and days >= 2:
+            log.warning(
+                "%s varies in time over an episode of %.3g days, and its agents see the time "
+                "through the episode, not the time of day: if its physics or reward follows the "
+                "day, declare features = {'hour': (0.0, 24.0)} and feature_values(state, p) "
+                "(docs/guide/your-plant.md)",
+                self.name,
+                days,
+            )
         read: list[str] = []
 
         class Watched(Params):
