@@ -156,6 +156,18 @@ def test_declared_features_end_the_observation_and_its_bounds():
     observed = rollout["next", "observation"][0, :, 4:]
     assert observed[:, 0].tolist() == [float(t % 24) for t in range(1, 27)]
     assert observed[:, 1].eq(2.0).all()
+    # the default agents read them, standardised from the declared bounds
+    from rl4eng.agents import make_agent
+    from rl4eng.agents.dqn import DQNConfig
+    from rl4eng.agents.ppo import PPOConfig
+
+    for algo, cfg, mode in (("ppo", PPOConfig, "continuous"), ("dqn", DQNConfig, "discrete")):
+        env = plant.env_cls(batch_size=3, seed=0, action_mode=mode)
+        agent = make_agent(algo, env, cfg(hidden=[8], reward_scale=1.0))
+        norm = next(m for m in agent.modules() if type(m).__name__ == "ObservationNorm")
+        assert norm.loc.shape[-1] == 6  # ObservationNorm: (x - loc) * scale
+        torch.testing.assert_close(norm.loc[-2:], torch.tensor([12.0, 2.5]))
+        assert env.action_spec.is_in(agent.eval_policy(env.reset())["action"])
 
 
 @pytest.mark.parametrize(
