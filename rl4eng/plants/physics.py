@@ -491,17 +491,13 @@ class PhysicsPlant(Plant):
         if not cls.actions:
             fail("declare `actions = {name: (low, high)}`")
         reserved = set(dir(PhysicsEnv)) | {"observation", "state", "setpoint", "action", "reward"}
-        for kind, table in (("state", cls.states), ("action", cls.actions)):
+        tables = (("state", cls.states), ("action", cls.actions), ("feature", cls.features))
+        for kind, table in tables:
             for key, bounds in table.items():
                 if not str(key).isidentifier() or key in reserved:
                     fail(f"{kind} name {key!r} is not allowed (a Python name not used by the env)")
                 if len(bounds) != 2 or not float(bounds[0]) < float(bounds[1]):
                     fail(f"{kind} {key!r} has bounds {bounds!r}: give (low, high) with low < high")
-        for key, bounds in cls.features.items():
-            if not str(key).isidentifier() or key in reserved:
-                fail(f"feature name {key!r} is not allowed (a Python name not used by the env)")
-            if len(bounds) != 2 or not float(bounds[0]) < float(bounds[1]):
-                fail(f"feature {key!r} has bounds {bounds!r}: give (low, high) with low < high")
         if set(cls.states) & set(cls.actions):
             fail("a state and an action share a name")
         shared = sorted(set(cls.features) & (set(cls.states) | set(cls.actions)))
