@@ -46,8 +46,8 @@ MODULES = {
     "warehouse": "warehouse",
 }
 #: test plants of one test each: the tank declared from its physics, a plant of two actuators, a
-#: cooling loop, a week with the hour of the day as a feature.
-EXTRA = ("tank_physics", "vent_room", "office", "pool")
+#: cooling loop, a week with the hour of the day as a feature, a rare and steep cost.
+EXTRA = ("tank_physics", "vent_room", "office", "pool", "water_tower")
 
 
 @pytest.fixture(scope="module")
@@ -822,6 +822,20 @@ def test_the_agents_reward_scale_is_calibrated_on_the_plants_pid(plants):
     assert calibration.reward_scale == pytest.approx(1.0 / pid)
     random = rms_to_go(lambda copy: RandomPolicy(copy, seed=5))
     assert calibration.reward_scale > 10.0 / random
+    # DQN's default: the geometric mean of both factors (its replay holds both kinds of return).
+    geometric = calibrate(env, gamma=1.0, plants=64, seed=5, reward_from="geometric")
+    assert geometric.reward_source == "controller and random actions"
+    assert geometric.reward_scale == pytest.approx((1.0 / pid / random) ** 0.5)
+    assert torch.equal(geometric.loc, calibration.loc)
+    from rl4eng.agents.dqn import DQNConfig
+    from rl4eng.agents.ppo import PPOConfig
+
+    assert (DQNConfig().reward_calibration, PPOConfig().reward_calibration) == (
+        "geometric",
+        "controller",
+    )
+    with pytest.raises(ConfigError, match=r"algo.reward_calibration='random' is invalid"):
+        DQNConfig(reward_calibration="random")
 
 
 def test_the_agents_learn_a_declared_plants_horizon_as_the_objectives_end(plants):
@@ -956,6 +970,31 @@ def test_a_cooling_plant_gets_a_reverse_acting_pid_and_an_optimum_that_pre_cools
         return float(result.results[name].trajectory["action"][:, 16:32].float().mean())
 
     assert before_eight("optimal") > 0.5 > before_eight("pid")
+
+
+@pytest.mark.slow
+def test_a_water_towers_optimum_fills_it_at_night_for_the_morning_peak(plants):
+    """The water tower (``tests/plants/water_tower.py``): the town's peaks draw more than the
+    pump gives, and a low level costs far more than pumping. The optimum pumps at the night
+    price before 6 h and meets the morning peak from a fuller tower than the PIDs, whose worst
+    level in it is lower; random actions cost many times the PID."""
+    env = make_env("water_tower")
+    result = evaluate(reference_policies(env), env, episodes=20, keep_trajectories=True)
+    summary = result.summary()
+    for name in ("pid", "pid_tuned", "mpc", "random"):
+        assert summary[name]["return_mean"] <= summary["optimal"]["return_mean"] + 1e-6, name
+    assert summary["random"]["return_mean"] < 5 * summary["pid"]["return_mean"]
+
+    def level(name):  # (episodes, steps) level after each step
+        return result.results[name].trajectory["next", "level"].float().reshape(20, -1)
+
+    def pumped(name, steps):
+        return float(result.results[name].trajectory["action"][:, steps].float().mean())
+
+    night, peak = slice(0, 24), slice(28, 36)  # 0-6 h, 7-9 h
+    assert pumped("optimal", night) > pumped("pid", night)
+    assert float(level("optimal")[:, 27].mean()) > float(level("pid")[:, 27].mean())
+    assert float(level("optimal")[:, peak].amin()) > float(level("pid")[:, peak].amin())
 
 
 def test_a_plugin_plants_source_file_is_in_the_provenance_and_a_change_is_named(plants):
