@@ -18,8 +18,14 @@ the plant itself, once, before training:
   (the controller's factor at most :data:`CONTROLLER_FACTOR_CAP` times random actions').
   Random actions alone can be far costlier than any controller (a room whose open fan chills it:
   -3841 per episode against the PID's -167), which made the scale 35 times too small there for
-  the critic to tell good policies apart. The returns the run reports are the plant's own: only
-  the learning signal is scaled. With normalised advantages the scale changes the critic's
+  PPO's critic to tell good policies apart. DQN's replay buffer holds both kinds of return (its
+  exploration starts from random actions and anneals towards its greedy policy): its default
+  (``reward_calibration="geometric"``) is the geometric mean of the controller's and random
+  actions' factors: on a water tower whose low level costs 100 per m squared (random actions'
+  return-to-go 40 times the PID's; ``tests/plants/water_tower.py``) it lifted DQN's mean score
+  over eight seeds from 0.33 to 0.53, and moved no other training plant's beyond its seeds'
+  spread. The returns the run reports are the plant's own:
+  only the learning signal is scaled. With normalised advantages the scale changes the critic's
   targets alone (PPO); for DQN it scales the Q values, which leaves the greedy action unchanged.
 
 The calibration runs on copies of the training env (:meth:`EngineeringEnv.with_batch`, its own
@@ -36,6 +42,7 @@ in any units.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 from torch import nn
@@ -48,6 +55,7 @@ from rl4eng.plants.registry import PLANTS
 from rl4eng.random_policy import RandomPolicy
 
 __all__ = [
+    "REWARD_CALIBRATIONS",
     "Calibration",
     "InActionUnits",
     "NormalisedObservation",
@@ -77,7 +85,8 @@ class Calibration:
         source: where the observation's statistics came from: ``"bounds"`` (the observation
             spec's) or ``"random actions"``.
         reward_source: whose returns set ``reward_scale``: ``"controller"`` (the plant's
-            :meth:`~rl4eng.plants.plant.Plant.calibration_policy`) or ``"random actions"``.
+            :meth:`~rl4eng.plants.plant.Plant.calibration_policy`), ``"random actions"``, or
+            ``"controller and random actions"`` (the geometric mean of both factors).
     """
 
     loc: torch.Tensor
@@ -85,6 +94,11 @@ class Calibration:
     reward_scale: float
     source: str
     reward_source: str = "random actions"
+
+
+#: how :func:`calibrate` sets the reward factor of a plant with a controller: from the
+#: controller's returns, or the geometric mean of the controller's and random actions' factors.
+REWARD_CALIBRATIONS = ("controller", "geometric")
 
 
 def _finite_bounds(env: EngineeringEnv) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -131,7 +145,12 @@ def _rms_to_go(rewards: list, alive: list, gamma: float) -> float:
 
 @torch.no_grad()
 def calibrate(
-    env: EngineeringEnv, *, gamma: float, plants: int = 256, seed: int = 0
+    env: EngineeringEnv,
+    *,
+    gamma: float,
+    plants: int = 256,
+    seed: int = 0,
+    reward_from: str = "controller",
 ) -> Calibration:
     """Calibrate the observation and reward scales of ``env`` (see the module docstring).
 
@@ -140,7 +159,12 @@ def calibrate(
         gamma: the discount of the return-to-go whose size sets the reward scale.
         plants: plants of the calibration episode.
         seed: seed of the copy and of the random policy.
+        reward_from: one of :data:`REWARD_CALIBRATIONS`, for a plant with a controller:
+            ``"controller"`` (``1 / rms`` of its returns) or ``"geometric"`` (the geometric
+            mean of that factor and random actions'). A plant without one: random actions.
     """
+    if reward_from not in REWARD_CALIBRATIONS:
+        raise ValueError(f"reward_from={reward_from!r}: one of {', '.join(REWARD_CALIBRATIONS)}")
     calibration = env.with_batch(plants, seed=seed)
     seen, rewards, alive = _episode(calibration, RandomPolicy(calibration, seed=seed))
     rms, reward_source = _rms_to_go(rewards, alive, gamma), "random actions"
@@ -150,8 +174,12 @@ def calibrate(
         controller = plant.calibration_policy(controlled)
         if controller is not None:
             _, rewards, alive = _episode(controlled, controller)
+            random_rms = rms
             rms = max(_rms_to_go(rewards, alive, gamma), rms / CONTROLLER_FACTOR_CAP)
             reward_source = "controller"
+            if reward_from == "geometric":
+                rms = math.sqrt(rms * random_rms)
+                reward_source = "controller and random actions"
     reward_scale = 1.0 / rms if rms > 1e-12 else 1.0
     observations = torch.cat(seen).reshape(-1, seen[0].shape[-1]).double()
     bounds = _finite_bounds(env)
@@ -232,7 +260,7 @@ def plant_scales(
     normalise = cfg.obs_norm and not cfg.obs_scale and scaled_observation
     calibration = None
     if normalise or cfg.reward_scale is None:
-        calibration = calibrate(env, gamma=cfg.gamma)
+        calibration = calibrate(env, gamma=cfg.gamma, reward_from=cfg.reward_calibration)
     scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
     return (calibration if normalise else None), (reward_scaling(scale) if scale != 1.0 else None)
 
