@@ -247,17 +247,17 @@ def test_a_checkpoint_from_before_keep_best_goes_on_judging_its_last_policy(tmp_
         assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["algo"]["keep_best"] is read
 
 
-def test_a_dqn_checkpoint_from_before_reward_calibration_keeps_the_controllers_scale(tmp_path):
+def test_a_dqn_checkpoint_from_before_controller_cap_keeps_its_reward_factor(tmp_path):
     env_cfg = {"name": "battery"}
     env = build_env(env_cfg, batch_size=1, seed=0)
     cfg = DQNConfig(hidden=[8], num_envs=1, batch_size=4, buffer_size=8)
     agent = make_agent("dqn", env, cfg)
     algo = dataclasses.asdict(cfg)
-    for saved, read in (({}, "controller"), ({"reward_calibration": "geometric"}, "geometric")):
-        older = {k: v for k, v in algo.items() if k != "reward_calibration"} | saved
+    for saved, read in (({}, 100.0), ({"controller_cap": 6.0}, 6.0)):
+        older = {k: v for k, v in algo.items() if k != "controller_cap"} | saved
         torch.save(_legacy_payload(agent, older, env_cfg), tmp_path / "checkpoint.pt")
         loaded = load_checkpoint(tmp_path / "checkpoint.pt")["config"]["algo"]
-        assert loaded["reward_calibration"] == read
+        assert loaded["controller_cap"] == read
 
 
 def test_a_checkpoint_with_a_removed_option_on_is_one_line_naming_the_version(tmp_path):

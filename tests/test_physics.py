@@ -822,20 +822,21 @@ def test_the_agents_reward_scale_is_calibrated_on_the_plants_pid(plants):
     assert calibration.reward_scale == pytest.approx(1.0 / pid)
     random = rms_to_go(lambda copy: RandomPolicy(copy, seed=5))
     assert calibration.reward_scale > 10.0 / random
-    # DQN's default: the geometric mean of both factors (its replay holds both kinds of return).
-    geometric = calibrate(env, gamma=1.0, plants=64, seed=5, reward_from="geometric")
-    assert geometric.reward_source == "controller and random actions"
-    assert geometric.reward_scale == pytest.approx((1.0 / pid / random) ** 0.5)
-    assert torch.equal(geometric.loc, calibration.loc)
+    # DQN's default caps the controller's factor at 6 times random actions' (35 times here).
     from rl4eng.agents.dqn import DQNConfig
+    from rl4eng.agents.normalize import CONTROLLER_FACTOR_CAP, DQN_CONTROLLER_CAP
     from rl4eng.agents.ppo import PPOConfig
 
-    assert (DQNConfig().reward_calibration, PPOConfig().reward_calibration) == (
-        "geometric",
-        "controller",
+    assert (DQNConfig().controller_cap, PPOConfig().controller_cap) == (
+        DQN_CONTROLLER_CAP,
+        CONTROLLER_FACTOR_CAP,
     )
-    with pytest.raises(ConfigError, match=r"algo.reward_calibration='random' is invalid"):
-        DQNConfig(reward_calibration="random")
+    capped = calibrate(env, gamma=1.0, plants=64, seed=5, controller_cap=DQN_CONTROLLER_CAP)
+    assert capped.reward_source == "controller"
+    assert capped.reward_scale == pytest.approx(DQN_CONTROLLER_CAP / random)
+    assert torch.equal(capped.loc, calibration.loc)
+    with pytest.raises(ConfigError, match=r"^algo.controller_cap=0.0 is invalid: it must be > 0$"):
+        DQNConfig(controller_cap=0.0)
 
 
 def test_the_agents_learn_a_declared_plants_horizon_as_the_objectives_end(plants):

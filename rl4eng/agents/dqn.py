@@ -37,7 +37,7 @@ from rl4eng.agents.base import (
     set_learning_rate,
     setting,
 )
-from rl4eng.agents.normalize import REWARD_CALIBRATIONS, NormalisedObservation, plant_scales
+from rl4eng.agents.normalize import DQN_CONTROLLER_CAP, NormalisedObservation, plant_scales
 from rl4eng.agents.stack import (
     Stacked,
     clip_grad_norm_per_copy,
@@ -111,11 +111,11 @@ class DQNConfig(AlgoConfig):
     #: ``None``: calibrated, ``1 / rms`` of the return-to-go of the plant's controller (a declared
     #: plant's ``pid``) or, for a plant without one, of random actions.
     reward_scale: float | None = setting(None, range="> 0")
-    #: whose returns calibrate ``reward_scale=None`` on a plant with a controller:
-    #: ``"geometric"``, the geometric mean of the controller's factor and random actions' (the
-    #: replay buffer holds both kinds of return: exploration anneals from random actions), or
-    #: ``"controller"`` (its returns alone; the default before 2026-12-25).
-    reward_calibration: str = setting("geometric", choices=REWARD_CALIBRATIONS)
+    #: the most times the calibrated reward factor (``reward_scale=None``) of a plant's
+    #: controller may be that of random actions: 6, where PPO's is 100, as the replay buffer
+    #: holds the returns of DQN's exploration too (:mod:`rl4eng.agents.normalize`; 100 before
+    #: 2026-12-25).
+    controller_cap: float = setting(DQN_CONTROLLER_CAP, range="> 0")
     #: learn the end of an episode at the plant's time limit as the end of the objective (no
     #: value bootstrapped beyond the last step), as a finite-horizon return is scored. ``None``:
     #: the plant's ``finite_horizon`` (a declared plant: yes; the shipped plants: no).

@@ -15,18 +15,21 @@ the plant itself, once, before training:
   episode from the same starts, run by the plant's own controller where it names one
   (:meth:`~rl4eng.plants.plant.Plant.calibration_policy`: a declared plant's ``pid``), else by the
   random actions, so that the values a critic fits are of order one where a controller works
-  (the controller's factor at most :data:`CONTROLLER_FACTOR_CAP` times random actions').
-  Random actions alone can be far costlier than any controller (a room whose open fan chills it:
-  -3841 per episode against the PID's -167), which made the scale 35 times too small there for
-  PPO's critic to tell good policies apart. DQN's replay buffer holds both kinds of return (its
-  exploration starts from random actions and anneals towards its greedy policy): its default
-  (``reward_calibration="geometric"``) is the geometric mean of the controller's and random
-  actions' factors: on a water tower whose low level costs 100 per m squared (random actions'
-  return-to-go 40 times the PID's; ``tests/plants/water_tower.py``) it lifted DQN's mean score
-  over eight seeds from 0.33 to 0.53, and moved no other training plant's beyond its seeds'
-  spread. The returns the run reports are the plant's own:
-  only the learning signal is scaled. With normalised advantages the scale changes the critic's
-  targets alone (PPO); for DQN it scales the Q values, which leaves the greedy action unchanged.
+  (the controller's factor at most ``controller_cap`` times random actions': PPO's
+  :data:`CONTROLLER_FACTOR_CAP`, DQN's :data:`DQN_CONTROLLER_CAP`). Random actions alone can be
+  far costlier than any controller (a room whose open fan chills it: -3841 per episode against
+  the PID's -167), which made the scale 35 times too small there for PPO's critic to tell good
+  policies apart. DQN's replay buffer holds both kinds of return (its exploration anneals from
+  random actions to its greedy policy), and a factor fitted to the controller's alone failed it
+  where random actions cost far more: on a water tower whose low level costs 100 per m squared
+  (random actions' factor 40 times smaller than the PID's; ``tests/plants/water_tower.py``),
+  DQN's cap of 6 raised its mean score over eight seeds from 0.33 to 0.44, and on the ventilated
+  room (35 times) from 0.82 to 0.85; a plant whose ratio is below the cap is unchanged (the
+  geometric mean of both factors, tried on every plant, lowered the heated room's, at 3.8
+  times, from 0.88 to 0.83 over fourteen seeds). The returns the run reports are
+  the plant's own: only the learning signal is scaled. With normalised advantages the scale
+  changes the critic's targets alone (PPO); for DQN it scales the Q values, which leaves the
+  greedy action unchanged.
 
 The calibration runs on copies of the training env (:meth:`EngineeringEnv.with_batch`, its own
 seed) with the project's :class:`~rl4eng.random_policy.RandomPolicy` (its own generator) and
@@ -42,7 +45,6 @@ in any units.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import torch
 from torch import nn
@@ -55,7 +57,8 @@ from rl4eng.plants.registry import PLANTS
 from rl4eng.random_policy import RandomPolicy
 
 __all__ = [
-    "REWARD_CALIBRATIONS",
+    "CONTROLLER_FACTOR_CAP",
+    "DQN_CONTROLLER_CAP",
     "Calibration",
     "InActionUnits",
     "NormalisedObservation",
@@ -71,6 +74,9 @@ _CONSTANT = 1e-6
 #: (35 on the ventilated test room): a controller whose returns are about zero, such as one that
 #: starts at its setpoint on a plant already at rest there, would otherwise make it unbounded.
 CONTROLLER_FACTOR_CAP = 100.0
+#: DQN's cap (:attr:`~rl4eng.agents.dqn.DQNConfig.controller_cap`): its replay holds the returns
+#: of its exploration, from random actions on (the module docstring has the measurements).
+DQN_CONTROLLER_CAP = 6.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,8 +91,7 @@ class Calibration:
         source: where the observation's statistics came from: ``"bounds"`` (the observation
             spec's) or ``"random actions"``.
         reward_source: whose returns set ``reward_scale``: ``"controller"`` (the plant's
-            :meth:`~rl4eng.plants.plant.Plant.calibration_policy`), ``"random actions"``, or
-            ``"controller and random actions"`` (the geometric mean of both factors).
+            :meth:`~rl4eng.plants.plant.Plant.calibration_policy`) or ``"random actions"``.
     """
 
     loc: torch.Tensor
@@ -94,11 +99,6 @@ class Calibration:
     reward_scale: float
     source: str
     reward_source: str = "random actions"
-
-
-#: how :func:`calibrate` sets the reward factor of a plant with a controller: from the
-#: controller's returns, or the geometric mean of the controller's and random actions' factors.
-REWARD_CALIBRATIONS = ("controller", "geometric")
 
 
 def _finite_bounds(env: EngineeringEnv) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -150,7 +150,7 @@ def calibrate(
     gamma: float,
     plants: int = 256,
     seed: int = 0,
-    reward_from: str = "controller",
+    controller_cap: float = CONTROLLER_FACTOR_CAP,
 ) -> Calibration:
     """Calibrate the observation and reward scales of ``env`` (see the module docstring).
 
@@ -159,12 +159,8 @@ def calibrate(
         gamma: the discount of the return-to-go whose size sets the reward scale.
         plants: plants of the calibration episode.
         seed: seed of the copy and of the random policy.
-        reward_from: one of :data:`REWARD_CALIBRATIONS`, for a plant with a controller:
-            ``"controller"`` (``1 / rms`` of its returns) or ``"geometric"`` (the geometric
-            mean of that factor and random actions'). A plant without one: random actions.
+        controller_cap: the most times the controller's reward factor may be random actions'.
     """
-    if reward_from not in REWARD_CALIBRATIONS:
-        raise ValueError(f"reward_from={reward_from!r}: one of {', '.join(REWARD_CALIBRATIONS)}")
     calibration = env.with_batch(plants, seed=seed)
     seen, rewards, alive = _episode(calibration, RandomPolicy(calibration, seed=seed))
     rms, reward_source = _rms_to_go(rewards, alive, gamma), "random actions"
@@ -174,12 +170,8 @@ def calibrate(
         controller = plant.calibration_policy(controlled)
         if controller is not None:
             _, rewards, alive = _episode(controlled, controller)
-            random_rms = rms
-            rms = max(_rms_to_go(rewards, alive, gamma), rms / CONTROLLER_FACTOR_CAP)
+            rms = max(_rms_to_go(rewards, alive, gamma), rms / controller_cap)
             reward_source = "controller"
-            if reward_from == "geometric":
-                rms = math.sqrt(rms * random_rms)
-                reward_source = "controller and random actions"
     reward_scale = 1.0 / rms if rms > 1e-12 else 1.0
     observations = torch.cat(seen).reshape(-1, seen[0].shape[-1]).double()
     bounds = _finite_bounds(env)
@@ -260,7 +252,7 @@ def plant_scales(
     normalise = cfg.obs_norm and not cfg.obs_scale and scaled_observation
     calibration = None
     if normalise or cfg.reward_scale is None:
-        calibration = calibrate(env, gamma=cfg.gamma, reward_from=cfg.reward_calibration)
+        calibration = calibrate(env, gamma=cfg.gamma, controller_cap=cfg.controller_cap)
     scale = calibration.reward_scale if cfg.reward_scale is None else cfg.reward_scale
     return (calibration if normalise else None), (reward_scaling(scale) if scale != 1.0 else None)
 

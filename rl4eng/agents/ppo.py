@@ -41,7 +41,7 @@ from rl4eng.agents.base import (
     setting,
 )
 from rl4eng.agents.normalize import (
-    REWARD_CALIBRATIONS,
+    CONTROLLER_FACTOR_CAP,
     InActionUnits,
     NormalisedObservation,
     episodes_end_terminal,
@@ -122,10 +122,9 @@ class PPOConfig(AlgoConfig):
     #: ``None``: calibrated, ``1 / rms`` of the return-to-go of the plant's controller (a declared
     #: plant's ``pid``) or, for a plant without one, of random actions.
     reward_scale: float | None = setting(None, range="> 0")
-    #: whose returns calibrate ``reward_scale=None`` on a plant with a controller:
-    #: ``"controller"`` (its returns: the values the critic fits once PPO controls as well), or
-    #: ``"geometric"`` (the geometric mean of its factor and random actions').
-    reward_calibration: str = setting("controller", choices=REWARD_CALIBRATIONS)
+    #: the most times the calibrated reward factor (``reward_scale=None``) of a plant's
+    #: controller may be that of random actions (:mod:`rl4eng.agents.normalize`).
+    controller_cap: float = setting(CONTROLLER_FACTOR_CAP, range="> 0")
     #: learn the end of an episode at the plant's time limit as the end of the objective (no
     #: value bootstrapped beyond the last step), as a finite-horizon return is scored. ``None``:
     #: the plant's ``finite_horizon`` (a declared plant: yes; the shipped plants: no).

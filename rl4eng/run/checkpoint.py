@@ -162,9 +162,9 @@ def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict[str, 
     if "keep_best" not in algo:
         # A run from before algo.keep_best judged its last policy: a resume goes on doing so.
         algo = {**algo, "keep_best": False}
-    if algo.get("name") == "dqn" and "reward_calibration" not in algo:
-        # DQN's reward scale came from the plant's controller alone before this setting.
-        algo = {**algo, "reward_calibration": "controller"}
+    if algo.get("name") == "dqn" and "controller_cap" not in algo:
+        # DQN's reward factor was capped at 100 times random actions' before this setting.
+        algo = {**algo, "controller_cap": 100.0}
     if algo is not config["algo"]:
         payload = {**payload, "config": {**config, "algo": algo}}
     return payload
